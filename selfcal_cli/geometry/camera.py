@@ -1,0 +1,94 @@
+"""Pinhole cameras: K, cam_from_world (R, t), and P = K [R | t].
+
+Convention (see docs/conventions.md): ``x_cam = R @ X_world + t``; pixels
+are in COLMAP's convention, the centre of the top-left pixel at (0.5, 0.5).
+K is upper triangular with K[2,2] = 1::
+
+    K = [[fx, s,  cx],
+         [0,  fy, cy],
+         [0,  0,  1 ]]
+
+Hartley's paper writes k_u = fx, k_v = fy, p_u = cx, p_v = cy.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def K_from_params(fx: float, fy: float, cx: float, cy: float, skew: float = 0.0) -> np.ndarray:
+    """Calibration matrix from its five parameters."""
+    return np.array([[fx, skew, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def params_from_K(K: np.ndarray) -> dict[str, float]:
+    """``{"fx","fy","cx","cy","skew"}`` of a K normalised so that K[2,2] = 1."""
+    K = np.asarray(K, dtype=float) / K[2, 2]
+    return {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "skew": K[0, 1]}
+
+
+def rq(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """RQ decomposition ``M = U @ Q`` of a 3x3 matrix.
+
+    U is upper triangular with a positive diagonal and Q is orthogonal
+    (det Q = sign(det M)). This is the "QR decomposition" that Hartley §2 and
+    §7 use to split M into K and R.
+    """
+    M = np.asarray(M, dtype=float)
+    if M.shape != (3, 3):
+        raise ValueError(f"{M.shape=} but expected (3,3).")
+    flip = np.eye(3)[::-1]
+    q, r = np.linalg.qr((flip @ M).T)
+    U = flip @ r.T @ flip
+    Q = flip @ q.T
+    signs = np.sign(np.diag(U))
+    signs[signs == 0] = 1.0
+    return U * signs, signs[:, None] * Q
+
+
+def P_from_KRt(K: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Projection matrix ``P = K [R | t]`` of shape (3,4).
+
+    >>> K = K_from_params(800, 780, 320, 240, 2)
+    >>> R, t = np.eye(3), np.array([0.1, 0.2, 3.0])
+    >>> K2, R2, t2 = KRt_from_P(P_from_KRt(K, R, t))
+    >>> bool(np.allclose(K2, K) and np.allclose(R2, R) and np.allclose(t2, t))
+    True
+    """
+    return np.asarray(K, float) @ np.hstack([np.asarray(R, float), np.reshape(t, (3, 1))])
+
+
+def KRt_from_P(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Split a finite camera into K (K[2,2]=1), a rotation R and t.
+
+    The overall sign of P is chosen so that det R = +1, which makes points
+    in front of the camera have positive depth.
+    """
+    P = np.asarray(P, dtype=float)
+    if P.shape != (3, 4):
+        raise ValueError(f"{P.shape=} but expected (3,4).")
+    if np.linalg.det(P[:, :3]) < 0:
+        P = -P
+    K, R = rq(P[:, :3])
+    t = np.linalg.solve(K, P[:, 3])
+    scale = K[2, 2]
+    return K / scale, R, t / scale
+
+
+def camera_center(P: np.ndarray) -> np.ndarray:
+    """Homogeneous centre C_h (4,), the right null vector of P."""
+    return np.linalg.svd(np.asarray(P, float))[2][-1]
+
+
+def project(P: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Pixels ``x (N,2)`` of points ``X (N,3)`` or ``X_h (N,4)`` through P (3,4)."""
+    X = np.asarray(X, dtype=float)
+    if X.shape[-1] == 3:
+        X = np.concatenate([X, np.ones((*X.shape[:-1], 1))], axis=-1)
+    x_h = X @ np.asarray(P, float).T
+    return x_h[..., :2] / x_h[..., 2:]
+
+
+def depths(P: np.ndarray, X_h: np.ndarray) -> np.ndarray:
+    """The third coordinate w of ``P @ X_h`` for each row of X_h (Hartley §9)."""
+    return np.asarray(X_h, float) @ np.asarray(P, float)[2]

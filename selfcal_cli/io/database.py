@@ -1,0 +1,184 @@
+"""Read a COLMAP database (3.8 or 4.x) without ever writing to it.
+
+``pycolmap.Database.open`` migrates a COLMAP 3.8 file in place (it adds the
+rig and frame tables), so user databases are read here through sqlite3 in
+read-only URI mode. The two schemas agree on every table read here:
+``cameras``, ``images``, ``keypoints``, ``matches`` and
+``two_view_geometries``.
+
+Keypoints keep COLMAP's pixel convention (centre of the top-left pixel at
+(0.5, 0.5)), which is the convention used everywhere inside selfcal.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from contextlib import closing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DatabaseError, InputError
+
+# COLMAP's pair_id packs two image ids: id1 * MAX_NUM_IMAGES + id2, id1 < id2.
+MAX_NUM_IMAGES = 2147483647
+
+# colmap/src/colmap/sensor/models.h, the model_id column of `cameras`.
+CAMERA_MODEL_NAMES = {
+    0: "SIMPLE_PINHOLE", 1: "PINHOLE", 2: "SIMPLE_RADIAL", 3: "RADIAL", 4: "OPENCV",
+    5: "OPENCV_FISHEYE", 6: "FULL_OPENCV", 7: "FOV", 8: "SIMPLE_RADIAL_FISHEYE",
+    9: "RADIAL_FISHEYE", 10: "THIN_PRISM_FISHEYE", 11: "RAD_TAN_THIN_PRISM_FISHEYE",
+}
+
+# colmap TwoViewGeometry::ConfigurationType
+TWO_VIEW_CONFIGS = {
+    0: "UNDEFINED", 1: "DEGENERATE", 2: "CALIBRATED", 3: "UNCALIBRATED", 4: "PLANAR",
+    5: "PANORAMIC", 6: "PLANAR_OR_PANORAMIC", 7: "WATERMARK", 8: "MULTIPLE",
+}
+
+REQUIRED_TABLES = ("cameras", "images", "keypoints", "two_view_geometries")
+
+
+def pair_id_to_image_ids(pair_id: int) -> tuple[int, int]:
+    """Inverse of COLMAP's ``ImagePairToPairId``."""
+    return int(pair_id // MAX_NUM_IMAGES), int(pair_id % MAX_NUM_IMAGES)
+
+
+def image_ids_to_pair_id(image_id1: int, image_id2: int) -> int:
+    """COLMAP's ``ImagePairToPairId`` (the smaller id goes first)."""
+    a, b = sorted((int(image_id1), int(image_id2)))
+    return a * MAX_NUM_IMAGES + b
+
+
+@dataclass(frozen=True)
+class CameraRecord:
+    camera_id: int
+    model: str
+    width: int
+    height: int
+    params: np.ndarray
+    prior_focal_length: bool
+
+
+@dataclass(frozen=True)
+class ImageRecord:
+    image_id: int
+    name: str
+    camera_id: int
+
+
+@dataclass(frozen=True)
+class TwoViewGeometryRecord:
+    """A verified pair: inlier keypoint indices (M,2) and its F/H (3,3)."""
+
+    image_id1: int
+    image_id2: int
+    matches: np.ndarray
+    config: str
+    F: np.ndarray | None
+    H: np.ndarray | None
+
+
+@dataclass
+class DatabaseContents:
+    path: Path
+    cameras: dict[int, CameraRecord]
+    images: dict[int, ImageRecord]
+    keypoints: dict[int, np.ndarray]  # image_id -> (N,2), COLMAP pixels
+    two_view_geometries: list[TwoViewGeometryRecord] = field(default_factory=list)
+
+    @property
+    def num_verified_pairs(self) -> int:
+        return sum(1 for g in self.two_view_geometries if len(g.matches) > 0)
+
+
+def _blob_to_array(blob: bytes | None, dtype, rows: int, cols: int) -> np.ndarray:
+    if blob is None or rows == 0:
+        return np.zeros((0, cols), dtype=dtype)
+    return np.frombuffer(blob, dtype=dtype).reshape(rows, cols).copy()
+
+
+def _matrix_or_none(blob: bytes | None) -> np.ndarray | None:
+    if blob is None or len(blob) != 9 * 8:
+        return None
+    M = np.frombuffer(blob, dtype=np.float64).reshape(3, 3).copy()
+    return M if np.any(M) else None
+
+
+def connect_read_only(path: Path) -> sqlite3.Connection:
+    """sqlite3 connection that cannot write (works on read-only files too)."""
+    # immutable=1 also skips the -shm/-journal files, so nothing at all is
+    # created beside a database in a read-only folder.
+    uri = f"{path.resolve().as_uri()}?mode=ro&immutable=1"
+    return sqlite3.connect(uri, uri=True)
+
+
+def read_database(path: str | Path) -> DatabaseContents:
+    """Load cameras, images, keypoints and verified two-view geometries.
+
+    Raises
+    ------
+    InputError
+        The path does not exist or is a folder.
+    DatabaseError
+        The file is not an SQLite database or lacks COLMAP's tables.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"database not found: {path} (give the database.db written by COLMAP's feature_extractor/matcher)")
+    if path.is_dir():
+        raise InputError(f"{path} is a folder; give the database file inside it, e.g. {path / 'database.db'}")
+    try:
+        with closing(connect_read_only(path)) as conn:
+            tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+            missing = [t for t in REQUIRED_TABLES if t not in tables]
+            if missing:
+                raise DatabaseError(
+                    f"{path} is an SQLite file but not a COLMAP database (no table {', '.join(missing)}); "
+                    "create it with `colmap feature_extractor` and a matcher"
+                )
+            return _read_tables(conn, path)
+    except sqlite3.DatabaseError as exc:
+        raise DatabaseError(f"{path} is not a COLMAP database ({exc}); give the database.db written by COLMAP") from None
+
+
+def _read_tables(conn: sqlite3.Connection, path: Path) -> DatabaseContents:
+    cameras = {}
+    for camera_id, model_id, width, height, params, prior in conn.execute(
+        "SELECT camera_id, model, width, height, params, prior_focal_length FROM cameras"
+    ):
+        cameras[camera_id] = CameraRecord(
+            camera_id=camera_id,
+            model=CAMERA_MODEL_NAMES.get(model_id, f"MODEL_{model_id}"),
+            width=int(width),
+            height=int(height),
+            params=np.frombuffer(params, dtype=np.float64).copy() if params else np.zeros(0),
+            prior_focal_length=bool(prior),
+        )
+    images = {
+        image_id: ImageRecord(image_id, name, camera_id)
+        for image_id, name, camera_id in conn.execute("SELECT image_id, name, camera_id FROM images")
+    }
+    keypoints = {}
+    for image_id, rows, cols, data in conn.execute("SELECT image_id, rows, cols, data FROM keypoints"):
+        # Keypoints are float32 (x, y[, scale, orientation | affine 4]).
+        kp = _blob_to_array(data, np.float32, rows, cols)
+        keypoints[image_id] = kp[:, :2].astype(np.float64)
+    geometries = []
+    for pair_id, rows, cols, data, config, F, H in conn.execute(
+        "SELECT pair_id, rows, cols, data, config, F, H FROM two_view_geometries"
+    ):
+        id1, id2 = pair_id_to_image_ids(pair_id)
+        matches = _blob_to_array(data, np.uint32, rows, cols if cols else 2).astype(np.int64)
+        geometries.append(
+            TwoViewGeometryRecord(
+                image_id1=id1,
+                image_id2=id2,
+                matches=matches,
+                config=TWO_VIEW_CONFIGS.get(config, str(config)),
+                F=_matrix_or_none(F),
+                H=_matrix_or_none(H),
+            )
+        )
+    return DatabaseContents(path=path, cameras=cameras, images=images, keypoints=keypoints, two_view_geometries=geometries)
