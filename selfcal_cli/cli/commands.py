@@ -1,0 +1,3 @@
+"""The list of subcommands, one module each."""
+
+COMMANDS = []

@@ -1,0 +1,56 @@
+"""The `selfcal` command group. Commands are thin: they parse options, call
+one pipeline function and print its summary. Errors of the user's input
+arrive as SelfcalError and leave as one line with a non-zero exit."""
+
+from __future__ import annotations
+
+import sys
+
+import click
+
+from .. import __version__
+from ..errors import SelfcalError
+from .options import configure_logging
+
+
+class SelfcalGroup(click.Group):
+    """A group whose commands report SelfcalError as one line, no traceback."""
+
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except SelfcalError as exc:
+            click.echo(f"Error: {exc}", err=True)
+            sys.exit(exc.exit_code)
+
+
+@click.group(cls=SelfcalGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="selfcal")
+@click.option("-v", "--verbose", count=True, help="More output (repeatable).")
+@click.option("-q", "--quiet", count=True, help="Less output: errors and warnings only.")
+@click.pass_context
+def cli(ctx: click.Context, verbose: int, quiet: int) -> None:
+    """Self-calibrate cameras from uncalibrated views and hand the result to COLMAP.
+
+    \b
+    euclidean      Hartley's method on a COLMAP database of a general 3-D scene
+    planar         Triggs' method on views of a plane
+    simulate       write synthetic databases with ground truth
+    evaluate       compare a model with ground truth
+    import-tracks  turn VGG point tracks into a COLMAP database
+    """
+    ctx.ensure_object(dict)
+    ctx.obj["verbosity"] = verbose - quiet
+    configure_logging(verbose - quiet)
+
+
+def _register_commands() -> None:
+    # Imported here so that `selfcal --help` stays fast and each command module
+    # may import heavy libraries (pycolmap, cv2, open3d) at its own top.
+    from .commands import COMMANDS
+
+    for command in COMMANDS:
+        cli.add_command(command)
+
+
+_register_commands()

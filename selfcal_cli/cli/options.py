@@ -1,0 +1,37 @@
+"""Options shared by several commands (rasterio's `rio` habit)."""
+
+from __future__ import annotations
+
+import logging
+
+import click
+
+overwrite_option = click.option(
+    "--overwrite", is_flag=True, help="Replace OUTPUT if it already exists (it is never touched otherwise)."
+)
+seed_option = click.option(
+    "--seed", type=int, default=0, show_default=True, help="Seed of every random step, for repeatable runs."
+)
+text_option = click.option("--text", is_flag=True, help="Write the COLMAP model as text instead of binary.")
+
+
+def verbosity_from_context(ctx: click.Context) -> int:
+    """-1 quiet, 0 normal, >= 1 verbose (the group's -v/-q counts)."""
+    root = ctx.find_root()
+    return int((root.obj or {}).get("verbosity", 0))
+
+
+def configure_logging(verbosity: int) -> None:
+    level = logging.WARNING if verbosity < 0 else logging.INFO if verbosity == 0 else logging.DEBUG
+    logging.basicConfig(level=level, format="%(message)s")
+    logging.getLogger("selfcal").setLevel(level)
+
+
+def echo(ctx: click.Context, message: str) -> None:
+    """The human summary on stdout; silent with -q."""
+    if verbosity_from_context(ctx) >= 0:
+        click.echo(message)
+
+
+def progress_enabled(ctx: click.Context) -> bool:
+    return verbosity_from_context(ctx) >= 0
