@@ -1,0 +1,41 @@
+"""I/O at the edges: COLMAP database and model, PLY, JSON reports, VGG tracks.
+
+Public names (imported lazily, so that reading a database does not load
+pycolmap or OpenCV):
+
+- ``database``: ``read_database``, ``DatabaseContents`` (read-only, COLMAP 3.8 and 4.x)
+- ``model``: ``write_model``, ``read_model``, ``build_reconstruction``
+- ``ply``: ``write_ply``, ``read_ply``, ``sample_colors``
+- ``report``: ``write_report``, ``to_jsonable``, ``read_json``
+- ``output``: ``staged_output_dir``, ``staged_output_file``
+- ``vgg``: ``read_vgg_tracks``, ``import_vgg_tracks``
+"""
+
+from __future__ import annotations
+
+import importlib
+
+_PUBLIC = {
+    "read_database": "database",
+    "DatabaseContents": "database",
+    "write_model": "model",
+    "read_model": "model",
+    "build_reconstruction": "model",
+    "write_ply": "ply",
+    "read_ply": "ply",
+    "sample_colors": "ply",
+    "write_report": "report",
+    "to_jsonable": "report",
+    "read_json": "report",
+    "staged_output_dir": "output",
+    "staged_output_file": "output",
+    "read_vgg_tracks": "vgg",
+    "import_vgg_tracks": "vgg",
+}
+__all__ = sorted(_PUBLIC)
+
+
+def __getattr__(name: str):
+    if name in _PUBLIC:
+        return getattr(importlib.import_module(f".{_PUBLIC[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
