@@ -1,0 +1,22 @@
+"""Least-squares optimisation: Hartley's LM (§4.2–4.3) and the sparse bundle LM (§4.4).
+
+Public names: ``LMOptions``, ``LMResult``, ``levenberg_marquardt``, ``numerical_jacobian``
+(``optim.lm``); ``BundleProblem``, ``Linearization``, ``SchurOptions``, ``SchurIteration``,
+``SchurResult``, ``solve_bundle`` (``optim.schur``).
+"""
+
+from .lm import LMOptions, LMResult, levenberg_marquardt, numerical_jacobian
+from .schur import BundleProblem, Linearization, SchurIteration, SchurOptions, SchurResult, solve_bundle
+
+__all__ = [
+    "LMOptions",
+    "LMResult",
+    "levenberg_marquardt",
+    "numerical_jacobian",
+    "BundleProblem",
+    "Linearization",
+    "SchurIteration",
+    "SchurOptions",
+    "SchurResult",
+    "solve_bundle",
+]

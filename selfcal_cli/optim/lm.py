@@ -1,0 +1,245 @@
+"""Dense Levenberg–Marquardt, exactly as Hartley §4.2–4.3.
+
+Hartley, "Euclidean reconstruction from uncalibrated views", §4:
+
+* The model is ``y = f(x)`` with a goal vector ``ŷ``; the error is
+  ``ε = ŷ − f(x)`` and the cost is ``εᵀ C⁻¹ ε`` (plain ``εᵀε`` without
+  weights). Note: the cost is the sum of squares, not half of it.
+* Each step solves the *augmented normal equations* ``N′ δ = Jᵀ C⁻¹ ε`` with
+  ``N = Jᵀ C⁻¹ J``, ``N′_ii = (1 + λ) N_ii`` and ``N′_ij = N_ij`` (§4.2).
+* λ starts at 1e-3. An increment that lowers the error is accepted and λ is
+  divided by 10; otherwise λ is multiplied by 10 and the equations are solved
+  again until the error decreases. That whole loop is one iteration.
+* Iteration stops after a maximum number of iterations or when an increment
+  has norm below a minimum (§4.3).
+* Without a Jacobian routine, J is found by forward differences with
+  ``δ_i = max(|1e-4 x_i|, 1e-6)`` (§4.3).
+* An optional callback is called after every accepted step with the present
+  x and may return a modified x (§4.3, used in §5 to re-base incremental
+  rotations).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+__all__ = ["LMOptions", "LMResult", "levenberg_marquardt", "numerical_jacobian", "solve_augmented"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class LMOptions:
+    """Options of :func:`levenberg_marquardt` (Hartley §4.2–4.3).
+
+    Attributes
+    ----------
+    max_iterations : number of LM iterations (each may try several λ).
+    min_increment : stop when an increment has Euclidean norm below this.
+    initial_lambda : λ at the start (Hartley: typically 1e-3).
+    lambda_factor : λ is divided by it on success and multiplied on failure.
+    max_lambda : give up (termination ``"lambda_overflow"``) past this λ.
+    function_tolerance : stop when an accepted step lowers the cost by less
+        than this fraction of it; 0 disables the test (Hartley has none).
+    relative_step : numerical differentiation step relative to |x_i| (1e-4).
+    absolute_step : smallest numerical differentiation step (1e-6).
+    min_diagonal : floor on N_ii in the damping term, so that a parameter with
+        a zero column still gets a damped, solvable system:
+        ``N′_ii = N_ii + λ max(N_ii, min_diagonal)``.
+    """
+
+    max_iterations: int = 100
+    min_increment: float = 1e-12
+    initial_lambda: float = 1e-3
+    lambda_factor: float = 10.0
+    max_lambda: float = 1e16
+    function_tolerance: float = 0.0
+    relative_step: float = 1e-4
+    absolute_step: float = 1e-6
+    min_diagonal: float = 1e-12
+
+
+@dataclass(frozen=True)
+class LMResult:
+    """Result of :func:`levenberg_marquardt`.
+
+    ``cost`` is ``εᵀ C⁻¹ ε`` at ``x``; ``cost_history`` holds the initial cost
+    and the cost after every accepted step. ``termination`` is one of
+    ``"max_iterations"``, ``"small_increment"``, ``"small_cost_decrease"``,
+    ``"lambda_overflow"``, ``"zero_cost"``.
+    """
+
+    x: np.ndarray
+    cost: float
+    initial_cost: float
+    iterations: int
+    termination: str
+    cost_history: tuple[float, ...]
+    final_lambda: float
+    num_function_evaluations: int
+
+
+def numerical_jacobian(
+    fun: Callable[[np.ndarray], np.ndarray],
+    x: np.ndarray,
+    f0: np.ndarray | None = None,
+    *,
+    relative_step: float = 1e-4,
+    absolute_step: float = 1e-6,
+) -> np.ndarray:
+    """Forward-difference Jacobian ``∂f/∂x`` (n, m) as in Hartley §4.3.
+
+    Each ``x_i`` is incremented in turn by ``δ = max(|relative_step x_i|,
+    absolute_step)`` and the derivative is the ratio of the differences.
+    """
+    x = np.asarray(x, dtype=float)
+    f0 = np.asarray(fun(x), dtype=float).ravel() if f0 is None else f0
+    J = np.empty((f0.size, x.size))
+    for i in range(x.size):
+        step = max(abs(relative_step * x[i]), absolute_step)
+        xi = x.copy()
+        xi[i] += step
+        J[:, i] = (np.asarray(fun(xi), dtype=float).ravel() - f0) / (xi[i] - x[i])
+    return J
+
+
+def solve_augmented(N: np.ndarray, g: np.ndarray, lam: float, min_diagonal: float) -> np.ndarray:
+    """Solve ``N′ δ = g`` with ``N′_ii = N_ii + λ max(N_ii, min_diagonal)`` (§4.2).
+
+    Cholesky first; least squares if N′ is not numerically positive definite.
+    """
+    d = np.diag(N)
+    Na = N + np.diag(lam * np.maximum(d, min_diagonal))
+    try:
+        L = np.linalg.cholesky(Na)
+        return np.linalg.solve(L.T, np.linalg.solve(L, g))
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(Na, g, rcond=None)[0]
+
+
+def _whitener(weights, n: int):
+    """Return a function ε -> U ε with Uᵀ U = C⁻¹ (diagonal or full weights)."""
+    if weights is None:
+        return lambda e: e
+    W = np.asarray(weights, dtype=float)
+    if W.shape == (n,):
+        if np.any(W < 0) or not np.all(np.isfinite(W)):
+            raise ValueError("weights must be finite and non-negative.")
+        s = np.sqrt(W)
+        return lambda e: s[:, None] * e if e.ndim == 2 else s * e
+    if W.shape == (n, n):
+        if not np.allclose(W, W.T):
+            raise ValueError("a full weight matrix must be symmetric (the inverse covariance C⁻¹).")
+        try:
+            U = np.linalg.cholesky(W).T
+        except np.linalg.LinAlgError as exc:
+            raise ValueError("a full weight matrix must be positive definite.") from exc
+        return lambda e: U @ e
+    raise ValueError(f"{W.shape=} but expected ({n},) or ({n},{n}).")
+
+
+def levenberg_marquardt(
+    fun: Callable[[np.ndarray], np.ndarray],
+    x0: np.ndarray,
+    *,
+    y_target: np.ndarray | None = None,
+    jac: Callable[[np.ndarray], np.ndarray] | None = None,
+    weights: np.ndarray | None = None,
+    callback: Callable[[np.ndarray], np.ndarray | None] | None = None,
+    options: LMOptions = LMOptions(),
+) -> LMResult:
+    """Minimise ``‖ŷ − f(x)‖²_{C⁻¹}`` by Levenberg–Marquardt (Hartley §4.2–4.3).
+
+    Parameters
+    ----------
+    fun : ``f(x) -> (n,)``, the model.
+    x0 : (m,) initial estimate.
+    y_target : (n,) goal vector ŷ; zeros if None (then f is a residual).
+    jac : ``J(x) -> (n, m)`` = ∂f/∂x; numerical differentiation if None.
+    weights : (n,) diagonal weights or (n, n) symmetric inverse covariance
+        C⁻¹; the normal equations become ``Jᵀ C⁻¹ J δ = Jᵀ C⁻¹ ε``.
+    callback : called after every accepted step as ``callback(x)``; it may
+        return a modified x (e.g. re-based rotation parameters) or None.
+    options : :class:`LMOptions`.
+
+    Returns
+    -------
+    LMResult
+    """
+    x = np.array(x0, dtype=float).ravel()
+    f = np.asarray(fun(x), dtype=float).ravel()
+    y = np.zeros_like(f) if y_target is None else np.asarray(y_target, dtype=float).ravel()
+    if y.shape != f.shape:
+        raise ValueError(f"{y.shape=} but f(x0) has shape {f.shape}.")
+    whiten = _whitener(weights, f.size)
+    nfev = 1
+
+    def cost_of(fx):
+        e = whiten(y - fx)
+        return float(e @ e)
+
+    cost = cost_of(f)
+    initial_cost = cost
+    history = [cost]
+    lam = options.initial_lambda
+    termination = "max_iterations"
+    it = 0
+    while it < options.max_iterations:
+        if cost == 0.0:
+            termination = "zero_cost"
+            break
+        J = jac(x) if jac is not None else numerical_jacobian(
+            fun, x, f, relative_step=options.relative_step, absolute_step=options.absolute_step
+        )
+        if jac is None:
+            nfev += x.size
+        J = np.asarray(J, dtype=float).reshape(f.size, x.size)
+        Jw, ew = whiten(J), whiten(y - f)
+        N, g = Jw.T @ Jw, Jw.T @ ew
+        it += 1
+        while True:  # one LM iteration: raise λ until the error decreases
+            delta = solve_augmented(N, g, lam, options.min_diagonal)
+            x_new = x + delta
+            f_new = np.asarray(fun(x_new), dtype=float).ravel()
+            nfev += 1
+            cost_new = cost_of(f_new) if np.all(np.isfinite(f_new)) else np.inf
+            step = float(np.linalg.norm(delta))
+            if cost_new < cost:
+                break
+            if step < options.min_increment:
+                termination = "small_increment"
+                break
+            lam *= options.lambda_factor
+            if lam > options.max_lambda:
+                termination = "lambda_overflow"
+                break
+        if cost_new >= cost:  # no decrease found
+            break
+        lam /= options.lambda_factor
+        decrease = cost - cost_new
+        x, f, cost = x_new, f_new, cost_new
+        if callback is not None:
+            x_mod = callback(x.copy())
+            if x_mod is not None:
+                x = np.array(x_mod, dtype=float).ravel()
+                f = np.asarray(fun(x), dtype=float).ravel()
+                nfev += 1
+                cost = cost_of(f)
+        history.append(cost)
+        if step < options.min_increment:
+            termination = "small_increment"
+            break
+        if decrease <= options.function_tolerance * (cost + decrease):
+            termination = "small_cost_decrease"
+            break
+    return LMResult(
+        x=x,
+        cost=cost,
+        initial_cost=initial_cost,
+        iterations=it,
+        termination=termination,
+        cost_history=tuple(history),
+        final_lambda=lam,
+        num_function_evaluations=nfev,
+    )
