@@ -1,0 +1,372 @@
+"""Sparse bundle Levenberg–Marquardt by the Schur complement (Hartley §4.4).
+
+The parameters are V *frame* blocks (one per view, size c), one optional
+*shared* block (size s, e.g. common intrinsics; s may be 0) and N *point*
+blocks (size p). Observation m links view ``view[m]`` and point
+``point[m]`` and has a residual ``r_m (2,)`` = predicted − observed with
+Jacobian blocks ``A_m (2,c)``, ``C_m (2,s)``, ``B_m (2,p)``. The state is
+opaque to the engine: the user evaluates residuals and Jacobians at a state
+and applies an increment with a ``retract`` callback, so rotations,
+homogeneous vectors and other manifolds are handled in their tangent spaces.
+
+With ``N = Jᵀ Ω J`` (Ω the per-observation weights), the LM step solves
+Hartley's augmented normal equations ``N′ δ = −Jᵀ Ω r`` with
+``N′_ii = (1 + λ) N_ii`` (§4.2). The point blocks of N′ are 3x3 and
+block-diagonal, so they are eliminated first (§4.4): the reduced camera
+system ``S = U′ − Σ_j G_j V′_j⁻¹ G_jᵀ`` (views and shared block, dense) is
+built in chunks of points with one dense GEMM per chunk, solved by
+Cholesky, and the point increments follow by back-substitution, so the
+cost is linear in the number of points. λ follows Hartley: ×10 until the
+error decreases (one iteration), then /10.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+import scipy.sparse
+
+from .lm import solve_augmented
+
+__all__ = ["Linearization", "BundleProblem", "SchurOptions", "SchurIteration", "SchurResult", "solve_bundle"]
+
+
+@dataclass(frozen=True)
+class Linearization:
+    """Residuals (M,2) and Jacobian blocks J_frame (M,2,c), J_shared (M,2,s) or None, J_point (M,2,p)."""
+
+    residuals: np.ndarray
+    J_frame: np.ndarray
+    J_shared: np.ndarray | None
+    J_point: np.ndarray
+
+
+@dataclass(frozen=True)
+class BundleProblem:
+    """The structure of a bundle problem and its callbacks.
+
+    Attributes
+    ----------
+    view, point : (M,) int observation indices.
+    num_views, num_points, frame_size, shared_size, point_size : V, N, c, s, p.
+    residuals : ``state -> (M,2)`` residuals, predicted − observed.
+    linearize : ``state -> Linearization`` at that state.
+    retract : ``(state, d_frame (V,c), d_shared (s,), d_point (N,p)) -> state``.
+    weights : (M,) non-negative per-observation weights, or None.
+    fixed_frame : (V,c) bool mask of frame parameters held fixed, or None.
+    fixed_shared : (s,) bool mask of shared parameters held fixed, or None.
+    """
+
+    view: np.ndarray
+    point: np.ndarray
+    num_views: int
+    num_points: int
+    frame_size: int
+    shared_size: int
+    point_size: int
+    residuals: Callable[[Any], np.ndarray]
+    linearize: Callable[[Any], Linearization]
+    retract: Callable[[Any, np.ndarray, np.ndarray, np.ndarray], Any]
+    weights: np.ndarray | None = None
+    fixed_frame: np.ndarray | None = None
+    fixed_shared: np.ndarray | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class SchurOptions:
+    """Options of :func:`solve_bundle`.
+
+    ``loss`` is "squared", "huber" or "cauchy" with ``loss_scale`` in residual
+    units (applied through IRLS weights). ``function_tolerance`` stops when an
+    accepted step lowers the cost by less than that fraction;
+    ``min_increment`` stops when the full increment norm falls below it.
+    ``min_diagonal`` floors N_ii in the damping term (see ``optim.lm``).
+    ``chunk_points`` sets the number of points per GEMM when the reduced
+    system is built. ``covariance_rcond`` is the relative eigenvalue
+    threshold (after Jacobi scaling) below which directions of the reduced
+    system count as gauge freedom in the covariance.
+    """
+
+    max_iterations: int = 50
+    initial_lambda: float = 1e-3
+    lambda_factor: float = 10.0
+    max_lambda: float = 1e16
+    function_tolerance: float = 1e-12
+    min_increment: float = 1e-12
+    min_diagonal: float = 1e-12
+    loss: str = "squared"
+    loss_scale: float = 1.0
+    chunk_points: int = 400
+    compute_covariance: bool = False
+    covariance_rcond: float = 1e-10
+
+
+@dataclass(frozen=True)
+class SchurIteration:
+    """What the per-iteration callback receives."""
+
+    iteration: int
+    cost: float
+    lam: float
+    step_norm: float
+    trials: int
+
+
+@dataclass(frozen=True)
+class SchurResult:
+    """Result of :func:`solve_bundle`.
+
+    ``covariance`` (V*c+s, V*c+s) covers the frame parameters (row-major by
+    view) followed by the shared block, zeros on fixed parameters; it is
+    ``σ² S⁺`` with S the undamped reduced system at the solution and
+    ``σ² = cost / (2M − dof)``; ``dof`` is the number of free parameters
+    less the detected gauge rank deficiency.
+    """
+
+    state: Any
+    cost: float
+    initial_cost: float
+    iterations: int
+    termination: str
+    cost_history: tuple[float, ...]
+    final_lambda: float
+    seconds: float
+    num_observations: int
+    covariance: np.ndarray | None = None
+    sigma2: float | None = None
+    dof: int | None = None
+    rank_deficiency: int | None = None
+
+
+def _loss(s: np.ndarray, kind: str, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """ρ(s) and ρ′(s) for squared norms s (Triggs et al. IRLS weights)."""
+    if kind == "squared":
+        return s, np.ones_like(s)
+    c2 = scale * scale
+    if kind == "huber":
+        root = np.sqrt(np.maximum(s, 0.0))
+        inlier = s <= c2
+        rho = np.where(inlier, s, 2.0 * scale * root - c2)
+        return rho, np.where(inlier, 1.0, scale / np.maximum(root, 1e-300))
+    if kind == "cauchy":
+        return c2 * np.log1p(s / c2), 1.0 / (1.0 + s / c2)
+    raise ValueError(f"loss={kind!r} but expected 'squared', 'huber' or 'cauchy'.")
+
+
+class _Engine:
+    """Per-problem index structures (observations sorted by point)."""
+
+    def __init__(self, pr: BundleProblem, options: SchurOptions):
+        self.pr, self.opt = pr, options
+        M, V, N = len(pr.view), pr.num_views, pr.num_points
+        self.V, self.N, self.c, self.s, self.p = V, N, pr.frame_size, pr.shared_size, pr.point_size
+        self.D = V * self.c + self.s
+        self.order = np.argsort(pr.point, kind="stable")
+        self.view = np.asarray(pr.view)[self.order]
+        self.point = np.asarray(pr.point)[self.order]
+        ones = np.ones(M)
+        self.Pv = scipy.sparse.csr_matrix((ones, (self.view, np.arange(M))), shape=(V, M))
+        self.Pp = scipy.sparse.csr_matrix((ones, (self.point, np.arange(M))), shape=(N, M))
+        self.w = np.ones(M) if pr.weights is None else np.asarray(pr.weights, float)[self.order]
+        ff = np.zeros((V, self.c), bool) if pr.fixed_frame is None else np.asarray(pr.fixed_frame, bool)
+        fs = np.zeros(self.s, bool) if pr.fixed_shared is None else np.asarray(pr.fixed_shared, bool)
+        self.free_frame, self.free_shared = ~ff, ~fs
+        self.free = np.concatenate([self.free_frame.ravel(), self.free_shared])
+        self.bounds = np.searchsorted(self.point, np.arange(0, N + 1))
+        self.unique_pairs = len(np.unique(self.point * V + self.view)) == M
+
+    def cost(self, r: np.ndarray) -> float:
+        rho, _ = _loss(self.w * np.einsum("mk,mk->m", r, r), self.opt.loss, self.opt.loss_scale)
+        return float(rho.sum())
+
+    def residuals(self, state) -> np.ndarray:
+        return np.asarray(self.pr.residuals(state), float)[self.order]
+
+    def normal_blocks(self, lin: Linearization) -> dict:
+        """Undamped blocks of N = Jᵀ Ω J and g = Jᵀ Ω r (observations sorted)."""
+        o = self.order
+        r, A, B = lin.residuals[o], lin.J_frame[o] * self.free_frame[self.view][:, None, :], lin.J_point[o]
+        _, drho = _loss(self.w * np.einsum("mk,mk->m", r, r), self.opt.loss, self.opt.loss_scale)
+        om = (self.w * drho)[:, None, None]
+        Aw, Bw = om * A, om * B
+        M, c, p, s = len(r), self.c, self.p, self.s
+        blk = {
+            "U": (self.Pv @ np.einsum("mki,mkj->mij", Aw, A).reshape(M, c * c)).reshape(-1, c, c),
+            "Vb": (self.Pp @ np.einsum("mki,mkj->mij", Bw, B).reshape(M, p * p)).reshape(-1, p, p),
+            "W": np.einsum("mki,mkj->mij", Aw, B),
+            "gc": self.Pv @ np.einsum("mki,mk->mi", Aw, r),
+            "gp": self.Pp @ np.einsum("mki,mk->mi", Bw, r),
+        }
+        if s:
+            C = lin.J_shared[o] * self.free_shared[None, None, :]
+            Cw = om * C
+            blk["Ucs"] = (self.Pv @ np.einsum("mki,mkj->mij", Aw, C).reshape(M, c * s)).reshape(-1, c, s)
+            blk["Uss"] = np.einsum("mki,mkj->ij", Cw, C)
+            blk["Sj"] = (self.Pp @ np.einsum("mki,mkj->mij", Cw, B).reshape(M, s * p)).reshape(-1, s, p)
+            blk["gs"] = np.einsum("mki,mk->i", Cw, r)
+        return blk
+
+    def reduced_system(self, blk: dict, lam: float):
+        """Damped reduced camera system S, right-hand side b, and V′⁻¹ (§4.4)."""
+        V, c, s, p, D, md = self.V, self.c, self.s, self.p, self.D, self.opt.min_diagonal
+        U = np.zeros((D, D))
+        for i in range(V):
+            U[i * c:(i + 1) * c, i * c:(i + 1) * c] = blk["U"][i]
+        if s:
+            U[V * c:, V * c:] = blk["Uss"]
+            Ucs = blk["Ucs"].reshape(V * c, s)
+            U[: V * c, V * c:], U[V * c:, : V * c] = Ucs, Ucs.T
+        d = np.diag(U).copy()
+        U[np.diag_indices(D)] += lam * np.maximum(d, md) * self.free
+        Vb = blk["Vb"].copy()
+        k = np.arange(p)
+        Vb[:, k, k] += lam * np.maximum(Vb[:, k, k], md)
+        F = _inverse_sqrt(Vb)  # V′⁻¹ = F Fᵀ
+        Vinv = F @ np.swapaxes(F, 1, 2)
+        y = np.einsum("nij,nj->ni", Vinv, blk["gp"])  # V′⁻¹ g_p
+        b = -np.concatenate([blk["gc"].ravel(), blk["gs"] if s else np.zeros(0)])
+        b[: V * c] += (self.Pv @ np.einsum("mij,mj->mi", blk["W"], y[self.point])).ravel()
+        if s:
+            b[V * c:] += np.einsum("nij,nj->i", blk["Sj"], y)
+        HW = blk["W"] @ F[self.point]  # (M,c,p): W_m F_j
+        HS = blk["Sj"] @ F if s else None
+        cols = np.arange(c)
+        for j0 in range(0, self.N, self.opt.chunk_points):
+            j1 = min(j0 + self.opt.chunk_points, self.N)
+            o0, o1 = self.bounds[j0], self.bounds[j1]
+            H = np.zeros((D, j1 - j0, p))
+            rows = self.view[o0:o1, None] * c + cols
+            loc = (self.point[o0:o1] - j0)[:, None]
+            if self.unique_pairs:
+                H[rows, loc] = HW[o0:o1]
+            else:
+                np.add.at(H, (rows, loc), HW[o0:o1])
+            if s:
+                H[V * c:] = np.swapaxes(HS[j0:j1], 0, 1)
+            H2 = H.reshape(D, -1)
+            U -= H2 @ H2.T
+        return U, b, Vinv
+
+    def solve(self, blk: dict, lam: float):
+        """Increments (d_frame (V,c), d_shared (s,), d_point (N,p)) for one λ."""
+        S, b, Vinv = self.reduced_system(blk, lam)
+        f = self.free
+        dc = np.zeros(self.D)
+        dc[f] = solve_augmented(S[np.ix_(f, f)], b[f], 0.0, 0.0)
+        d_frame, d_shared = dc[: self.V * self.c].reshape(self.V, self.c), dc[self.V * self.c:]
+        rhs = -blk["gp"] - self.Pp @ np.einsum("mij,mi->mj", blk["W"], d_frame[self.view])
+        if self.s:
+            rhs -= np.einsum("nij,i->nj", blk["Sj"], d_shared)
+        d_point = np.einsum("nij,nj->ni", Vinv, rhs)
+        return d_frame, d_shared, d_point
+
+    def covariance(self, blk: dict, cost: float, M: int):
+        S, _, _ = self.reduced_system(blk, 0.0)
+        f = self.free
+        Sf = S[np.ix_(f, f)]
+        scale = np.sqrt(np.maximum(np.diag(Sf), 1e-300))
+        evals, Q = np.linalg.eigh(Sf / np.outer(scale, scale))
+        keep = evals > self.opt.covariance_rcond * evals.max()
+        pinv = (Q[:, keep] / evals[keep]) @ Q[:, keep].T / np.outer(scale, scale)
+        deficiency = int((~keep).sum())
+        dof = int(f.sum()) + self.N * self.p - deficiency
+        sigma2 = cost / max(2 * M - dof, 1)
+        cov = np.zeros((self.D, self.D))
+        cov[np.ix_(f, f)] = sigma2 * pinv
+        return cov, sigma2, dof, deficiency
+
+
+def _inverse_sqrt(Vb: np.ndarray) -> np.ndarray:
+    """F (N,p,p) with ``F Fᵀ = Vb⁻¹`` for symmetric positive (semi)definite blocks."""
+    try:
+        L = np.linalg.cholesky(Vb)
+        return np.swapaxes(np.linalg.inv(L), 1, 2)
+    except np.linalg.LinAlgError:
+        evals, Q = np.linalg.eigh(Vb)
+        floor = np.maximum(evals[:, -1:], 1e-300) * 1e-14
+        return Q / np.sqrt(np.maximum(evals, floor))[:, None, :]
+
+
+def solve_bundle(problem: BundleProblem, state0, options: SchurOptions = SchurOptions(), *, callback=None) -> SchurResult:
+    """Minimise Σ_m ρ(w_m ‖r_m‖²) by Hartley's LM with the Schur complement (§4.2–4.4).
+
+    Parameters
+    ----------
+    problem : :class:`BundleProblem`.
+    state0 : the initial state, passed untouched to the callbacks.
+    options : :class:`SchurOptions`.
+    callback : called after every iteration with a :class:`SchurIteration`;
+        returning True stops the iteration (termination ``"callback"``).
+
+    Returns
+    -------
+    SchurResult
+    """
+    t0 = time.perf_counter()
+    M = len(problem.view)
+    if problem.point.shape != (M,):
+        raise ValueError(f"{problem.point.shape=} but expected ({M},).")
+    eng = _Engine(problem, options)
+    state = state0
+    cost = eng.cost(eng.residuals(state))
+    initial_cost, history = cost, [cost]
+    lam, termination, it = options.initial_lambda, "max_iterations", 0
+    while it < options.max_iterations:
+        if cost == 0.0:
+            termination = "zero_cost"
+            break
+        blk = eng.normal_blocks(problem.linearize(state))
+        it += 1
+        trials = 0
+        while True:
+            trials += 1
+            d_frame, d_shared, d_point = eng.solve(blk, lam)
+            step = float(np.sqrt((d_frame**2).sum() + (d_shared**2).sum() + (d_point**2).sum()))
+            new_state = problem.retract(state, d_frame, d_shared, d_point)
+            r_new = eng.residuals(new_state)
+            cost_new = eng.cost(r_new) if np.all(np.isfinite(r_new)) else np.inf
+            if cost_new < cost:
+                break
+            if step < options.min_increment:
+                termination = "small_increment"
+                break
+            lam *= options.lambda_factor
+            if lam > options.max_lambda:
+                termination = "lambda_overflow"
+                break
+        if cost_new >= cost:
+            break
+        lam /= options.lambda_factor
+        decrease = cost - cost_new
+        state, cost = new_state, cost_new
+        history.append(cost)
+        if callback is not None and callback(SchurIteration(it, cost, lam, step, trials)):
+            termination = "callback"
+            break
+        if step < options.min_increment:
+            termination = "small_increment"
+            break
+        if decrease <= options.function_tolerance * (cost + decrease):
+            termination = "small_cost_decrease"
+            break
+    cov = sigma2 = dof = deficiency = None
+    if options.compute_covariance:
+        cov, sigma2, dof, deficiency = eng.covariance(eng.normal_blocks(problem.linearize(state)), cost, M)
+    return SchurResult(
+        state=state,
+        cost=cost,
+        initial_cost=initial_cost,
+        iterations=it,
+        termination=termination,
+        cost_history=tuple(history),
+        final_lambda=lam,
+        seconds=time.perf_counter() - t0,
+        num_observations=M,
+        covariance=cov,
+        sigma2=sigma2,
+        dof=dof,
+        rank_deficiency=deficiency,
+    )

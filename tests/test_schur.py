@@ -1,0 +1,160 @@
+"""The Schur-complement bundle LM (Hartley §4.4) against the dense LM (§4.2) step for step.
+
+The test model is a perspective camera with shared (f, cx, cy), a linearised
+rotation ``I + [ω]x`` and translation per frame, and free 3-D points, with an
+analytic Jacobian so that both solvers see exactly the same linearisation.
+"""
+
+import numpy as np
+import pytest
+
+from selfcal_cli.geometry.homogeneous import skew_matrix
+from selfcal_cli.optim.lm import LMOptions, levenberg_marquardt
+from selfcal_cli.optim.schur import BundleProblem, Linearization, SchurOptions, solve_bundle
+
+C, S, P = 6, 3, 3
+
+
+class Model:
+    def __init__(self, V, N, view, point, obs):
+        self.V, self.N, self.view, self.point, self.obs = V, N, view, point, obs
+
+    def split(self, x):
+        V, N = self.V, self.N
+        return x[: V * C].reshape(V, C), x[V * C: V * C + S], x[V * C + S:].reshape(N, P)
+
+    def predict(self, x):
+        frames, (f, cx, cy), X = self.split(x)
+        Xp = X[self.point]
+        Xc = Xp + np.cross(frames[self.view, :3], Xp) + frames[self.view, 3:]
+        return np.stack([f * Xc[:, 0] / Xc[:, 2] + cx, f * Xc[:, 1] / Xc[:, 2] + cy], axis=1)
+
+    def linearize(self, x):
+        frames, (f, cx, cy), X = self.split(x)
+        Xp, w = X[self.point], frames[self.view, :3]
+        Xc = Xp + np.cross(w, Xp) + frames[self.view, 3:]
+        z = Xc[:, 2]
+        M = len(z)
+        dpi = np.zeros((M, 2, 3))
+        dpi[:, 0, 0] = dpi[:, 1, 1] = f / z
+        dpi[:, :, 2] = -f * Xc[:, :2] / z[:, None] ** 2
+        dXc_dw = -np.stack([skew_matrix(v) for v in Xp])
+        dXc_dX = np.eye(3) + np.stack([skew_matrix(v) for v in w])
+        Jf = np.concatenate([dpi @ dXc_dw, dpi], axis=2)
+        Js = np.zeros((M, 2, 3))
+        Js[:, :, 0] = Xc[:, :2] / z[:, None]
+        Js[:, 0, 1] = Js[:, 1, 2] = 1.0
+        return Linearization(self.predict(x) - self.obs, Jf, Js, dpi @ dXc_dX)
+
+    def dense_jacobian(self, x):
+        lin = self.linearize(x)
+        M = len(self.view)
+        J = np.zeros((M, 2, len(x)))
+        rows = np.arange(M)[:, None]
+        J[rows, :, self.view[:, None] * C + np.arange(C)] = np.swapaxes(lin.J_frame, 1, 2)
+        J[:, :, self.V * C: self.V * C + S] = lin.J_shared
+        J[rows, :, self.V * C + S + self.point[:, None] * P + np.arange(P)] = np.swapaxes(lin.J_point, 1, 2)
+        return J.reshape(2 * M, -1)
+
+    def problem(self, weights=None, fixed=None):
+        retract = lambda x, df, ds, dp: x + np.concatenate([df.ravel(), ds, dp.ravel()])
+        return BundleProblem(self.view, self.point, self.V, self.N, C, S, P, lambda x: self.predict(x) - self.obs,
+                             self.linearize, retract, weights=weights, fixed_frame=fixed)
+
+
+def make(rng, V, N, noise, coverage=0.85):
+    X = rng.uniform(-1, 1, (N, 3))
+    frames = np.concatenate([0.1 * rng.standard_normal((V, 3)), 0.3 * rng.standard_normal((V, 3)) + [0, 0, 3.0]], 1)
+    shared = np.array([500.0, 20.0, -10.0])
+    view, point = np.meshgrid(np.arange(V), np.arange(N), indexing="ij")
+    keep = (rng.random(view.shape) < coverage) | (np.arange(N)[None, :] % V == np.arange(V)[:, None])
+    keep[:2] = True
+    view, point = view[keep], point[keep]
+    x_true = np.concatenate([frames.ravel(), shared, X.ravel()])
+    model = Model(V, N, view, point, None)
+    clean = model.predict(x_true)
+    model.obs = clean + noise * rng.standard_normal(clean.shape)
+    x0 = x_true.copy()
+    x0[C:V * C] += 0.01 * rng.standard_normal(V * C - C)
+    x0[V * C: V * C + S] += [30.0, 5.0, -5.0]
+    x0[V * C + S:] += 0.02 * rng.standard_normal(N * P)
+    fixed = np.zeros((V, C), bool)
+    fixed[0] = True  # gauge: the first frame
+    fixed[1, 5] = True  # and one coordinate of the second (scale)
+    return model, x_true, x0, fixed, clean
+
+
+class TestSchurEqualsDenseLM:
+    @pytest.mark.parametrize("weighted", [False, True])
+    def test_step_for_step(self, weighted):
+        rng = np.random.default_rng(3)
+        model, _, x0, fixed, _ = make(rng, 4, 12, 0.5)
+        M = len(model.view)
+        w = rng.uniform(0.5, 2.0, M) if weighted else None
+        free = np.concatenate([~fixed.ravel(), np.ones(S + model.N * P, bool)])
+
+        def full(z):
+            x = x0.copy()
+            x[free] = z
+            return x
+
+        n_it = 8
+        dense = levenberg_marquardt(lambda z: model.predict(full(z)).ravel(), x0[free], y_target=model.obs.ravel(),
+                                    jac=lambda z: model.dense_jacobian(full(z))[:, free],
+                                    weights=None if w is None else np.repeat(w, 2),
+                                    options=LMOptions(max_iterations=n_it, min_increment=0.0))
+        sparse = solve_bundle(model.problem(w, fixed), x0, SchurOptions(
+            max_iterations=n_it, min_increment=0.0, function_tolerance=0.0, chunk_points=5, compute_covariance=True))
+        assert sparse.iterations == dense.iterations == n_it
+        np.testing.assert_allclose(sparse.cost_history, dense.cost_history, rtol=1e-10)
+        np.testing.assert_allclose(sparse.state[free], dense.x, rtol=1e-9, atol=1e-10)
+        np.testing.assert_array_equal(sparse.state[~free], x0[~free])
+        assert sparse.final_lambda == pytest.approx(dense.final_lambda)
+        # covariance of frames + shared = σ² (JᵀΩJ)⁻¹ restricted to them, σ² = cost / (2M − dof)
+        J = model.dense_jacobian(sparse.state)[:, free]
+        Om = np.ones(2 * M) if w is None else np.repeat(w, 2)
+        dof = int(free.sum())
+        sigma2 = sparse.cost / (2 * M - dof)
+        cov = sigma2 * np.linalg.inv(J.T @ (Om[:, None] * J))
+        k = int((~fixed).sum()) + S
+        cam_free = np.flatnonzero(np.concatenate([~fixed.ravel(), np.ones(S, bool)]))
+        np.testing.assert_allclose(sparse.covariance[np.ix_(cam_free, cam_free)], cov[:k, :k], rtol=1e-6,
+                                   atol=1e-9 * np.abs(cov[:k, :k]).max())
+        assert sparse.rank_deficiency == 0 and sparse.dof == dof
+        assert sparse.sigma2 == pytest.approx(sigma2)
+
+    def test_noise_free_converges_to_truth(self):
+        model, x_true, x0, fixed, _ = make(np.random.default_rng(6), 5, 40, 0.0)
+        r = solve_bundle(model.problem(fixed=fixed), x0, SchurOptions(max_iterations=100))
+        assert r.cost < 1e-18
+        np.testing.assert_allclose(r.state[5 * C: 5 * C + S], x_true[5 * C: 5 * C + S], rtol=1e-9)
+
+    def test_gauge_by_damping_only(self):
+        """No scale fixed: the 1-dof gauge is absorbed by damping and the covariance detects it."""
+        model, x_true, x0, fixed, _ = make(np.random.default_rng(7), 5, 40, 0.0)
+        fixed[1, 5] = False
+        r = solve_bundle(model.problem(fixed=fixed), x0, SchurOptions(max_iterations=100, compute_covariance=True))
+        assert r.cost < 1e-16
+        np.testing.assert_allclose(r.state[5 * C: 5 * C + S], x_true[5 * C: 5 * C + S], rtol=1e-8)
+        # the exact model (I + [ω]x) is not a similarity, but scale about frame 0 is a gauge of it
+        assert r.rank_deficiency == 1
+
+    @pytest.mark.parametrize("loss", ["huber", "cauchy"])
+    def test_robust_loss_resists_outliers(self, loss):
+        rng = np.random.default_rng(8)
+        model, x_true, _, fixed, clean = make(rng, 6, 80, 0.0, coverage=1.0)
+        bad = rng.random(len(model.view)) < 0.05
+        model.obs = clean + np.where(bad, 30.0, 0.0)[:, None] * rng.standard_normal(clean.shape)
+        plain = solve_bundle(model.problem(fixed=fixed), x_true, SchurOptions(max_iterations=100))
+        robust = solve_bundle(model.problem(fixed=fixed), x_true, SchurOptions(max_iterations=100, loss=loss, loss_scale=1.0))
+        err = lambda r: np.abs(model.predict(r.state) - clean)[~bad].max()
+        assert err(plain) > 1.0
+        assert err(robust) < 0.1 * err(plain)
+
+    def test_callback_and_stop(self):
+        model, _, x0, fixed, _ = make(np.random.default_rng(3), 4, 12, 0.5)
+        seen = []
+        r = solve_bundle(model.problem(fixed=fixed), x0, SchurOptions(max_iterations=20),
+                         callback=lambda it: seen.append(it) or it.iteration == 3)
+        assert r.termination == "callback" and [s.iteration for s in seen] == [1, 2, 3]
+        assert all(a.cost > b.cost for a, b in zip(seen, seen[1:]))
