@@ -1,0 +1,74 @@
+"""Projective to Euclidean upgrade: the 8-parameter LM of Hartley §7.
+
+Unknowns are K (5 entries, K[2,2] = 1) and the plane vector v (3). For each
+view i other than the reference (P_ref = [I | 0]) the matrix
+``(A_i - m_i v^T) K = K'_i R_i`` (eq. 4) is split by RQ, and
+``X_i = K^{-1} K'_i`` should be the identity. Cost (5) is
+``sum_i ||alpha_i X_i - I||^2`` with alpha_i making the squares of the
+diagonal of alpha_i X_i sum to 3.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geometry.camera import rq
+from ..optim.lm import LMOptions, levenberg_marquardt
+
+_UPPER = np.triu_indices(3)
+
+
+def pack(K: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """The 8 parameters (fx, s, cx, fy, cy, v1, v2, v3)."""
+    K = K / K[2, 2]
+    return np.array([K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2], *v])
+
+
+def unpack(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    K = np.array([[p[0], p[1], p[2]], [0.0, p[3], p[4]], [0.0, 0.0, 1.0]])
+    return K, np.asarray(p[5:8])
+
+
+def upgrade_residuals(p: np.ndarray, P_others: np.ndarray) -> np.ndarray:
+    """Residual vector (6(V-1),) of cost (5): upper triangle of alpha_i X_i - I."""
+    K, v = unpack(p)
+    K_inv = np.linalg.inv(K)
+    W = (P_others[:, :, :3] - P_others[:, :, 3:] * v[None, None, :]) @ K
+    res = np.empty((len(W), 6))
+    for i, Wi in enumerate(W):
+        K_i, _ = rq(Wi)
+        X = K_inv @ K_i
+        alpha = np.sqrt(3.0 / np.sum(np.diag(X) ** 2))
+        res[i] = (alpha * X - np.eye(3))[_UPPER]
+    return res.ravel()
+
+
+@dataclass(frozen=True)
+class UpgradeResult:
+    K: np.ndarray  # (3,3), in the frame's (normalised) image coordinates
+    v: np.ndarray  # (3,)
+    cost: float
+    initial_cost: float
+    iterations: int
+
+
+def refine_upgrade(
+    P: np.ndarray, K0: np.ndarray, v0: np.ndarray, *, reference_view: int, options: LMOptions | None = None
+) -> UpgradeResult:
+    """Minimise cost (5) over (K, v) from a starting point (Hartley §7, §10 step 4)."""
+    others = np.arange(len(P)) != reference_view
+    P_others = np.asarray(P, float)[others]
+    result = levenberg_marquardt(
+        lambda p: upgrade_residuals(p, P_others),
+        pack(K0, v0),
+        options=options or LMOptions(max_iterations=200, min_increment=1e-14),
+    )
+    K, v = unpack(result.x)
+    # Upper-triangular K with a negative diagonal entry is the same conic;
+    # keep the positive representative.
+    D = np.diag(np.sign(np.diag(K)))
+    K = K @ D
+    return UpgradeResult(K=K / K[2, 2], v=v, cost=float(result.cost), initial_cost=float(result.initial_cost),
+                         iterations=result.iterations)

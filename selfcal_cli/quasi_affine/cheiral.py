@@ -1,0 +1,212 @@
+"""Cheiral inequalities and their LP solution (Hartley §9).
+
+Given a projective reconstruction whose depths are all positive (see
+:func:`selfcal_cli.projective.signs.fix_signs`), the plane ``(v, 1)`` that
+a quasi-affine transform ``H = [[I, 0], [v^T, 1]]`` sends to infinity must
+satisfy, with unit-norm X_j and camera centres C_i = (c_i, c4_i):
+
+* (7)  ``(v^T, 1) X_j > 0`` for every point;
+* (8)  ``(1 + t_i^T v) det A_i > 0`` for every camera (t_i = c_i / c4_i),
+  written here without the division as ``sign(det A_i c4_i)(c_i^T v + c4_i) > 0``,
+  or all the camera inequalities reversed (det A'_i < 0 for all i).
+
+Fixing depths positive leaves one global sign free, (P, X) -> (-P, -X),
+which flips every s'_j and every det A'_i; in the frame where
+``P_ref = [I | 0]`` it shows as the sign of the points' side of the plane.
+So the LP is solved for both point sides and both det signs.
+
+The LP maximises the margin delta of ``f^T v - delta >= g`` (rows of unit
+norm).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import linprog
+
+from ..errors import EstimationError
+from ..geometry.homogeneous import normalize_rows
+
+# A margin this small means the inequalities have no solution with room to spare.
+MIN_MARGIN = 1e-9
+
+
+@dataclass(frozen=True)
+class CheiralInequalities:
+    """Rows ``F @ v >= g`` (F (K,3), g (K,)); the first ``num_points`` are (7)."""
+
+    F: np.ndarray
+    g: np.ndarray
+    num_points: int
+
+    def margins(self, v: np.ndarray) -> np.ndarray:
+        return self.F @ np.asarray(v, float) - self.g
+
+    def contains(self, v: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """Whether v (3,) or each row of v (S,3) satisfies every inequality."""
+        v = np.atleast_2d(v)
+        return np.all(v @ self.F.T - self.g > margin, axis=1)
+
+
+def camera_centers(P: np.ndarray) -> np.ndarray:
+    """Unit homogeneous centres C_i (V,4), ``P_i C_i = 0``."""
+    return np.linalg.svd(np.asarray(P, float))[2][:, -1]
+
+
+def cheiral_inequalities(P: np.ndarray, X_h: np.ndarray, *, det_sign: int, point_sign: int = 1) -> CheiralInequalities:
+    """Build (7) and (8) for ``det A'_i`` of sign ``det_sign`` (+1 or -1),
+    with ``point_sign * (v^T, 1) X_j > 0``.
+
+    Parameters
+    ----------
+    P : (V,3,4) cameras and X_h (N,4) points, signs already fixed so that
+        every observed depth (P_i X_j)[2] is positive.
+    """
+    X = normalize_rows(X_h)
+    point_rows = point_sign * np.hstack([X[:, :3], -X[:, 3:]])  # X[:3] v >= -X[3]
+    C = camera_centers(P)
+    sign = np.sign(np.linalg.det(P[:, :, :3]) * C[:, 3]) * det_sign
+    cam_rows = sign[:, None] * np.hstack([C[:, :3], -C[:, 3:]])
+    rows = np.vstack([point_rows, cam_rows])
+    rows = rows / np.linalg.norm(rows, axis=1, keepdims=True)
+    return CheiralInequalities(F=rows[:, :3], g=rows[:, 3], num_points=len(X))
+
+
+@dataclass(frozen=True)
+class CheiralSolution:
+    det_sign: int
+    point_sign: int
+    v: np.ndarray  # (3,)
+    margin: float
+    inequalities: CheiralInequalities
+
+
+def solve_cheiral_lp(ineq: CheiralInequalities, *, v_bound: float = 1e6) -> tuple[np.ndarray, float] | None:
+    """Maximise delta subject to ``F v - delta >= g``; None if infeasible.
+
+    Variables (v1, v2, v3, delta); delta is bounded above by 1, v by
+    ``v_bound`` so that an unbounded region still gives a finite answer.
+    """
+    K = len(ineq.g)
+    A_ub = np.hstack([-ineq.F, np.ones((K, 1))])  # -F v + delta <= -g
+    b_ub = -ineq.g
+    c = np.array([0.0, 0.0, 0.0, -1.0])
+    bounds = [(-v_bound, v_bound)] * 3 + [(None, 1.0)]
+    res = linprog(c, A_ub=A_ub, b_ub=b_ub, bounds=bounds, method="highs")
+    if res.status != 0:
+        return None
+    return res.x[:3], float(res.x[3])
+
+
+def run_cheiral_lp(P: np.ndarray, X_h: np.ndarray) -> list[CheiralSolution]:
+    """Solve the cheiral LP for both signs of det A' and both point sides (Hartley §9).
+
+    Returns the feasible solutions (margin > 0), best margin first.
+
+    Raises
+    ------
+    EstimationError
+        Neither sign is feasible: the reconstruction violates cheirality
+        (outliers, or a wrong projective reconstruction).
+    """
+    solutions = []
+    for point_sign in (1, -1):
+        for det_sign in (1, -1):
+            ineq = cheiral_inequalities(P, X_h, det_sign=det_sign, point_sign=point_sign)
+            out = solve_cheiral_lp(ineq)
+            if out is not None and out[1] > MIN_MARGIN:
+                solutions.append(CheiralSolution(det_sign, point_sign, out[0], out[1], ineq))
+    if not solutions:
+        raise EstimationError(
+            "the cheiral inequalities have no solution: the projective reconstruction puts points behind "
+            "cameras; check the matches for outliers (re-run COLMAP's matcher with stricter verification)"
+        )
+    return sorted(solutions, key=lambda s: -s.margin)
+
+
+def quasi_affine_transform(v: np.ndarray) -> np.ndarray:
+    """H (4,4) = [[I, 0], [v^T, 1]]; points map as H X, cameras as P H^-1."""
+    H = np.eye(4)
+    H[3, :3] = v
+    return H
+
+
+def translate_plane(v: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Plane (v,1) of a frame expressed in the frame translated by -c.
+
+    With X' = X - c, a plane pi = (v, 1) becomes pi' = (v, 1 + v^T c) and is
+    renormalised to last coordinate 1. The inverse is ``translate_plane(v', -c)``.
+    """
+    v = np.asarray(v, float)
+    return v / (1.0 + v @ np.asarray(c, float))
+
+
+def _centred_rows(ineq: CheiralInequalities, center: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The inequalities written for the frame translated so that ``center`` is the origin.
+
+    A row ``f^T v >= g`` is ``(v, 1) . Y >= 0`` for the homogeneous point
+    Y = (f, -g) (a point X_j or a signed camera centre); translating the
+    frame by -c maps Y to T Y with T = [[I, -c], [0, 1]].
+    """
+    Y = np.hstack([ineq.F, -ineq.g[:, None]])
+    T = np.eye(4)
+    T[:3, 3] = -np.asarray(center, float)
+    Yc = Y @ T.T
+    Yc /= np.linalg.norm(Yc, axis=1, keepdims=True)
+    return Yc[:, :3], -Yc[:, 3]
+
+
+def max_margin_centred(ineq: CheiralInequalities, center: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """The LP of Hartley §9 solved in the frame centred on the points.
+
+    There the region is bounded, so the maximal margin is a real maximum
+    (the plane farthest from points and cameras) rather than the artificial
+    bound an unbounded region hits. Returns v in the original frame.
+    """
+    Fc, gc = _centred_rows(ineq, center)
+    out = solve_cheiral_lp(CheiralInequalities(Fc, gc, ineq.num_points))
+    if out is None:
+        return None
+    return translate_plane(out[0], -np.asarray(center, float)), out[1]
+
+
+def sample_cheiral_region(
+    ineq: CheiralInequalities,
+    center: np.ndarray,
+    num_samples: int,
+    *,
+    rng: np.random.Generator,
+    max_rounds: int = 50,
+) -> np.ndarray:
+    """Uniform samples (S,3) of plane vectors inside the cheiral region.
+
+    Hartley §9: after translating the origin to the centroid ``center`` of
+    the points, the region of ``v`` is convex and bounded. Its bounding box
+    is found by six LPs, samples are drawn uniformly in the box and the
+    ones inside the region are kept (rejection sampling). The samples are
+    returned in the original (untranslated) frame.
+    """
+    Fc, gc = _centred_rows(ineq, center)
+    lo, hi = np.zeros(3), np.zeros(3)
+    for k in range(3):
+        for sense, store in ((1.0, lo), (-1.0, hi)):
+            c = np.zeros(3)
+            c[k] = sense
+            res = linprog(c, A_ub=-Fc, b_ub=-gc, bounds=[(-1e3, 1e3)] * 3, method="highs")
+            if res.status != 0:
+                return np.zeros((0, 3))
+            store[k] = res.x[k]
+    samples = []
+    count = 0
+    for _ in range(max_rounds):
+        cand = lo + (hi - lo) * rng.random((max(4 * num_samples, 256), 3))
+        cand = cand[np.all(cand @ Fc.T - gc > 0, axis=1)]
+        samples.append(cand)
+        count += len(cand)
+        if count >= num_samples:
+            break
+    vc = np.concatenate(samples)[:num_samples] if samples else np.zeros((0, 3))
+    # Back to the original frame: centred plane (v',1) -> original via -c shift.
+    return np.array([translate_plane(v, -np.asarray(center)) for v in vc]).reshape(-1, 3)

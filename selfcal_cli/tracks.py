@@ -1,0 +1,112 @@
+"""Point tracks from verified pairwise matches (union-find).
+
+A track is a set of (image, keypoint) that the verified two-view
+geometries say are one 3-D point. Tracks that see one image twice are
+inconsistent (a wrong match somewhere along the chain) and are dropped.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .io.database import DatabaseContents
+from .scene import Observations
+
+
+@dataclass(frozen=True)
+class Tracks:
+    """Observations of all tracks, views indexed 0..V-1 in ``image_ids`` order."""
+
+    observations: Observations  # .point is the track index, .keypoint the keypoint index
+    image_ids: np.ndarray  # (V,) database ids of the views
+    num_tracks: int
+    num_dropped_conflicting: int
+
+
+def _find(parent: np.ndarray, i: np.ndarray) -> np.ndarray:
+    """Vectorised root lookup with path halving until every node points at a root."""
+    root = parent[i]
+    while True:
+        nxt = parent[root]
+        if np.array_equal(nxt, root):
+            return root
+        root = nxt
+
+
+def union_find_components(num_nodes: int, edges: np.ndarray) -> np.ndarray:
+    """Component label (num_nodes,) of an undirected graph given edges (E,2).
+
+    Label propagation by repeated min-hooking; each round is vectorised, and
+    the number of rounds grows with the log of the longest chain.
+    """
+    parent = np.arange(num_nodes)
+    if len(edges) == 0:
+        return parent
+    a, b = edges[:, 0], edges[:, 1]
+    while True:
+        ra, rb = _find(parent, a), _find(parent, b)
+        differ = ra != rb
+        if not differ.any():
+            break
+        lo, hi = np.minimum(ra[differ], rb[differ]), np.maximum(ra[differ], rb[differ])
+        # Hook each larger root under the smallest root it is linked with.
+        np.minimum.at(parent, hi, lo)
+        parent = _find(parent, np.arange(num_nodes))
+    return _find(parent, np.arange(num_nodes))
+
+
+def build_tracks(database: DatabaseContents, *, min_track_length: int = 2) -> Tracks:
+    """Join the inlier matches of all verified pairs into tracks.
+
+    Parameters
+    ----------
+    database : the contents read by :func:`selfcal_cli.io.database.read_database`.
+    min_track_length : tracks seen by fewer views are dropped.
+    """
+    image_ids = np.array(sorted(database.images), dtype=np.int64)
+    view_of_id = {int(i): v for v, i in enumerate(image_ids)}
+    offsets = np.zeros(len(image_ids) + 1, dtype=np.int64)
+    for v, image_id in enumerate(image_ids):
+        offsets[v + 1] = offsets[v] + len(database.keypoints.get(int(image_id), ()))
+    edges = []
+    for g in database.two_view_geometries:
+        if len(g.matches) == 0 or g.image_id1 not in view_of_id or g.image_id2 not in view_of_id:
+            continue
+        v1, v2 = view_of_id[g.image_id1], view_of_id[g.image_id2]
+        m = g.matches
+        ok = (m[:, 0] < offsets[v1 + 1] - offsets[v1]) & (m[:, 1] < offsets[v2 + 1] - offsets[v2])
+        edges.append(np.stack([offsets[v1] + m[ok, 0], offsets[v2] + m[ok, 1]], axis=1))
+    edges = np.concatenate(edges) if edges else np.zeros((0, 2), dtype=np.int64)
+    num_nodes = int(offsets[-1])
+    label = union_find_components(num_nodes, edges)
+
+    matched = np.zeros(num_nodes, dtype=bool)
+    matched[edges.ravel()] = True
+    nodes = np.flatnonzero(matched)
+    view = np.searchsorted(offsets, nodes, side="right") - 1
+    keypoint = nodes - offsets[view]
+    comp = label[nodes]
+
+    # A track with two keypoints in one image is a chain through a wrong match.
+    _, first = np.unique(np.stack([comp, view], 1), axis=0, return_index=True)
+    dup_mask = np.ones(len(nodes), dtype=bool)
+    dup_mask[first] = False
+    conflicting = np.unique(comp[dup_mask])
+    keep = ~np.isin(comp, conflicting)
+    comps, counts = np.unique(comp[keep], return_counts=True)
+    long_enough = comps[counts >= min_track_length]
+    keep &= np.isin(comp, long_enough)
+
+    comp_kept = comp[keep]
+    _, track = np.unique(comp_kept, return_inverse=True)
+    view_kept, kp_kept = view[keep], keypoint[keep]
+    x = np.zeros((len(view_kept), 2))
+    for v in np.unique(view_kept):
+        sel = view_kept == v
+        x[sel] = database.keypoints[int(image_ids[v])][kp_kept[sel]]
+    order = np.lexsort((view_kept, track))
+    obs = Observations(view=view_kept[order], point=track[order], x=x[order], keypoint=kp_kept[order])
+    return Tracks(observations=obs, image_ids=image_ids, num_tracks=int(track.max() + 1) if len(track) else 0,
+                  num_dropped_conflicting=int(len(conflicting)))
