@@ -1,3 +1,9 @@
 """The list of subcommands, one module each."""
 
-COMMANDS = []
+from .simulate import simulate
+
+# `selfcal simulate planar` registers itself on the `simulate` group from its
+# own module (selfcal_cli/cli/simulate_planar.py: `simulate.add_command(planar)`);
+# import that module here, after `simulate`.
+
+COMMANDS = [simulate]

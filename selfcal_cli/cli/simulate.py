@@ -1,0 +1,94 @@
+"""``selfcal simulate``: synthetic COLMAP databases with ground truth.
+
+``simulate`` is a group: ``general`` lives here; other scene kinds add
+themselves from their own module, e.g. ``selfcal_cli/cli/simulate_planar.py``
+does ``simulate.add_command(planar)`` and is imported in ``commands.py``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+from pathlib import Path
+
+import click
+import numpy as np
+
+from ..simulate.database_writer import ground_truth_dict, write_simulated_database
+from ..simulate.general import GeneralSceneOptions, make_general_scene
+from .options import echo, overwrite_option, seed_option
+
+DATABASE_NAME = "database.db"
+GROUND_TRUTH_NAME = "ground_truth.json"
+
+
+@click.group("simulate")
+def simulate() -> None:
+    """Write synthetic COLMAP databases (as COLMAP's matcher leaves them) with ground truth.
+
+    \b
+    general   Hartley §11.2 scenes: points in a unit sphere, cameras ~2.5 away
+    """
+
+
+def _intrinsics_options(func):
+    # The camera of Hartley's Table 2; pixels in COLMAP's convention.
+    for name, default, help_text in reversed([
+        ("--fx", 900.0, "Focal length in x, pixels (Hartley's k_u)."),
+        ("--fy", 1000.0, "Focal length in y, pixels (Hartley's k_v)."),
+        ("--cx", 500.0, "Principal point x, COLMAP pixels (Hartley's p_u)."),
+        ("--cy", 400.0, "Principal point y, COLMAP pixels (Hartley's p_v)."),
+        ("--skew", -50.0, "Skew K[0,1], pixels."),
+    ]):
+        func = click.option(name, type=float, default=default, show_default=True, help=help_text)(func)
+    return func
+
+
+@simulate.command("general")
+@click.argument("output_dir", type=click.Path(path_type=Path, file_okay=False))
+@click.option("--views", type=click.IntRange(min=2), default=15, show_default=True, help="Number of cameras.")
+@click.option("--points", type=click.IntRange(min=1), default=50, show_default=True, help="Number of 3-D points.")
+@click.option("--noise", type=click.FloatRange(min=0.0), default=1.0, show_default=True,
+              help="Gaussian noise sigma on each pixel coordinate.")
+@click.option("--outliers", type=click.FloatRange(min=0.0, max=1.0, max_open=True), default=0.0, show_default=True,
+              help="Fraction of each pair's matches replaced by wrong matches.")
+@seed_option
+@_intrinsics_options
+@click.option("--width", type=click.IntRange(min=1), default=1000, show_default=True, help="Image width, pixels.")
+@click.option("--height", type=click.IntRange(min=1), default=800, show_default=True, help="Image height, pixels.")
+@click.option("--planar-points", is_flag=True, help="Put the points on the plane z=0 (a degenerate scene).")
+@click.option("--pure-rotation", is_flag=True, help="Put every camera at the same centre (a degenerate scene).")
+@overwrite_option
+@click.pass_context
+def general(ctx: click.Context, output_dir: Path, views: int, points: int, noise: float, outliers: float, seed: int,
+            fx: float, fy: float, cx: float, cy: float, skew: float, width: int, height: int,
+            planar_points: bool, pure_rotation: bool, overwrite: bool) -> None:
+    """Write OUTPUT_DIR/database.db and OUTPUT_DIR/ground_truth.json for a general 3-D scene.
+
+    The database holds one SIMPLE_RADIAL camera with COLMAP's default guess
+    (f = 1.2 max(w, h), centred principal point, no prior), keypoints, raw
+    matches and two-view geometries verified like COLMAP's matcher (RANSAC F,
+    4 px). Points that fall outside an image are not seen by that view.
+    """
+    from ..io.output import staged_output_dir
+    from ..io.report import write_report
+
+    options = GeneralSceneOptions(
+        num_views=views, num_points=points, noise_px=noise, fx=fx, fy=fy, cx=cx, cy=cy, skew=skew,
+        width=width, height=height, planar_points=planar_points, pure_rotation=pure_rotation,
+    )
+    rng = np.random.default_rng(seed)
+    scene = make_general_scene(options, rng=rng)
+    with staged_output_dir(output_dir, overwrite=overwrite) as staged:
+        summary = write_simulated_database(staged / DATABASE_NAME, scene, outlier_fraction=outliers, rng=rng)
+        truth = ground_truth_dict(scene, summary.image_ids, options=options, outlier_fraction=outliers, seed=seed)
+        # Without the timing, so that a seed always gives the same file.
+        truth["database"] = {k: v for k, v in asdict(summary).items() if k != "seconds"}
+        write_report(staged / GROUND_TRUTH_NAME, truth)
+    num_obs = len(scene.observations)
+    echo(ctx, f"wrote {output_dir / DATABASE_NAME} and {output_dir / GROUND_TRUTH_NAME}")
+    echo(ctx, f"  {views} views, {points} points, {num_obs} observations "
+              f"({scene.num_dropped_outside} projections outside the images dropped)")
+    echo(ctx, f"  {summary.num_pairs_matched} matched pairs: {summary.num_pairs_uncalibrated} verified, "
+              f"{summary.num_pairs_planar_or_panoramic} planar/panoramic, {summary.num_pairs_degenerate} degenerate; "
+              f"{summary.num_inlier_matches}/{summary.num_matches} inlier matches, "
+              f"{summary.num_outlier_matches} wrong matches injected, {summary.num_outliers_kept} kept by RANSAC")
