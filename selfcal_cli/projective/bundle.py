@@ -1,0 +1,224 @@
+"""Projective bundle adjustment (Hartley §6, §10 steps 1(b) and 1(d)).
+
+Minimises ``Σ_ij d(û_ij, u_ij)²`` over the cameras P_i (3,4) and points
+X_h (N,4), both homogeneous. Each is kept at unit norm and updated in the
+tangent space of its sphere (Householder basis of
+``geometry.homogeneous.orthonormal_complement``): 11 parameters per camera,
+3 per point, so the free scale of every P_i and X_j is no gauge at all.
+The gauge camera P_0 = [I | 0] is held fixed (Hartley §6: "I fix the
+location and the orientation of one of the cameras"); the 4 remaining
+degrees of freedom ``H = [[I, 0], [vᵀ, k]]`` are absorbed by the LM damping,
+as the paper says ("the LM method easily handles systems with redundant
+parameters"). Solved by :func:`selfcal_cli.optim.schur.solve_bundle`.
+
+Residuals are reprojection errors in the coordinates of ``obs.x``. When the
+caller passes normalised coordinates (``x_n = s x_px + c``), ``pixel_scale``
+= 1/s turns them into pixels for reporting and for robust-loss scales.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geometry.homogeneous import orthonormal_complement
+from ..optim.schur import BundleProblem, Linearization, SchurOptions, solve_bundle
+from ..scene import Observations
+
+__all__ = [
+    "ProjectiveBAOptions",
+    "ProjectiveBAResult",
+    "run_projective_bundle_adjustment",
+    "reprojection_residuals",
+    "reject_outliers",
+    "sphere_tangent_bases",
+]
+
+
+@dataclass(frozen=True, kw_only=True)
+class ProjectiveBAOptions:
+    """Options of :func:`run_projective_bundle_adjustment`.
+
+    ``loss`` is "squared", "huber" or "cauchy" with ``loss_scale_px`` in
+    pixels. The stopping rules are those of ``optim.schur.SchurOptions``.
+    """
+
+    max_iterations: int = 100
+    function_tolerance: float = 1e-12
+    min_increment: float = 1e-12
+    initial_lambda: float = 1e-3
+    loss: str = "squared"
+    loss_scale_px: float = 2.0
+    pixel_scale: float = 1.0
+    chunk_points: int = 400
+
+
+@dataclass(frozen=True)
+class ProjectiveBAResult:
+    """Refined cameras P (V,3,4) and points X_h (N,4), with the stage's figures.
+
+    ``rms_px_*`` are RMS over the 2M image coordinates, in pixels;
+    ``residuals_px`` (M,2) are predicted − observed at the solution, in the
+    order of the input observations.
+    """
+
+    P: np.ndarray
+    X_h: np.ndarray
+    rms_px_initial: float
+    rms_px_final: float
+    iterations: int
+    seconds: float
+    termination: str
+    residuals_px: np.ndarray
+    num_observations: int
+
+
+def sphere_tangent_bases(v: np.ndarray) -> np.ndarray:
+    """Householder bases (N, n, n-1) of the tangent spaces of the unit sphere at rows of v (N,n).
+
+    The vectorised form of :func:`geometry.homogeneous.orthonormal_complement`
+    (identical columns).
+    """
+    v = np.asarray(v, dtype=float)
+    v = v / np.linalg.norm(v, axis=1, keepdims=True)
+    u = v.copy()
+    u[:, 0] -= np.where(v[:, 0] < 0, 1.0, -1.0)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    Q = np.eye(v.shape[1]) - 2.0 * u[:, :, None] * u[:, None, :]
+    return Q[:, :, 1:]
+
+
+def reprojection_residuals(P: np.ndarray, X_h: np.ndarray, obs: Observations) -> np.ndarray:
+    """Predicted − observed ``(M,2)`` for cameras P (V,3,4) and points X_h (N,4)."""
+    x_h = np.einsum("mij,mj->mi", P[obs.view], X_h[obs.point])
+    return x_h[:, :2] / x_h[:, 2:] - obs.x
+
+
+def _problem(obs: Observations, V: int, N: int, fixed_views) -> BundleProblem:
+    view, point = np.asarray(obs.view), np.asarray(obs.point)
+
+    def residuals(state):
+        P, X = state
+        return reprojection_residuals(P.reshape(-1, 3, 4), X, obs)
+
+    def linearize(state):
+        P, X = state
+        Pm = P.reshape(-1, 3, 4)
+        Xp = X[point]
+        x_h = np.einsum("mij,mj->mi", Pm[view], Xp)
+        w = x_h[:, 2]
+        D = np.zeros((len(w), 2, 3))  # ∂(u/w, v/w)/∂(u, v, w)
+        D[:, 0, 0] = D[:, 1, 1] = 1.0 / w
+        D[:, :, 2] = -x_h[:, :2] / w[:, None] ** 2
+        J_P = (D[:, :, :, None] * Xp[:, None, None, :]).reshape(-1, 2, 12)  # ∂/∂vec(P), row-major
+        B_P = np.stack([orthonormal_complement(p) for p in P])  # (V,12,11)
+        B_X = sphere_tangent_bases(X)  # (N,4,3)
+        J_frame = J_P @ B_P[view]
+        J_point = (D @ Pm[view]) @ B_X[point]
+        return Linearization(x_h[:, :2] / w[:, None] - obs.x, J_frame, None, J_point)
+
+    def retract(state, d_frame, d_shared, d_point):
+        P, X = state
+        B_P = np.stack([orthonormal_complement(p) for p in P])
+        P_new = P + np.einsum("vij,vj->vi", B_P, d_frame)
+        X_new = X + np.einsum("nij,nj->ni", sphere_tangent_bases(X), d_point)
+        return (
+            P_new / np.linalg.norm(P_new, axis=1, keepdims=True),
+            X_new / np.linalg.norm(X_new, axis=1, keepdims=True),
+        )
+
+    fixed = np.zeros((V, 11), bool)
+    fixed[list(fixed_views)] = True
+    return BundleProblem(view, point, V, N, 11, 0, 3, residuals, linearize, retract, fixed_frame=fixed)
+
+
+def run_projective_bundle_adjustment(
+    P: np.ndarray,
+    X_h: np.ndarray,
+    obs: Observations,
+    options: ProjectiveBAOptions = ProjectiveBAOptions(),
+    *,
+    fixed_views=(0,),
+    callback=None,
+) -> ProjectiveBAResult:
+    """Refine a projective reconstruction by LM (Hartley §6, §4.4).
+
+    Parameters
+    ----------
+    P : (V,3,4) cameras; ``fixed_views`` (default the gauge camera 0) are not moved.
+    X_h : (N,4) homogeneous points.
+    obs : observations in the coordinates the cameras map to.
+    options : :class:`ProjectiveBAOptions`.
+    fixed_views : views held fixed.
+    callback : per-iteration callback, see ``optim.schur.solve_bundle``.
+
+    Returns
+    -------
+    ProjectiveBAResult
+        Cameras and points keep the Frobenius / Euclidean norm (and sign) of
+        their input, so fixed cameras come back bit-identical.
+    """
+    P = np.asarray(P, dtype=float)
+    X_h = np.asarray(X_h, dtype=float)
+    if P.ndim != 3 or P.shape[1:] != (3, 4):
+        raise ValueError(f"{P.shape=} but expected (V,3,4).")
+    if X_h.ndim != 2 or X_h.shape[1] != 4:
+        raise ValueError(f"{X_h.shape=} but expected (N,4).")
+    V, N = len(P), len(X_h)
+    if len(obs) and (obs.view.max() >= V or obs.point.max() >= N or obs.view.min() < 0 or obs.point.min() < 0):
+        raise ValueError(f"observations index views < {obs.view.max() + 1} and points < {obs.point.max() + 1}, "
+                         f"but {V=} and {N=}.")
+    p_norm = np.linalg.norm(P.reshape(V, 12), axis=1)
+    x_norm = np.linalg.norm(X_h, axis=1)
+    state0 = (P.reshape(V, 12) / p_norm[:, None], X_h / x_norm[:, None])
+    s = options.pixel_scale
+    sopt = SchurOptions(
+        max_iterations=options.max_iterations,
+        function_tolerance=options.function_tolerance,
+        min_increment=options.min_increment,
+        initial_lambda=options.initial_lambda,
+        loss=options.loss,
+        loss_scale=options.loss_scale_px / s,
+        chunk_points=options.chunk_points,
+    )
+    res = solve_bundle(_problem(obs, V, N, fixed_views), state0, sopt, callback=callback)
+    P_out = res.state[0].reshape(V, 3, 4) * p_norm[:, None, None]
+    P_out[list(fixed_views)] = P[list(fixed_views)]
+    X_out = res.state[1] * x_norm[:, None]
+    r = reprojection_residuals(P_out, X_out, obs) * s
+    r0 = reprojection_residuals(P, X_h, obs) * s
+    rms = lambda e: float(np.sqrt(np.mean(e**2))) if e.size else 0.0
+    return ProjectiveBAResult(
+        P=P_out,
+        X_h=X_out,
+        rms_px_initial=rms(r0),
+        rms_px_final=rms(r),
+        iterations=res.iterations,
+        seconds=res.seconds,
+        termination=res.termination,
+        residuals_px=r,
+        num_observations=len(obs),
+    )
+
+
+def reject_outliers(
+    residuals_px: np.ndarray,
+    *,
+    sigma_factor: float = 4.0,
+    min_threshold_px: float = 1.0,
+    sigma_px: float | None = None,
+) -> np.ndarray:
+    """Mask (M,) of observations whose reprojection error exceeds ``max(sigma_factor σ, min_threshold_px)``.
+
+    σ is the per-coordinate noise level; unless given it is estimated robustly
+    from the median error norm, which for Gaussian noise is σ √(2 ln 2)
+    (Rayleigh median).
+    """
+    residuals_px = np.asarray(residuals_px, dtype=float)
+    if residuals_px.ndim != 2 or residuals_px.shape[1] != 2:
+        raise ValueError(f"{residuals_px.shape=} but expected (M,2).")
+    err = np.linalg.norm(residuals_px, axis=1)
+    if sigma_px is None:
+        sigma_px = float(np.median(err)) / np.sqrt(2.0 * np.log(2.0)) if err.size else 0.0
+    return err > max(sigma_factor * sigma_px, min_threshold_px)
