@@ -13,7 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import EstimationError
-from ..quasi_affine.cheiral import CheiralSolution, sample_cheiral_region
+from ..quasi_affine.cheiral import sample_cheiral_region
+from ..quasi_affine.stage import CentredRegion
 from .from_affine import calibration_from_plane
 from .upgrade import UpgradeResult, pack, refine_upgrade, upgrade_residuals
 
@@ -35,8 +36,7 @@ class PlaneSearchResult:
 
 def search_plane_at_infinity(
     P: np.ndarray,
-    points_center: np.ndarray,
-    solutions: list[CheiralSolution],
+    regions: list[CentredRegion],
     *,
     reference_view: int,
     options: PlaneSearchOptions,
@@ -46,25 +46,24 @@ def search_plane_at_infinity(
 
     Parameters
     ----------
-    P : (V,3,4) cameras of the quasi-affine frame's parent projective frame,
-        ``P[reference_view] = [I | 0]``.
-    points_center : (3,) centroid of the points in that frame (inhomogeneous).
-    solutions : the feasible LP solutions (one per sign of det A').
+    P : (V,3,4) projective cameras, ``P[reference_view] = [I | 0]``.
+    regions : the feasible cheiral regions, centred (one per sign case).
     """
     scored = []  # (cost, det_sign, K, v)
     num_candidates = num_pd = 0
     others = np.arange(len(P)) != reference_view
-    for sol in solutions:
-        samples = sample_cheiral_region(sol.inequalities, points_center, options.num_samples, rng=rng)
-        candidates = np.vstack([sol.v[None], samples])
-        for v in candidates:
+    for region in regions:
+        samples = sample_cheiral_region(region.inequalities, options.num_samples, rng=rng)
+        candidates = np.vstack([region.u_max_margin[None], samples])
+        for u in candidates:
+            v = region.to_projective(u)
             num_candidates += 1
             K, _ = calibration_from_plane(P, v, reference_view=reference_view)
             if K is None or not np.all(np.isfinite(K)):
                 continue
             num_pd += 1
             cost = float(np.sum(upgrade_residuals(pack(K, v), P[others]) ** 2))
-            scored.append((cost, sol.det_sign, K, v))
+            scored.append((cost, region.det_sign, K, v))
     if not scored:
         raise EstimationError(
             "no plane at infinity in the cheiral region gives a positive-definite K K^T; the views may not "

@@ -85,7 +85,7 @@ def run_metric_upgrade(
     """Hartley §10 steps 3-4 on the output of the quasi-affine stage."""
     start = time.perf_counter()
     search = search_plane_at_infinity(
-        qa.P, qa.points_center, list(qa.solutions), reference_view=qa.reference_view, options=options, rng=rng
+        qa.P, list(qa.regions), reference_view=qa.reference_view, options=options, rng=rng
     )
     K, v = search.best.K, search.best.v
     R, t, X, reflected = euclidean_reconstruction(qa.P, qa.X_h, K, v)

@@ -100,6 +100,26 @@ def solve_cheiral_lp(ineq: CheiralInequalities, *, v_bound: float = 1e6) -> tupl
     return res.x[:3], float(res.x[3])
 
 
+def smallest_feasible_plane(ineq: CheiralInequalities, margin: float) -> np.ndarray | None:
+    """The v of least L1 norm with ``F v - g >= margin``.
+
+    In a projective frame the region is usually unbounded and the max-margin
+    LP runs off to its bounds; the smallest v with a fair share of the
+    margin gives a moderate quasi-affine frame to centre on instead.
+    Variables (v, w) with -w <= v <= w, minimising sum(w).
+    """
+    K = len(ineq.g)
+    A_ub = np.block([
+        [-ineq.F, np.zeros((K, 3))],
+        [np.eye(3), -np.eye(3)],
+        [-np.eye(3), -np.eye(3)],
+    ])
+    b_ub = np.concatenate([-ineq.g - margin, np.zeros(6)])
+    c = np.concatenate([np.zeros(3), np.ones(3)])
+    res = linprog(c, A_ub=A_ub, b_ub=b_ub, bounds=[(None, None)] * 3 + [(0, None)] * 3, method="highs")
+    return res.x[:3] if res.status == 0 else None
+
+
 def run_cheiral_lp(P: np.ndarray, X_h: np.ndarray) -> list[CheiralSolution]:
     """Solve the cheiral LP for both signs of det A' and both point sides (Hartley §9).
 
@@ -117,7 +137,9 @@ def run_cheiral_lp(P: np.ndarray, X_h: np.ndarray) -> list[CheiralSolution]:
             ineq = cheiral_inequalities(P, X_h, det_sign=det_sign, point_sign=point_sign)
             out = solve_cheiral_lp(ineq)
             if out is not None and out[1] > MIN_MARGIN:
-                solutions.append(CheiralSolution(det_sign, point_sign, out[0], out[1], ineq))
+                v = smallest_feasible_plane(ineq, 0.5 * out[1])
+                v = out[0] if v is None else v
+                solutions.append(CheiralSolution(det_sign, point_sign, v, float(ineq.margins(v).min()), ineq))
     if not solutions:
         raise EstimationError(
             "the cheiral inequalities have no solution: the projective reconstruction puts points behind "
@@ -133,80 +155,44 @@ def quasi_affine_transform(v: np.ndarray) -> np.ndarray:
     return H
 
 
-def translate_plane(v: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """Plane (v,1) of a frame expressed in the frame translated by -c.
+def plane_before_transform(u: np.ndarray, H: np.ndarray) -> np.ndarray:
+    """v of the plane (v, 1) that the point map X -> H X sends to the plane (u, 1).
 
-    With X' = X - c, a plane pi = (v, 1) becomes pi' = (v, 1 + v^T c) and is
-    renormalised to last coordinate 1. The inverse is ``translate_plane(v', -c)``.
+    Planes map by the inverse transpose, so pi_before = H^T pi_after.
     """
-    v = np.asarray(v, float)
-    return v / (1.0 + v @ np.asarray(c, float))
-
-
-def _centred_rows(ineq: CheiralInequalities, center: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The inequalities written for the frame translated so that ``center`` is the origin.
-
-    A row ``f^T v >= g`` is ``(v, 1) . Y >= 0`` for the homogeneous point
-    Y = (f, -g) (a point X_j or a signed camera centre); translating the
-    frame by -c maps Y to T Y with T = [[I, -c], [0, 1]].
-    """
-    Y = np.hstack([ineq.F, -ineq.g[:, None]])
-    T = np.eye(4)
-    T[:3, 3] = -np.asarray(center, float)
-    Yc = Y @ T.T
-    Yc /= np.linalg.norm(Yc, axis=1, keepdims=True)
-    return Yc[:, :3], -Yc[:, 3]
-
-
-def max_margin_centred(ineq: CheiralInequalities, center: np.ndarray) -> tuple[np.ndarray, float] | None:
-    """The LP of Hartley §9 solved in the frame centred on the points.
-
-    There the region is bounded, so the maximal margin is a real maximum
-    (the plane farthest from points and cameras) rather than the artificial
-    bound an unbounded region hits. Returns v in the original frame.
-    """
-    Fc, gc = _centred_rows(ineq, center)
-    out = solve_cheiral_lp(CheiralInequalities(Fc, gc, ineq.num_points))
-    if out is None:
-        return None
-    return translate_plane(out[0], -np.asarray(center, float)), out[1]
+    pi = np.asarray(H, float).T @ np.append(np.asarray(u, float), 1.0)
+    return pi[:3] / pi[3]
 
 
 def sample_cheiral_region(
     ineq: CheiralInequalities,
-    center: np.ndarray,
     num_samples: int,
     *,
     rng: np.random.Generator,
+    box_limit: float = 1e3,
     max_rounds: int = 50,
 ) -> np.ndarray:
-    """Uniform samples (S,3) of plane vectors inside the cheiral region.
+    """Uniform samples (S,3) of the bounded region ``F v > g``.
 
-    Hartley §9: after translating the origin to the centroid ``center`` of
-    the points, the region of ``v`` is convex and bounded. Its bounding box
-    is found by six LPs, samples are drawn uniformly in the box and the
-    ones inside the region are kept (rejection sampling). The samples are
-    returned in the original (untranslated) frame.
+    Hartley §9: in a quasi-affine frame centred on the points' centroid the
+    region is convex and bounded. Its bounding box comes from six LPs;
+    samples are drawn uniformly in the box and those inside the region kept.
     """
-    Fc, gc = _centred_rows(ineq, center)
     lo, hi = np.zeros(3), np.zeros(3)
     for k in range(3):
         for sense, store in ((1.0, lo), (-1.0, hi)):
             c = np.zeros(3)
             c[k] = sense
-            res = linprog(c, A_ub=-Fc, b_ub=-gc, bounds=[(-1e3, 1e3)] * 3, method="highs")
+            res = linprog(c, A_ub=-ineq.F, b_ub=-ineq.g, bounds=[(-box_limit, box_limit)] * 3, method="highs")
             if res.status != 0:
                 return np.zeros((0, 3))
             store[k] = res.x[k]
-    samples = []
-    count = 0
+    samples, count = [], 0
     for _ in range(max_rounds):
         cand = lo + (hi - lo) * rng.random((max(4 * num_samples, 256), 3))
-        cand = cand[np.all(cand @ Fc.T - gc > 0, axis=1)]
+        cand = cand[ineq.contains(cand)]
         samples.append(cand)
         count += len(cand)
         if count >= num_samples:
             break
-    vc = np.concatenate(samples)[:num_samples] if samples else np.zeros((0, 3))
-    # Back to the original frame: centred plane (v',1) -> original via -c shift.
-    return np.array([translate_plane(v, -np.asarray(center)) for v in vc]).reshape(-1, 3)
+    return np.concatenate(samples)[:num_samples]

@@ -1,22 +1,32 @@
-"""The quasi-affine stage (Hartley §9, §10 step 2)."""
+"""The quasi-affine stage (Hartley §9, §10 step 2).
+
+1. Fix the cheirality signs so that every depth is positive, and move to
+   the frame where the reference camera is [I | 0] (§7 assumes it).
+2. Solve the cheiral LP for the feasible sign cases: a quasi-affine frame.
+3. Translate that frame to the centroid of its points: there the cheiral
+   region of the plane at infinity is bounded (it contains u = 0), which is
+   where the maximal-margin plane and the search of §10 step 3 live.
+"""
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import EstimationError
 from ..projective.signs import fix_signs
-from .cheiral import CheiralSolution, max_margin_centred, quasi_affine_transform, run_cheiral_lp
+from .cheiral import (
+    CheiralInequalities, cheiral_inequalities, plane_before_transform, quasi_affine_transform, run_cheiral_lp,
+    solve_cheiral_lp,
+)
 
 
 def reference_frame(P_ref: np.ndarray) -> np.ndarray:
     """G (4,4) with ``P_ref @ G = [I | 0]``; points transform by G^-1.
 
-    G is affine (last row (0,0,0,1)), so it keeps the depths ``P X`` and
-    the last coordinates of the points; it fixes the global sign that
-    depth positivity alone leaves free.
+    G is affine, so it keeps the depths ``P X`` and the points' last coordinates.
     """
     A, m = P_ref[:, :3], P_ref[:, 3]
     A_inv = np.linalg.inv(A)
@@ -27,30 +37,76 @@ def reference_frame(P_ref: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True)
+class CentredRegion:
+    """Cheiral inequalities of one sign case, in the centred quasi-affine frame.
+
+    ``H_centred`` maps projective points to that frame; a plane (u, 1) there
+    is the plane (v, 1) = plane_before_transform(u, H_centred) of the
+    projective frame.
+    """
+
+    det_sign: int
+    inequalities: CheiralInequalities
+    H_centred: np.ndarray  # (4,4)
+    u_max_margin: np.ndarray  # (3,)
+    margin: float
+
+    def to_projective(self, u: np.ndarray) -> np.ndarray:
+        return plane_before_transform(u, self.H_centred)
+
+
+@dataclass(frozen=True)
 class QuasiAffineResult:
     P: np.ndarray  # (V,3,4) projective cameras, P[reference_view] = [I|0], depths > 0
     X_h: np.ndarray  # (N,4) projective points, unit norm
     reference_view: int
-    solutions: tuple[CheiralSolution, ...]  # feasible LP solutions, best margin first
+    v: np.ndarray  # (3,) max-margin plane of the best region, projective frame
+    regions: tuple[CentredRegion, ...]  # feasible sign cases, best margin first
     num_violating_observations: int
-    points_center: np.ndarray  # (3,) centroid of the quasi-affine points, in this frame
     seconds: float
 
     @property
     def H(self) -> np.ndarray:
-        return quasi_affine_transform(self.solutions[0].v)
+        """The quasi-affine transform [[I, 0], [v^T, 1]] of §10 step 2(c)."""
+        return quasi_affine_transform(self.v)
+
+
+def _centred_region(P: np.ndarray, X_h: np.ndarray, v: np.ndarray) -> list[CentredRegion]:
+    Hq = quasi_affine_transform(v)
+    Xq = X_h @ Hq.T
+    Xq = Xq * np.sign(Xq[:, 3:])  # same points, positive last coordinate
+    x = Xq[:, :3] / Xq[:, 3:]
+    centroid = x.mean(axis=0)
+    # Centre and scale to unit RMS radius: the margin is then comparable
+    # between points and cameras whatever the frame's scale.
+    scale = 1.0 / np.sqrt(np.mean(np.sum((x - centroid) ** 2, axis=1)))
+    Tc = np.diag([scale, scale, scale, 1.0])
+    Tc[:3, 3] = -scale * centroid
+    H = Tc @ Hq
+    Xc = Xq @ Tc.T
+    Pc = P @ np.linalg.inv(H)
+    regions = []
+    for det_sign in (1, -1):
+        ineq = cheiral_inequalities(Pc, Xc, det_sign=det_sign, point_sign=1)
+        if not ineq.contains(np.zeros(3)).all():
+            continue  # this sign case does not contain the frame's own plane at infinity
+        out = solve_cheiral_lp(ineq, v_bound=1e3)
+        if out is None:
+            continue
+        regions.append(CentredRegion(det_sign, ineq, H, out[0], out[1]))
+    return regions
 
 
 def run_quasi_affine(
     P: np.ndarray, X_h: np.ndarray, view: np.ndarray, point: np.ndarray, *, reference_view: int,
     view_order: np.ndarray | None = None,
 ) -> QuasiAffineResult:
-    """Fix cheirality signs, move to the frame of the reference camera and solve the LP.
+    """Fix signs, go to the reference camera's frame, solve the cheiral LP.
 
     Parameters
     ----------
     P : (V,3,4), X_h : (N,4) a projective reconstruction; view, point : (M,)
-        its observations (violating ones should have been removed already).
+        its observations.
     """
     start = time.perf_counter()
     P, X_h, violating = fix_signs(P, X_h, view, point, view_order=view_order)
@@ -60,24 +116,13 @@ def run_quasi_affine(
     P = P / np.linalg.norm(P, axis=(1, 2), keepdims=True)
     P[reference_view] = np.hstack([np.eye(3), np.zeros((3, 1))])
     X_h = X_h / np.linalg.norm(X_h, axis=1, keepdims=True)
-    first = run_cheiral_lp(P, X_h)
-    # The centroid of the quasi-affine points, mapped back into this frame;
-    # the region is bounded about it (Hartley §9), so the LP is solved again
-    # there for a true maximal margin.
-    Hq = quasi_affine_transform(first[0].v)
-    Xq = X_h @ Hq.T
-    center_h = np.linalg.solve(Hq, np.append((Xq[:, :3] / Xq[:, 3:]).mean(axis=0), 1.0))
-    center = center_h[:3] / center_h[3]
-    solutions = []
-    for sol in first:
-        out = max_margin_centred(sol.inequalities, center)
-        if out is not None and sol.inequalities.contains(out[0]).all():
-            solutions.append(replace(sol, v=out[0], margin=out[1]))
-        else:
-            solutions.append(sol)
-    solutions.sort(key=lambda s: -s.margin)
+    regions = []
+    for sol in run_cheiral_lp(P, X_h):
+        regions += _centred_region(P, X_h, sol.v)
+    if not regions:
+        raise EstimationError("the cheiral region is empty once centred on the points; the reconstruction violates cheirality")
+    regions.sort(key=lambda r: -r.margin)
     return QuasiAffineResult(
-        P=P, X_h=X_h, reference_view=reference_view, solutions=tuple(solutions),
-        num_violating_observations=int(violating.sum()), points_center=center,
-        seconds=time.perf_counter() - start,
+        P=P, X_h=X_h, reference_view=reference_view, v=regions[0].to_projective(regions[0].u_max_margin),
+        regions=tuple(regions), num_violating_observations=int(violating.sum()), seconds=time.perf_counter() - start,
     )

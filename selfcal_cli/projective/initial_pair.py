@@ -1,0 +1,70 @@
+"""Choice of the initial pair and the scene-degeneracy tests that go with it.
+
+A good initial pair has many common tracks and real parallax: its matches
+must not all fit one homography. When every well-matched pair fits a
+homography the scene is planar or the camera only rotated; the two are told
+apart by the homography itself: for a pure rotation H ~ K R K^-1 is
+conjugate to a rotation, so its eigenvalues (det-normalised) all have
+modulus 1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pycolmap
+
+from .two_view import transfer_error
+
+# COLMAP's two-view geometry default: a pair is planar/panoramic when a
+# homography explains at least this fraction of the fundamental inliers.
+DEFAULT_MAX_H_INLIER_RATIO = 0.8
+
+
+@dataclass(frozen=True)
+class PairStatistics:
+    view1: int
+    view2: int
+    num_common: int
+    num_F_inliers: int
+    H_inlier_ratio: float
+    rotation_like: bool  # H is conjugate to a rotation (pure rotation)
+    F: np.ndarray | None  # pixel F, x2^T F x1 = 0
+    F_inliers: np.ndarray | None  # (num_common,) bool
+
+
+def covisibility(view: np.ndarray, point: np.ndarray, num_views: int, num_points: int) -> np.ndarray:
+    """Number of common tracks (V,V) of every pair of views."""
+    A = np.zeros((num_views, num_points), dtype=np.float32)
+    A[view, point] = 1.0
+    C = A @ A.T
+    np.fill_diagonal(C, 0)
+    return C.astype(np.int64)
+
+
+def is_rotation_like(H: np.ndarray, *, tolerance: float = 0.02) -> bool:
+    """Whether H (3,3) has eigenvalues of equal modulus (a conjugate of a rotation)."""
+    det = np.linalg.det(H)
+    if not np.isfinite(det) or det == 0:
+        return False
+    moduli = np.abs(np.linalg.eigvals(H / np.cbrt(det)))
+    return bool(np.max(np.abs(moduli - 1.0)) < tolerance)
+
+
+def pair_statistics(x1: np.ndarray, x2: np.ndarray, view1: int, view2: int, *, max_error_px: float) -> PairStatistics:
+    """F and H RANSAC on one pair's common tracks (pixels), and their support ratio."""
+    n = len(x1)
+    ransac = pycolmap.RANSACOptions()
+    ransac.max_error = max_error_px
+    f = pycolmap.estimate_fundamental_matrix(x1, x2, ransac) if n >= 8 else None
+    h = pycolmap.estimate_homography_matrix(x1, x2, ransac) if n >= 4 else None
+    if f is None:
+        return PairStatistics(view1, view2, n, 0, 1.0, False, None, None)
+    f_inl = np.asarray(f["inlier_mask"], bool)
+    if h is None:
+        return PairStatistics(view1, view2, n, int(f_inl.sum()), 0.0, False, np.asarray(f["F"]), f_inl)
+    H = np.asarray(h["H"])
+    h_inl = transfer_error(H, x1, x2) < max_error_px
+    ratio = float((h_inl & f_inl).sum() / max(f_inl.sum(), 1))
+    return PairStatistics(view1, view2, n, int(f_inl.sum()), ratio, is_rotation_like(H), np.asarray(f["F"]), f_inl)
