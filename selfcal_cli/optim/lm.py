@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
+import scipy.linalg
 
 __all__ = ["LMOptions", "LMResult", "levenberg_marquardt", "numerical_jacobian", "solve_augmented"]
 
@@ -112,8 +113,7 @@ def solve_augmented(N: np.ndarray, g: np.ndarray, lam: float, min_diagonal: floa
     d = np.diag(N)
     Na = N + np.diag(lam * np.maximum(d, min_diagonal))
     try:
-        L = np.linalg.cholesky(Na)
-        return np.linalg.solve(L.T, np.linalg.solve(L, g))
+        return scipy.linalg.cho_solve(scipy.linalg.cho_factor(Na, check_finite=False), g, check_finite=False)
     except np.linalg.LinAlgError:
         return np.linalg.lstsq(Na, g, rcond=None)[0]
 

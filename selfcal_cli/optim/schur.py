@@ -29,6 +29,11 @@ from typing import Any, Callable
 import numpy as np
 import scipy.sparse
 
+try:  # small dense LAPACK calls are far slower with BLAS threads on a shared 2-core machine
+    from threadpoolctl import threadpool_limits
+except ImportError:  # pragma: no cover - optional
+    threadpool_limits = None
+
 from .lm import solve_augmented
 
 __all__ = ["Linearization", "BundleProblem", "SchurOptions", "SchurIteration", "SchurResult", "solve_bundle"]
@@ -87,7 +92,10 @@ class SchurOptions:
     ``chunk_points`` sets the number of points per GEMM when the reduced
     system is built. ``covariance_rcond`` is the relative eigenvalue
     threshold (after Jacobi scaling) below which directions of the reduced
-    system count as gauge freedom in the covariance.
+    system count as gauge freedom in the covariance. ``blas_threads`` limits
+    BLAS/LAPACK threads during the solve when threadpoolctl is installed
+    (None leaves them alone): the reduced systems are a few hundred wide,
+    where threaded LAPACK loses badly to contention on a busy machine.
     """
 
     max_iterations: int = 50
@@ -100,6 +108,7 @@ class SchurOptions:
     loss: str = "squared"
     loss_scale: float = 1.0
     chunk_points: int = 400
+    blas_threads: int | None = 1
     compute_covariance: bool = False
     covariance_rcond: float = 1e-10
 
@@ -193,20 +202,21 @@ class _Engine:
         om = (self.w * drho)[:, None, None]
         Aw, Bw = om * A, om * B
         M, c, p, s = len(r), self.c, self.p, self.s
+        AwT, BwT = np.swapaxes(Aw, 1, 2), np.swapaxes(Bw, 1, 2)
         blk = {
-            "U": (self.Pv @ np.einsum("mki,mkj->mij", Aw, A).reshape(M, c * c)).reshape(-1, c, c),
-            "Vb": (self.Pp @ np.einsum("mki,mkj->mij", Bw, B).reshape(M, p * p)).reshape(-1, p, p),
-            "W": np.einsum("mki,mkj->mij", Aw, B),
-            "gc": self.Pv @ np.einsum("mki,mk->mi", Aw, r),
-            "gp": self.Pp @ np.einsum("mki,mk->mi", Bw, r),
+            "U": (self.Pv @ (AwT @ A).reshape(M, c * c)).reshape(-1, c, c),
+            "Vb": (self.Pp @ (BwT @ B).reshape(M, p * p)).reshape(-1, p, p),
+            "W": AwT @ B,
+            "gc": self.Pv @ (AwT @ r[:, :, None])[:, :, 0],
+            "gp": self.Pp @ (BwT @ r[:, :, None])[:, :, 0],
         }
         if s:
             C = lin.J_shared[o] * self.free_shared[None, None, :]
             Cw = om * C
-            blk["Ucs"] = (self.Pv @ np.einsum("mki,mkj->mij", Aw, C).reshape(M, c * s)).reshape(-1, c, s)
-            blk["Uss"] = np.einsum("mki,mkj->ij", Cw, C)
-            blk["Sj"] = (self.Pp @ np.einsum("mki,mkj->mij", Cw, B).reshape(M, s * p)).reshape(-1, s, p)
-            blk["gs"] = np.einsum("mki,mk->i", Cw, r)
+            blk["Ucs"] = (self.Pv @ (AwT @ C).reshape(M, c * s)).reshape(-1, c, s)
+            blk["Uss"] = Cw.reshape(-1, s).T @ C.reshape(-1, s)
+            blk["Sj"] = (self.Pp @ (np.swapaxes(Cw, 1, 2) @ B).reshape(M, s * p)).reshape(-1, s, p)
+            blk["gs"] = Cw.reshape(-1, s).T @ r.ravel()
         return blk
 
     def reduced_system(self, blk: dict, lam: float):
@@ -228,7 +238,7 @@ class _Engine:
         Vinv = F @ np.swapaxes(F, 1, 2)
         y = np.einsum("nij,nj->ni", Vinv, blk["gp"])  # V′⁻¹ g_p
         b = -np.concatenate([blk["gc"].ravel(), blk["gs"] if s else np.zeros(0)])
-        b[: V * c] += (self.Pv @ np.einsum("mij,mj->mi", blk["W"], y[self.point])).ravel()
+        b[: V * c] += (self.Pv @ (blk["W"] @ y[self.point][:, :, None])[:, :, 0]).ravel()
         if s:
             b[V * c:] += np.einsum("nij,nj->i", blk["Sj"], y)
         HW = blk["W"] @ F[self.point]  # (M,c,p): W_m F_j
@@ -257,7 +267,7 @@ class _Engine:
         dc = np.zeros(self.D)
         dc[f] = solve_augmented(S[np.ix_(f, f)], b[f], 0.0, 0.0)
         d_frame, d_shared = dc[: self.V * self.c].reshape(self.V, self.c), dc[self.V * self.c:]
-        rhs = -blk["gp"] - self.Pp @ np.einsum("mij,mi->mj", blk["W"], d_frame[self.view])
+        rhs = -blk["gp"] - self.Pp @ (d_frame[self.view][:, None, :] @ blk["W"])[:, 0, :]
         if self.s:
             rhs -= np.einsum("nij,i->nj", blk["Sj"], d_shared)
         d_point = np.einsum("nij,nj->ni", Vinv, rhs)
@@ -305,6 +315,13 @@ def solve_bundle(problem: BundleProblem, state0, options: SchurOptions = SchurOp
     -------
     SchurResult
     """
+    if threadpool_limits is not None and options.blas_threads is not None:
+        with threadpool_limits(limits=options.blas_threads):
+            return _solve_bundle(problem, state0, options, callback)
+    return _solve_bundle(problem, state0, options, callback)
+
+
+def _solve_bundle(problem: BundleProblem, state0, options: SchurOptions, callback) -> SchurResult:
     t0 = time.perf_counter()
     M = len(problem.view)
     if problem.point.shape != (M,):

@@ -97,6 +97,8 @@ def reprojection_residuals(P: np.ndarray, X_h: np.ndarray, obs: Observations) ->
 
 def _problem(obs: Observations, V: int, N: int, fixed_views) -> BundleProblem:
     view, point = np.asarray(obs.view), np.asarray(obs.point)
+    order = np.argsort(view, kind="stable")
+    by_view = np.split(order, np.searchsorted(view[order], np.arange(1, V)))
 
     def residuals(state):
         P, X = state
@@ -112,9 +114,10 @@ def _problem(obs: Observations, V: int, N: int, fixed_views) -> BundleProblem:
         D[:, 0, 0] = D[:, 1, 1] = 1.0 / w
         D[:, :, 2] = -x_h[:, :2] / w[:, None] ** 2
         J_P = (D[:, :, :, None] * Xp[:, None, None, :]).reshape(-1, 2, 12)  # ∂/∂vec(P), row-major
-        B_P = np.stack([orthonormal_complement(p) for p in P])  # (V,12,11)
         B_X = sphere_tangent_bases(X)  # (N,4,3)
-        J_frame = J_P @ B_P[view]
+        J_frame = np.empty((len(w), 2, 11))
+        for v, rows in enumerate(by_view):  # one GEMM per view with its basis (12,11)
+            J_frame[rows] = J_P[rows] @ orthonormal_complement(P[v])
         J_point = (D @ Pm[view]) @ B_X[point]
         return Linearization(x_h[:, :2] / w[:, None] - obs.x, J_frame, None, J_point)
 
