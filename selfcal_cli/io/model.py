@@ -60,6 +60,8 @@ def _points2D_per_view(scene: MetricScene, database: DatabaseContents | None) ->
             raise ValueError("observations.keypoint is None, but it is needed to link the model to the database.")
         keypoints = []
         for image_id in scene.image_ids:
+            if int(image_id) not in database.images:
+                raise ValueError(f"image {int(image_id)} is not in {database.path}.")
             if int(image_id) not in database.keypoints:
                 raise ValueError(f"image {int(image_id)} has no keypoints in {database.path}.")
             keypoints.append(database.keypoints[int(image_id)])
@@ -85,6 +87,7 @@ def build_reconstruction(scene: MetricScene, *, database: DatabaseContents | Non
     """
     _check_scene(scene)
     model, params = colmap_camera_params(scene.intrinsics)
+    keypoints, point2D_idx = _points2D_per_view(scene, database)
     rec = pycolmap.Reconstruction()
     if database is not None:
         camera_ids = [database.images[int(i)].camera_id for i in scene.image_ids]
@@ -97,7 +100,6 @@ def build_reconstruction(scene: MetricScene, *, database: DatabaseContents | Non
         )
         rec.add_camera_with_trivial_rig(camera)
 
-    keypoints, point2D_idx = _points2D_per_view(scene, database)
     names = scene.image_names or [f"image_{int(i):06d}" for i in scene.image_ids]
     for v, image_id in enumerate(scene.image_ids):
         image = pycolmap.Image(

@@ -18,11 +18,19 @@ What COLMAP 4 leaves in a database, and so what is written here:
   the same max error; fewer than ``min_num_inliers`` F inliers ->
   DEGENERATE with no inliers; ``H inliers / F inliers > max_h_inlier_ratio``
   -> PLANAR_OR_PANORAMIC; else UNCALIBRATED. The inliers are F's.
+
+COLMAP 3.8 cannot load a database that pycolmap 4 wrote (``colmap mapper``
+stops with "SQL logic error": its ``images`` table lost the ``prior_q*``/
+``prior_t*`` columns). The empty 3.8 columns are added back, which COLMAP 4
+ignores, so the same file runs through both ``colmap mapper`` 3.8 and
+``pycolmap.incremental_mapping``.
 """
 
 from __future__ import annotations
 
+import sqlite3
 import time
+from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -193,7 +201,22 @@ def write_new_database(
                 db.write_two_view_geometry(id1, id2, geometry)
     finally:
         db.close()
+    add_colmap38_image_columns(path)
     return image_ids
+
+
+# The pose-prior columns of COLMAP 3.8's `images` table (src/base/database.cc).
+COLMAP38_IMAGE_PRIOR_COLUMNS = ("prior_qw", "prior_qx", "prior_qy", "prior_qz", "prior_tx", "prior_ty", "prior_tz")
+
+
+def add_colmap38_image_columns(path: Path) -> None:
+    """Add COLMAP 3.8's (empty) ``images.prior_*`` columns to a database we created."""
+    with closing(sqlite3.connect(str(path))) as conn:
+        have = {row[1] for row in conn.execute("PRAGMA table_info(images)")}
+        with conn:
+            for column in COLMAP38_IMAGE_PRIOR_COLUMNS:
+                if column not in have:
+                    conn.execute(f"ALTER TABLE images ADD COLUMN {column} REAL")
 
 
 @dataclass(frozen=True)

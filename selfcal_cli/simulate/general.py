@@ -26,7 +26,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..geometry.camera import K_from_params
-from ..scene import Observations
+from ..scene import Intrinsics, MetricScene, Observations
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -102,6 +102,19 @@ class GeneralScene:
     def centers(self) -> np.ndarray:
         """Camera centres C = -R^T t, (V,3)."""
         return -np.einsum("vji,vj->vi", self.R, self.t)
+
+    def metric_scene(self, *, image_ids=None, noisy: bool = False) -> MetricScene:
+        """The ground truth as a :class:`MetricScene` (FULL_K camera, skew included).
+
+        ``image_ids`` default to 1..V, the ids a new database gives them.
+        """
+        K = self.K
+        intrinsics = Intrinsics("FULL_K", self.width, self.height, np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]]))
+        ids = np.arange(1, self.num_views + 1) if image_ids is None else np.asarray(image_ids, dtype=np.int64)
+        return MetricScene(
+            intrinsics, self.R.copy(), self.t.copy(), self.X.copy(),
+            self.observations_noisy if noisy else self.observations, ids, list(self.image_names),
+        )
 
     def keypoints(self, view: int, *, noisy: bool = True) -> np.ndarray:
         """Keypoints (K_v,2) of one view, row k = keypoint index k."""

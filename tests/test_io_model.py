@@ -1,0 +1,167 @@
+"""COLMAP model writer: round trips through pycolmap 4 and the COLMAP 3.8 binary."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pycolmap
+import pytest
+from conftest import run_colmap
+
+from selfcal_cli.errors import InputError
+from selfcal_cli.io.database import read_database
+from selfcal_cli.io.model import colmap_camera_params, read_model, write_model
+from selfcal_cli.scene import Intrinsics
+from selfcal_cli.simulate.database_writer import write_simulated_database
+from selfcal_cli.simulate.general import GeneralSceneOptions, make_general_scene
+
+TIGHT = 1e-9
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """Noise-free, skew-free scene: the written PINHOLE model reprojects exactly."""
+    options = GeneralSceneOptions(noise_px=0.0, skew=0.0, num_views=6, num_points=40)
+    return make_general_scene(options, rng=np.random.default_rng(1))
+
+
+def _check_against_scene(rec: pycolmap.Reconstruction, scene, *, tol=TIGHT):
+    ms = scene.metric_scene()
+    assert rec.num_images() == scene.num_views and rec.num_reg_images() == scene.num_views
+    assert rec.num_points3D() == len(scene.X)
+    (camera,) = rec.cameras.values()
+    assert camera.model.name == "PINHOLE"
+    np.testing.assert_allclose(camera.params, ms.intrinsics.params[:4], rtol=0, atol=tol)
+    obs = scene.observations
+    for v, image_id in enumerate(ms.image_ids):
+        image = rec.image(int(image_id))
+        assert image.name == scene.image_names[v]
+        pose = image.cam_from_world()
+        np.testing.assert_allclose(pose.rotation.matrix(), scene.R[v], atol=tol)
+        np.testing.assert_allclose(pose.translation, scene.t[v], atol=tol)
+        rows = np.flatnonzero(obs.view == v)
+        assert image.num_points2D() == len(rows) == image.num_points3D
+        xy = np.array([p.xy for p in image.points2D])
+        np.testing.assert_allclose(xy, obs.x[rows], atol=tol)
+        assert [p.point3D_id for p in image.points2D] == list(obs.point[rows] + 1)
+    for j in range(len(scene.X)):
+        point = rec.point3D(j + 1)
+        np.testing.assert_allclose(point.xyz, scene.X[j], atol=tol)
+        assert sorted(e.image_id for e in point.track.elements) == sorted(obs.view[obs.point == j] + 1)
+    assert rec.compute_mean_reprojection_error() < 1e-6
+
+
+class TestWriteModel:
+    @pytest.mark.parametrize("text", [False, True])
+    def test_round_trip_pycolmap(self, tmp_path, scene, text):
+        written = write_model(scene.metric_scene(), tmp_path / "sparse" / "0", text=text)
+        ext = "txt" if text else "bin"
+        assert {p.name for p in (tmp_path / "sparse" / "0").iterdir()} >= {f"cameras.{ext}", f"images.{ext}", f"points3D.{ext}"}
+        _check_against_scene(written, scene)
+        _check_against_scene(read_model(tmp_path / "sparse" / "0"), scene, tol=1e-9 if not text else 1e-6)
+
+    def test_skew_is_dropped_for_full_k(self):
+        intr = Intrinsics("FULL_K", 1000, 800, np.array([900.0, 1000.0, 500.0, 400.0, -50.0]))
+        model, params = colmap_camera_params(intr)
+        assert model == "PINHOLE" and params.tolist() == [900.0, 1000.0, 500.0, 400.0]
+        model, params = colmap_camera_params(Intrinsics("SIMPLE_RADIAL", 10, 10, np.array([5.0, 5, 5, 0.1])))
+        assert model == "SIMPLE_RADIAL" and params.tolist() == [5.0, 5, 5, 0.1]
+
+    def test_point2D_indices_are_database_keypoints(self, tmp_path, scene):
+        write_simulated_database(tmp_path / "db.db", scene, outlier_fraction=0.0, rng=np.random.default_rng(0))
+        db = read_database(tmp_path / "db.db")
+        # Keep only half of each view's observations, so unobserved keypoints exist.
+        ms = scene.metric_scene()
+        keep = np.arange(len(ms.observations)) % 2 == 0
+        from dataclasses import replace
+
+        ms = replace(ms, observations=ms.observations.subset(keep))
+        rec = write_model(ms, tmp_path / "model", database=db)
+        rec = read_model(tmp_path / "model")
+        obs = ms.observations
+        for v, image_id in enumerate(ms.image_ids):
+            image = rec.image(int(image_id))
+            assert image.camera_id == db.images[int(image_id)].camera_id
+            assert image.num_points2D() == len(db.keypoints[int(image_id)])
+            np.testing.assert_allclose(np.array([p.xy for p in image.points2D]), db.keypoints[int(image_id)], atol=0)
+            rows = np.flatnonzero(obs.view == v)
+            assert image.num_points3D == len(rows)
+            for r in rows:
+                assert image.points2D[int(obs.keypoint[r])].point3D_id == obs.point[r] + 1
+        for point_id, point in rec.points3D.items():
+            for e in point.track.elements:
+                kp = db.keypoints[e.image_id][e.point2D_idx]
+                xyz = point.xyz
+                v = e.image_id - 1
+                x_cam = scene.R[v] @ xyz + scene.t[v]
+                np.testing.assert_allclose(kp, (scene.K @ x_cam)[:2] / x_cam[2], atol=1e-3)  # float32 keypoints
+
+    def test_bad_scene_shapes(self, tmp_path, scene):
+        from dataclasses import replace
+
+        ms = scene.metric_scene()
+        with pytest.raises(ValueError, match="shape"):
+            write_model(replace(ms, t=ms.t[:-1]), tmp_path / "m")
+        with pytest.raises(ValueError, match="keypoint"):
+            write_model(replace(ms, observations=replace(ms.observations, keypoint=None)), tmp_path / "m",
+                        database=read_database_stub())
+
+
+def read_database_stub():
+    from pathlib import Path
+
+    from selfcal_cli.io.database import DatabaseContents
+
+    return DatabaseContents(path=Path("stub.db"), cameras={}, images={}, keypoints={})
+
+
+class TestReadModel:
+    def test_missing_and_empty_folders(self, tmp_path):
+        with pytest.raises(InputError, match="not found"):
+            read_model(tmp_path / "nope")
+        (tmp_path / "out" / "sparse" / "0").mkdir(parents=True)
+        with pytest.raises(InputError, match="sparse/0"):
+            read_model(tmp_path / "out")
+
+    def test_garbled_files(self, tmp_path):
+        for name in ("cameras", "images", "points3D"):
+            (tmp_path / f"{name}.bin").write_bytes(b"\xff" * 7)
+        with pytest.raises(InputError, match="cannot read") as info:
+            read_model(tmp_path)
+        assert "\n" not in str(info.value)
+
+
+def _analyzer_counts(stdout: str) -> dict[str, float]:
+    found = dict(re.findall(r"^\s*([A-Za-z ]+):\s*([0-9.]+)", stdout, flags=re.M))
+    return {k.strip(): float(v) for k, v in found.items()}
+
+
+class TestColmap38:
+    @pytest.mark.parametrize("text", [False, True])
+    def test_model_analyzer_reads_it(self, tmp_path, scene, colmap_binary, text):
+        rec = write_model(scene.metric_scene(), tmp_path / "m", text=text)
+        proc = run_colmap(colmap_binary, "model_analyzer", "--path", str(tmp_path / "m"))
+        counts = _analyzer_counts(proc.stdout + proc.stderr)
+        assert counts["Cameras"] == 1
+        assert counts["Registered images"] == rec.num_reg_images()
+        assert counts["Points"] == rec.num_points3D()
+        assert counts["Observations"] == rec.compute_num_observations()
+        assert counts["Mean reprojection error"] < 1e-6
+
+    def test_model_converter_round_trip(self, tmp_path, scene, colmap_binary):
+        write_model(scene.metric_scene(), tmp_path / "m")
+        (tmp_path / "txt").mkdir()
+        run_colmap(colmap_binary, "model_converter", "--input_path", str(tmp_path / "m"),
+                   "--output_path", str(tmp_path / "txt"), "--output_type", "TXT")
+        assert {p.name for p in (tmp_path / "txt").iterdir()} == {"cameras.txt", "images.txt", "points3D.txt"}
+        _check_against_scene(read_model(tmp_path / "txt"), scene, tol=1e-6)
+        # COLMAP 3.8 writes the same model back as binary with the same record
+        # layout (same file sizes; 3.8 orders records differently and
+        # re-normalises quaternions) and the same content.
+        (tmp_path / "bin").mkdir()
+        run_colmap(colmap_binary, "model_converter", "--input_path", str(tmp_path / "m"),
+                   "--output_path", str(tmp_path / "bin"), "--output_type", "BIN")
+        for name in ("cameras.bin", "images.bin", "points3D.bin"):
+            assert (tmp_path / "m" / name).stat().st_size == (tmp_path / "bin" / name).stat().st_size, name
+        _check_against_scene(read_model(tmp_path / "bin"), scene, tol=1e-12)
