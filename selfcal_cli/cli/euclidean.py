@@ -1,0 +1,99 @@
+"""`selfcal euclidean`: Hartley's method on a COLMAP database."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+import numpy as np
+
+from .options import echo, overwrite_option, progress_enabled, seed_option, text_option
+
+
+class _StageProgress:
+    """A click progress bar for the registration loop, silent with -q."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled
+        self.bar = None
+        self.done = 0
+
+    def __call__(self, stage: str, k: int, n: int) -> None:
+        if not self.enabled:
+            return
+        if self.bar is None:
+            self.bar = click.progressbar(length=n, label="registering views", file=click.get_text_stream("stderr"))
+            self.bar.__enter__()
+        self.bar.update(k - self.done)
+        self.done = k
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.__exit__(None, None, None)
+
+
+def summary_lines(report: dict) -> list[str]:
+    c = report["calibration"]
+    s = report.get("calibration_std", {})
+    lines = [
+        f"registered {report['num_registered_images']} images, {report['num_points']} points",
+        "calibration (COLMAP pixels, " + report["camera_model"] + "):",
+    ]
+    for key in ("fx", "fy", "cx", "cy", "skew"):
+        lines.append(f"  {key:>4} = {c[key]:10.3f}  ± {s.get(key, 0.0):.3f}")
+    K5 = np.asarray(report["full_K"]["K"])
+    lines.append(f"full 5-parameter K: fx {K5[0, 0]:.3f} fy {K5[1, 1]:.3f} cx {K5[0, 2]:.3f} cy {K5[1, 2]:.3f} skew {K5[0, 1]:.3f}")
+    rms = {k: v.get("rms_px") for k, v in report["stages"].items() if "rms_px" in v}
+    lines.append("rms reprojection error (px): " + ", ".join(f"{k} {v:.3f}" for k, v in rms.items()))
+    for w in report["warnings"]:
+        lines.append(f"warning: {w}")
+    return lines
+
+
+@click.command()
+@click.option("--database", "database", type=click.Path(path_type=Path), required=True,
+              help="COLMAP database.db with features and verified matches (read only).")
+@click.option("--output", "output", type=click.Path(path_type=Path), required=True,
+              help="Output folder: sparse/0, points.ply, report.json.")
+@click.option("--image-path", type=click.Path(path_type=Path, file_okay=False), default=None,
+              help="Image folder; colours the point cloud.")
+@click.option("--camera-model", type=click.Choice(["PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"]),
+              default="PINHOLE", show_default=True, help="COLMAP camera model of the written model.")
+@seed_option
+@overwrite_option
+@text_option
+@click.pass_context
+def euclidean(ctx, database, output, image_path, camera_model, seed, overwrite, text):
+    """Self-calibrate a general 3-D scene from a COLMAP database (Hartley 1994).
+
+    Projective reconstruction, cheiral inequalities, metric upgrade and a
+    final bundle adjustment with one shared camera. The database is never
+    modified.
+    """
+    from ..io.model import write_model
+    from ..io.output import staged_output_dir
+    from ..io.ply import sample_colors, write_ply
+    from ..io.report import write_report
+    from ..pipelines.euclidean import EuclideanOptions, run_euclidean
+    from ..io.output import _refuse_existing
+
+    _refuse_existing(output, overwrite)  # fail before the work, not after it
+    rng = np.random.default_rng(seed)
+    progress = _StageProgress(progress_enabled(ctx))
+    try:
+        outcome = run_euclidean(database, EuclideanOptions(camera_model=camera_model), rng=rng, progress=progress)
+    finally:
+        progress.close()
+    report = outcome.report
+    report["seed"] = seed
+    with staged_output_dir(output, overwrite=overwrite) as tmp:
+        write_model(outcome.scene, tmp / "sparse" / "0", text=text, database=outcome.database)
+        colors = None
+        if image_path is not None:
+            colors, color_warnings = sample_colors(image_path, outcome.scene)
+            report["warnings"] += color_warnings
+        write_ply(tmp / "points.ply", outcome.scene.X, colors)
+        write_report(tmp / "report.json", report)
+    for line in summary_lines(report):
+        echo(ctx, line)
+    echo(ctx, f"wrote {output / 'sparse' / '0'}, {output / 'points.ply'}, {output / 'report.json'}")

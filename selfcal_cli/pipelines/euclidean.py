@@ -1,0 +1,281 @@
+"""Hartley's Euclidean reconstruction from a COLMAP database, end to end.
+
+Stages (each returns a frozen result; its figures go into report.json):
+read database -> tracks -> projective (§6) -> quasi-affine (§9) ->
+metric upgrade (§7-§8) -> metric BA with the full K (§5, §10 step 5) ->
+BA in the requested COLMAP camera model -> outputs.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ..errors import DegenerateConfigurationError, InputError, NotEnoughViewsError
+from ..geometry.camera import params_from_K
+from ..io.database import DatabaseContents, read_database
+from ..metric.bundle import MetricBAOptions, run_metric_bundle_adjustment
+from ..metric.camera_models import intrinsics_from_K
+from ..metric.search import PlaneSearchOptions
+from ..metric.stage import run_metric_upgrade
+from ..projective.reconstruction import ProjectiveOptions, run_projective_reconstruction
+from ..quasi_affine.stage import run_quasi_affine
+from ..scene import Intrinsics, MetricScene, Observations
+from ..tracks import build_tracks
+from .degeneracy import rotation_axis_spread
+
+logger = logging.getLogger("selfcal")
+
+SUPPORTED_CAMERA_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
+MIN_VIEWS = 3  # Hartley §8: two infinite homographies are needed for C = K K^T
+
+
+@dataclass(frozen=True)
+class EuclideanOptions:
+    camera_model: str = "PINHOLE"
+    projective: ProjectiveOptions = field(default_factory=ProjectiveOptions)
+    search: PlaneSearchOptions = field(default_factory=PlaneSearchOptions)
+    metric_ba: MetricBAOptions = field(default_factory=MetricBAOptions)
+    skew_significance: float = 3.0  # warn when |skew| exceeds this many standard deviations
+    single_axis_threshold_deg: float = 2.0  # rotation axes spread below this: one-axis motion
+
+
+@dataclass
+class EuclideanOutcome:
+    """What the command writes: the final scene, the full-K scene and the report."""
+
+    scene: MetricScene
+    full_k_scene: MetricScene
+    database: DatabaseContents
+    report: dict
+
+
+def _select_camera(db: DatabaseContents) -> tuple[int, int, list[int], list[str]]:
+    """Images of the most common image size (one shared K); warnings for the rest."""
+    if not db.images:
+        raise NotEnoughViewsError(f"{db.path} has no images; run COLMAP's feature_extractor on the image folder first")
+    sizes: dict[tuple[int, int], list[int]] = {}
+    for image in db.images.values():
+        cam = db.cameras.get(image.camera_id)
+        if cam is None:
+            continue
+        sizes.setdefault((cam.width, cam.height), []).append(image.image_id)
+    if not sizes:
+        raise InputError(f"{db.path}: no image refers to a camera in the cameras table; the database is inconsistent")
+    (w, h), ids = max(sizes.items(), key=lambda kv: len(kv[1]))
+    warnings = []
+    if len(sizes) > 1:
+        skipped = sum(len(v) for k, v in sizes.items() if k != (w, h))
+        warnings.append(f"{skipped} images of other sizes were skipped; selfcal estimates one shared camera of {w}x{h}")
+    return w, h, sorted(ids), warnings
+
+
+def _subset_database(db: DatabaseContents, image_ids: list[int]) -> DatabaseContents:
+    keep = set(image_ids)
+    return DatabaseContents(
+        path=db.path, cameras=db.cameras, images={i: db.images[i] for i in image_ids},
+        keypoints={i: k for i, k in db.keypoints.items() if i in keep},
+        two_view_geometries=[g for g in db.two_view_geometries if g.image_id1 in keep and g.image_id2 in keep],
+    )
+
+
+def _normalize_world(R: np.ndarray, t: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centre the points and scale them to unit RMS radius (a similarity; gauge only)."""
+    c = X.mean(axis=0)
+    s = 1.0 / np.sqrt(np.mean(np.sum((X - c) ** 2, axis=1)))
+    # x_cam = R X + t = R (X' / s + c) + t  =>  t' = s (R c + t)
+    t_new = s * (np.einsum("vij,j->vi", R, c) + t)
+    return t_new, s * (X - c)
+
+
+def _stage_figures(**figures) -> dict:
+    return {k: v for k, v in figures.items() if v is not None}
+
+
+def run_euclidean(
+    database_path: Path,
+    options: EuclideanOptions,
+    *,
+    rng: np.random.Generator,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> EuclideanOutcome:
+    """Self-calibrate and reconstruct from a COLMAP database (never written to)."""
+    if options.camera_model not in SUPPORTED_CAMERA_MODELS:
+        raise InputError(f"camera model {options.camera_model!r} is not supported; use one of {', '.join(SUPPORTED_CAMERA_MODELS)}")
+    t0 = time.perf_counter()
+    stages: dict[str, dict] = {}
+    warnings: list[str] = []
+
+    db = read_database(database_path)
+    width, height, image_ids, w = _select_camera(db)
+    warnings += w
+    if len(image_ids) < MIN_VIEWS:
+        raise NotEnoughViewsError(
+            f"{database_path} has {len(image_ids)} image(s); Euclidean self-calibration needs at least {MIN_VIEWS} "
+            "views of the scene taken with the same camera"
+        )
+    db = _subset_database(db, image_ids)
+    if db.num_verified_pairs == 0:
+        raise NotEnoughViewsError(
+            f"{database_path} has no verified image pairs; run a COLMAP matcher (e.g. exhaustive_matcher) first"
+        )
+    stages["read_database"] = _stage_figures(
+        num_images=len(image_ids), num_verified_pairs=db.num_verified_pairs, seconds=time.perf_counter() - t0
+    )
+
+    t = time.perf_counter()
+    tracks = build_tracks(db)
+    if tracks.num_tracks == 0:
+        raise NotEnoughViewsError(f"{database_path}: the verified pairs give no point tracks; re-run the matcher")
+    stages["tracks"] = _stage_figures(
+        num_tracks=tracks.num_tracks, num_observations=len(tracks.observations),
+        num_dropped_conflicting=tracks.num_dropped_conflicting, seconds=time.perf_counter() - t,
+    )
+    obs = tracks.observations
+    V = len(tracks.image_ids)
+
+    proj = run_projective_reconstruction(
+        obs, V, tracks.num_tracks, width, height, options.projective, rng=rng,
+        progress=(lambda k, n: progress("projective", k, n)) if progress else None,
+    )
+    reg = np.flatnonzero(proj.registered)
+    if len(reg) < MIN_VIEWS:
+        raise NotEnoughViewsError(
+            f"only {len(reg)} views could be registered in the projective reconstruction (need {MIN_VIEWS}); "
+            "the views overlap too little"
+        )
+    for v, reason in proj.unregistered_reasons.items():
+        warnings.append(f"image {db.images[int(tracks.image_ids[v])].name} was not registered: {reason}")
+    pts = np.flatnonzero(~np.isnan(proj.X_h[:, 0]) & (np.bincount(obs.point[proj.active], minlength=tracks.num_tracks) >= 2))
+    vmap = -np.ones(V, dtype=np.int64)
+    vmap[reg] = np.arange(len(reg))
+    pmap = -np.ones(tracks.num_tracks, dtype=np.int64)
+    pmap[pts] = np.arange(len(pts))
+    keep = proj.active & (pmap[obs.point] >= 0)
+    sub = Observations(vmap[obs.view[keep]], pmap[obs.point[keep]], obs.x[keep], obs.keypoint[keep])
+    stages["projective"] = _stage_figures(
+        rms_px=proj.rms_px, num_registered_images=len(reg), num_points=len(pts), num_observations=len(sub),
+        initial_pair=[db.images[int(tracks.image_ids[proj.initial_pair.view1])].name,
+                      db.images[int(tracks.image_ids[proj.initial_pair.view2])].name],
+        initial_pair_h_inlier_ratio=proj.initial_pair.H_inlier_ratio, num_ba_runs=proj.num_ba_runs,
+        ba_iterations=proj.ba_iterations, num_rejected_observations=proj.num_rejected_observations,
+        seconds=proj.seconds,
+    )
+
+    qa = run_quasi_affine(
+        proj.P[reg], proj.X_h[pts], sub.view, sub.point, reference_view=int(vmap[proj.initial_pair.view1]),
+        view_order=vmap[proj.registration_order],
+    )
+    stages["quasi_affine"] = _stage_figures(
+        num_feasible_sign_cases=len(qa.regions), det_sign=qa.regions[0].det_sign, margin=qa.regions[0].margin,
+        v=qa.v, num_violating_observations=qa.num_violating_observations, seconds=qa.seconds,
+    )
+
+    up = run_metric_upgrade(qa, options.search, rng=rng)
+    T_inv = np.linalg.inv(proj.T)
+    K_upgrade = T_inv @ up.K
+    K_upgrade /= K_upgrade[2, 2]
+    stages["metric_upgrade"] = _stage_figures(
+        cost=up.cost, initial_cost=up.initial_cost, rms_upgrade_residual=up.rms_upgrade_residual,
+        num_candidates=up.num_candidates, num_positive_definite=up.num_positive_definite,
+        num_refined=up.num_refined, lm_iterations=up.iterations, det_sign=up.det_sign, reflected=up.reflected,
+        seconds=up.seconds,
+    )
+
+    finite = ~np.isnan(up.X).any(axis=1)
+    if (~finite).any():
+        warnings.append(f"{int((~finite).sum())} points lay beyond the recovered plane at infinity and were dropped")
+    new_index = -np.ones(len(pts), dtype=np.int64)
+    new_index[finite] = np.arange(finite.sum())
+    keep = finite[sub.point]
+    sub = Observations(sub.view[keep], new_index[sub.point[keep]], sub.x[keep], sub.keypoint[keep])
+    t_norm, X_norm = _normalize_world(up.R, up.t, up.X[finite])
+    fx, fy, cx, cy, skew = (params_from_K(K_upgrade)[k] for k in ("fx", "fy", "cx", "cy", "skew"))
+    scene = MetricScene(
+        intrinsics=Intrinsics("FULL_K", width, height, np.array([fx, fy, cx, cy, skew])),
+        R=up.R, t=t_norm, X=X_norm, observations=sub, image_ids=tracks.image_ids[reg],
+        image_names=[db.images[int(i)].name for i in tracks.image_ids[reg]],
+    )
+
+    full = run_metric_bundle_adjustment(
+        scene, options.metric_ba, callback=(lambda *a: None),
+    )
+    stages["metric_ba"] = _stage_figures(
+        rms_px_initial=full.rms_px_initial, rms_px=full.rms_px_final, iterations=full.iterations,
+        K=full.scene.intrinsics.K, std=full.intrinsics_std, seconds=full.seconds,
+    )
+    full_scene = full.scene
+    K_full = full_scene.intrinsics.K
+    skew_std = full.intrinsics_std.get("skew", 0.0)
+    if options.camera_model != "FULL_K" and abs(K_full[0, 1]) > options.skew_significance * max(skew_std, 1e-12):
+        warnings.append(
+            f"the camera has a significant skew ({K_full[0, 1]:.3g} px, std {skew_std:.2g}); COLMAP models cannot "
+            f"hold skew, so the {options.camera_model} model is fitted without it"
+        )
+
+    model_intr = intrinsics_from_K(K_full, options.camera_model, width, height)
+    final = run_metric_bundle_adjustment(
+        MetricScene(model_intr, full_scene.R, full_scene.t, full_scene.X, full_scene.observations,
+                    full_scene.image_ids, full_scene.image_names),
+        options.metric_ba,
+    )
+    stages["final_ba"] = _stage_figures(
+        camera_model=options.camera_model, rms_px_initial=final.rms_px_initial, rms_px=final.rms_px_final,
+        iterations=final.iterations, params=final.scene.intrinsics.params, std=final.intrinsics_std,
+        seconds=final.seconds,
+    )
+
+    spread = rotation_axis_spread(final.scene.R)
+    if spread is not None and spread < options.single_axis_threshold_deg:
+        warnings.append(
+            f"all relative rotations share one axis (spread {spread:.2f} deg): the calibration is not determined "
+            "along that axis (Hartley §11.3); aspect ratio and skew are unreliable"
+        )
+
+    K_final = final.scene.intrinsics.K
+    calib = params_from_K(K_final)
+    std = final.intrinsics_std
+    report = {
+        "method": "hartley-euclidean",
+        "database": str(database_path),
+        "image_size": [width, height],
+        "camera_model": options.camera_model,
+        "calibration": calib,
+        "calibration_std": _calibration_std(options.camera_model, std),
+        "camera_params": dict(zip(_param_names(options.camera_model), final.scene.intrinsics.params)),
+        "upgrade": {"K": K_upgrade},
+        "full_K": {"K": K_full, "std": full.intrinsics_std},
+        "stages": stages,
+        "num_registered_images": len(reg),
+        "num_points": int(len(final.scene.X)),
+        "degeneracy": {"rotation_axis_spread_deg": spread},
+        "warnings": warnings,
+        "seconds": time.perf_counter() - t0,
+    }
+    for message in warnings:
+        logger.warning("warning: %s", message)
+    return EuclideanOutcome(scene=final.scene, full_k_scene=full_scene, database=db, report=report)
+
+
+def _param_names(model: str) -> list[str]:
+    from ..metric.camera_models import params_names
+
+    return list(params_names(model))
+
+
+def _calibration_std(model: str, std: dict) -> dict:
+    """Standard deviations under the calibration keys (f shared by fx and fy)."""
+    out = {}
+    for key in ("fx", "fy", "cx", "cy", "skew"):
+        if key in std:
+            out[key] = std[key]
+        elif key in ("fx", "fy") and "f" in std:
+            out[key] = std["f"]
+        else:
+            out[key] = 0.0
+    return out

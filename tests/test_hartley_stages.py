@@ -1,0 +1,130 @@
+"""Hartley's stages on synthetic scenes: tracks, projective, quasi-affine, metric upgrade.
+
+Noise-free scenes are checked to ~1e-8; noisy ones against bands derived
+from the noise level.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from selfcal_cli.geometry.alignment import umeyama
+from selfcal_cli.geometry.camera import K_from_params, P_from_KRt
+from selfcal_cli.metric.from_affine import calibration_from_plane, upper_cholesky
+from selfcal_cli.metric.search import PlaneSearchOptions
+from selfcal_cli.metric.stage import run_metric_upgrade
+from selfcal_cli.projective.reconstruction import ProjectiveOptions, run_projective_reconstruction
+from selfcal_cli.projective.signs import fix_signs
+from selfcal_cli.quasi_affine.cheiral import cheiral_inequalities, quasi_affine_transform
+from selfcal_cli.quasi_affine.stage import run_quasi_affine
+from selfcal_cli.simulate.general import GeneralSceneOptions, make_general_scene
+from selfcal_cli.tracks import union_find_components
+
+
+def _pipeline(scene, seed=0):
+    """Projective -> quasi-affine -> upgrade; returns (pixel K, Delta_1, results)."""
+    rng = np.random.default_rng(seed)
+    obs = scene.observations_noisy
+    V, N = len(scene.R), len(scene.X)
+    proj = run_projective_reconstruction(obs, V, N, scene.width, scene.height, ProjectiveOptions(), rng=rng)
+    reg = np.flatnonzero(proj.registered)
+    pts = np.flatnonzero(~np.isnan(proj.X_h[:, 0]))
+    vmap = -np.ones(V, int)
+    vmap[reg] = np.arange(len(reg))
+    pmap = -np.ones(N, int)
+    pmap[pts] = np.arange(len(pts))
+    a = proj.active & (pmap[obs.point] >= 0)
+    qa = run_quasi_affine(proj.P[reg], proj.X_h[pts], vmap[obs.view[a]], pmap[obs.point[a]],
+                          reference_view=int(vmap[proj.initial_pair.view1]), view_order=vmap[proj.registration_order])
+    up = run_metric_upgrade(qa, PlaneSearchOptions(), rng=rng)
+    K = np.linalg.inv(proj.T) @ up.K
+    K /= K[2, 2]
+    ok = ~np.isnan(up.X).any(axis=1)
+    S = umeyama(up.X[ok], scene.X[pts][ok])
+    delta1 = float(np.sqrt(np.mean(np.sum((S.apply(up.X[ok]) - scene.X[pts][ok]) ** 2, axis=1))))
+    return K, delta1, proj, qa, up
+
+
+class TestUnionFind:
+    def test_chains_merge(self):
+        labels = union_find_components(8, np.array([[0, 5], [5, 3], [1, 2], [7, 1]]))
+        assert labels[0] == labels[5] == labels[3]
+        assert labels[1] == labels[2] == labels[7]
+        assert len({labels[0], labels[1], labels[4], labels[6]}) == 4
+
+
+class TestCalibrationFromPlane:
+    def test_upper_cholesky_roundtrip(self):
+        K = K_from_params(900, 1000, 500, 400, -50)
+        np.testing.assert_allclose(upper_cholesky(K @ K.T), K, rtol=1e-12)
+
+    def test_not_positive_definite(self):
+        assert upper_cholesky(np.diag([1.0, -1.0, 1.0])) is None
+
+    def test_exact_with_true_plane(self, table2_scene):
+        sc = table2_scene
+        P = np.array([P_from_KRt(sc.K, R, t) for R, t in zip(sc.R, sc.t)])
+        # Frame with camera 0 at [I|0]: P_i G with G^-1 = [[K R_0, K t_0],[0,1]].
+        G_inv = np.eye(4)
+        G_inv[:3] = P[0]
+        Pn = P @ np.linalg.inv(G_inv)
+        # The Euclidean plane at infinity (0,0,0,1) in this frame is G_inv^T e4 = e4.
+        K, _ = calibration_from_plane(Pn, np.zeros(3), reference_view=0)
+        np.testing.assert_allclose(K, sc.K / sc.K[2, 2], rtol=1e-9)
+
+
+class TestCheirality:
+    def test_true_plane_satisfies_inequalities(self, table2_scene):
+        sc = table2_scene
+        rng = np.random.default_rng(3)
+        P = np.array([P_from_KRt(sc.K, R, t) for R, t in zip(sc.R, sc.t)])
+        X_h = np.hstack([sc.X, np.ones((len(sc.X), 1))])
+        H = np.eye(4) + 0.3 * rng.normal(size=(4, 4))
+        Pp = P @ np.linalg.inv(H) * rng.choice([-1, 1], size=(len(P), 1, 1))
+        Xp = X_h @ H.T * rng.choice([-1, 1], size=(len(X_h), 1))
+        view, point = np.divmod(np.arange(len(P) * len(X_h)), len(X_h))
+        Pp, Xp, violating = fix_signs(Pp, Xp, view, point)
+        assert not violating.any()
+        pi = np.linalg.inv(H).T @ np.array([0, 0, 0, 1.0])  # true plane at infinity
+        ok = False
+        for ps in (1, -1):
+            for ds in (1, -1):
+                ineq = cheiral_inequalities(Pp, Xp, det_sign=ds, point_sign=ps)
+                ok |= bool(ineq.contains(pi[:3] / pi[3]).all())
+        assert ok
+
+    def test_quasi_affine_keeps_points_on_one_side(self, table2_scene):
+        _, _, proj, qa, _ = _pipeline(table2_scene)
+        Xq = qa.X_h @ qa.H.T
+        s = np.sign(Xq[:, 3])
+        assert np.all(s == s[0])
+        assert qa.regions[0].margin > 0
+
+
+class TestNoiseFree:
+    def test_table2_exact(self, table2_scene):
+        K, delta1, proj, _, up = _pipeline(table2_scene)
+        assert proj.registered.all()
+        assert proj.rms_px < 1e-8
+        np.testing.assert_allclose(K, table2_scene.K, rtol=1e-6, atol=1e-6 * 1000)
+        assert delta1 < 1e-8
+
+    def test_three_views_exact(self):
+        sc = make_general_scene(GeneralSceneOptions(num_views=3, num_points=50, noise_px=0.0), rng=np.random.default_rng(1))
+        K, delta1, *_ = _pipeline(sc)
+        np.testing.assert_allclose(K, sc.K, rtol=1e-6, atol=1e-3)
+        assert delta1 < 1e-6
+
+
+class TestNoisy:
+    @pytest.mark.parametrize("seed", [0, 1])
+    def test_table2_one_pixel(self, seed):
+        """Before the final BA: focal within 1% and Delta_1 ~ 2e-3 at 1 px (Hartley Table 2 after step 4)."""
+        sc = make_general_scene(GeneralSceneOptions(noise_px=1.0), rng=np.random.default_rng(seed))
+        K, delta1, proj, *_ = _pipeline(sc, seed)
+        # The projective RMS of a consistent fit is sigma * sqrt(1 - dof/2M).
+        assert 0.7 < proj.rms_px < 1.05
+        assert abs(K[1, 1] / sc.K[1, 1] - 1) < 0.01
+        assert abs(K[0, 0] / K[1, 1] - 0.9) < 0.01
+        assert delta1 < 6e-3
