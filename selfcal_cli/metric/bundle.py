@@ -1,0 +1,202 @@
+"""Final metric bundle adjustment with one shared camera (Hartley §5, §10 step 5).
+
+Minimises the image-coordinate error ``Σ_ij d(û_ij, u_ij)²`` over the
+shared intrinsics (any model of :mod:`.camera_models`, each parameter free
+or fixed), the poses and the points X (N,3). Poses are cam_from_world,
+``x_cam = R X + t``. As in §5, each rotation is an incremental rotation
+about the present base rotation, ``R_i = X_i Δ(ω_i)`` (axis-angle ω_i
+instead of Euler angles), and the base is re-based after every step
+(``X_i ← X_i Δ(ω_i)``, ω_i ← 0), which the ``retract`` of the sparse LM does.
+
+Gauge (7-dof similarity): by default one pose is fixed and one translation
+coordinate of the view farthest from it fixes the scale; ``gauge="damping"``
+leaves all poses free and lets the LM damping absorb the gauge. K is
+invariant under similarities, so its covariance, the shared block of
+``σ² S⁺`` with S the reduced camera system, is the same either way.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InputError
+from ..geometry.rotation import rotation_from_axis_angle
+from ..optim.schur import BundleProblem, Linearization, SchurOptions, solve_bundle
+from ..scene import Intrinsics, MetricScene
+from .camera_models import params_names, project_normalized_jacobians
+
+__all__ = ["MetricBAOptions", "MetricBAResult", "run_metric_bundle_adjustment", "metric_residuals"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class MetricBAOptions:
+    """Options of :func:`run_metric_bundle_adjustment`.
+
+    ``fixed_intrinsics`` names parameters of the scene's camera model held
+    fixed (e.g. ``("skew",)`` for FULL_K). ``gauge`` is
+    "fix_pose_and_scale" (pose ``gauge_view`` and one translation coordinate)
+    or "damping". ``loss`` is "squared", "huber" or "cauchy" with
+    ``loss_scale_px`` in pixels.
+    """
+
+    max_iterations: int = 100
+    function_tolerance: float = 1e-12
+    min_increment: float = 1e-12
+    initial_lambda: float = 1e-3
+    fixed_intrinsics: tuple[str, ...] = ()
+    gauge: str = "fix_pose_and_scale"
+    gauge_view: int = 0
+    loss: str = "squared"
+    loss_scale_px: float = 2.0
+    compute_covariance: bool = True
+    chunk_points: int = 400
+
+
+@dataclass(frozen=True)
+class MetricBAResult:
+    """The refined scene and the stage's figures.
+
+    ``rms_px_*`` are RMS over the 2M image coordinates. ``intrinsics_std``
+    maps each parameter name to its standard deviation from the covariance
+    (0.0 for fixed parameters); ``sigma_px`` is the noise level the
+    covariance is scaled by, √(cost / (2M − dof)).
+    """
+
+    scene: MetricScene
+    rms_px_initial: float
+    rms_px_final: float
+    iterations: int
+    seconds: float
+    termination: str
+    intrinsics_std: dict[str, float]
+    sigma_px: float | None
+    residuals_px: np.ndarray
+    num_observations: int
+
+
+def metric_residuals(intr: Intrinsics, R: np.ndarray, t: np.ndarray, X: np.ndarray, obs) -> np.ndarray:
+    """Predicted − observed pixels (M,2) of a metric scene."""
+    Xc = np.einsum("mij,mj->mi", R[obs.view], X[obs.point]) + t[obs.view]
+    x, _, _ = project_normalized_jacobians(intr.model, intr.params, Xc[:, :2] / Xc[:, 2:], jacobians=False)
+    return x - obs.x
+
+
+def _skew_rows(X: np.ndarray) -> np.ndarray:
+    S = np.zeros((len(X), 3, 3))
+    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -X[:, 2], X[:, 1], -X[:, 0]
+    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = X[:, 2], -X[:, 1], X[:, 0]
+    return S
+
+
+def _problem(scene: MetricScene, fixed_frame, fixed_shared) -> BundleProblem:
+    obs, model = scene.observations, scene.intrinsics.model
+    view, point = np.asarray(obs.view), np.asarray(obs.point)
+
+    def residuals(state):
+        params, R, t, X = state
+        return metric_residuals(Intrinsics(model, 0, 0, params), R, t, X, obs)
+
+    def linearize(state):
+        params, R, t, X = state
+        Rm, Xp = R[view], X[point]
+        Xc = np.einsum("mij,mj->mi", Rm, Xp) + t[view]
+        z = Xc[:, 2]
+        x, Jp, Jx = project_normalized_jacobians(model, params, Xc[:, :2] / z[:, None])
+        dn = np.zeros((len(z), 2, 3))  # ∂(X/Z, Y/Z)/∂x_cam
+        dn[:, 0, 0] = dn[:, 1, 1] = 1.0 / z
+        dn[:, :, 2] = -Xc[:, :2] / z[:, None] ** 2
+        G = Jx @ dn  # (M,2,3) ∂pixel/∂x_cam
+        J_rot = -G @ (Rm @ _skew_rows(Xp))  # R Δ(ω) X ≈ R (X + ω × X)
+        return Linearization(x - obs.x, np.concatenate([J_rot, G], axis=2), Jp, G @ Rm)
+
+    def retract(state, d_frame, d_shared, d_point):
+        params, R, t, X = state
+        return (params + d_shared, R @ rotation_from_axis_angle(d_frame[:, :3]), t + d_frame[:, 3:], X + d_point)
+
+    V, N = len(scene.R), len(scene.X)
+    return BundleProblem(view, point, V, N, 6, len(params_names(model)), 3, residuals, linearize, retract,
+                         fixed_frame=fixed_frame, fixed_shared=fixed_shared)
+
+
+def _gauge_mask(scene: MetricScene, options: MetricBAOptions) -> np.ndarray:
+    V = len(scene.R)
+    fixed = np.zeros((V, 6), bool)
+    if options.gauge == "damping":
+        return fixed
+    if options.gauge != "fix_pose_and_scale":
+        raise InputError(f"gauge={options.gauge!r} but expected 'fix_pose_and_scale' or 'damping'.")
+    g = options.gauge_view
+    fixed[g] = True
+    C = -np.einsum("vji,vj->vi", scene.R, scene.t)  # centres -Rᵀ t
+    far = int(np.argmax(np.linalg.norm(C - C[g], axis=1)))
+    if far != g:  # scale about C_g moves t_far along R_far (C_g − C_far)
+        fixed[far, 3 + int(np.argmax(np.abs(scene.R[far] @ (C[g] - C[far]))))] = True
+    return fixed
+
+
+def run_metric_bundle_adjustment(
+    scene: MetricScene, options: MetricBAOptions = MetricBAOptions(), *, callback=None
+) -> MetricBAResult:
+    """Refine K (shared intrinsics), poses and points by LM (Hartley §5, §10 step 5).
+
+    Parameters
+    ----------
+    scene : the metric reconstruction; R (V,3,3), t (V,3), X (N,3).
+    options : :class:`MetricBAOptions`.
+    callback : per-iteration callback, see ``optim.schur.solve_bundle``.
+
+    Returns
+    -------
+    MetricBAResult
+    """
+    R, t, X = (np.asarray(a, dtype=float) for a in (scene.R, scene.t, scene.X))
+    V, N = len(R), len(X)
+    if R.shape != (V, 3, 3) or t.shape != (V, 3) or X.ndim != 2 or X.shape[1] != 3:
+        raise ValueError(f"{R.shape=}, {t.shape=}, {X.shape=} but expected (V,3,3), (V,3), (N,3).")
+    obs = scene.observations
+    if len(obs) and (obs.view.max() >= V or obs.point.max() >= N):
+        raise ValueError(f"observations index views < {obs.view.max() + 1} and points < {obs.point.max() + 1}, "
+                         f"but {V=} and {N=}.")
+    names = params_names(scene.intrinsics.model)
+    unknown = set(options.fixed_intrinsics) - set(names)
+    if unknown:
+        raise InputError(f"cannot fix {sorted(unknown)}: {scene.intrinsics.model} has parameters {', '.join(names)}.")
+    fixed_shared = np.array([n in options.fixed_intrinsics for n in names])
+    sopt = SchurOptions(
+        max_iterations=options.max_iterations,
+        function_tolerance=options.function_tolerance,
+        min_increment=options.min_increment,
+        initial_lambda=options.initial_lambda,
+        loss=options.loss,
+        loss_scale=options.loss_scale_px,
+        chunk_points=options.chunk_points,
+        compute_covariance=options.compute_covariance,
+    )
+    state0 = (np.asarray(scene.intrinsics.params, float).copy(), R, t, X)
+    problem = _problem(scene, _gauge_mask(scene, options), fixed_shared)
+    res = solve_bundle(problem, state0, sopt, callback=callback)
+    params, R1, t1, X1 = res.state
+    intr = dataclasses.replace(scene.intrinsics, params=params)
+    refined = dataclasses.replace(scene, intrinsics=intr, R=R1, t=t1, X=X1)
+    r0 = metric_residuals(scene.intrinsics, R, t, X, obs)
+    r1 = metric_residuals(intr, R1, t1, X1, obs)
+    rms = lambda e: float(np.sqrt(np.mean(e**2))) if e.size else 0.0
+    std: dict[str, float] = {}
+    if res.covariance is not None:
+        d = np.sqrt(np.maximum(np.diag(res.covariance)[6 * V:], 0.0))
+        std = {n: float(s) for n, s in zip(names, d)}
+    return MetricBAResult(
+        scene=refined,
+        rms_px_initial=rms(r0),
+        rms_px_final=rms(r1),
+        iterations=res.iterations,
+        seconds=res.seconds,
+        termination=res.termination,
+        intrinsics_std=std,
+        sigma_px=None if res.sigma2 is None else float(np.sqrt(res.sigma2)),
+        residuals_px=r1,
+        num_observations=len(obs),
+    )

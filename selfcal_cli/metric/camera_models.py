@@ -1,0 +1,174 @@
+"""The intrinsics models selfcal supports, in COLMAP's parameter order.
+
+``FULL_K`` is internal: Hartley's five-parameter calibration matrix (§2,
+eq. (1)), params ``(fx, fy, cx, cy, skew)``. The others are COLMAP's camera
+models with COLMAP's exact formulas (``colmap/sensor/models.h``): a point
+``(X, Y, Z)`` in camera coordinates has normalised coordinates
+``(u, v) = (X/Z, Y/Z)``; with ``r² = u² + v²``
+
+* SIMPLE_PINHOLE (f, cx, cy):  x = f u + cx,  y = f v + cy
+* PINHOLE (fx, fy, cx, cy):    x = fx u + cx, y = fy v + cy
+* SIMPLE_RADIAL (f, cx, cy, k1): radial = k1 r²
+* RADIAL (f, cx, cy, k1, k2):    radial = k1 r² + k2 r⁴
+  then x = f (u + u radial) + cx,  y = f (v + v radial) + cy
+* OPENCV (fx, fy, cx, cy, k1, k2, p1, p2): radial = k1 r² + k2 r⁴,
+  du = u radial + 2 p1 u v + p2 (r² + 2u²),
+  dv = v radial + 2 p2 u v + p1 (r² + 2v²),
+  x = fx (u + du) + cx,  y = fy (v + dv) + cy
+
+Names follow COLMAP's ``params_info`` except that SIMPLE_RADIAL's ``k`` is
+called ``k1`` here, as in RADIAL. Pixels are in COLMAP's convention (docs/conventions.md). Jacobians are
+analytic, vectorised over M points.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import InputError
+from ..scene import Intrinsics
+
+__all__ = [
+    "MODELS",
+    "params_names",
+    "K_from_intrinsics",
+    "intrinsics_from_K",
+    "project_normalized",
+    "project_normalized_jacobians",
+]
+
+MODELS: dict[str, tuple[str, ...]] = {
+    "FULL_K": ("fx", "fy", "cx", "cy", "skew"),
+    "SIMPLE_PINHOLE": ("f", "cx", "cy"),
+    "PINHOLE": ("fx", "fy", "cx", "cy"),
+    "SIMPLE_RADIAL": ("f", "cx", "cy", "k1"),
+    "RADIAL": ("f", "cx", "cy", "k1", "k2"),
+    "OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"),
+}
+
+
+def params_names(model: str) -> tuple[str, ...]:
+    """Parameter names of ``model`` in COLMAP's order.
+
+    >>> params_names("SIMPLE_RADIAL")
+    ('f', 'cx', 'cy', 'k1')
+    """
+    try:
+        return MODELS[model]
+    except KeyError:
+        raise InputError(f"camera model {model!r} is not supported; choose one of {', '.join(MODELS)}.") from None
+
+
+def _check(model: str, params) -> np.ndarray:
+    names = params_names(model)
+    params = np.asarray(params, dtype=float)
+    if params.shape != (len(names),):
+        raise ValueError(f"{params.shape=} but {model} expects ({len(names)},) params {names}.")
+    return params
+
+
+def K_from_intrinsics(intr: Intrinsics) -> np.ndarray:
+    """Linear part K (3,3) of a camera (skew is non-zero only for FULL_K).
+
+    >>> K_from_intrinsics(Intrinsics("SIMPLE_RADIAL", 640, 480, np.array([500.0, 320, 240, 0.1])))[0].tolist()
+    [500.0, 0.0, 320.0]
+    """
+    p = _check(intr.model, intr.params)
+    if intr.model == "FULL_K":
+        fx, fy, cx, cy, s = p
+    elif intr.model in ("PINHOLE", "OPENCV"):
+        (fx, fy, cx, cy), s = p[:4], 0.0
+    else:
+        fx, cx, cy = p[:3]
+        fy, s = fx, 0.0
+    return np.array([[fx, s, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def intrinsics_from_K(K: np.ndarray, model: str, width: int, height: int) -> Intrinsics:
+    """The camera of ``model`` closest to K (3,3), with zero distortion.
+
+    COLMAP models cannot hold skew, so it is dropped; single-focal models take
+    the mean of fx and fy.
+
+    >>> K = np.array([[900.0, -50, 500], [0, 810, 400], [0, 0, 1]])
+    >>> intrinsics_from_K(K, "PINHOLE", 1000, 800).params.tolist()
+    [900.0, 810.0, 500.0, 400.0]
+    """
+    K = np.asarray(K, dtype=float)
+    if K.shape != (3, 3):
+        raise ValueError(f"{K.shape=} but expected (3,3).")
+    K = K / K[2, 2]
+    fx, fy, cx, cy, s = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
+    n = len(params_names(model))
+    if model == "FULL_K":
+        p = [fx, fy, cx, cy, s]
+    elif model in ("PINHOLE", "OPENCV"):
+        p = [fx, fy, cx, cy] + [0.0] * (n - 4)
+    else:
+        p = [(fx + fy) / 2.0, cx, cy] + [0.0] * (n - 3)
+    return Intrinsics(model, int(width), int(height), np.array(p, dtype=float))
+
+
+def project_normalized(model: str, params, xn: np.ndarray) -> np.ndarray:
+    """Pixels (M,2) of normalised camera coordinates ``xn = (X/Z, Y/Z)`` (M,2)."""
+    return project_normalized_jacobians(model, params, xn, jacobians=False)[0]
+
+
+def project_normalized_jacobians(model: str, params, xn: np.ndarray, *, jacobians: bool = True):
+    """Pixels (M,2) with ∂x/∂params (M,2,k) and ∂x/∂xn (M,2,2) (None if ``jacobians`` is False)."""
+    p = _check(model, params)
+    xn = np.asarray(xn, dtype=float)
+    if xn.ndim != 2 or xn.shape[1] != 2:
+        raise ValueError(f"{xn.shape=} but expected (M,2).")
+    u, v = xn[:, 0], xn[:, 1]
+    M, k = len(u), len(p)
+    one, zero = np.ones(M), np.zeros(M)
+    if model == "FULL_K":
+        fx, fy, cx, cy, s = p
+        x = np.stack([fx * u + s * v + cx, fy * v + cy], axis=1)
+        if not jacobians:
+            return x, None, None
+        Jp = np.stack([np.stack([u, zero, one, zero, v], 1), np.stack([zero, v, zero, one, zero], 1)], 1)
+        Jx = np.broadcast_to(np.array([[fx, s], [0.0, fy]]), (M, 2, 2)).copy()
+        return x, Jp, Jx
+    if model in ("PINHOLE", "OPENCV"):
+        fx, fy, cx, cy = p[:4]
+    else:
+        fx, cx, cy = p[:3]
+        fy = fx
+    k1 = k2 = p1 = p2 = 0.0
+    if model == "SIMPLE_RADIAL":
+        k1 = p[3]
+    elif model == "RADIAL":
+        k1, k2 = p[3:5]
+    elif model == "OPENCV":
+        k1, k2, p1, p2 = p[4:8]
+    u2, v2, uv = u * u, v * v, u * v
+    r2 = u2 + v2
+    radial = k1 * r2 + k2 * r2 * r2
+    U = u + u * radial + 2.0 * p1 * uv + p2 * (r2 + 2.0 * u2)
+    W = v + v * radial + 2.0 * p2 * uv + p1 * (r2 + 2.0 * v2)
+    x = np.stack([fx * U + cx, fy * W + cy], axis=1)
+    if not jacobians:
+        return x, None, None
+    drad = 2.0 * (k1 + 2.0 * k2 * r2)  # ∂radial/∂u = drad u, ∂radial/∂v = drad v
+    dU_du = 1.0 + radial + drad * u2 + 2.0 * p1 * v + 6.0 * p2 * u
+    dU_dv = drad * uv + 2.0 * p1 * u + 2.0 * p2 * v
+    dW_du = drad * uv + 2.0 * p2 * v + 2.0 * p1 * u
+    dW_dv = 1.0 + radial + drad * v2 + 2.0 * p2 * u + 6.0 * p1 * v
+    Jx = np.stack([np.stack([fx * dU_du, fx * dU_dv], 1), np.stack([fy * dW_du, fy * dW_dv], 1)], 1)
+    Jp = np.zeros((M, 2, k))
+    if model in ("PINHOLE", "OPENCV"):
+        Jp[:, 0, 0], Jp[:, 1, 1], Jp[:, 0, 2], Jp[:, 1, 3] = U, W, 1.0, 1.0
+        d = 4
+    else:
+        Jp[:, 0, 0], Jp[:, 1, 0], Jp[:, 0, 1], Jp[:, 1, 2] = U, W, 1.0, 1.0
+        d = 3
+    if k > d:  # k1 (and k2)
+        Jp[:, 0, d], Jp[:, 1, d] = fx * u * r2, fy * v * r2
+    if k > d + 1:
+        Jp[:, 0, d + 1], Jp[:, 1, d + 1] = fx * u * r2 * r2, fy * v * r2 * r2
+    if model == "OPENCV":
+        Jp[:, 0, 6], Jp[:, 1, 6] = fx * 2.0 * uv, fy * (r2 + 2.0 * v2)
+        Jp[:, 0, 7], Jp[:, 1, 7] = fx * (r2 + 2.0 * u2), fy * 2.0 * uv
+    return x, Jp, Jx

@@ -1,0 +1,175 @@
+"""Camera models (against pycolmap) and the final metric BA (Hartley §5, §10 step 5) on synthetic truth."""
+
+import dataclasses
+
+import numpy as np
+import pycolmap
+import pytest
+
+from selfcal_cli.errors import InputError
+from selfcal_cli.geometry.alignment import umeyama
+from selfcal_cli.geometry.rotation import rotation_from_axis_angle
+from selfcal_cli.metric.bundle import MetricBAOptions, metric_residuals, run_metric_bundle_adjustment
+from selfcal_cli.metric.camera_models import (
+    MODELS,
+    K_from_intrinsics,
+    intrinsics_from_K,
+    params_names,
+    project_normalized,
+    project_normalized_jacobians,
+)
+from selfcal_cli.scene import Intrinsics, MetricScene, Observations
+
+PARAMS = {
+    "SIMPLE_PINHOLE": [850.0, 500.0, 400.0],
+    "PINHOLE": [900.0, 810.0, 500.0, 400.0],
+    "SIMPLE_RADIAL": [850.0, 500.0, 400.0, -0.12],
+    "RADIAL": [850.0, 500.0, 400.0, -0.12, 0.03],
+    "OPENCV": [900.0, 810.0, 500.0, 400.0, -0.12, 0.03, 0.002, -0.001],
+    "FULL_K": [900.0, 810.0, 500.0, 400.0, -50.0],
+}
+
+
+class TestCameraModels:
+    @pytest.mark.parametrize("model", [m for m in MODELS if m != "FULL_K"])
+    def test_matches_pycolmap(self, model):
+        xn = np.random.default_rng(0).uniform(-0.6, 0.6, (200, 2))
+        cam = pycolmap.Camera(model=model, width=1000, height=800, params=PARAMS[model])
+        ref = cam.img_from_cam(np.concatenate([xn, np.ones((len(xn), 1))], axis=1))
+        np.testing.assert_allclose(project_normalized(model, PARAMS[model], xn), ref, rtol=0, atol=1e-9)
+        colmap_names = tuple(s.strip() for s in cam.params_info.split(","))
+        # same order; selfcal calls SIMPLE_RADIAL's "k" "k1" like RADIAL's
+        assert params_names(model) == tuple("k1" if n == "k" else n for n in colmap_names)
+
+    @pytest.mark.parametrize("model", list(MODELS))
+    def test_jacobians_match_finite_differences(self, model):
+        xn = np.random.default_rng(1).uniform(-0.6, 0.6, (50, 2))
+        p = np.array(PARAMS[model])
+        _, Jp, Jx = project_normalized_jacobians(model, p, xn)
+        for i in range(len(p)):
+            h = 1e-6 * max(abs(p[i]), 1.0)
+            e = np.eye(len(p))[i] * h
+            num = (project_normalized(model, p + e, xn) - project_normalized(model, p - e, xn)) / (2 * h)
+            np.testing.assert_allclose(Jp[:, :, i], num, atol=1e-6 * np.abs(num).max() + 1e-9)
+        for i in range(2):
+            e = np.eye(2)[i] * 1e-7
+            num = (project_normalized(model, p, xn + e) - project_normalized(model, p, xn - e)) / 2e-7
+            np.testing.assert_allclose(Jx[:, :, i], num, rtol=1e-6, atol=1e-4)
+
+    def test_K_round_trips(self):
+        K = np.array([[900.0, -50.0, 500.0], [0.0, 810.0, 400.0], [0.0, 0.0, 1.0]])
+        np.testing.assert_allclose(K_from_intrinsics(intrinsics_from_K(K, "FULL_K", 1000, 800)), K)
+        pin = intrinsics_from_K(2 * K, "OPENCV", 1000, 800)
+        np.testing.assert_allclose(pin.params, [900, 810, 500, 400, 0, 0, 0, 0])
+        assert pin.K[0, 1] == 0.0
+        assert intrinsics_from_K(K, "SIMPLE_RADIAL", 1000, 800).params.tolist() == [855.0, 500.0, 400.0, 0.0]
+        with pytest.raises(InputError, match="choose one of"):
+            params_names("FISHEYE")
+        with pytest.raises(ValueError, match="expects"):
+            project_normalized("PINHOLE", [1.0, 2.0], np.zeros((1, 2)))
+
+
+def look_at(C, target):
+    z = (target - C) / np.linalg.norm(target - C)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z])
+
+
+def make_scene(rng, V, N, noise_px, model="FULL_K", params=None, visibility=0.9):
+    """Hartley §11: points in the unit sphere, cameras ~2.5 units away looking near the centre."""
+    X = rng.standard_normal((N, 3))
+    X *= (rng.random(N) ** (1 / 3) / np.linalg.norm(X, axis=1))[:, None]
+    R, t = [], []
+    for _ in range(V):
+        d = rng.standard_normal(3) * [1, 0.4, 1]
+        C = rng.uniform(2.3, 2.7) * d / np.linalg.norm(d)
+        Ri = look_at(C, 0.1 * rng.standard_normal(3))
+        R.append(Ri)
+        t.append(-Ri @ C)
+    R, t = np.stack(R), np.stack(t)
+    intr = Intrinsics(model, 1000, 800, np.array(PARAMS[model] if params is None else params, float))
+    view, point = np.meshgrid(np.arange(V), np.arange(N), indexing="ij")
+    keep = (rng.random((V, N)) < visibility) | (np.arange(N)[None] % V < 2)
+    obs = Observations(view[keep], point[keep], np.zeros((keep.sum(), 2)))
+    clean = metric_residuals(intr, R, t, X, obs)
+    obs = Observations(obs.view, obs.point, clean + noise_px * rng.standard_normal(clean.shape))
+    return MetricScene(intr, R, t, X, obs, np.arange(V))
+
+
+def perturb(rng, scene, k_rel=0.03, params0=None):
+    p = scene.intrinsics.params
+    p0 = p * (1 + k_rel * rng.standard_normal(p.shape)) if params0 is None else np.asarray(params0, float)
+    V = len(scene.R)
+    R0 = scene.R @ rotation_from_axis_angle(0.01 * rng.standard_normal((V, 3)))
+    return dataclasses.replace(scene, intrinsics=dataclasses.replace(scene.intrinsics, params=p0), R=R0,
+                               t=scene.t + 0.01 * rng.standard_normal(scene.t.shape),
+                               X=scene.X + 0.01 * rng.standard_normal(scene.X.shape))
+
+
+class TestMetricBA:
+    def test_noise_free_recovers_full_K(self):
+        rng = np.random.default_rng(10)
+        truth = make_scene(rng, 8, 120, 0.0)
+        res = run_metric_bundle_adjustment(perturb(rng, truth))
+        assert res.rms_px_initial > 5.0 and res.rms_px_final < 1e-9
+        np.testing.assert_allclose(res.scene.intrinsics.params, truth.intrinsics.params, rtol=1e-8)
+        np.testing.assert_allclose(res.scene.intrinsics.K, truth.intrinsics.K, rtol=1e-8, atol=1e-8 * 900)
+        sim = umeyama(res.scene.X, truth.X)
+        np.testing.assert_allclose(sim.apply(res.scene.X), truth.X, atol=1e-9)
+        C = -np.einsum("vji,vj->vi", res.scene.R, res.scene.t)
+        np.testing.assert_allclose(sim.apply(C), -np.einsum("vji,vj->vi", truth.R, truth.t), atol=1e-9)
+        for Ri, Rt in zip(res.scene.R, truth.R):  # orthonormal after re-basing, and aligned
+            np.testing.assert_allclose(Ri @ Ri.T, np.eye(3), atol=1e-12)
+            np.testing.assert_allclose(Ri @ sim.R.T, Rt, atol=1e-9)
+
+    @pytest.mark.parametrize("model", ["SIMPLE_RADIAL", "RADIAL", "OPENCV"])
+    def test_noise_free_recovers_distortion(self, model):
+        rng = np.random.default_rng(11)
+        truth = make_scene(rng, 8, 150, 0.0, model=model)
+        p0 = np.array(PARAMS[model]) * 1.02
+        p0[3 if model != "OPENCV" else 4:] = 0.0  # distortion starts at zero
+        res = run_metric_bundle_adjustment(perturb(rng, truth, params0=p0), MetricBAOptions(max_iterations=200))
+        np.testing.assert_allclose(res.scene.intrinsics.params, truth.intrinsics.params, rtol=1e-8, atol=1e-10)
+        assert res.rms_px_final < 1e-9
+
+    def test_fixed_skew(self):
+        rng = np.random.default_rng(12)
+        truth = make_scene(rng, 6, 100, 0.0, params=[900.0, 810.0, 500.0, 400.0, 0.0])
+        res = run_metric_bundle_adjustment(perturb(rng, truth, params0=[870.0, 830.0, 520.0, 390.0, 0.0]),
+                                           MetricBAOptions(fixed_intrinsics=("skew",)))
+        assert res.scene.intrinsics.params[4] == 0.0 and res.intrinsics_std["skew"] == 0.0
+        np.testing.assert_allclose(res.scene.intrinsics.params, truth.intrinsics.params, rtol=1e-8)
+        with pytest.raises(InputError, match="cannot fix"):
+            run_metric_bundle_adjustment(truth, MetricBAOptions(fixed_intrinsics=("k1",)))
+
+    def test_noisy_error_consistent_with_std_and_gauge_invariant(self):
+        rng = np.random.default_rng(13)
+        truth = make_scene(rng, 10, 200, 1.0)
+        start = perturb(rng, truth)
+        fixed = run_metric_bundle_adjustment(start)
+        damped = run_metric_bundle_adjustment(start, MetricBAOptions(gauge="damping"))
+        names = params_names("FULL_K")
+        err = fixed.scene.intrinsics.params - truth.intrinsics.params
+        std = np.array([fixed.intrinsics_std[n] for n in names])
+        assert np.all(np.abs(err) < 4 * std), (err, std)
+        assert np.all(std > 0) and fixed.sigma_px == pytest.approx(1.0, rel=0.1)
+        # the two gauges reach the same K with the same (gauge-invariant) standard deviations
+        np.testing.assert_allclose(damped.scene.intrinsics.params, fixed.scene.intrinsics.params, rtol=1e-7)
+        np.testing.assert_allclose([damped.intrinsics_std[n] for n in names], std, rtol=1e-4)
+        assert damped.rms_px_final == pytest.approx(fixed.rms_px_final, rel=1e-9)
+
+    def test_std_matches_spread_over_trials(self):
+        """z = (K − K_true)/std over independent noise draws has mean square ≈ 1."""
+        base = make_scene(np.random.default_rng(14), 8, 80, 0.0)
+        z = []
+        for seed in range(12):
+            rng = np.random.default_rng(100 + seed)
+            noisy = dataclasses.replace(base, observations=dataclasses.replace(
+                base.observations, x=base.observations.x + rng.standard_normal(base.observations.x.shape)))
+            res = run_metric_bundle_adjustment(noisy)
+            std = np.array([res.intrinsics_std[n] for n in params_names("FULL_K")])
+            z.append((res.scene.intrinsics.params - base.intrinsics.params) / std)
+        ms = float(np.mean(np.square(z)))
+        # 60 approximately χ²₁ values: mean 1 with spread sqrt(2/60) ≈ 0.18 (correlated, so allow more)
+        assert 0.4 < ms < 1.8, ms
