@@ -158,3 +158,18 @@ class TestSchurEqualsDenseLM:
                          callback=lambda it: seen.append(it) or it.iteration == 3)
         assert r.termination == "callback" and [s.iteration for s in seen] == [1, 2, 3]
         assert all(a.cost > b.cost for a, b in zip(seen, seen[1:]))
+
+    def test_repeated_observation_equals_double_weight(self):
+        """A (view, point) pair listed twice (scatter by np.add.at) counts as weight 2."""
+        rng = np.random.default_rng(9)
+        model, _, x0, fixed, _ = make(rng, 4, 12, 0.5)
+        M = len(model.view)
+        dup = Model(model.V, model.N, np.r_[model.view, model.view[:5]], np.r_[model.point, model.point[:5]],
+                    np.r_[model.obs, model.obs[:5]])
+        w = np.ones(M)
+        w[:5] = 2.0
+        opts = SchurOptions(max_iterations=6, function_tolerance=0.0, min_increment=0.0)
+        a = solve_bundle(dup.problem(fixed=fixed), x0, opts)
+        b = solve_bundle(model.problem(w, fixed), x0, opts)
+        np.testing.assert_allclose(a.cost_history, b.cost_history, rtol=1e-10)
+        np.testing.assert_allclose(a.state, b.state, rtol=1e-9, atol=1e-10)
