@@ -2,7 +2,8 @@
 
 A track is a set of (image, keypoint) that the verified two-view
 geometries say are one 3-D point. Tracks that see one image twice are
-inconsistent (a wrong match somewhere along the chain) and are dropped.
+inconsistent (a wrong match somewhere along the chain): only the best-
+connected keypoint of each image stays in the track.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ class Tracks:
     observations: Observations  # .point is the track index, .keypoint the keypoint index
     image_ids: np.ndarray  # (V,) database ids of the views
     num_tracks: int
-    num_dropped_conflicting: int
+    num_conflicting_tracks: int  # tracks that had to drop keypoints
 
 
 def _find(parent: np.ndarray, i: np.ndarray) -> np.ndarray:
@@ -57,6 +58,27 @@ def union_find_components(num_nodes: int, edges: np.ndarray) -> np.ndarray:
     return _find(parent, np.arange(num_nodes))
 
 
+def _conflicting_components(label: np.ndarray, view_of_node: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """Labels of the components that contain two keypoints of one image."""
+    nodes = np.unique(edges.ravel())
+    pairs = np.unique(np.stack([label[nodes], view_of_node[nodes]], 1), axis=0)
+    comps, node_counts = np.unique(label[nodes], return_counts=True)
+    _, view_counts = np.unique(pairs[:, 0], return_counts=True)
+    return comps[node_counts > view_counts]
+
+
+def _triangle_support(edges: np.ndarray, num_nodes: int, which: np.ndarray) -> np.ndarray:
+    """Number of common neighbours (E,) of the endpoints of each selected edge (0 elsewhere)."""
+    from scipy.sparse import coo_matrix
+
+    A = coo_matrix((np.ones(2 * len(edges)), (edges.ravel(), edges[:, ::-1].ravel())), shape=(num_nodes, num_nodes)).tocsr()
+    A.data[:] = 1.0
+    sel = edges[which]
+    support = np.zeros(len(edges))
+    support[which] = np.asarray(A[sel[:, 0]].multiply(A[sel[:, 1]]).sum(axis=1)).ravel()
+    return support
+
+
 def build_tracks(database: DatabaseContents, *, min_track_length: int = 2) -> Tracks:
     """Join the inlier matches of all verified pairs into tracks.
 
@@ -80,7 +102,17 @@ def build_tracks(database: DatabaseContents, *, min_track_length: int = 2) -> Tr
         edges.append(np.stack([offsets[v1] + m[ok, 0], offsets[v2] + m[ok, 1]], axis=1))
     edges = np.concatenate(edges) if edges else np.zeros((0, 2), dtype=np.int64)
     num_nodes = int(offsets[-1])
+    view_of_node = np.searchsorted(offsets, np.arange(num_nodes), side="right") - 1
     label = union_find_components(num_nodes, edges)
+    # Wrong matches merge distinct tracks into components that see one image
+    # twice. Inside such components keep only the matches confirmed by a
+    # third view (the edge closes a triangle); a wrong match rarely does.
+    conflicting = _conflicting_components(label, view_of_node, edges)
+    in_conflict = np.isin(label[edges[:, 0]], conflicting)
+    if in_conflict.any():
+        support = _triangle_support(edges, num_nodes, in_conflict)
+        edges = edges[~in_conflict | (support > 0)]
+        label = union_find_components(num_nodes, edges)
 
     matched = np.zeros(num_nodes, dtype=bool)
     matched[edges.ravel()] = True
@@ -89,12 +121,17 @@ def build_tracks(database: DatabaseContents, *, min_track_length: int = 2) -> Tr
     keypoint = nodes - offsets[view]
     comp = label[nodes]
 
-    # A track with two keypoints in one image is a chain through a wrong match.
-    _, first = np.unique(np.stack([comp, view], 1), axis=0, return_index=True)
-    dup_mask = np.ones(len(nodes), dtype=bool)
-    dup_mask[first] = False
-    conflicting = np.unique(comp[dup_mask])
-    keep = ~np.isin(comp, conflicting)
+    # A track with two keypoints in one image is a chain through a wrong
+    # match. Rather than losing the whole track, keep in each image the
+    # keypoint with the most matches inside the track; the others leave it.
+    degree = np.bincount(edges.ravel(), minlength=num_nodes)[nodes]
+    order = np.lexsort((-degree, view, comp))
+    cv = np.stack([comp[order], view[order]], 1)
+    first_of_group = np.ones(len(order), dtype=bool)
+    first_of_group[1:] = np.any(cv[1:] != cv[:-1], axis=1)
+    keep = np.zeros(len(nodes), dtype=bool)
+    keep[order[first_of_group]] = True
+    conflicting = np.unique(comp[~keep])
     comps, counts = np.unique(comp[keep], return_counts=True)
     long_enough = comps[counts >= min_track_length]
     keep &= np.isin(comp, long_enough)
@@ -109,4 +146,4 @@ def build_tracks(database: DatabaseContents, *, min_track_length: int = 2) -> Tr
     order = np.lexsort((view_kept, track))
     obs = Observations(view=view_kept[order], point=track[order], x=x[order], keypoint=kp_kept[order])
     return Tracks(observations=obs, image_ids=image_ids, num_tracks=int(track.max() + 1) if len(track) else 0,
-                  num_dropped_conflicting=int(len(conflicting)))
+                  num_conflicting_tracks=int(len(conflicting)))

@@ -134,7 +134,7 @@ def run_euclidean(
         raise NotEnoughViewsError(f"{database_path}: the verified pairs give no point tracks; re-run the matcher")
     stages["tracks"] = _stage_figures(
         num_tracks=tracks.num_tracks, num_observations=len(tracks.observations),
-        num_dropped_conflicting=tracks.num_dropped_conflicting, seconds=time.perf_counter() - t,
+        num_conflicting_tracks=tracks.num_conflicting_tracks, seconds=time.perf_counter() - t,
     )
     obs = tracks.observations
     V = len(tracks.image_ids)
