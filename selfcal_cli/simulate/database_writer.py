@@ -78,6 +78,7 @@ class VerificationOptions:
     confidence: float = 0.999
     min_num_trials: int = 100
     max_num_trials: int = 10000
+    min_inlier_ratio: float = 0.25
     min_num_inliers: int = 15
     max_h_inlier_ratio: float = 0.8
 
@@ -112,6 +113,7 @@ def _ransac_options(options: VerificationOptions, seed: int) -> pycolmap.RANSACO
     ransac.confidence = options.confidence
     ransac.min_num_trials = options.min_num_trials
     ransac.max_num_trials = options.max_num_trials
+    ransac.min_inlier_ratio = options.min_inlier_ratio
     ransac.random_seed = int(seed)
     return ransac
 
