@@ -1,0 +1,199 @@
+"""Errors of a reconstruction against ground truth (Hartley §11.2's Δ1 and more).
+
+Points of the model are matched to ground-truth points through their
+tracks: each (image name, keypoint index) of a model track names the
+ground-truth point whose track holds that keypoint (COLMAP models keep
+database keypoint indices as point2D indices). A similarity found by
+Umeyama/Horn on the matched points takes the model onto the ground truth;
+Δ1 is the RMS distance of the points after it, in ground-truth units, and
+the camera centres and rotations are compared after the same similarity.
+
+K errors: the model's camera gives fx, fy, cx, cy (COLMAP pixel
+convention); COLMAP cameras hold no skew, so the skew is taken from the
+caller (selfcal's report.json) or is 0.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+import pycolmap
+
+from ..errors import InputError
+from ..geometry.alignment import umeyama
+
+K_NAMES = ("fx", "fy", "cx", "cy", "skew")
+MIN_ASSOCIATED_POINTS = 3
+
+
+def validate_ground_truth(gt: dict) -> None:
+    """Check the parts of ``ground_truth.json`` used here; one-line InputError if bad."""
+    try:
+        K = np.asarray(gt["K"], dtype=float)
+        if K.shape != (3, 3):
+            raise ValueError(f"K has shape {K.shape}")
+        for image in gt["images"]:
+            str(image["name"])
+            if np.asarray(image["R"], float).shape != (3, 3) or np.asarray(image["t"], float).shape != (3,):
+                raise ValueError(f"image {image['name']} needs R (3x3) and t (3)")
+        for point in gt["points"]:
+            if np.asarray(point["X"], float).shape != (3,):
+                raise ValueError("a point's X is not 3 numbers")
+            for name, keypoint in point["track"]:
+                str(name), int(keypoint)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"not a selfcal ground truth ({type(exc).__name__}: {exc}); "
+                         "use the ground_truth.json written by `selfcal simulate`") from None
+
+
+def model_intrinsics(rec: pycolmap.Reconstruction) -> dict:
+    """fx, fy, cx, cy (COLMAP pixels) and model name of the reconstruction's camera."""
+    if rec.num_cameras() == 0:
+        raise InputError("the model has no camera")
+    camera = rec.cameras[min(rec.cameras)]
+    K = np.asarray(camera.calibration_matrix(), float)
+    return {"model": camera.model.name, "fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2],
+            "params": np.asarray(camera.params, float), "num_cameras": rec.num_cameras()}
+
+
+def k_errors(estimated: dict, truth: dict) -> dict:
+    """Absolute and relative errors of the five K parameters.
+
+    Relative errors divide by the true value (None where it is 0, e.g. a
+    zero skew); ``focal_rel_error`` is the larger of the fx and fy ones and
+    ``aspect_error`` the error of fx/fy (Hartley's k_u/k_v).
+    """
+    abs_error = {k: float(estimated[k] - truth[k]) for k in K_NAMES}
+    rel_error = {k: (abs(abs_error[k]) / abs(truth[k]) if truth[k] != 0 else None) for k in K_NAMES}
+    return {
+        "estimated": {k: float(estimated[k]) for k in K_NAMES},
+        "ground_truth": {k: float(truth[k]) for k in K_NAMES},
+        "abs_error": abs_error,
+        "rel_error": rel_error,
+        "focal_rel_error": max(rel_error["fx"], rel_error["fy"]),
+        "aspect_error": float(estimated["fx"] / estimated["fy"] - truth["fx"] / truth["fy"]),
+    }
+
+
+def rotation_angles_deg(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
+    """Angles (V,) in degrees between rotations (V,3,3); exact near 0.
+
+    Uses ``||R_a - R_b||_F = 2 sqrt(2) sin(theta / 2)``, which keeps full
+    precision for small angles (arccos of the trace does not).
+    """
+    diff = np.linalg.norm(np.asarray(R_a) - np.asarray(R_b), axis=(-2, -1))
+    return np.degrees(2.0 * np.arcsin(np.clip(diff / (2.0 * np.sqrt(2.0)), 0.0, 1.0)))
+
+
+def associate_points(rec: pycolmap.Reconstruction, gt: dict) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Model points and the ground-truth points they reconstruct.
+
+    Each model point goes to the ground-truth point named by most of its
+    track elements, if that is more than half of them.
+
+    Returns
+    -------
+    X_model (P,3), X_gt (P,3), counts {"num_points", "num_associated", "num_ambiguous", "num_unknown"}.
+    """
+    owner = {}
+    for j, point in enumerate(gt["points"]):
+        for name, keypoint in point["track"]:
+            owner[(str(name), int(keypoint))] = j
+    names = {image_id: image.name for image_id, image in rec.images.items()}
+    X_gt_all = np.array([p["X"] for p in gt["points"]], dtype=float).reshape(-1, 3)
+    X_model, index = [], []
+    ambiguous = unknown = 0
+    for point in rec.points3D.values():
+        votes = Counter(owner.get((names[e.image_id], e.point2D_idx)) for e in point.track.elements)
+        votes.pop(None, None)
+        if not votes:
+            unknown += 1
+            continue
+        j, n = votes.most_common(1)[0]
+        if n * 2 <= point.track.length():
+            ambiguous += 1
+            continue
+        X_model.append(point.xyz)
+        index.append(j)
+    counts = {"num_points": rec.num_points3D(), "num_associated": len(index),
+              "num_ambiguous": ambiguous, "num_unknown": unknown}
+    return np.array(X_model, float).reshape(-1, 3), X_gt_all[np.array(index, dtype=np.int64)], counts
+
+
+def _rms(a: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(a)))) if len(a) else float("nan")
+
+
+def evaluate_reconstruction(rec: pycolmap.Reconstruction, gt: dict, *, skew: float | None = None) -> dict:
+    """K, structure (Δ1) and camera errors of ``rec`` against ``gt``.
+
+    Parameters
+    ----------
+    rec : a COLMAP model whose point2D indices are database keypoint indices.
+    gt : the content of ``ground_truth.json`` (``K``, ``images``, ``points``).
+    skew : the model's skew (COLMAP cameras have none); 0 if None.
+
+    Returns
+    -------
+    dict with ``K`` (see :func:`k_errors`), ``delta1`` (RMS point distance
+    after the similarity, Hartley §11.2), ``camera_center_rms``,
+    ``rotation_error_deg`` {mean, rms, max}, per-image errors, counts and
+    the similarity ``gt_from_model``.
+    """
+    validate_ground_truth(gt)
+    K_gt = np.asarray(gt["K"], float)
+    K_gt = K_gt / K_gt[2, 2]
+    truth = {"fx": K_gt[0, 0], "fy": K_gt[1, 1], "cx": K_gt[0, 2], "cy": K_gt[1, 2], "skew": K_gt[0, 1]}
+    intr = model_intrinsics(rec)
+    estimated = {**intr, "skew": 0.0 if skew is None else float(skew)}
+
+    X_model, X_gt, counts = associate_points(rec, gt)
+    if len(X_model) < MIN_ASSOCIATED_POINTS:
+        raise InputError(
+            f"only {len(X_model)} model points match ground-truth tracks (need {MIN_ASSOCIATED_POINTS}); "
+            "is this the ground truth of the database the model was made from?"
+        )
+    sim = umeyama(X_model, X_gt)  # gt_from_model
+    point_errors = np.linalg.norm(sim.apply(X_model) - X_gt, axis=1)
+
+    gt_images = {str(im["name"]): im for im in gt["images"]}
+    per_image, R_model, R_true, C_model, C_true = [], [], [], [], []
+    for image in sorted(rec.images.values(), key=lambda im: im.name):
+        if not image.has_pose or image.name not in gt_images:
+            continue
+        pose = image.cam_from_world()
+        R_m = np.asarray(pose.rotation.matrix()) @ sim.R.T  # cam_from_gt-world
+        C_m = sim.apply(np.asarray(image.projection_center())[None])[0]
+        R_t = np.asarray(gt_images[image.name]["R"], float)
+        C_t = -R_t.T @ np.asarray(gt_images[image.name]["t"], float)
+        R_model.append(R_m), R_true.append(R_t), C_model.append(C_m), C_true.append(C_t)
+        per_image.append({"name": image.name})
+    center_errors = np.linalg.norm(np.array(C_model) - np.array(C_true), axis=1) if per_image else np.zeros(0)
+    angles = rotation_angles_deg(np.array(R_model), np.array(R_true)) if per_image else np.zeros(0)
+    for entry, c, a in zip(per_image, center_errors, angles):
+        entry.update(center_error=float(c), rotation_error_deg=float(a))
+
+    return {
+        "K": k_errors(estimated, truth),
+        "camera_model": intr["model"],
+        "camera_params": intr["params"],
+        "num_cameras": intr["num_cameras"],
+        "delta1": _rms(point_errors),
+        "point_error_median": float(np.median(point_errors)),
+        "point_error_max": float(point_errors.max()),
+        "camera_center_rms": _rms(center_errors),
+        "camera_center_max": float(center_errors.max()) if len(center_errors) else float("nan"),
+        "rotation_error_deg": {
+            "mean": float(angles.mean()) if len(angles) else float("nan"),
+            "rms": _rms(angles),
+            "max": float(angles.max()) if len(angles) else float("nan"),
+        },
+        "num_images_registered": rec.num_reg_images(),
+        "num_images_ground_truth": len(gt["images"]),
+        "num_images_compared": len(per_image),
+        "points": counts,
+        "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
+        "gt_from_model": {"scale": sim.scale, "R": sim.R, "t": sim.t},
+        "images": per_image,
+    }
