@@ -14,7 +14,8 @@ class _StageProgress:
     """A click progress bar for the registration loop, silent with -q."""
 
     def __init__(self, enabled: bool):
-        self.enabled = enabled
+        # A bar only on a terminal: batch logs get the summary, not the label.
+        self.enabled = enabled and click.get_text_stream("stderr").isatty()
         self.bar = None
         self.done = 0
 
@@ -70,14 +71,10 @@ def euclidean(ctx, database, output, image_path, camera_model, seed, overwrite, 
     final bundle adjustment with one shared camera. The database is never
     modified.
     """
-    from ..io.model import write_model
-    from ..io.output import staged_output_dir
-    from ..io.ply import sample_colors, write_ply
-    from ..io.report import write_report
+    from ..io.output import check_output_available
     from ..pipelines.euclidean import EuclideanOptions, run_euclidean
-    from ..io.output import _refuse_existing
 
-    _refuse_existing(output, overwrite)  # fail before the work, not after it
+    check_output_available(output, overwrite=overwrite)  # fail before the work, not after it
     rng = np.random.default_rng(seed)
     progress = _StageProgress(progress_enabled(ctx))
     try:
@@ -86,14 +83,25 @@ def euclidean(ctx, database, output, image_path, camera_model, seed, overwrite, 
         progress.close()
     report = outcome.report
     report["seed"] = seed
-    with staged_output_dir(output, overwrite=overwrite) as tmp:
-        write_model(outcome.scene, tmp / "sparse" / "0", text=text, database=outcome.database)
-        colors = None
-        if image_path is not None:
-            colors, color_warnings = sample_colors(image_path, outcome.scene)
-            report["warnings"] += color_warnings
-        write_ply(tmp / "points.ply", outcome.scene.X, colors)
-        write_report(tmp / "report.json", report)
+    write_outputs(output, outcome.scene, report, database=outcome.database, image_path=image_path,
+                  text=text, overwrite=overwrite)
     for line in summary_lines(report):
         echo(ctx, line)
     echo(ctx, f"wrote {output / 'sparse' / '0'}, {output / 'points.ply'}, {output / 'report.json'}")
+
+
+def write_outputs(output: Path, scene, report: dict, *, database, image_path, text: bool, overwrite: bool) -> None:
+    """sparse/0, points.ply and report.json, staged in a temporary folder then renamed."""
+    from ..io.model import write_model
+    from ..io.output import staged_output_dir
+    from ..io.ply import sample_colors, write_ply
+    from ..io.report import write_report
+
+    with staged_output_dir(output, overwrite=overwrite) as tmp:
+        write_model(scene, tmp / "sparse" / "0", text=text, database=database)
+        colors = None
+        if image_path is not None:
+            colors, color_warnings = sample_colors(image_path, scene)
+            report["warnings"] += color_warnings
+        write_ply(tmp / "points.ply", scene.X, colors)
+        write_report(tmp / "report.json", report)

@@ -12,10 +12,13 @@ Keypoints keep COLMAP's pixel convention (centre of the top-left pixel at
 
 from __future__ import annotations
 
+import shutil
 import sqlite3
-from contextlib import closing
+import tempfile
+from contextlib import closing, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
@@ -106,12 +109,27 @@ def _matrix_or_none(blob: bytes | None) -> np.ndarray | None:
     return M if np.any(M) else None
 
 
-def connect_read_only(path: Path) -> sqlite3.Connection:
-    """sqlite3 connection that cannot write (works on read-only files too)."""
-    # immutable=1 also skips the -shm/-journal files, so nothing at all is
-    # created beside a database in a read-only folder.
-    uri = f"{path.resolve().as_uri()}?mode=ro&immutable=1"
-    return sqlite3.connect(uri, uri=True)
+@contextmanager
+def open_read_only(path: Path) -> Iterator[sqlite3.Connection]:
+    """A sqlite3 connection that cannot change the file (also on read-only files).
+
+    ``immutable=1`` makes SQLite create no -shm/-journal file beside the
+    database, so nothing changes even in a read-only folder. It also makes
+    SQLite ignore a write-ahead log, so a database with a live ``-wal``
+    file (another program has it open) is first copied, with its log, to a
+    temporary folder and read from there.
+    """
+    wal = path.with_name(path.name + "-wal")
+    if wal.exists() and wal.stat().st_size > 0:
+        with tempfile.TemporaryDirectory(prefix="selfcal-db-") as tmp:
+            copy = Path(tmp) / path.name
+            shutil.copyfile(path, copy)
+            shutil.copyfile(wal, Path(tmp) / wal.name)
+            with closing(sqlite3.connect(copy)) as conn:
+                yield conn
+        return
+    with closing(sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro&immutable=1", uri=True)) as conn:
+        yield conn
 
 
 def read_database(path: str | Path) -> DatabaseContents:
@@ -130,7 +148,7 @@ def read_database(path: str | Path) -> DatabaseContents:
     if path.is_dir():
         raise InputError(f"{path} is a folder; give the database file inside it, e.g. {path / 'database.db'}")
     try:
-        with closing(connect_read_only(path)) as conn:
+        with open_read_only(path) as conn:
             tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
             missing = [t for t in REQUIRED_TABLES if t not in tables]
             if missing:

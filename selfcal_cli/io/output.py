@@ -23,6 +23,14 @@ def _refuse_existing(final: Path, overwrite: bool) -> None:
         raise OutputExistsError(f"{final} already exists; pass --overwrite to replace it")
 
 
+def check_output_available(final: Path, *, overwrite: bool) -> None:
+    """Raise OutputExistsError now if ``final`` exists and ``overwrite`` is off.
+
+    Commands call this before long work, so that the refusal comes first.
+    """
+    _refuse_existing(Path(final), overwrite)
+
+
 def _remove(path: Path) -> None:
     if path.is_dir() and not path.is_symlink():
         shutil.rmtree(path, ignore_errors=True)

@@ -43,7 +43,8 @@ class ProjectiveOptions:
     min_outlier_threshold_px: float = 1.0  # ... but never below this many pixels
     min_resection_points: int = 12  # >= MIN_SAMPLE_SIZE, margin for RANSAC
     max_h_inlier_ratio: float = DEFAULT_MAX_H_INLIER_RATIO
-    num_pairs_tested: int = 12  # best-connected pairs tested for the initial pair
+    num_pairs_tested: int = 12  # best-connected pairs tested for the initial pair and for planarity
+    planar_pair_fraction: float = 0.75  # this share of homography-like tested pairs means a degenerate scene
     ba_growth: float = 1.3  # global BA when the model grew by this factor
     ba: ProjectiveBAOptions = field(default_factory=ProjectiveBAOptions)
 
@@ -96,27 +97,29 @@ def _select_initial_pair(state: _State, width: int, height: int, options: Projec
         if C[a, b] < 2 * options.min_resection_points:
             break
         x1, x2 = _common(obs, a, b)
-        stats = pair_statistics(x1, x2, a, b, max_error_px=max_err)
-        tested.append(stats)
-        if stats.F is not None and stats.H_inlier_ratio < options.max_h_inlier_ratio:
-            # Among pairs with parallax, the first (best connected) wins.
-            return stats
+        tested.append(pair_statistics(x1, x2, a, b, max_error_px=max_err))
     if not tested:
         raise NotEnoughViewsError(
             "no pair of images shares enough matched points to start a reconstruction; "
             "match more features (e.g. COLMAP exhaustive_matcher) or add overlapping views"
         )
-    ratios = ", ".join(f"{s.H_inlier_ratio:.2f}" for s in tested[:5])
-    if np.mean([s.rotation_like for s in tested]) > 0.5:
+    homography_like = [s for s in tested if s.F is None or s.H_inlier_ratio >= options.max_h_inlier_ratio]
+    ratios = ", ".join(f"{s.H_inlier_ratio:.2f}" for s in tested[:6])
+    # One pair with parallax is not enough evidence against a plane: RANSAC on
+    # a noisy planar pair can miss the homography. Decide on the tested pairs.
+    if len(homography_like) >= options.planar_pair_fraction * len(tested):
+        if np.mean([s.rotation_like for s in homography_like]) > 0.5:
+            raise DegenerateConfigurationError(
+                f"pure camera rotation: a homography conjugate to a rotation explains the matches of "
+                f"{len(homography_like)}/{len(tested)} tested pairs (H/F inlier ratios {ratios}); a rotating camera "
+                "gives no 3-D structure, so Hartley's method cannot calibrate it"
+            )
         raise DegenerateConfigurationError(
-            f"pure camera rotation: a homography that is conjugate to a rotation explains the matches of every tested "
-            f"pair (H/F inlier ratios {ratios}); a rotating camera gives no projective structure, use a panorama "
-            "calibration instead"
+            f"planar scene: one homography explains the matches of {len(homography_like)}/{len(tested)} tested "
+            f"pairs (H/F inlier ratios {ratios}); use `selfcal planar` for views of a plane"
         )
-    raise DegenerateConfigurationError(
-        f"planar scene: one homography explains the matches of every tested pair (H/F inlier ratios {ratios}); "
-        "use `selfcal planar` for views of a plane"
-    )
+    # The best-connected pair with parallax wins.
+    return next(s for s in tested if s.F is not None and s.H_inlier_ratio < options.max_h_inlier_ratio)
 
 
 def _common(obs: Observations, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# Install the test extras (and the COLMAP 3.8 binary used by the
+# interoperability tests), then run the whole suite, slow tests included.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+if ! command -v colmap >/dev/null 2>&1; then
+    if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then
+        apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq colmap >/dev/null
+    else
+        echo "note: no colmap binary and no root apt-get; the COLMAP 3.8 interoperability tests will be skipped" >&2
+    fi
+fi
+python3 -m pip install -q -e ".[test]"
+python3 -m pytest -m "" -q "$@"
