@@ -86,12 +86,14 @@ def run_open3d(code: str, timeout: float = 120) -> subprocess.CompletedProcess:
     renderer can abort the whole process. Skips when open3d cannot import.
     """
     preload = libusb_preload_path()
+    marker = "OPEN3D_IMPORTED"
     prelude = (
-        "import ctypes\n"
+        "import ctypes, sys\n"
         + (f"ctypes.CDLL({preload!r}, mode=ctypes.RTLD_GLOBAL)\n" if preload else "")
         + "import open3d as o3d\n"
+        + f"print({marker!r}, file=sys.stderr, flush=True)\n"
     )
-    probe = subprocess.run([sys.executable, "-c", prelude], capture_output=True, text=True, timeout=timeout)
-    if probe.returncode != 0:
-        pytest.skip(f"open3d cannot be imported here: {(probe.stderr.strip().splitlines() or ['?'])[-1]}")
-    return subprocess.run([sys.executable, "-c", prelude + code], capture_output=True, text=True, timeout=timeout)
+    proc = subprocess.run([sys.executable, "-c", prelude + code], capture_output=True, text=True, timeout=timeout)
+    if marker not in proc.stderr:
+        pytest.skip(f"open3d cannot be imported here: {(proc.stderr.strip().splitlines() or ['?'])[-1]}")
+    return proc
