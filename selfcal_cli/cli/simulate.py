@@ -69,8 +69,10 @@ def general(ctx: click.Context, output_dir: Path, views: int, points: int, noise
     matches and two-view geometries verified like COLMAP's matcher (RANSAC F,
     4 px). Points that fall outside an image are not seen by that view.
     """
-    from ..io.output import staged_output_dir
+    from ..io.output import check_output_available, staged_output_dir
     from ..io.report import write_report
+
+    check_output_available(output_dir, overwrite=overwrite)
 
     options = GeneralSceneOptions(
         num_views=views, num_points=points, noise_px=noise, fx=fx, fy=fy, cx=cx, cy=cy, skew=skew,

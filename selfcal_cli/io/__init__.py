@@ -7,7 +7,7 @@ pycolmap or OpenCV):
 - ``model``: ``write_model``, ``read_model``, ``build_reconstruction``
 - ``ply``: ``write_ply``, ``read_ply``, ``sample_colors``
 - ``report``: ``write_report``, ``to_jsonable``, ``read_json``
-- ``output``: ``staged_output_dir``, ``staged_output_file``
+- ``output``: ``staged_output_dir``, ``staged_output_file``, ``check_output_available``
 - ``vgg``: ``read_vgg_tracks``, ``import_vgg_tracks``
 """
 
@@ -29,6 +29,7 @@ _PUBLIC = {
     "read_json": "report",
     "staged_output_dir": "output",
     "staged_output_file": "output",
+    "check_output_available": "output",
     "read_vgg_tracks": "vgg",
     "import_vgg_tracks": "vgg",
 }

@@ -2,12 +2,28 @@
 
 Public names:
 
-- ``general``: ``GeneralSceneOptions``, ``GeneralScene``, ``make_general_scene``
-  (Hartley §11.2 scenes; pure numpy)
-- ``database_writer``: ``write_simulated_database``, ``write_ground_truth``,
-  ``VerificationOptions``, ``verify_pair``, ``write_new_database``
+- ``general`` (pure numpy): ``GeneralSceneOptions``, ``GeneralScene``,
+  ``make_general_scene`` — Hartley §11.2 scenes;
+- ``database_writer`` (pycolmap, imported lazily): ``write_simulated_database``,
+  ``ground_truth_dict``, ``write_new_database``, ``verify_pair``,
+  ``VerificationOptions``, ``CameraSpec``, ``default_camera``, ``PairMatches``.
 """
+
+from __future__ import annotations
+
+import importlib
 
 from .general import GeneralScene, GeneralSceneOptions, make_general_scene
 
-__all__ = ["GeneralScene", "GeneralSceneOptions", "make_general_scene"]
+_LAZY = {
+    name: "database_writer"
+    for name in ("write_simulated_database", "ground_truth_dict", "write_new_database", "verify_pair",
+                 "VerificationOptions", "CameraSpec", "default_camera", "PairMatches")
+}
+__all__ = ["GeneralScene", "GeneralSceneOptions", "make_general_scene", *_LAZY]
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
