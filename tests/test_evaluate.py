@@ -175,13 +175,18 @@ class TestCli:
 
     def test_writes_default_output_and_reads_skew_from_report(self, project, tmp_path):
         model, gt_path = self._write(project, tmp_path, **SIM)
-        (tmp_path / "out" / "report.json").write_text(json.dumps({"calibration": {"skew": -50.0}}))
+        upgrade_K = [[909.0, -48.0, 500.0], [0.0, 1000.0, 401.0], [0.0, 0.0, 1.0]]
+        (tmp_path / "out" / "report.json").write_text(json.dumps({"calibration": {"skew": -50.0},
+                                                                  "upgrade": {"K": upgrade_K}}))
         result = CliRunner().invoke(cli, ["evaluate", "--model", str(model), "--ground-truth", str(gt_path)])
         assert result.exit_code == 0, result.output
         assert "Delta1" in result.output
         saved = read_json(model.parent / "evaluation.json")
         assert saved["skew_from"].endswith("report.json")
         assert abs(saved["K"]["abs_error"]["skew"]) < TIGHT and saved["delta1"] < TIGHT
+        upgrade = saved["report_K"]["upgrade"]
+        assert upgrade["abs_error"] == pytest.approx({"fx": 9.0, "fy": 0.0, "cx": 0.0, "cy": 1.0, "skew": 2.0})
+        assert "upgrade.K" in result.output
 
     def test_bad_inputs_one_line(self, project, tmp_path):
         model, gt_path = self._write(project, tmp_path)

@@ -12,11 +12,8 @@ from .options import echo, overwrite_option
 EVALUATION_NAME = "evaluation.json"
 
 
-def skew_from_report(model_dir: Path) -> tuple[float | None, Path | None]:
-    """The skew in ``MODEL/../../report.json`` (selfcal's output layout), if any.
-
-    COLMAP cameras hold no skew, so selfcal keeps it in its report.
-    """
+def read_report_beside(model_dir: Path) -> tuple[dict | None, Path | None]:
+    """selfcal's ``MODEL/../../report.json`` (its output layout), if there is a readable one."""
     from ..errors import InputError
     from ..io.report import read_json
 
@@ -24,13 +21,35 @@ def skew_from_report(model_dir: Path) -> tuple[float | None, Path | None]:
     if not path.is_file():
         return None, None
     try:
-        report = read_json(path, what="report")
+        return read_json(path, what="report"), path
     except InputError:
         return None, None
-    skew = (report.get("calibration") or {}).get("skew") if isinstance(report.get("calibration"), dict) else None
-    if isinstance(skew, (int, float)) and math.isfinite(skew):
-        return float(skew), path
-    return None, None
+
+
+def skew_from_report(report: dict | None) -> float | None:
+    """``report["calibration"]["skew"]``: COLMAP cameras hold no skew, selfcal's report does."""
+    calibration = (report or {}).get("calibration")
+    skew = calibration.get("skew") if isinstance(calibration, dict) else None
+    return float(skew) if isinstance(skew, (int, float)) and math.isfinite(skew) else None
+
+
+def report_K_errors(report: dict | None, gt_K) -> dict:
+    """K errors of the other 3x3 K's in the report (e.g. ``upgrade.K``, ``full_K.K``, with skew)."""
+    import numpy as np
+
+    from ..evaluation.metrics import k_errors
+    from ..geometry.camera import params_from_K
+
+    out = {}
+    for key, value in (report or {}).items():
+        K = value.get("K") if isinstance(value, dict) else None
+        try:
+            K = np.asarray(K, dtype=float)
+        except (TypeError, ValueError):
+            continue
+        if K.shape == (3, 3) and np.all(np.isfinite(K)) and K[2, 2] != 0:
+            out[key] = k_errors(params_from_K(K), params_from_K(np.asarray(gt_K, float)))
+    return out
 
 
 def _fmt(value) -> str:
@@ -70,7 +89,8 @@ def evaluate(ctx: click.Context, model_dir: Path, ground_truth: Path, output: Pa
 
     The model's points are matched to the ground truth through their tracks
     (image name, keypoint index); a similarity (Umeyama) aligns them. The
-    skew is read from MODEL/../../report.json when selfcal wrote one.
+    skew is read from MODEL/../../report.json when selfcal wrote one, and the
+    other K's of that report (e.g. the 5-parameter upgrade K) are compared too.
     """
     from ..errors import OutputExistsError
     from ..evaluation.metrics import evaluate_reconstruction
@@ -82,11 +102,18 @@ def evaluate(ctx: click.Context, model_dir: Path, ground_truth: Path, output: Pa
         raise OutputExistsError(f"{output} already exists; pass --overwrite to replace it")
     gt = read_json(ground_truth, what="ground truth")
     rec = read_model(model_dir)
-    skew, report_path = skew_from_report(model_dir)
+    report, report_path = read_report_beside(model_dir)
+    skew = skew_from_report(report)
     result = evaluate_reconstruction(rec, gt, skew=skew)
     result = {"model": str(model_dir), "ground_truth": str(ground_truth),
-              "skew_from": str(report_path) if report_path else None, **result}
+              "skew_from": str(report_path) if skew is not None else None, **result,
+              "report_K": report_K_errors(report, gt["K"])}
     write_report(output, result)
     for line in summary_lines(result):
         echo(ctx, line)
+    for key, errors in result["report_K"].items():
+        rel = errors["rel_error"]
+        echo(ctx, f"report {key}.K: fx {_fmt(rel['fx'])}, fy {_fmt(rel['fy'])} relative error; "
+                  f"cx {_fmt(errors['abs_error']['cx'])}, cy {_fmt(errors['abs_error']['cy'])}, "
+                  f"skew {_fmt(errors['abs_error']['skew'])} px")
     echo(ctx, f"wrote {output}")
