@@ -114,14 +114,12 @@ class TestEvaluateReconstruction:
         # Corrupt one point's track: one element points at another point's keypoint.
         point = rec.point3D(1)
         track = point.track
-        e0 = track.elements[0]
         other = rec.point3D(2).track.elements[0]
         track.delete_element(0)
         track.add_element(other.image_id, other.point2D_idx)
         point.track = track
         result = evaluate_reconstruction(rec, gt, skew=scene.K[0, 1])
         assert result["points"]["num_associated"] == len(scene.X)  # 1 wrong of ~15: majority holds
-        assert e0 is not None
         # A track split evenly between two ground-truth points is ambiguous and left out.
         mixed = pycolmap.Track()
         for e in list(rec.point3D(4).track.elements)[:3] + list(rec.point3D(5).track.elements)[:3]:
