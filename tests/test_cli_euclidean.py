@@ -8,6 +8,7 @@ import os
 import shutil
 import sqlite3
 import stat
+from contextlib import closing
 from pathlib import Path
 
 import numpy as np
@@ -117,7 +118,7 @@ class TestColmap38Database:
         src = _simulate(tmp_path / "sim")
         db38 = tmp_path / "colmap38.db"
         run_colmap(colmap_binary, "database_creator", "--database_path", str(db38))
-        with sqlite3.connect(src) as a, sqlite3.connect(db38) as b:
+        with closing(sqlite3.connect(src)) as a, closing(sqlite3.connect(db38)) as b:
             for row in a.execute("SELECT camera_id, model, width, height, params, prior_focal_length FROM cameras"):
                 b.execute("INSERT INTO cameras VALUES (?,?,?,?,?,?)", row)
             for image_id, name, camera_id in a.execute("SELECT image_id, name, camera_id FROM images"):
@@ -127,15 +128,20 @@ class TestColmap38Database:
                     b.execute(f"INSERT INTO {table} VALUES ({','.join('?' * len(row))})", row)
             for row in a.execute("SELECT pair_id, rows, cols, data, config, F, E, H, qvec, tvec FROM two_view_geometries"):
                 b.execute("INSERT INTO two_view_geometries VALUES (?,?,?,?,?,?,?,?,?,?)", row)
-        tables_before = {r[0] for r in sqlite3.connect(db38).execute("SELECT name FROM sqlite_master")}
+            b.commit()
+        with closing(sqlite3.connect(db38)) as c:
+            tables_before = {r[0] for r in c.execute("SELECT name FROM sqlite_master")}
+        files_before = sorted(p.name for p in tmp_path.iterdir())
         os.chmod(db38, stat.S_IRUSR | stat.S_IRGRP)
         before = _sha(db38)
         result = _run("-q", "euclidean", "--database", str(db38), "--output", str(tmp_path / "out"))
         assert result.exit_code == 0, result.output
         assert _sha(db38) == before
-        tables_after = {r[0] for r in sqlite3.connect(f"file:{db38}?mode=ro", uri=True).execute("SELECT name FROM sqlite_master")}
+        # Nothing created beside it (no -journal/-wal/-shm) apart from the output.
+        assert sorted(p.name for p in tmp_path.iterdir() if p.name != "out") == files_before
+        with closing(sqlite3.connect(f"file:{db38}?mode=ro&immutable=1", uri=True)) as c:
+            tables_after = {r[0] for r in c.execute("SELECT name FROM sqlite_master")}
         assert tables_after == tables_before
-        assert not list(tmp_path.glob("colmap38.db-*"))  # no journal or wal left beside it
 
 
 class TestBadInput:

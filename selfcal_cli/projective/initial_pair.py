@@ -31,7 +31,7 @@ class PairStatistics:
     H_inlier_ratio: float
     rotation_like: bool  # H is conjugate to a rotation (pure rotation)
     F: np.ndarray | None  # pixel F, x2^T F x1 = 0
-    F_inliers: np.ndarray | None  # (num_common,) bool
+    F_inliers: np.ndarray | None  # bool, over the (sub)sampled correspondences
 
 
 def covisibility(view: np.ndarray, point: np.ndarray, num_views: int, num_points: int) -> np.ndarray:
@@ -52,19 +52,29 @@ def is_rotation_like(H: np.ndarray, *, tolerance: float = 0.02) -> bool:
     return bool(np.max(np.abs(moduli - 1.0)) < tolerance)
 
 
-def pair_statistics(x1: np.ndarray, x2: np.ndarray, view1: int, view2: int, *, max_error_px: float) -> PairStatistics:
-    """F and H RANSAC on one pair's common tracks (pixels), and their support ratio."""
+def pair_statistics(
+    x1: np.ndarray, x2: np.ndarray, view1: int, view2: int, *, max_error_px: float, max_points: int = 500
+) -> PairStatistics:
+    """F and H RANSAC on one pair's common tracks (pixels), and their support ratio.
+
+    At most ``max_points`` evenly spaced correspondences are used: the ratio
+    is a statistic, and RANSAC time grows with the number of points.
+    """
+    num_common = len(x1)
+    if len(x1) > max_points:
+        idx = np.linspace(0, len(x1) - 1, max_points).astype(int)
+        x1, x2 = x1[idx], x2[idx]
     n = len(x1)
     ransac = pycolmap.RANSACOptions()
     ransac.max_error = max_error_px
     f = pycolmap.estimate_fundamental_matrix(x1, x2, ransac) if n >= 8 else None
     h = pycolmap.estimate_homography_matrix(x1, x2, ransac) if n >= 4 else None
     if f is None:
-        return PairStatistics(view1, view2, n, 0, 1.0, False, None, None)
+        return PairStatistics(view1, view2, num_common, 0, 1.0, False, None, None)
     f_inl = np.asarray(f["inlier_mask"], bool)
     if h is None:
-        return PairStatistics(view1, view2, n, int(f_inl.sum()), 0.0, False, np.asarray(f["F"]), f_inl)
+        return PairStatistics(view1, view2, num_common, int(f_inl.sum()), 0.0, False, np.asarray(f["F"]), f_inl)
     H = np.asarray(h["H"])
     h_inl = transfer_error(H, x1, x2) < max_error_px
     ratio = float((h_inl & f_inl).sum() / max(f_inl.sum(), 1))
-    return PairStatistics(view1, view2, n, int(f_inl.sum()), ratio, is_rotation_like(H), np.asarray(f["F"]), f_inl)
+    return PairStatistics(view1, view2, num_common, int(f_inl.sum()), ratio, is_rotation_like(H), np.asarray(f["F"]), f_inl)

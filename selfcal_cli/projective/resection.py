@@ -23,7 +23,9 @@ def resection_dlt(X_h: np.ndarray, x: np.ndarray) -> np.ndarray:
     A[0::2, 8:12] = x[:, 1:2] * X_h
     A[1::2, 0:4] = X_h
     A[1::2, 8:12] = -x[:, 0:1] * X_h
-    return np.linalg.svd(A)[2][-1].reshape(3, 4)
+    # The 12x12 normal matrix, not an SVD of the (2N,12) system: same null
+    # vector, cost independent of N beyond one GEMM.
+    return np.linalg.eigh(A.T @ A)[1][:, 0].reshape(3, 4)
 
 
 def _batched_resection(X_h: np.ndarray, x: np.ndarray) -> np.ndarray:
