@@ -3,10 +3,12 @@
 from .euclidean import euclidean
 from .evaluate import evaluate
 from .import_tracks import import_tracks
+from .planar import planar
 from .simulate import simulate
+from . import simulate_planar  # noqa: F401,E402  (registers `selfcal simulate planar`)
 
 # `selfcal simulate planar` registers itself on the `simulate` group from its
 # own module (selfcal_cli/cli/simulate_planar.py: `simulate.add_command(planar)`);
 # import that module here, after `simulate`.
 
-COMMANDS = [euclidean, simulate, evaluate, import_tracks]
+COMMANDS = [euclidean, planar, simulate, evaluate, import_tracks]

@@ -27,9 +27,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import LinAlgError, cho_factor, cho_solve
 
-from .cost import CALIBRATION_NAMES, K_from_q, constraint_residuals, planar_cost, residuals_and_jacobian, weights
+from .cost import (CALIBRATION_NAMES, K_from_q, constraint_residuals, inverse_calibration, planar_cost,
+                   residuals_and_jacobian, weights)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -119,31 +119,43 @@ def gauge_fix(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def tangent_basis(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Orthonormal basis (6,4) of the complement of the scaling direction
-    ``(x, y)`` and mixing direction ``(-y, x)`` of ``z = (x, y)``, from a
-    Householder QR of those two directions (§4)."""
-    Z = np.column_stack([np.concatenate([x, y]), np.concatenate([-y, x])])
-    Q, _ = np.linalg.qr(Z, mode="complete")
+    ``(x, y)`` and mixing direction ``(-y, x)`` of ``z = (x, y)``: the last
+    four columns of the product of the two Householder reflections that
+    triangularise those two directions (a 6x2 QR, §4)."""
+    Q = np.eye(6)
+    for k, a in enumerate((np.concatenate([x, y]), np.concatenate([-y, x]))):
+        a = Q.T @ a  # the second direction after the first reflection
+        b = a[k:].copy()
+        b[0] += np.copysign(np.linalg.norm(b), b[0])
+        nb = b @ b
+        if nb > 0:
+            Q[:, k:] -= np.outer(Q[:, k:] @ b, b) * (2.0 / nb)
     return Q[:, 2:]
 
 
 def _prior(q: np.ndarray, free_idx: np.ndarray, q_prior: np.ndarray, eps: float, options: AutocalibrationOptions):
     """Residuals and Jacobian (rows, n_free) of the priors on log f and log a."""
     rows, jac = [], []
-    for k, sigma in ((0, options.prior_sigma_f), (1, options.prior_sigma_a)):
-        if k in free_idx and eps > 0:
-            w = np.sqrt(eps) / sigma
+    if eps > 0:
+        for pos, k in enumerate(free_idx[:2]):
+            if k > 1:
+                break
+            w = np.sqrt(eps) / (options.prior_sigma_f if k == 0 else options.prior_sigma_a)
             d = q[k] - q_prior[k]
             rows.append(2.0 * w * np.sinh(d))  # x/x0 - x0/x with x = x0 e^d
             j = np.zeros(len(free_idx))
-            j[int(np.flatnonzero(free_idx == k)[0])] = 2.0 * w * np.cosh(d)
+            j[pos] = 2.0 * w * np.cosh(d)
             jac.append(j)
     return np.array(rows), np.array(jac).reshape(len(rows), len(free_idx))
 
 
 def _fixed_weight_cost(H, x, y, q, w1, w2, free_idx, q_prior, eps, options) -> float:
-    e = constraint_residuals(H, x, y, K_from_q(q))
+    CH = inverse_calibration(K_from_q(q)) @ H
+    u, v = CH @ x, CH @ y
+    e1 = 0.5 * (np.einsum("ma,ma->m", u, u) - np.einsum("ma,ma->m", v, v))
+    e2 = np.einsum("ma,ma->m", u, v)
     rp, _ = _prior(q, free_idx, q_prior, eps, options)
-    return float(np.sum(w1 * e[:, 0] ** 2 + w2 * e[:, 1] ** 2) + rp @ rp)
+    return float(w1 @ (e1 * e1) + w2 @ (e2 * e2) + rp @ rp)
 
 
 def autocalibrate(
@@ -200,23 +212,26 @@ def autocalibrate(
     converged, reason, stalls, it = False, "maximum iterations", 0, 0
 
     def linearise(x, y, q):
-        w1, w2 = weights(H, x, y, K_from_q(q))
-        w1, w2 = rho * w1, rho * w2
-        r, Jz, Jq = residuals_and_jacobian(H, x, y, q, w1, w2)
+        B = tangent_basis(x, y)
+        w1, w2, r, Jz, Jq = residuals_and_jacobian(H, x, y, q, rho)
         rp, Jp = _prior(q, free_idx, q_prior, eps, options)
-        J = np.vstack([np.hstack([Jz @ tangent_basis(x, y), Jq[:, free_idx]]), np.hstack([np.zeros((len(rp), 4)), Jp])])
-        return w1, w2, np.concatenate([r, rp]), J
+        J = np.zeros((len(r) + len(rp), 4 + len(free_idx)))
+        J[: len(r), :4] = Jz @ B
+        J[: len(r), 4:] = Jq[:, free_idx]
+        J[len(r):, 4:] = Jp
+        return B, w1, w2, np.concatenate([r, rp]), J
 
     for it in range(1, options.max_iterations + 1):
-        w1, w2, r, J = linearise(x, y, q)
+        B, w1, w2, r, J = linearise(x, y, q)
         cost = float(r @ r)
         g, N = J.T @ r, J.T @ J
         diag = np.maximum(np.diag(N), options.min_diagonal * max(np.max(np.diag(N)), np.finfo(float).tiny))
-        B = tangent_basis(x, y)
+        N_floor = N + np.diag(diag - np.diag(N))
         while True:
             try:
-                delta = -cho_solve(cho_factor(N + lam * np.diag(diag) + np.diag(diag - np.diag(N))), g)
-            except LinAlgError:
+                L = np.linalg.cholesky(N_floor + lam * np.diag(diag))
+                delta = -np.linalg.solve(L.T, np.linalg.solve(L, g))
+            except np.linalg.LinAlgError:
                 lam *= 10.0
                 if lam > options.lambda_max:
                     break
@@ -247,7 +262,7 @@ def autocalibrate(
             converged, reason = True, "cost stalled"
             break
 
-    _, _, r, J = linearise(x, y, q)
+    _, _, _, r, J = linearise(x, y, q)
     try:
         cov = np.linalg.inv(J.T @ J)[4:, 4:]
     except np.linalg.LinAlgError:

@@ -137,41 +137,49 @@ def batched_cost(H: np.ndarray, x: np.ndarray, y: np.ndarray, K: np.ndarray) -> 
 
 
 def residuals_and_jacobian(
-    H: np.ndarray, x: np.ndarray, y: np.ndarray, q: np.ndarray, w1: np.ndarray, w2: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Weighted residuals and their derivatives with the weights held fixed.
+    H: np.ndarray, x: np.ndarray, y: np.ndarray, q: np.ndarray, rho: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Weights of (12) at the current estimate, and the weighted residuals and
+    their derivatives with those weights held fixed (self-consistent
+    reweighting, §3).
 
     Parameters
     ----------
     H : (m,3,3).  x, y : (3,).  q : (5,) ``(log f, log a, s, u0, v0)``.
-    w1, w2 : (m,) fixed weights (per-image factors already folded in).
+    rho : (m,) per-image factors of the weights.
 
     Returns
     -------
+    w1, w2 : (m,) the weights ``rho / denominators`` of (12).
     r : (2m,) residuals ``sqrt(w1) e1, sqrt(w2) e2`` interleaved per image.
     J_z : (2m,6) derivatives with respect to the stacked basis ``z = (x, y)``.
     J_q : (2m,5) derivatives with respect to q.
     """
     K = K_from_q(q)
     C = inverse_calibration(K)
-    u, v = _uv(H, x, y, C)
-    m = len(H)
-    e1 = 0.5 * (np.sum(u * u, 1) - np.sum(v * v, 1))
-    e2 = np.sum(u * v, 1)
-    # d e1 = u.du - v.dv,  d e2 = du.v + u.dv,  du = C H dx (+ dC X), dv likewise.
     CH = C @ H  # (m,3,3)
-    uCH = np.einsum("ma,mab->mb", u, CH)  # (C H)^T u
-    vCH = np.einsum("ma,mab->mb", v, CH)
-    J_z = np.empty((m, 2, 6))
-    J_z[:, 0, :3], J_z[:, 0, 3:] = uCH, -vCH
-    J_z[:, 1, :3], J_z[:, 1, 3:] = vCH, uCH
+    u, v = CH @ x, CH @ y  # (m,3)
+    a2, b2 = np.einsum("ma,ma->m", u @ C, u @ C), np.einsum("ma,ma->m", v @ C, v @ C)
+    xx, yy = x @ x, y @ y
+    tiny = np.finfo(float).tiny
+    w1 = rho / np.maximum(xx * a2 + yy * b2, tiny)
+    w2 = rho / np.maximum(xx * b2 + yy * a2, tiny)
+    m = len(H)
+    e1 = 0.5 * (np.einsum("ma,ma->m", u, u) - np.einsum("ma,ma->m", v, v))
+    e2 = np.einsum("ma,ma->m", u, v)
+    # d e1 = u.du - v.dv,  d e2 = du.v + u.dv,  du = C H dx (+ dC X), dv likewise.
+    uCH = (u[:, None, :] @ CH)[:, 0]  # (C H)^T u
+    vCH = (v[:, None, :] @ CH)[:, 0]
+    J = np.empty((m, 2, 11))
+    J[:, 0, :3], J[:, 0, 3:6] = uCH, -vCH
+    J[:, 1, :3], J[:, 1, 3:6] = vCH, uCH
     # dC = -C dK C, so du = -C dK u and dv = -C dK v.
-    M = -np.einsum("ab,kbc->kac", C, dK_dq(q))  # (5,3,3)
-    du = np.einsum("kac,mc->mka", M, u)  # (m,5,3)
-    dv = np.einsum("kac,mc->mka", M, v)
-    J_q = np.empty((m, 2, 5))
-    J_q[:, 0] = np.einsum("ma,mka->mk", u, du) - np.einsum("ma,mka->mk", v, dv)
-    J_q[:, 1] = np.einsum("mka,ma->mk", du, v) + np.einsum("ma,mka->mk", u, dv)
+    M = -(C @ dK_dq(q))  # (5,3,3)
+    du = np.tensordot(u, M, axes=([1], [2]))  # (m,5,3)
+    dv = np.tensordot(v, M, axes=([1], [2]))
+    J[:, 0, 6:] = (du @ u[:, :, None])[..., 0] - (dv @ v[:, :, None])[..., 0]
+    J[:, 1, 6:] = (du @ v[:, :, None])[..., 0] + (dv @ u[:, :, None])[..., 0]
     sw = np.sqrt(np.stack([w1, w2], axis=1))  # (m,2)
     r = (sw * np.stack([e1, e2], axis=1)).reshape(-1)
-    return r, (J_z * sw[..., None]).reshape(2 * m, 6), (J_q * sw[..., None]).reshape(2 * m, 5)
+    J = (J * sw[..., None]).reshape(2 * m, 11)
+    return w1, w2, r, J[:, :6], J[:, 6:]

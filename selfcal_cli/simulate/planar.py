@@ -11,8 +11,12 @@ plane contains by default 40 visible points, projected into the 512 x 512
 images with a Gaussian noise of +-1 pixel." (Triggs 1998, §5)
 
 Choices the paper leaves open, made here: the three angles of each view are
-uniform in [-spread, +spread] (about the camera's x, y and z axes, applied to
-a camera looking straight down at the plane z = 0 from height ``distance``);
+normal with sigma ``spread`` (the paper's "+-" is a standard deviation for the
+calibration; ``spread_distribution="uniform"`` draws them in [-spread,
++spread] instead), about the camera's x, y and z axes, applied to a camera
+looking straight down at the plane z = 0 from ``distance``; views tilted by
+more than ``max_tilt_deg`` from the plane normal are redrawn (a camera must
+stay on the visible side of the plane);
 "roughly fixates" is a fixated point drawn N(0, ``fixation_sigma``) on the
 plane; the points are uniform in a disc around the origin and only points
 seen (exact and noisy pixel inside the image, in front) by every view are
@@ -39,7 +43,9 @@ class PlanarSceneOptions:
     num_views: int = 10
     num_points: int = 40
     noise_px: float = 1.0  # Gaussian sigma on each pixel coordinate
-    spread_deg: float = 30.0  # each of the three angles uniform in +-spread
+    spread_deg: float = 30.0  # the three angles of each view: sigma (normal) or half-width (uniform)
+    spread_distribution: str = "normal"  # "normal" (the paper's +- is a standard deviation) or "uniform"
+    max_tilt_deg: float = 60.0  # views whose optical axis is further than this from the plane normal are redrawn
     nominal_focal: float = 1024.0
     focal_log_sigma: float = 0.3  # "+-30 %" (std of log f)
     aspect_log_sigma: float = 0.1  # "+-10 %" (std of log a)
@@ -62,6 +68,8 @@ class PlanarSceneOptions:
             raise InputError(f"--noise must be >= 0 pixels (got {self.noise_px})")
         if not 0 <= self.spread_deg < 80:
             raise InputError(f"--spread must be in [0, 80) degrees (got {self.spread_deg})")
+        if self.spread_distribution not in ("normal", "uniform"):
+            raise InputError(f"spread distribution must be 'normal' or 'uniform' (got {self.spread_distribution!r})")
         if self.width < 16 or self.height < 16:
             raise InputError(f"--width and --height must be at least 16 (got {self.width}x{self.height})")
 
@@ -116,13 +124,24 @@ def sample_fixating_cameras(options: PlanarSceneOptions, *, rng: np.random.Gener
     """
     V = options.num_views
     spread = np.radians(options.spread_deg)
-    angles = rng.uniform(-spread, spread, size=(V, 3))
     R0 = np.diag([1.0, -1.0, -1.0])  # camera x = world x, optical axis = world -z
     e = np.eye(3)
-    Rx = rotation_from_axis_angle(angles[:, :1] * e[0])
-    Ry = rotation_from_axis_angle(angles[:, 1:2] * e[1])
-    Rz = rotation_from_axis_angle(angles[:, 2:] * e[2])
-    R = Rz @ Ry @ Rx @ R0
+    R = np.zeros((V, 3, 3))
+    todo = np.arange(V)
+    for _ in range(1000):
+        n = len(todo)
+        if options.spread_distribution == "uniform":
+            angles = rng.uniform(-spread, spread, size=(n, 3))
+        else:
+            angles = rng.normal(0.0, spread, size=(n, 3))
+        Rx = rotation_from_axis_angle(angles[:, :1] * e[0])
+        Ry = rotation_from_axis_angle(angles[:, 1:2] * e[1])
+        Rz = rotation_from_axis_angle(angles[:, 2:] * e[2])
+        R[todo] = Rz @ Ry @ Rx @ R0
+        tilt = np.degrees(np.arccos(np.clip(-R[todo, 2, 2], -1.0, 1.0)))  # optical axis vs -z
+        todo = todo[tilt > options.max_tilt_deg]
+        if len(todo) == 0:
+            break
     axis = R[:, 2, :]  # optical axis in world coordinates (row 3 of cam_from_world)
     target = np.column_stack([rng.normal(0.0, options.fixation_sigma, size=(V, 2)), np.zeros(V)])
     C = target - options.distance * axis

@@ -1,0 +1,154 @@
+"""``selfcal planar``: Triggs' autocalibration from views of a plane."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+import numpy as np
+
+from .options import echo, overwrite_option, progress_enabled, seed_option, text_option
+
+FREE_CHOICES = ("f", "a", "s", "u0", "v0")
+
+
+class _Progress:
+    """click progress bars for the long loops (features, matching), silent with -q."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled
+        self.bar, self.label, self.done = None, None, 0
+
+    def __call__(self, label: str, k: int, n: int) -> None:
+        if not self.enabled:
+            return
+        if label != self.label:
+            self.close()
+            self.bar = click.progressbar(length=n, label=label, file=click.get_text_stream("stderr"))
+            self.bar.__enter__()
+            self.label, self.done = label, 0
+        self.bar.update(k - self.done)
+        self.done = k
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.__exit__(None, None, None)
+            self.bar = None
+
+
+def _parse_free(ctx, param, value):
+    if value is None:
+        return None
+    names = tuple(v.strip() for v in value.split(",") if v.strip())
+    bad = [n for n in names if n not in FREE_CHOICES]
+    if bad or not names:
+        raise click.BadParameter(f"{value!r}: give a comma-separated subset of {','.join(FREE_CHOICES)} (e.g. f,a,u0,v0)")
+    return tuple(n for n in FREE_CHOICES if n in names)
+
+
+def _parse_pattern(ctx, param, value):
+    if value is None:
+        return None
+    try:
+        cols, rows = (int(v) for v in value.lower().split("x"))
+    except ValueError:
+        raise click.BadParameter(f"{value!r}: give the inner corners as COLSxROWS, e.g. 9x6") from None
+    if cols < 2 or rows < 2:
+        raise click.BadParameter(f"{value!r}: a chessboard has at least 2x2 inner corners")
+    return cols, rows
+
+
+def summary_lines(report: dict) -> list[str]:
+    c, s = report["calibration"], report["calibration_std"]
+    before = report["K_before_bundle"]
+    lines = [f"{report['num_views']} views of the plane, {report['num_points']} points, free: "
+             f"{','.join(report['free_parameters'])}" + (" (default for this many views)"
+                                                        if report["free_parameters_default"] else ""),
+             f"calibration (COLMAP pixels, {report['camera_model']}):"]
+    for key in ("fx", "fy", "cx", "cy", "skew"):
+        lines.append(f"  {key:>4} = {c[key]:10.3f}  ± {s.get(key, 0.0):.3f}   (Triggs, before the bundle: "
+                     f"{before[key]:.3f})")
+    if report["distortion"]:
+        lines.append("  distortion: " + ", ".join(f"{k} {v:.5f}" for k, v in report["distortion"].items()))
+    lines.append(f"rms reprojection error {report['residuals']['rms_px']:.3f} px")
+    lines += [f"warning: {w}" for w in report["warnings"]]
+    return lines
+
+
+@click.command()
+@click.option("--database", type=click.Path(path_type=Path), default=None,
+              help="COLMAP database.db with features and verified matches (read only).")
+@click.option("--images", type=click.Path(path_type=Path), default=None,
+              help="Folder of images of a plane (SIFT + MAGSAC homographies, or --corners).")
+@click.option("--output", type=click.Path(path_type=Path), required=True,
+              help="Output folder: sparse/0, points.ply, report.json.")
+@click.option("--free", callback=_parse_free, default=None,
+              help="Free intrinsics, a subset of f,a,s,u0,v0 (default: by the number of views).")
+@click.option("--corners", type=click.Choice(["chessboard"]), default=None,
+              help="With --images: use chessboard corners as the correspondences (not the board's layout).")
+@click.option("--pattern", callback=_parse_pattern, default=None, help="Chessboard inner corners, COLSxROWS.")
+@click.option("--camera-model", type=click.Choice(["auto", "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL",
+                                                   "OPENCV"]), default="auto", show_default=True,
+              help="COLMAP model written (auto: RADIAL, or OPENCV when the aspect ratio is free).")
+@click.option("--nominal-focal", type=click.FloatRange(min=1.0, min_open=True), default=None,
+              help="Nominal focal length in pixels (default: the database camera's, or 1.2 x max(w, h)).")
+@click.option("--no-bundle", is_flag=True, help="Skip the final distortion-aware bundle adjustment.")
+@seed_option
+@overwrite_option
+@text_option
+@click.pass_context
+def planar(ctx, database, images, output, free, corners, pattern, camera_model, nominal_focal, no_bundle, seed,
+           overwrite, text):
+    """Self-calibrate a camera from views of a plane (Triggs 1998).
+
+    Homographies between a key view and the others, the autocalibration
+    constraints (12) over the plane's circular points and the free
+    intrinsics, then a bundle adjustment with radial distortion. Inputs are
+    never modified.
+    """
+    from ..io.output import check_output_available
+    from ..planar.pipeline import PlanarOptions, run_planar
+
+    if (database is None) == (images is None):
+        raise click.UsageError("give exactly one of --database DB or --images DIR")
+    if corners is not None and images is None:
+        raise click.UsageError("--corners needs --images")
+    if corners == "chessboard" and pattern is None:
+        raise click.UsageError("--corners chessboard needs --pattern COLSxROWS (inner corners, e.g. 9x6)")
+    check_output_available(output, overwrite=overwrite)
+    rng = np.random.default_rng(seed)
+    options = PlanarOptions(free=free, camera_model=camera_model, bundle=not no_bundle)
+    progress = _Progress(progress_enabled(ctx) and click.get_text_stream("stderr").isatty())
+    try:
+        if database is not None:
+            from ..planar.inputs import input_from_database
+
+            inp = input_from_database(database, nominal_focal=nominal_focal)
+        else:
+            from ..planar.features import input_from_images
+
+            inp = input_from_images(images, corners=corners, pattern=pattern, nominal_focal=nominal_focal, rng=rng,
+                                    progress=progress)
+    finally:
+        progress.close()
+    result = run_planar(inp, options, rng=rng)
+    report = result.report
+    report["seed"] = seed
+    _write_outputs(output, result, inp, text=text, overwrite=overwrite)
+    for line in summary_lines(report):
+        echo(ctx, line)
+    echo(ctx, f"wrote {output / 'sparse' / '0'}, {output / 'points.ply'}, {output / 'report.json'}")
+
+
+def _write_outputs(output: Path, result, inp, *, text: bool, overwrite: bool) -> None:
+    """sparse/0, points.ply and report.json, staged in a temporary folder then renamed."""
+    from ..io.model import write_model
+    from ..io.output import staged_output_dir
+    from ..io.ply import write_ply
+    from ..io.report import write_report
+
+    with staged_output_dir(output, overwrite=overwrite) as tmp:
+        write_model(result.scene, tmp / "sparse" / "0", text=text,
+                    database=inp.contents if inp.linked_database else None)
+        write_ply(tmp / "points.ply", result.scene.X, result.scene.colors)
+        write_report(tmp / "report.json", result.report)

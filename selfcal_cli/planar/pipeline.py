@@ -1,0 +1,413 @@
+"""``run_planar``: Triggs' planar autocalibration from correspondences to a metric model.
+
+Stages (each a ``run_<stage>`` returning a frozen result for report.json):
+
+1. :func:`run_homographies` - tracks from the verified matches, a key view,
+   MAGSAC + Sampson homographies H_i1 to every other view, standardised by the
+   nominal calibration (§2.2, §5); views with poor homography support are
+   dropped (they do not show the plane).
+2. :func:`run_autocalibration` - eq. (12) by damped Gauss-Newton from the
+   default start, the focal search of §4 / Appendix 1 and a two-phase start;
+   the default free parameters follow the number of views (§2.2).
+3. :func:`run_plane_bundle` - poses and plane points from the calibration,
+   then a bundle adjustment with radial distortion over all views (beyond
+   the paper: footnote 1, §6), K reported before and after.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import DegenerateConfigurationError, EstimationError, NotEnoughViewsError
+from ..scene import MetricScene, Observations
+from ..tracks import Tracks, build_tracks
+from .autocalibration import AutocalibrationFit, AutocalibrationOptions, default_free_parameters, min_views_for
+from .bundle import INTRINSIC_NAMES, PlaneBundleOptions, PlaneBundleState, bundle_adjust_plane, project_plane_points
+from .camera_model import colmap_intrinsics, pixel_calibration, pixel_calibration_std, resolve_camera_model
+from .homographies import (HomographyOptions, choose_key_view, fit_homography, homography_noise_variance,
+                           standardised_key_homographies)
+from .initialisation import InitialisationOptions, calibrate_with_search
+from .inputs import PlanarInput
+from .structure import plane_points_from_observations, plane_to_key, poses_from_homographies
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlanarOptions:
+    """Everything ``selfcal planar`` can set; ``free=None`` picks the default subset."""
+
+    free: tuple[str, ...] | None = None
+    camera_model: str = "auto"
+    bundle: bool = True  # the final distortion-aware bundle adjustment
+    search: bool = True  # the §4 initialisation search (else the default start only)
+    homography: HomographyOptions = HomographyOptions()
+    initialisation: InitialisationOptions = InitialisationOptions()
+    autocalibration: AutocalibrationOptions = AutocalibrationOptions()
+    max_initial_error_px: float = 50.0  # observations further than this from the initial model are dropped
+    robust_scale_px: float = 2.0  # Cauchy scale of the first bundle pass
+    outlier_px: float = 3.0  # after it, residuals above max(this, outlier_sigmas x sigma) are dropped
+    outlier_sigmas: float = 5.0
+    max_bundle_iterations: int = 100
+
+
+@dataclass(frozen=True)
+class HomographyStage:
+    """Key view, the views kept (key first, indices into ``tracks.image_ids``) and their H."""
+
+    tracks: Tracks
+    key: int
+    views: np.ndarray
+    H_pixels: np.ndarray
+    H: np.ndarray
+    noise_variance: np.ndarray
+    key_point: np.ndarray
+    observation_ok: np.ndarray  # (M,) bool over tracks.observations: not an H outlier
+    per_view: list[dict]
+    dropped: list[dict]
+    seconds: float
+
+    def report(self, names: list[str]) -> dict:
+        return {"key_image": names[self.key], "num_views": len(self.views), "views": self.per_view,
+                "dropped": self.dropped, "seconds": self.seconds}
+
+
+@dataclass(frozen=True)
+class AutocalibrationStage:
+    free: tuple[str, ...]
+    free_is_default: bool
+    fit: AutocalibrationFit
+    chosen_start: str
+    attempts: list[dict]
+    calibration: dict[str, float]
+    calibration_std: dict[str, float]
+    angular_spread_deg: float
+    noise_variance: float
+    warnings: tuple[str, ...]
+    seconds: float
+
+    def report(self) -> dict:
+        return {
+            "free_parameters": list(self.free), "free_parameters_default": self.free_is_default,
+            "calibration": self.calibration, "calibration_std": self.calibration_std,
+            "triggs_parameters": self.fit.calibration, "cost": self.fit.cost, "prior_cost": self.fit.prior_cost,
+            "iterations": self.fit.iterations, "converged": self.fit.converged, "stop_reason": self.fit.stop_reason,
+            "chosen_start": self.chosen_start, "attempts": self.attempts,
+            "angular_spread_deg": self.angular_spread_deg, "noise_variance_H": self.noise_variance,
+            "seconds": self.seconds,
+        }
+
+
+@dataclass(frozen=True)
+class BundleStage:
+    state: PlaneBundleState
+    views: np.ndarray  # track-view index of each bundle view
+    observations: Observations  # bundle observations (view: bundle view, point: plane point), COLMAP pixels
+    free: tuple[str, ...]
+    calibration_before: dict[str, float]
+    calibration: dict[str, float]
+    calibration_std: dict[str, float]
+    distortion: dict[str, float]
+    distortion_std: dict[str, float]
+    rms_px_before: float
+    rms_px: float
+    median_px: float
+    max_px: float
+    iterations: int
+    termination: str
+    outliers_removed: int
+    adjusted: bool
+    seconds: float
+
+    def report(self) -> dict:
+        return {
+            "adjusted": self.adjusted, "free_parameters": list(self.free),
+            "calibration_before": self.calibration_before, "calibration_after": self.calibration,
+            "calibration_std": self.calibration_std, "distortion": self.distortion,
+            "distortion_std": self.distortion_std, "rms_px_before": self.rms_px_before, "rms_px": self.rms_px,
+            "median_px": self.median_px, "max_px": self.max_px, "iterations": self.iterations,
+            "termination": self.termination, "num_observations": len(self.observations),
+            "outliers_removed": self.outliers_removed, "seconds": self.seconds,
+        }
+
+
+@dataclass(frozen=True)
+class PlanarResult:
+    scene: MetricScene
+    homographies: HomographyStage
+    autocalibration: AutocalibrationStage
+    bundle: BundleStage
+    report: dict = field(default_factory=dict)
+
+
+def run_homographies(inp: PlanarInput, options: PlanarOptions, *, rng: np.random.Generator) -> HomographyStage:
+    """Tracks, key view and the standardised H_i1 of every view that sees the plane.
+
+    Raises
+    ------
+    NotEnoughViewsError
+        Fewer than 3 views share enough points with the key view.
+    DegenerateConfigurationError
+        Too few views remain because their matches do not fit one homography
+        (the images do not show one dominant plane).
+    """
+    t0 = time.perf_counter()
+    ho = options.homography
+    tracks = build_tracks(inp.contents)
+    obs = tracks.observations
+    names = [inp.contents.images[int(i)].name for i in tracks.image_ids]
+    V = len(tracks.image_ids)
+    if V < 2 or len(obs) == 0:
+        raise NotEnoughViewsError(f"{V} matched views; planar autocalibration needs at least 3 views of the plane")
+    key = choose_key_view(obs.view, obs.point, V)
+    table = np.full((tracks.num_tracks, V), -1, dtype=np.int64)
+    table[obs.point, obs.view] = np.arange(len(obs))
+    ok = np.ones(len(obs), dtype=bool)
+    std = inp.standardisation
+    views, Hs, per_view, dropped, fits = [key], [np.eye(3)], [], [], []
+    poor_support = 0
+    for v in range(V):
+        if v == key:
+            continue
+        common = np.flatnonzero((table[:, key] >= 0) & (table[:, v] >= 0))
+        x1, x2 = obs.x[table[common, key]], obs.x[table[common, v]]
+        if len(common) < ho.min_correspondences:
+            dropped.append({"image": names[v], "reason": f"shares {len(common)} points with the key view "
+                                                         f"(needs {ho.min_correspondences})"})
+            continue
+        fit = fit_homography(x1, x2, ho, rng=rng, standardisation=std)
+        if fit is None or fit.inliers.sum() < ho.min_inliers or fit.support < ho.min_inlier_ratio:
+            poor_support += 1
+            support = 0.0 if fit is None else fit.support
+            dropped.append({"image": names[v], "reason": f"poor homography support: {support:.0%} of "
+                                                         f"{len(common)} matches fit one plane"})
+            continue
+        ok[table[common[~fit.inliers], v]] = False
+        views.append(v)
+        Hs.append(fit.H)
+        fits.append((x1[fit.inliers], x2[fit.inliers]))
+        per_view.append({"image": names[v], "correspondences": int(len(common)), "inliers": int(fit.inliers.sum()),
+                         "support": fit.support, "rms_px": fit.rms_px})
+    if len(views) < 3:
+        detail = "; ".join(f"{d['image']}: {d['reason']}" for d in dropped[:3])
+        if poor_support and poor_support >= len(dropped) / 2:
+            raise DegenerateConfigurationError(
+                f"only {len(views)} of {V} views support a homography with the key view {names[key]} ({detail}); "
+                "the images do not show one dominant plane"
+            )
+        raise NotEnoughViewsError(f"only {len(views)} of {V} views of the plane are usable ({detail}); "
+                                  "planar autocalibration needs at least 3")
+    key_x = obs.x[table[table[:, key] >= 0, key]]
+    key_point = np.append(std.points(key_x).mean(axis=0), 1.0)
+    H = standardised_key_homographies(np.array(Hs), std, key_point)
+    eps = np.array([homography_noise_variance(H[k], std.points(a), std.points(b)) for k, (a, b) in enumerate(fits, 1)])
+    eps = np.concatenate([[eps.mean()], eps])
+    return HomographyStage(tracks=tracks, key=key, views=np.array(views), H_pixels=np.array(Hs), H=H,
+                           noise_variance=eps, key_point=key_point, observation_ok=ok, per_view=per_view,
+                           dropped=dropped, seconds=time.perf_counter() - t0)
+
+
+def run_autocalibration(hom: HomographyStage, inp: PlanarInput, options: PlanarOptions) -> AutocalibrationStage:
+    """Triggs' §4 algorithm on the key homographies.
+
+    Raises
+    ------
+    NotEnoughViewsError
+        Fewer views than the free parameters need, ``m >= ceil((n + 4) / 2)``.
+    """
+    t0 = time.perf_counter()
+    m = len(hom.views)
+    free = tuple(options.free) if options.free is not None else default_free_parameters(m)
+    need = min_views_for(len(free))
+    if m < need:
+        raise NotEnoughViewsError(
+            f"{m} views of the plane but free parameters {','.join(free)} need at least {need} "
+            f"(Triggs: m >= ceil((n + 4) / 2)); add views or free fewer parameters with --free"
+        )
+    eps = float(hom.noise_variance.mean())
+    search = calibrate_with_search(hom.H, free, noise_variance=eps, options=options.initialisation,
+                                   fit_options=options.autocalibration, search=options.search)
+    fit = search.fit
+    theta = fit.q
+    cov = np.zeros((5, 5))
+    idx = [i for i, name in enumerate(("f", "a", "s", "u0", "v0")) if name in free]
+    cov[np.ix_(idx, idx)] = eps * fit.q_covariance_unit
+    calib = pixel_calibration(theta, inp.standardisation)
+    calib_std = pixel_calibration_std(theta, cov, inp.standardisation)
+    warnings = list(search.warnings)
+    rel = calib_std["fx"] / calib["fx"]
+    if "f" in free and rel > options.initialisation.max_relative_focal_std:
+        warnings.append(f"the focal length is poorly constrained (predicted std {rel:.0%}); add views with more "
+                        "varied orientations")
+    attempts = [{"start": a.start, "f": a.fit.calibration["f"], "cost": a.fit.cost, "prior_cost": a.fit.prior_cost,
+                 "iterations": a.fit.iterations, "plausible": a.plausible, "problems": list(a.problems)}
+                for a in search.attempts]
+    return AutocalibrationStage(
+        free=free, free_is_default=options.free is None, fit=fit, chosen_start=search.chosen, attempts=attempts,
+        calibration=calib, calibration_std=calib_std, angular_spread_deg=search.angular_spread_deg,
+        noise_variance=eps, warnings=tuple(warnings), seconds=time.perf_counter() - t0,
+    )
+
+
+def _rms(r: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum(r * r, axis=1)))) if len(r) else float("nan")
+
+
+def run_plane_bundle(hom: HomographyStage, auto: AutocalibrationStage, inp: PlanarInput,
+                     options: PlanarOptions) -> BundleStage:
+    """Poses and plane points from the calibration, then the final bundle adjustment.
+
+    Raises
+    ------
+    EstimationError
+        Fewer than 4 plane points are seen by two views after outlier removal.
+    """
+    t0 = time.perf_counter()
+    std = inp.standardisation
+    fit = auto.fit
+    obs = hom.tracks.observations
+    _, distortion_free = resolve_camera_model(options.camera_model, auto.free)
+    free = auto.free + (distortion_free if options.bundle else ())
+    bundle_view = np.full(len(hom.tracks.image_ids), -1)
+    bundle_view[hom.views] = np.arange(len(hom.views))
+    keep = hom.observation_ok & (bundle_view[obs.view] >= 0)
+    R, t = poses_from_homographies(fit.K, hom.H, plane_to_key(fit.K, fit.x, fit.y, hom.key_point))
+    theta0 = np.concatenate([fit.q, np.zeros(4)])
+    F = std.focal
+
+    def select(mask):
+        """Observations of tracks still seen twice; bundle views, point numbers, track ids."""
+        counts = np.bincount(obs.point[mask], minlength=hom.tracks.num_tracks)
+        mask = mask & (counts[obs.point] >= 2)
+        track_ids, point = np.unique(obs.point[mask], return_inverse=True)
+        return mask, bundle_view[obs.view[mask]], point, track_ids, std.points(obs.x[mask])
+
+    keep, view, point, track_ids, x_std = select(keep)
+    if len(track_ids) < 4:
+        raise EstimationError(f"only {len(track_ids)} plane points are seen by two usable views; 4 are needed")
+    P, _ = plane_points_from_observations(fit.K, R, t, view, point, x_std, len(track_ids))
+    state = PlaneBundleState(theta0, R, t, P)
+    r0 = project_plane_points(state, view, point) - x_std
+    rms_before = _rms(r0) * F
+    far = np.linalg.norm(r0, axis=1) * F > options.max_initial_error_px
+    removed = int(far.sum())
+    if far.any():
+        keep[np.flatnonzero(keep)[far]] = False
+        keep, view, point, track_ids, x_std = select(keep)
+        if len(track_ids) < 4:
+            raise EstimationError("fewer than 4 plane points agree with the initial calibration and poses "
+                                  f"(within {options.max_initial_error_px:g} px); the matches do not fit one plane")
+        P, _ = plane_points_from_observations(fit.K, R, t, view, point, x_std, len(track_ids))
+        state = PlaneBundleState(theta0, R, t, P)
+    iterations, termination, theta_cov = 0, "not run", np.zeros((9, 9))
+    if options.bundle:
+        robust = PlaneBundleOptions(free=free, max_iterations=options.max_bundle_iterations, loss="cauchy",
+                                    loss_scale=options.robust_scale_px / F)
+        res = bundle_adjust_plane(view, point, x_std, state, robust)
+        d = np.linalg.norm(res.residuals, axis=1) * F
+        bad = d > max(options.outlier_px, options.outlier_sigmas * np.median(d) / 1.1774)  # Rayleigh median 1.1774 sigma
+        state = res.state
+        if bad.any():
+            removed += int(bad.sum())
+            keep[np.flatnonzero(keep)[bad]] = False
+            old_ids = track_ids
+            keep, view, point, track_ids, x_std = select(keep)
+            if len(track_ids) < 4:
+                raise EstimationError("fewer than 4 plane points remain after removing outliers")
+            state = PlaneBundleState(state.theta, state.R, state.t, state.P[np.searchsorted(old_ids, track_ids)])
+        res = bundle_adjust_plane(view, point, x_std, state,
+                                  PlaneBundleOptions(free=free, max_iterations=options.max_bundle_iterations))
+        state, theta_cov = res.state, res.theta_covariance
+        iterations, termination = res.iterations, res.termination
+    theta_std = np.sqrt(np.maximum(np.diag(theta_cov), 0.0))
+    r = (project_plane_points(state, view, point) - x_std) * F
+    d = np.linalg.norm(r, axis=1)
+    calib = pixel_calibration(state.theta, std)
+    calib_std = pixel_calibration_std(state.theta, theta_cov[:5, :5], std) if options.bundle else auto.calibration_std
+    names = INTRINSIC_NAMES[5:]
+    distortion = {k: float(state.theta[5 + i]) for i, k in enumerate(names) if k in free}
+    distortion_std = {k: float(theta_std[5 + i]) for i, k in enumerate(names) if k in free}
+    ob = Observations(view=view, point=point, x=obs.x[keep], keypoint=obs.keypoint[keep])
+    return BundleStage(
+        state=state, views=hom.views, observations=ob, free=free, calibration_before=auto.calibration,
+        calibration=calib, calibration_std=calib_std, distortion=distortion, distortion_std=distortion_std,
+        rms_px_before=rms_before, rms_px=_rms(r), median_px=float(np.median(d)), max_px=float(d.max()),
+        iterations=iterations, termination=termination, outliers_removed=removed, adjusted=options.bundle,
+        seconds=time.perf_counter() - t0,
+    )
+
+
+def _scene(inp: PlanarInput, hom: HomographyStage, ba: BundleStage, model: str) -> MetricScene:
+    """The metric scene: plane points at z = 0, poses, one COLMAP camera (skew dropped)."""
+    image_ids = hom.tracks.image_ids[ba.views]
+    names = [inp.contents.images[int(i)].name for i in image_ids]
+    X = np.column_stack([ba.state.P, np.zeros(len(ba.state.P))])
+    intr = colmap_intrinsics(model, ba.calibration, ba.distortion, inp.width, inp.height)
+    colors = None
+    if inp.colors is not None:
+        obs = ba.observations
+        total = np.zeros((len(X), 3))
+        count = np.zeros(len(X))
+        for v, image_id in enumerate(image_ids):
+            rows = np.flatnonzero(obs.view == v)
+            c = inp.colors.get(int(image_id))
+            if c is None or len(rows) == 0:
+                continue
+            np.add.at(total, obs.point[rows], c[obs.keypoint[rows]].astype(float))
+            np.add.at(count, obs.point[rows], 1.0)
+        colors = np.full((len(X), 3), 128, np.uint8)
+        seen = count > 0
+        colors[seen] = np.clip(np.rint(total[seen] / count[seen, None]), 0, 255).astype(np.uint8)
+    return MetricScene(intrinsics=intr, R=ba.state.R, t=ba.state.t, X=X, observations=ba.observations,
+                       image_ids=image_ids, image_names=names, colors=colors)
+
+
+def run_planar(inp: PlanarInput, options: PlanarOptions = PlanarOptions(), *, rng: np.random.Generator) -> PlanarResult:
+    """Homographies -> autocalibration -> bundle adjustment -> metric scene and report.
+
+    ``report["calibration"]`` is the final K in COLMAP pixels (after the
+    bundle adjustment when it runs); ``report["autocalibration"]`` holds
+    Triggs' estimate before it.
+    """
+    t0 = time.perf_counter()
+    model, _ = resolve_camera_model(options.camera_model, options.free or ())
+    hom = run_homographies(inp, options, rng=rng)
+    auto = run_autocalibration(hom, inp, options)
+    model, _ = resolve_camera_model(options.camera_model, auto.free)
+    ba = run_plane_bundle(hom, auto, inp, options)
+    scene = _scene(inp, hom, ba, model)
+    names = [inp.contents.images[int(i)].name for i in hom.tracks.image_ids]
+    warnings = list(inp.warnings)
+    warnings += [f"view {d['image']} dropped: {d['reason']}" for d in hom.dropped]
+    warnings += list(auto.warnings)
+    if "s" in auto.free and abs(ba.calibration["skew"]) > 0:
+        warnings.append(f"skew {ba.calibration['skew']:.3g} px is not representable in COLMAP's {model}; "
+                        "the written camera has none")
+    report = {
+        "command": "planar",
+        "method": "Triggs 1998, Autocalibration from planar scenes (ECCV), + distortion-aware bundle adjustment",
+        "input": {"source": inp.source, "path": str(inp.contents.path), "num_images": len(inp.contents.images),
+                  "width": inp.width, "height": inp.height,
+                  "nominal_calibration": {"focal": inp.standardisation.focal, "cx": inp.standardisation.cx,
+                                          "cy": inp.standardisation.cy}},
+        "pixel_convention": "COLMAP: the centre of the top-left pixel is (0.5, 0.5)",
+        "calibration": ba.calibration,
+        "calibration_std": ba.calibration_std,
+        "camera_model": model,
+        "camera_params": scene.intrinsics.params,
+        "distortion": ba.distortion,
+        "free_parameters": list(auto.free),
+        "free_parameters_default": auto.free_is_default,
+        "K_before_bundle": ba.calibration_before,
+        "K_after_bundle": ba.calibration if ba.adjusted else None,
+        "num_views": len(ba.views),
+        "num_points": len(scene.X),
+        "num_observations": len(ba.observations),
+        "residuals": {"rms_px": ba.rms_px, "median_px": ba.median_px, "max_px": ba.max_px},
+        "iterations": {"autocalibration": auto.fit.iterations, "bundle": ba.iterations},
+        "stages": {"homographies": hom.report(names), "autocalibration": auto.report(), "bundle": ba.report()},
+        "warnings": warnings,
+        "seconds": time.perf_counter() - t0,
+    }
+    return PlanarResult(scene=scene, homographies=hom, autocalibration=auto, bundle=ba, report=report)
