@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -195,9 +195,11 @@ def run_euclidean(
     keep = finite[sub.point]
     sub = Observations(sub.view[keep], new_index[sub.point[keep]], sub.x[keep], sub.keypoint[keep])
     t_norm, X_norm = _normalize_world(up.R, up.t, up.X[finite])
-    fx, fy, cx, cy, skew = (params_from_K(K_upgrade)[k] for k in ("fx", "fy", "cx", "cy", "skew"))
+    square = options.search.square_pixels
+    camera_model = SQUARE_PIXEL_MODELS.get(options.camera_model, options.camera_model) if square else options.camera_model
     scene = MetricScene(
-        intrinsics=Intrinsics("FULL_K", width, height, np.array([fx, fy, cx, cy, skew])),
+        intrinsics=intrinsics_from_K(K_upgrade, "SIMPLE_PINHOLE", width, height) if square else
+        Intrinsics("FULL_K", width, height, np.array([params_from_K(K_upgrade)[k] for k in ("fx", "fy", "cx", "cy", "skew")])),
         R=up.R, t=t_norm, X=X_norm, observations=sub, image_ids=tracks.image_ids[reg],
         image_names=[db.images[int(i)].name for i in tracks.image_ids[reg]],
     )
@@ -212,30 +214,39 @@ def run_euclidean(
     full_scene = full.scene
     K_full = full_scene.intrinsics.K
     skew_std = full.intrinsics_std.get("skew", 0.0)
-    if options.camera_model != "FULL_K" and abs(K_full[0, 1]) > options.skew_significance * max(skew_std, 1e-12):
+    if not square and abs(K_full[0, 1]) > options.skew_significance * max(skew_std, 1e-12):
         warnings.append(
             f"the camera has a significant skew ({K_full[0, 1]:.3g} px, std {skew_std:.2g}); COLMAP models cannot "
             f"hold skew, so the {options.camera_model} model is fitted without it"
         )
 
-    model_intr = intrinsics_from_K(K_full, options.camera_model, width, height)
+    model_intr = intrinsics_from_K(K_full, camera_model, width, height)
     final = run_metric_bundle_adjustment(
         MetricScene(model_intr, full_scene.R, full_scene.t, full_scene.X, full_scene.observations,
                     full_scene.image_ids, full_scene.image_names),
         options.metric_ba,
     )
     stages["final_ba"] = _stage_figures(
-        camera_model=options.camera_model, rms_px_initial=final.rms_px_initial, rms_px=final.rms_px_final,
+        camera_model=camera_model, rms_px_initial=final.rms_px_initial, rms_px=final.rms_px_final,
         iterations=final.iterations, params=final.scene.intrinsics.params, std=final.intrinsics_std,
         seconds=final.seconds,
     )
 
     spread = rotation_axis_spread(final.scene.R)
-    if spread is not None and spread < options.single_axis_threshold_deg:
-        warnings.append(
-            f"all relative rotations share one axis (spread {spread:.2f} deg): the calibration is not determined "
-            "along that axis (Hartley §11.3); aspect ratio and skew are unreliable"
+    if spread is not None and spread < options.single_axis_threshold_deg and not square:
+        # Hartley §11.3: the scene may be stretched along the common axis, so
+        # aspect and skew are free. Calibrate again with them fixed (§7 footnote 2).
+        message = (
+            f"all relative rotations share one axis (spread {spread:.2f} deg): the full K is not determined "
+            f"(Hartley §11.3; it gave fx/fy = {K_full[0, 0] / K_full[1, 1]:.3f}); re-calibrated assuming square "
+            "pixels and zero skew"
         )
+        logger.info(message)
+        constrained = replace(options, search=replace(options.search, square_pixels=True))
+        outcome = run_euclidean(database_path, constrained, rng=rng, progress=progress)
+        outcome.report["warnings"].insert(0, message)
+        outcome.report["degeneracy"]["unconstrained_full_K"] = K_full
+        return outcome
 
     K_final = final.scene.intrinsics.K
     calib = params_from_K(K_final)
@@ -244,10 +255,11 @@ def run_euclidean(
         "method": "hartley-euclidean",
         "database": str(database_path),
         "image_size": [width, height],
-        "camera_model": options.camera_model,
+        "camera_model": camera_model,
+        "square_pixels_assumed": square,
         "calibration": calib,
-        "calibration_std": _calibration_std(options.camera_model, std),
-        "camera_params": dict(zip(_param_names(options.camera_model), final.scene.intrinsics.params)),
+        "calibration_std": _calibration_std(camera_model, std),
+        "camera_params": dict(zip(_param_names(camera_model), final.scene.intrinsics.params)),
         "upgrade": {"K": K_upgrade},
         "full_K": {"K": K_full, "std": full.intrinsics_std},
         "stages": stages,
@@ -266,6 +278,10 @@ def _param_names(model: str) -> list[str]:
     from ..metric.camera_models import params_names
 
     return list(params_names(model))
+
+
+# With square pixels assumed, the written model must not free the aspect again.
+SQUARE_PIXEL_MODELS = {"PINHOLE": "SIMPLE_PINHOLE", "OPENCV": "RADIAL"}
 
 
 def _calibration_std(model: str, std: dict) -> dict:
