@@ -1,0 +1,363 @@
+"""Shared helpers of the Hartley benchmarks (bench_table1/2, bench_vs_colmap, bench_speed).
+
+What is here:
+
+- :func:`simulate` writes a synthetic database exactly as ``selfcal simulate
+  general --seed S`` does (same random draws), and keeps the ground truth
+  scene in memory.
+- :func:`truth_points` maps the points of a reconstruction to the true
+  points through the database keypoints each observation came from.
+- :func:`delta1` is Hartley's Δ1 (§11.2): RMS 3-D point error after a
+  similarity alignment (Horn/Umeyama), in the units of the true scene.
+- :func:`k_errors` are the calibration errors used in every table.
+- :func:`ml_floor` is the ML floor: the metric BA of
+  :mod:`selfcal_cli.metric.bundle` started at the ground truth (K, R, t, X)
+  on the same noisy observations the pipeline used, with the same free
+  intrinsics. Its K error is what the noise alone costs.
+- :func:`run_selfcal` runs :func:`selfcal_cli.pipelines.euclidean.run_euclidean`.
+- :func:`run_colmap` runs ``pycolmap.incremental_mapping`` (default options)
+  on a copy of the database with COLMAP's logging silenced and reads back
+  its camera.
+
+Benchmarks do I/O and print; nothing under ``selfcal_cli`` imports this.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from selfcal_cli.geometry.alignment import umeyama
+from selfcal_cli.metric.bundle import MetricBAOptions, run_metric_bundle_adjustment
+from selfcal_cli.metric.camera_models import intrinsics_from_K
+from selfcal_cli.pipelines.euclidean import EuclideanOptions, run_euclidean
+from selfcal_cli.scene import MetricScene, Observations
+from selfcal_cli.projective.reconstruction import ProjectiveOptions
+from selfcal_cli.simulate.database_writer import (
+    CameraSpec,
+    VerificationOptions,
+    ground_truth_dict,
+    write_simulated_database,
+)
+from selfcal_cli.simulate.general import GeneralScene, GeneralSceneOptions, make_general_scene
+
+REPO = Path(__file__).resolve().parents[1]
+DOCS = REPO / "docs"
+IMG = DOCS / "img"
+RESULTS = REPO / "benchmarks" / "results"
+
+K_PARAMS = ("fx", "fy", "cx", "cy", "skew")
+DEFAULT_MAX_ERROR_PX = 4.0  # COLMAP's verification threshold and selfcal's default inlier threshold
+
+logging.getLogger("selfcal").setLevel(logging.ERROR)  # the pipeline's warnings (e.g. skew) are expected here
+
+
+def inlier_threshold_px(noise_px: float, *, factor: float = 4.0) -> float:
+    """Matcher and pipeline inlier threshold for a noise level: max(4 px, factor x sigma).
+
+    COLMAP's and selfcal's 4 px default would cut the Gaussian tails at the
+    paper's 2-16 px noise levels; a user with such noise raises the threshold.
+    """
+    return max(DEFAULT_MAX_ERROR_PX, factor * noise_px)
+
+
+# ---------------------------------------------------------------- simulation
+@dataclass(frozen=True)
+class Simulated:
+    """A simulated database and its ground truth (views 0..V-1 have ids ``image_ids``)."""
+
+    scene: GeneralScene
+    database: Path
+    image_ids: np.ndarray  # (V,) database image id of true view v
+    num_outliers_kept: int
+
+    def view_of_image(self, image_ids) -> np.ndarray:
+        """True view index of database image ids (-1 if unknown)."""
+        lut = {int(i): v for v, i in enumerate(self.image_ids)}
+        return np.array([lut.get(int(i), -1) for i in np.atleast_1d(image_ids)], dtype=np.int64)
+
+    def point_of_keypoint(self, views: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
+        """True point of (true view, keypoint index) pairs; -1 where unknown."""
+        obs = self.scene.observations
+        table = np.full((self.scene.num_views, int(obs.keypoint.max()) + 1), -1, dtype=np.int64)
+        table[obs.view, obs.keypoint] = obs.point
+        views, keypoints = np.asarray(views), np.asarray(keypoints)
+        ok = (views >= 0) & (keypoints >= 0) & (keypoints < table.shape[1])
+        out = np.full(len(views), -1, dtype=np.int64)
+        out[ok] = table[views[ok], keypoints[ok]]
+        return out
+
+
+def simulate(folder: Path, options: GeneralSceneOptions, *, seed: int, outlier_fraction: float = 0.0,
+             camera: CameraSpec | None = None, max_error_px: float = DEFAULT_MAX_ERROR_PX) -> Simulated:
+    """Write ``folder/database.db`` and ``ground_truth.json`` like ``selfcal simulate general``.
+
+    The random draws are the CLI's (``default_rng(seed)`` for the scene,
+    then for the database), so ``selfcal simulate general --seed seed`` with
+    the same options writes the same database. ``camera`` overrides the
+    database camera (default: COLMAP's guess f = 1.2 max(w, h));
+    ``max_error_px`` is the RANSAC threshold of the verification (COLMAP's 4 px).
+    """
+    from selfcal_cli.io.report import write_report
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    db = folder / "database.db"
+    if db.exists():
+        db.unlink()
+    rng = np.random.default_rng(seed)
+    scene = make_general_scene(options, rng=rng)
+    summary = write_simulated_database(db, scene, outlier_fraction=outlier_fraction, rng=rng, camera=camera,
+                                       verification=VerificationOptions(max_error_px=max_error_px))
+    truth = ground_truth_dict(scene, summary.image_ids, options=options, outlier_fraction=outlier_fraction, seed=seed)
+    write_report(folder / "ground_truth.json", truth)
+    return Simulated(scene, db, np.asarray(summary.image_ids, dtype=np.int64), summary.num_outliers_kept)
+
+
+# ---------------------------------------------------------------- correspondence and errors
+def truth_points(sim: Simulated, image_ids: np.ndarray, obs: Observations, num_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """True point index of each reconstructed point, and which observations agree with it.
+
+    Each observation (view v of the reconstruction, keypoint k) names a true
+    point through the database; a reconstructed point takes the true point
+    most of its observations name. Returns ``point_truth`` (N,) (-1 when no
+    observation names a true point) and ``consistent`` (M,) bool, the
+    observations that name their point's true point (wrong matches do not).
+    """
+    views = sim.view_of_image(np.asarray(image_ids)[obs.view])
+    named = sim.point_of_keypoint(views, obs.keypoint)
+    point_truth = np.full(num_points, -1, dtype=np.int64)
+    good = named >= 0
+    if good.any():
+        pairs, counts = np.unique(np.column_stack([obs.point[good], named[good]]), axis=0, return_counts=True)
+        order = np.lexsort((-counts, pairs[:, 0]))  # per point, the most named first
+        pairs = pairs[order]
+        first = np.concatenate([[True], pairs[1:, 0] != pairs[:-1, 0]])
+        point_truth[pairs[first, 0]] = pairs[first, 1]
+    consistent = good & (named == point_truth[obs.point])
+    return point_truth, consistent
+
+
+def delta1(X_rec: np.ndarray, X_true: np.ndarray) -> float:
+    """Hartley's Δ1: RMS distance after the similarity taking X_rec (N,3) onto X_true (N,3)."""
+    S = umeyama(X_rec, X_true)
+    return float(np.sqrt(np.mean(np.sum((S.apply(X_rec) - X_true) ** 2, axis=1))))
+
+
+def scene_delta1(sim: Simulated, scene: MetricScene) -> float:
+    """Δ1 of a selfcal scene against the truth (points matched through keypoints)."""
+    pt, _ = truth_points(sim, scene.image_ids, scene.observations, len(scene.X))
+    ok = pt >= 0
+    return delta1(scene.X[ok], sim.scene.X[pt[ok]])
+
+
+def k_errors(K: np.ndarray, K_true: np.ndarray) -> dict[str, float]:
+    """Calibration errors of K (3,3) against K_true (3,3), both with K[2,2] = 1.
+
+    ``fx_rel``, ``fy_rel`` relative focal errors, ``focal_rel`` the larger;
+    ``cx_px``, ``cy_px``, ``pp_px`` (distance), ``skew_px`` absolute;
+    ``aspect_rel`` of fx/fy; ``K_px`` = ‖K − K_true‖_F (the five parameters
+    in pixels), ``K_rel`` = K_px / fy_true.
+    """
+    K = np.asarray(K, float) / K[2, 2]
+    T = np.asarray(K_true, float) / K_true[2, 2]
+    d = K - T
+    out = {
+        "fx_rel": abs(d[0, 0]) / T[0, 0],
+        "fy_rel": abs(d[1, 1]) / T[1, 1],
+        "cx_px": abs(d[0, 2]),
+        "cy_px": abs(d[1, 2]),
+        "pp_px": float(np.hypot(d[0, 2], d[1, 2])),
+        "skew_px": abs(d[0, 1]),
+        "aspect_rel": abs(K[0, 0] / K[1, 1] - T[0, 0] / T[1, 1]) / (T[0, 0] / T[1, 1]),
+        "K_px": float(np.linalg.norm(d)),
+    }
+    out["focal_rel"] = max(out["fx_rel"], out["fy_rel"])
+    out["K_rel"] = out["K_px"] / T[1, 1]
+    return {k: float(v) for k, v in out.items()}
+
+
+def k_row(K: np.ndarray) -> dict[str, float]:
+    """Hartley's table columns of K: pu, pv, kv, skew, ku/kv."""
+    K = np.asarray(K, float) / K[2, 2]
+    return {"pu": K[0, 2], "pv": K[1, 2], "kv": K[1, 1], "skew": K[0, 1], "ku/kv": K[0, 0] / K[1, 1]}
+
+
+# ---------------------------------------------------------------- ML floor
+@dataclass(frozen=True)
+class Floor:
+    """The ML floor of one reconstruction: the metric BA started at the truth."""
+
+    K: np.ndarray  # (3,3)
+    errors: dict  # k_errors against the truth
+    delta1: float
+    rms_px: float
+    num_observations: int
+    iterations: int
+
+
+def ml_floor(sim: Simulated, scene: MetricScene, *, model: str = "FULL_K",
+             options: MetricBAOptions = MetricBAOptions(compute_covariance=False)) -> Floor:
+    """Metric BA from the ground truth on ``scene``'s observations (Hartley §5 cost).
+
+    The views are those the reconstruction registered, the points those that
+    name a true point, the observations those that agree with it (wrong
+    matches the pipeline kept are left out: the floor is what the noise
+    alone allows). The camera is ``model`` at the true K (no skew and zero
+    distortion for COLMAP models), all its parameters free, as in the
+    pipeline's BA of that model.
+    """
+    pt, consistent = truth_points(sim, scene.image_ids, scene.observations, len(scene.X))
+    obs = scene.observations
+    keep = consistent & (pt[obs.point] >= 0)
+    used = np.unique(pt[obs.point[keep]])
+    new = -np.ones(len(sim.scene.X), dtype=np.int64)
+    new[used] = np.arange(len(used))
+    views = sim.view_of_image(scene.image_ids)
+    sub = Observations(obs.view[keep], new[pt[obs.point[keep]]], obs.x[keep], obs.keypoint[keep])
+    truth = sim.scene
+    intr = intrinsics_from_K(truth.K, model, truth.width, truth.height)
+    start = MetricScene(intr, truth.R[views].copy(), truth.t[views].copy(), truth.X[used].copy(), sub,
+                        np.asarray(scene.image_ids), list(scene.image_names))
+    res = run_metric_bundle_adjustment(start, options)
+    K = res.scene.intrinsics.K
+    return Floor(K, k_errors(K, truth.K), delta1(res.scene.X, truth.X[used]), res.rms_px_final, len(sub), res.iterations)
+
+
+# ---------------------------------------------------------------- the two tools
+@dataclass
+class SelfcalRun:
+    outcome: object  # EuclideanOutcome
+    seconds: float
+
+    @property
+    def report(self) -> dict:
+        return self.outcome.report
+
+    @property
+    def K_full(self) -> np.ndarray:
+        return np.asarray(self.report["full_K"]["K"], float)
+
+    @property
+    def K_model(self) -> np.ndarray:
+        return self.outcome.scene.intrinsics.K
+
+
+def run_selfcal(database: Path, camera_model: str = "PINHOLE", *, seed: int = 0,
+                max_error_px: float = DEFAULT_MAX_ERROR_PX) -> SelfcalRun:
+    """The Euclidean pipeline in-process, as ``selfcal euclidean --seed seed`` runs it.
+
+    ``max_error_px`` is the projective stage's inlier threshold (the CLI's 4 px default).
+    """
+    options = EuclideanOptions(camera_model=camera_model,
+                               projective=ProjectiveOptions(max_reprojection_error_px=max_error_px))
+    t = time.perf_counter()
+    outcome = run_euclidean(Path(database), options, rng=np.random.default_rng(seed))
+    return SelfcalRun(outcome, time.perf_counter() - t)
+
+
+def silence_colmap() -> None:
+    """COLMAP's glog output off (errors only), as hloc does."""
+    import pycolmap
+
+    pycolmap.logging.minloglevel = 2
+    pycolmap.logging.stderrthreshold = 2
+
+
+@dataclass
+class ColmapRun:
+    ok: bool
+    K: np.ndarray | None  # (3,3) of the largest model's camera (no skew)
+    model: str
+    params: list
+    num_registered: int
+    num_points: int
+    num_models: int
+    delta1: float | None
+    rms_px: float | None  # COLMAP's mean reprojection error (px, per observation distance)
+    seconds: float
+
+
+def run_colmap(sim_or_db: Simulated | Path, *, seed: int = 0) -> ColmapRun:
+    """``pycolmap.incremental_mapping`` with default options on a temporary copy of the database.
+
+    The database camera is COLMAP's (the simulator writes its default guess
+    f = 1.2 max(w, h) without a prior, or the camera a case asks for). Only
+    ``random_seed`` is set, for repeatability. Δ1 is computed when a
+    :class:`Simulated` is given (points matched through their track keypoints).
+    """
+    import pycolmap
+
+    silence_colmap()
+    sim = sim_or_db if isinstance(sim_or_db, Simulated) else None
+    database = sim.database if sim else Path(sim_or_db)
+    with tempfile.TemporaryDirectory(prefix="bench_colmap_") as tmp:
+        tmp = Path(tmp)
+        shutil.copy2(database, tmp / "database.db")
+        (tmp / "sparse").mkdir()
+        options = pycolmap.IncrementalPipelineOptions()
+        options.random_seed = int(seed)
+        t = time.perf_counter()
+        recs = pycolmap.incremental_mapping(tmp / "database.db", tmp, tmp / "sparse", options)
+        seconds = time.perf_counter() - t
+    if not recs:
+        return ColmapRun(False, None, "", [], 0, 0, 0, None, None, seconds)
+    rec = max(recs.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+    cam = next(iter(rec.cameras.values()))
+    K = np.asarray(cam.calibration_matrix(), float)
+    d1 = None
+    if sim is not None:
+        X_rec, X_true = [], []
+        for p in rec.points3D.values():
+            names = [sim.point_of_keypoint(sim.view_of_image([e.image_id]), np.array([e.point2D_idx]))[0]
+                     for e in p.track.elements]
+            names = [n for n in names if n >= 0]
+            if names:
+                X_rec.append(p.xyz)
+                X_true.append(sim.scene.X[np.bincount(names).argmax()])
+        if len(X_rec) >= 3:
+            d1 = delta1(np.array(X_rec), np.array(X_true))
+    return ColmapRun(True, K, cam.model.name, list(map(float, cam.params)), rec.num_reg_images(),
+                     rec.num_points3D(), len(recs), d1, float(rec.compute_mean_reprojection_error()), seconds)
+
+
+# ---------------------------------------------------------------- output
+def median(values) -> float:
+    v = [x for x in values if x is not None and np.isfinite(x)]
+    return float(np.median(v)) if v else float("nan")
+
+
+def save_results(name: str, data) -> Path:
+    """benchmarks/results/<name>.json (plain JSON)."""
+    from selfcal_cli.io.report import to_jsonable
+
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    path = RESULTS / f"{name}.json"
+    path.write_text(json.dumps(to_jsonable(data), indent=1))
+    return path
+
+
+def replace_section(path: Path, marker: str, text: str) -> None:
+    """Replace the block between ``<!-- marker:begin -->`` and ``<!-- marker:end -->`` in a doc."""
+    begin, end = f"<!-- {marker}:begin -->", f"<!-- {marker}:end -->"
+    doc = path.read_text() if path.exists() else ""
+    block = f"{begin}\n{text.rstrip()}\n{end}"
+    if begin in doc and end in doc:
+        head, rest = doc.split(begin, 1)
+        doc = head + block + rest.split(end, 1)[1]
+    else:
+        doc = doc.rstrip() + "\n\n" + block + "\n"
+    path.write_text(doc)
+
+
+def fmt(x, spec: str = ".4g") -> str:
+    if x is None or (isinstance(x, float) and not np.isfinite(x)):
+        return "–"
+    return format(x, spec)
