@@ -13,7 +13,7 @@ The paper's 3-view results degrade fast with noise (p_u off by 170 px at
 three views: the problem itself is ill-conditioned, not only the method.
 
 Usage: python benchmarks/bench_table1.py [--seeds 10]
-Writes benchmarks/results/table1.json, docs/img/hartley_table1.png and the
+Writes <tmp>/selfcal_benchmarks/table1.json, docs/img/hartley_table1.png and the
 table1 block of docs/hartley.md.
 """
 

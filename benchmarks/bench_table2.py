@@ -22,7 +22,7 @@ Columns:
   started at the truth on the same observations), and ours / floor.
 
 Usage: python benchmarks/bench_table2.py [--seeds 10] [--noise 0 0.5 1 2 4 8 16]
-Writes benchmarks/results/table2.json, docs/img/hartley_table2.png and the
+Writes <tmp>/selfcal_benchmarks/table2.json, docs/img/hartley_table2.png and the
 table2 block of docs/hartley.md.
 """
 

@@ -21,7 +21,7 @@ unit-sphere units). The ML floor (FULL_K BA from the truth) is given for
 each case, and the SIMPLE_RADIAL floor for (a).
 
 Usage: python benchmarks/bench_vs_colmap.py [--seeds 5] [--cases a b ...]
-Writes benchmarks/results/vs_colmap.json, docs/img/hartley_vs_colmap.png and
+Writes <tmp>/selfcal_benchmarks/vs_colmap.json, docs/img/hartley_vs_colmap.png and
 the vs_colmap block of docs/hartley.md.
 """
 

@@ -51,7 +51,7 @@ from selfcal_cli.simulate.general import GeneralScene, GeneralSceneOptions, make
 REPO = Path(__file__).resolve().parents[1]
 DOCS = REPO / "docs"
 IMG = DOCS / "img"
-RESULTS = REPO / "benchmarks" / "results"
+RESULTS = Path(tempfile.gettempdir()) / "selfcal_benchmarks"  # raw per-run JSON (not part of the repo)
 
 K_PARAMS = ("fx", "fy", "cx", "cy", "skew")
 DEFAULT_MAX_ERROR_PX = 4.0  # COLMAP's verification threshold and selfcal's default inlier threshold
@@ -335,7 +335,7 @@ def median(values) -> float:
 
 
 def save_results(name: str, data) -> Path:
-    """benchmarks/results/<name>.json (plain JSON)."""
+    """Raw results as <tmp>/selfcal_benchmarks/<name>.json (plain JSON); returns the path."""
     from selfcal_cli.io.report import to_jsonable
 
     RESULTS.mkdir(parents=True, exist_ok=True)
