@@ -23,8 +23,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.optimize import least_squares
 
+from ..geometry.homogeneous import orthonormal_complement
 from .relative_orientation import normalise_calibrated_homography
 
 
@@ -94,36 +94,71 @@ def _transfer(H: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 
 def sampson_residuals(h: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """Sampson residuals (2N,) of ``x2 ~ H x1`` (h (9,) row-major H; x1, x2 (N,2)).
+    """Sampson residuals of ``x2 ~ H x1``: (2N,) for h (9,), or (b,2N) for a batch h (b,9).
 
     The algebraic error ``e_i`` (2 rows of ``x2 ^ H x1``) whitened by its
     first-order covariance ``J_i J_i^T`` over the four point coordinates, so
     that ``|r_i|^2`` is the Sampson distance (H&Z 2nd ed. §4.2.6).
     """
-    H = h.reshape(3, 3)
+    h = np.asarray(h, float)
+    single = h.ndim == 1
+    H = h.reshape(-1, 3, 3)
     p = np.column_stack([x1, np.ones(len(x1))])
-    a1, a2, a3 = p @ H[0], p @ H[1], p @ H[2]
+    a = np.einsum("bij,nj->bni", H, p)  # (b,N,3): rows H_k . p
+    a1, a2, a3 = a[..., 0], a[..., 1], a[..., 2]
     xp, yp = x2[:, 0], x2[:, 1]
-    e = np.stack([yp * a3 - a2, a1 - xp * a3], axis=1)
-    J = np.zeros((len(p), 2, 4))  # d e / d(x, y, x', y')
-    J[:, 0, 0], J[:, 0, 1], J[:, 0, 3] = yp * H[2, 0] - H[1, 0], yp * H[2, 1] - H[1, 1], a3
-    J[:, 1, 0], J[:, 1, 1], J[:, 1, 2] = H[0, 0] - xp * H[2, 0], H[0, 1] - xp * H[2, 1], -a3
-    S = J @ np.swapaxes(J, 1, 2)
-    # Whitening by the 2x2 Cholesky factor, in closed form.
-    l11 = np.sqrt(np.maximum(S[:, 0, 0], np.finfo(float).tiny))
-    l21 = S[:, 1, 0] / l11
-    l22 = np.sqrt(np.maximum(S[:, 1, 1] - l21 * l21, np.finfo(float).tiny))
-    r1 = e[:, 0] / l11
-    return np.column_stack([r1, (e[:, 1] - l21 * r1) / l22]).ravel()
+    e1, e2 = yp * a3 - a2, a1 - xp * a3
+    # J = d e / d(x, y, x', y'); S = J J^T (2x2, per point) in closed form.
+    j11 = yp * H[:, 2, 0, None] - H[:, 1, 0, None]
+    j12 = yp * H[:, 2, 1, None] - H[:, 1, 1, None]
+    j21 = H[:, 0, 0, None] - xp * H[:, 2, 0, None]
+    j22 = H[:, 0, 1, None] - xp * H[:, 2, 1, None]
+    s11 = j11 * j11 + j12 * j12 + a3 * a3
+    s12 = j11 * j21 + j12 * j22
+    s22 = j21 * j21 + j22 * j22 + a3 * a3
+    tiny = np.finfo(float).tiny
+    l11 = np.sqrt(np.maximum(s11, tiny))
+    l21 = s12 / l11
+    l22 = np.sqrt(np.maximum(s22 - l21 * l21, tiny))
+    r1 = e1 / l11
+    r = np.stack([r1, (e2 - l21 * r1) / l22], axis=-1).reshape(len(H), -1)
+    return r[0] if single else r
 
 
-def refine_homography_sampson(H: np.ndarray, x1: np.ndarray, x2: np.ndarray, *, tolerance: float = 1e-12) -> np.ndarray:
-    """Minimise the Sampson error of H (3,3) over correspondences x1, x2 (N,2)
-    (Levenberg-Marquardt, MINPACK); returns H with unit Frobenius norm."""
-    h0 = (np.asarray(H, float) / np.linalg.norm(H)).ravel()
-    res = least_squares(sampson_residuals, h0, args=(x1, x2), method="lm", xtol=tolerance, ftol=tolerance)
-    h = res.x if np.all(np.isfinite(res.x)) else h0
-    return (h / np.linalg.norm(h)).reshape(3, 3)
+def refine_homography_sampson(H: np.ndarray, x1: np.ndarray, x2: np.ndarray, *, max_iterations: int = 30,
+                              step_tolerance: float = 1e-12, fd_step: float = 1e-6) -> np.ndarray:
+    """Minimise the Sampson error of H (3,3) over correspondences x1, x2 (N,2).
+
+    Levenberg-Marquardt on the unit sphere of h (8 tangent directions from a
+    Householder basis), Jacobian by central differences evaluated as one
+    batch. Returns H with unit Frobenius norm.
+    """
+    h = np.asarray(H, float).ravel()
+    h = h / np.linalg.norm(h)
+    r = sampson_residuals(h, x1, x2)
+    cost, lam = float(r @ r), 1e-3
+    for _ in range(max_iterations):
+        B = orthonormal_complement(h)  # (9,8)
+        batch = np.concatenate([h + fd_step * B.T, h - fd_step * B.T])
+        rb = sampson_residuals(batch, x1, x2)
+        J = ((rb[:8] - rb[8:]) / (2.0 * fd_step)).T  # (2N,8)
+        g, N = J.T @ r, J.T @ J
+        d = np.maximum(np.diag(N), 1e-12 * max(np.max(np.diag(N)), 1e-300))
+        while True:
+            delta = -np.linalg.solve(N + lam * np.diag(d), g)
+            h_new = h + B @ delta
+            h_new /= np.linalg.norm(h_new)
+            r_new = sampson_residuals(h_new, x1, x2)
+            cost_new = float(r_new @ r_new)
+            if cost_new <= cost or lam > 1e10:
+                break
+            lam *= 10.0
+        if cost_new > cost:
+            break
+        h, r, cost, lam = h_new, r_new, cost_new, max(lam / 10.0, 1e-12)
+        if np.max(np.abs(delta)) < step_tolerance:
+            break
+    return h.reshape(3, 3)
 
 
 def fit_homography(x1: np.ndarray, x2: np.ndarray, options: HomographyOptions, *, rng: np.random.Generator,

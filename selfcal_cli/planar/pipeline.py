@@ -26,9 +26,10 @@ from ..scene import MetricScene, Observations
 from ..tracks import Tracks, build_tracks
 from .autocalibration import AutocalibrationFit, AutocalibrationOptions, default_free_parameters, min_views_for
 from .bundle import INTRINSIC_NAMES, PlaneBundleOptions, PlaneBundleState, bundle_adjust_plane, project_plane_points
-from .camera_model import colmap_intrinsics, pixel_calibration, pixel_calibration_std, resolve_camera_model
+from .camera_model import MODEL_DISTORTION, colmap_intrinsics, pixel_calibration, pixel_calibration_std, resolve_camera_model
 from .homographies import (HomographyOptions, choose_key_view, fit_homography, homography_noise_variance,
                            standardised_key_homographies)
+from .distortion import colmap_distortion_from_undistortion, fit_homographies_with_distortion, undistort
 from .initialisation import InitialisationOptions, calibrate_with_search
 from .inputs import PlanarInput
 from .structure import plane_points_from_observations, plane_to_key, poses_from_homographies
@@ -42,6 +43,11 @@ class PlanarOptions:
     camera_model: str = "auto"
     bundle: bool = True  # the final distortion-aware bundle adjustment
     search: bool = True  # the §4 initialisation search (else the default start only)
+    homography_distortion: str = "auto"  # "on", "off" or "auto": fit one radial undistortion with the homographies
+    # "auto" keeps the undistortion when its likelihood ratio per non-key view exceeds this. The key view's
+    # noise is shared by every pair, so the ratio is not chi-square(2); without distortion (§5 scenes) it is
+    # ~1.5 per view (max ~5 in 100 scenes), for Zhang's lens ~440.
+    distortion_test_threshold: float = 20.0
     homography: HomographyOptions = HomographyOptions()
     initialisation: InitialisationOptions = InitialisationOptions()
     autocalibration: AutocalibrationOptions = AutocalibrationOptions()
@@ -64,13 +70,15 @@ class HomographyStage:
     noise_variance: np.ndarray
     key_point: np.ndarray
     observation_ok: np.ndarray  # (M,) bool over tracks.observations: not an H outlier
+    undistortion: np.ndarray  # (2,) (c1, c2) of distortion.undistort, zeros when not fitted
+    distortion: dict  # what the distortion test decided, for the report
     per_view: list[dict]
     dropped: list[dict]
     seconds: float
 
     def report(self, names: list[str]) -> dict:
         return {"key_image": names[self.key], "num_views": len(self.views), "views": self.per_view,
-                "dropped": self.dropped, "seconds": self.seconds}
+                "dropped": self.dropped, "lens_distortion": self.distortion, "seconds": self.seconds}
 
 
 @dataclass(frozen=True)
@@ -198,13 +206,31 @@ def run_homographies(inp: PlanarInput, options: PlanarOptions, *, rng: np.random
             )
         raise NotEnoughViewsError(f"only {len(views)} of {V} views of the plane are usable ({detail}); "
                                   "planar autocalibration needs at least 3")
-    key_x = obs.x[table[table[:, key] >= 0, key]]
-    key_point = np.append(std.points(key_x).mean(axis=0), 1.0)
+    c = np.zeros(2)
+    pairs = [(std.points(a), std.points(b)) for a, b in fits]
+    distortion_report = {"mode": options.homography_distortion, "fitted": False}
+    if options.homography_distortion not in ("on", "off", "auto"):
+        raise ValueError(f"{options.homography_distortion=} but expected 'on', 'off' or 'auto'.")
+    if options.homography_distortion != "off":
+        H0 = np.array([std.T @ H @ std.T_inv for H in Hs[1:]])
+        joint = fit_homographies_with_distortion(pairs, H0)
+        ratio = joint.statistic / len(pairs)
+        use = options.homography_distortion == "on" or ratio > options.distortion_test_threshold
+        distortion_report.update(fitted=bool(use), c1_c2=joint.c, likelihood_ratio_per_view=ratio,
+                                 rms_sampson_px_before=joint.rms_before * std.focal,
+                                 rms_sampson_px_after=joint.rms_after * std.focal)
+        if use:
+            c = joint.c
+            Hs = [np.eye(3)] + [std.T_inv @ H @ std.T for H in joint.H]
+            pairs = [(undistort(a, c), undistort(b, c)) for a, b in pairs]
+    key_x = undistort(std.points(obs.x[table[table[:, key] >= 0, key]]), c)
+    key_point = np.append(key_x.mean(axis=0), 1.0)
     H = standardised_key_homographies(np.array(Hs), std, key_point)
-    eps = np.array([homography_noise_variance(H[k], std.points(a), std.points(b)) for k, (a, b) in enumerate(fits, 1)])
+    eps = np.array([homography_noise_variance(H[k], a, b) for k, (a, b) in enumerate(pairs, 1)])
     eps = np.concatenate([[eps.mean()], eps])
     return HomographyStage(tracks=tracks, key=key, views=np.array(views), H_pixels=np.array(Hs), H=H,
-                           noise_variance=eps, key_point=key_point, observation_ok=ok, per_view=per_view,
+                           noise_variance=eps, key_point=key_point, observation_ok=ok, undistortion=c,
+                           distortion=distortion_report, per_view=per_view,
                            dropped=dropped, seconds=time.perf_counter() - t0)
 
 
@@ -267,13 +293,17 @@ def run_plane_bundle(hom: HomographyStage, auto: AutocalibrationStage, inp: Plan
     std = inp.standardisation
     fit = auto.fit
     obs = hom.tracks.observations
-    _, distortion_free = resolve_camera_model(options.camera_model, auto.free)
+    model, distortion_free = resolve_camera_model(options.camera_model, auto.free)
     free = auto.free + (distortion_free if options.bundle else ())
     bundle_view = np.full(len(hom.tracks.image_ids), -1)
     bundle_view[hom.views] = np.arange(len(hom.views))
     keep = hom.observation_ok & (bundle_view[obs.view] >= 0)
     R, t = poses_from_homographies(fit.K, hom.H, plane_to_key(fit.K, fit.x, fit.y, hom.key_point))
     theta0 = np.concatenate([fit.q, np.zeros(4)])
+    k1, k2 = colmap_distortion_from_undistortion(hom.undistortion, float(np.exp(fit.q[0])))
+    modelled = MODEL_DISTORTION[model] if options.bundle else MODEL_DISTORTION[model][:2]
+    theta0[5] = k1 if "k1" in modelled else 0.0
+    theta0[6] = k2 if "k2" in modelled else 0.0
     F = std.focal
 
     def select(mask):
@@ -283,11 +313,13 @@ def run_plane_bundle(hom: HomographyStage, auto: AutocalibrationStage, inp: Plan
         track_ids, point = np.unique(obs.point[mask], return_inverse=True)
         return mask, bundle_view[obs.view[mask]], point, track_ids, std.points(obs.x[mask])
 
+    def initial_points(view, point, x_std, n):
+        return plane_points_from_observations(fit.K, R, t, view, point, undistort(x_std, hom.undistortion), n)[0]
+
     keep, view, point, track_ids, x_std = select(keep)
     if len(track_ids) < 4:
         raise EstimationError(f"only {len(track_ids)} plane points are seen by two usable views; 4 are needed")
-    P, _ = plane_points_from_observations(fit.K, R, t, view, point, x_std, len(track_ids))
-    state = PlaneBundleState(theta0, R, t, P)
+    state = PlaneBundleState(theta0, R, t, initial_points(view, point, x_std, len(track_ids)))
     r0 = project_plane_points(state, view, point) - x_std
     rms_before = _rms(r0) * F
     far = np.linalg.norm(r0, axis=1) * F > options.max_initial_error_px
@@ -298,8 +330,7 @@ def run_plane_bundle(hom: HomographyStage, auto: AutocalibrationStage, inp: Plan
         if len(track_ids) < 4:
             raise EstimationError("fewer than 4 plane points agree with the initial calibration and poses "
                                   f"(within {options.max_initial_error_px:g} px); the matches do not fit one plane")
-        P, _ = plane_points_from_observations(fit.K, R, t, view, point, x_std, len(track_ids))
-        state = PlaneBundleState(theta0, R, t, P)
+        state = PlaneBundleState(theta0, R, t, initial_points(view, point, x_std, len(track_ids)))
     iterations, termination, theta_cov = 0, "not run", np.zeros((9, 9))
     if options.bundle:
         robust = PlaneBundleOptions(free=free, max_iterations=options.max_bundle_iterations, loss="cauchy",
@@ -326,7 +357,7 @@ def run_plane_bundle(hom: HomographyStage, auto: AutocalibrationStage, inp: Plan
     calib = pixel_calibration(state.theta, std)
     calib_std = pixel_calibration_std(state.theta, theta_cov[:5, :5], std) if options.bundle else auto.calibration_std
     names = INTRINSIC_NAMES[5:]
-    distortion = {k: float(state.theta[5 + i]) for i, k in enumerate(names) if k in free}
+    distortion = {k: float(state.theta[5 + i]) for i, k in enumerate(names) if k in free or state.theta[5 + i] != 0}
     distortion_std = {k: float(theta_std[5 + i]) for i, k in enumerate(names) if k in free}
     ob = Observations(view=view, point=point, x=obs.x[keep], keypoint=obs.keypoint[keep])
     return BundleStage(
