@@ -12,8 +12,11 @@ K (skew included) is reported too.
 Cases: (a) square pixels, centred principal point, no skew: COLMAP's model
 fits; (b) aspect fx/fy = 0.9; (c) principal point off centre by +15 % of
 the width (cropped photo); (d) skew -50 px; (e) 5 views; (f) a wrong prior:
-the database camera has f = 500 px, half the true 1000 px; (g) case (a)
-with 15 % wrong matches in the database (``--outliers 0.15``).
+the database camera has f = 500 px, half the true 1000 px, as a guess
+(``prior_focal_length = 0``); (g) case (a) with 15 % wrong matches in the
+database (``--outliers 0.15``); (h) as (f) but the prior marked as known
+(``prior_focal_length = 1``, what COLMAP's extractor sets from EXIF); (i) 5
+views with the wrong guess of (f).
 
 Errors: focal = max(|Δfx|/fx, |Δfy|/fy); pp = principal point distance in
 px; skew in px (COLMAP models have none); Δ1 (3-D RMS after a similarity,
@@ -54,6 +57,7 @@ class Case:
     scene: dict = field(default_factory=dict)
     outliers: float = 0.0
     prior_f: float | None = None  # database camera focal (None: COLMAP's 1.2 max(w, h))
+    trusted_prior: bool = False  # has_prior_focal_length (as when EXIF gives the focal length)
 
     def options(self) -> GeneralSceneOptions:
         return GeneralSceneOptions(**{**BASE, **self.scene})
@@ -63,7 +67,8 @@ class Case:
             return None
         o = self.options()
         return CameraSpec(model="SIMPLE_RADIAL", width=o.width, height=o.height,
-                          params=(self.prior_f, o.width / 2.0, o.height / 2.0, 0.0))
+                          params=(self.prior_f, o.width / 2.0, o.height / 2.0, 0.0),
+                          prior_focal_length=self.trusted_prior)
 
 
 CASES = {
@@ -74,6 +79,8 @@ CASES = {
     "e": Case("e", "few views (5)", {"num_views": 5}),
     "f": Case("f", "wrong prior (database f 500, true 1000)", prior_f=500.0),
     "g": Case("g", "15% wrong matches (case a)", outliers=0.15),
+    "h": Case("h", "wrong prior marked trusted (f 500, EXIF-like)", prior_f=500.0, trusted_prior=True),
+    "i": Case("i", "5 views and the wrong prior (f 500)", {"num_views": 5}, prior_f=500.0),
 }
 TOOLS = ("colmap", "selfcal SIMPLE_RADIAL", "selfcal PINHOLE", "selfcal full K")
 
@@ -108,7 +115,7 @@ def run_case(case: Case, seed: int, workdir: Path) -> dict:
                                                       registered=run.report["num_registered_images"])
             floor = ml_floor(sim, run.outcome.full_k_scene)
             out["floor full K"] = {**floor.errors, "delta1": floor.delta1}
-            if case.key in ("a", "e", "f", "g"):  # COLMAP-model cases: the floor of that model too
+            if case.key in ("a", "e", "f", "g", "h", "i"):  # COLMAP-model cases: the floor of that model too
                 floor_sr = ml_floor(sim, run.outcome.scene, model="SIMPLE_RADIAL")
                 out["floor SIMPLE_RADIAL"] = {**floor_sr.errors, "delta1": floor_sr.delta1}
     return out
