@@ -48,6 +48,7 @@ class InitialisationOptions:
     max_principal_point: float = 0.5  # |u0|, |v0| in units of the nominal focal length
     min_angular_spread_deg: float = 15.0  # largest rotation between two views below this: warn
     max_relative_focal_std: float = 0.1  # predicted std(f)/f above this: warn
+    tie_cost: float = 1e-20  # costs within this (plus one chi-square unit, eps) tie; ties go to the earlier start
 
 
 @dataclass(frozen=True)
@@ -88,15 +89,21 @@ class CalibrationSearch:
     warnings: tuple[str, ...]
 
 
-def focal_search(H: np.ndarray, q_fixed: np.ndarray, options: InitialisationOptions = InitialisationOptions()) -> list[FocalCandidate]:
+def focal_search(H: np.ndarray, q_fixed: np.ndarray, options: InitialisationOptions = InitialisationOptions(),
+                 *, fixed_focal: bool = False) -> list[FocalCandidate]:
     """Score every (f, view, solution) of the §4 search; best first.
 
     Parameters
     ----------
     H : (m,3,3) standardised homographies from the key view.
     q_fixed : (5,) the other calibration parameters (normally the nominal 0).
+    fixed_focal : search only f = exp(q_fixed[0]) (f is not free; the
+        search then only initialises the direction basis).
     """
-    fs = np.geomspace(options.focal_min, options.focal_max, options.focal_steps)
+    if fixed_focal:
+        fs = np.array([np.exp(q_fixed[0])])
+    else:
+        fs = np.geomspace(options.focal_min, options.focal_max, options.focal_steps)
     m = len(H)
     Ks = np.stack([K_from_q(np.concatenate([[np.log(f)], q_fixed[1:]])) for f in fs])  # (F,3,3)
     Cs = np.linalg.inv(Ks)
@@ -194,7 +201,7 @@ def calibrate_with_search(
     starts = [("default", e1, e2, q0)]
     cands: list[FocalCandidate] = []
     if search:
-        cands = focal_search(H, q0, options)
+        cands = focal_search(H, q0, options, fixed_focal="f" not in free)
         for k, c in enumerate(distinct_candidates(cands, options.num_search_starts)):
             q = q0.copy()
             q[0] = np.log(c.f)
@@ -209,11 +216,16 @@ def calibrate_with_search(
         fit = autocalibrate(H, pre.x, pre.y, pre.q, free, **kw)
         problems = plausibility(fit, options)
         attempts.append(Attempt("two-phase (f, then all)", fit, not problems, problems))
+    def best_of(group):
+        low = min(a.total_cost for a in group)
+        tie = low + options.tie_cost + noise_variance
+        return next(a for a in group if a.total_cost <= tie)  # the earliest start among the ties
+
     plausible = [a for a in attempts if a.plausible]
-    best_any = min(attempts, key=lambda a: a.total_cost)
+    best_any = best_of(attempts)
     warnings = []
     if plausible:
-        best = min(plausible, key=lambda a: a.total_cost)
+        best = best_of(plausible)
         if best_any is not best:
             warnings.append(
                 f"a false minimum with lower cost was rejected ({best_any.start}: {'; '.join(best_any.problems)})"
@@ -221,7 +233,9 @@ def calibrate_with_search(
     else:
         best = best_any
         warnings.append(f"possible false minimum: {'; '.join(best.problems)}")
-    spread = angular_spread_deg(H, best.fit)
+    # The spread needs a sound direction basis: from a false minimum, re-fit the plane alone at the start calibration.
+    spread_fit = best.fit if best.plausible else autocalibrate(H, e1, e2, q0, (), **kw)
+    spread = angular_spread_deg(H, spread_fit)
     if spread < options.min_angular_spread_deg:
         warnings.append(
             f"small angular spread of the views ({spread:.1f} deg between the most different two; "
