@@ -32,7 +32,7 @@ Progress = Callable[[str, int, int], None]
 class FeatureOptions:
     """SIFT extraction and matching."""
 
-    max_features: int = 4000
+    max_features: int = 2000
     ratio: float = 0.8  # Lowe's ratio test
     min_matches: int = 15  # verified matches a pair needs to be kept
     min_plane_ratio: float = 0.6  # H inliers / matches above which a pair counts as planar

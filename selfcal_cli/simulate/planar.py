@@ -199,3 +199,44 @@ def make_planar_scene(options: PlanarSceneOptions, *, rng: np.random.Generator) 
         image_names=[f"plane_{v:03d}.png" for v in range(V)],
     )
     return PlanarScene(scene=scene, x=x, x_noisy=xn, triggs=triggs, options=options)
+
+
+def plane_texture(kind: str, size: int, *, rng: np.random.Generator, squares: tuple[int, int] = (10, 7)) -> np.ndarray:
+    """A (size, size) uint8 texture for the plane: ``"blobs"`` (smoothed noise, for SIFT) or
+    ``"chessboard"`` (``squares`` = (columns, rows) of squares, centred, with a white margin;
+    its inner corners are ``(columns - 1) x (rows - 1)``)."""
+    import cv2
+
+    if kind == "chessboard":
+        cols, rows = squares
+        cell = size // (max(cols, rows) + 2)
+        board = np.full((size, size), 255, np.uint8)
+        r0, c0 = (size - rows * cell) // 2, (size - cols * cell) // 2
+        for i in range(rows):
+            for j in range(cols):
+                if (i + j) % 2 == 0:
+                    board[r0 + i * cell:r0 + (i + 1) * cell, c0 + j * cell:c0 + (j + 1) * cell] = 0
+        return board
+    if kind != "blobs":
+        raise ValueError(f"{kind=} but expected 'blobs' or 'chessboard'.")
+    noise = rng.uniform(0, 255, (size // 8, size // 8)).astype(np.float32)
+    tex = cv2.resize(noise, (size, size), interpolation=cv2.INTER_CUBIC)
+    tex += cv2.GaussianBlur(rng.uniform(0, 255, (size, size)).astype(np.float32), (0, 0), 2.0)
+    return cv2.normalize(tex, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+
+
+def render_plane_images(planar: PlanarScene, texture: np.ndarray, half_width: float) -> list[np.ndarray]:
+    """Grey images (h, w) of the square ``[-half_width, half_width]^2`` of the plane z = 0
+    textured with ``texture``, through each view's K [r1 r2 t] (OpenCV pixel centres: -0.5)."""
+    import cv2
+
+    n = texture.shape[0]
+    s = 2.0 * half_width / n
+    A = np.array([[s, 0.0, -half_width + 0.5 * s], [0.0, s, -half_width + 0.5 * s], [0.0, 0.0, 1.0]])  # texel -> plane
+    to_cv = np.array([[1.0, 0.0, -0.5], [0.0, 1.0, -0.5], [0.0, 0.0, 1.0]])
+    w, h = planar.scene.width, planar.scene.height
+    images = []
+    for R, t in zip(planar.scene.R, planar.scene.t):
+        G = to_cv @ planar.K @ np.column_stack([R[:, 0], R[:, 1], t]) @ A
+        images.append(cv2.warpPerspective(texture, G, (w, h), flags=cv2.INTER_LINEAR, borderValue=128))
+    return images
