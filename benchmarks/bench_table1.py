@@ -6,7 +6,9 @@ scene; we keep §11.2's (50 points in the unit sphere, principal rays through
 a sphere of radius 0.1) but put the cameras at 8 ± 0.8 units, so that the
 sphere fills the narrow field of view (k_v = 2500 px over 600 px is a 13°
 field; at §11.2's 2.5 units most points would fall outside the images).
-Noise 0, 0.1, 0.5, 1, 2 px; ``--seeds`` scenes per level; medians.
+Noise 0, 0.1, 0.5, 1, 2 px; ``--seeds`` scenes per level; medians. As in
+bench_table2, the verification and pipeline inlier thresholds are
+max(4 px, 4σ).
 
 The paper's 3-view results degrade fast with noise (p_u off by 170 px at
 0.5 px); the ML floor shows how much of that the noise alone costs with
@@ -29,8 +31,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import (  # noqa: E402
-    DOCS, IMG, GeneralSceneOptions, fmt, k_errors, k_row, median, ml_floor, replace_section, run_selfcal,
-    save_results, scene_delta1, simulate,
+    DOCS, IMG, GeneralSceneOptions, fmt, inlier_threshold_px, k_errors, k_row, median, ml_floor, replace_section,
+    run_selfcal, save_results, scene_delta1, simulate,
 )
 
 NOISE = (0.0, 0.1, 0.5, 1.0, 2.0)
@@ -54,10 +56,11 @@ def table1_options(noise: float, *, num_points: int = 50) -> GeneralSceneOptions
 
 
 def run_one(noise: float, seed: int, workdir: Path) -> dict:
-    sim = simulate(workdir / f"n{noise}_s{seed}", table1_options(noise), seed=seed)
-    row = {"noise": noise, "seed": seed}
+    thr = inlier_threshold_px(noise)
+    sim = simulate(workdir / f"n{noise}_s{seed}", table1_options(noise), seed=seed, max_error_px=thr)
+    row = {"noise": noise, "seed": seed, "threshold_px": thr}
     try:
-        run = run_selfcal(sim.database, "PINHOLE", seed=seed)
+        run = run_selfcal(sim.database, "PINHOLE", seed=seed, max_error_px=thr)
     except Exception as exc:
         row.update(ok=False, error=f"{type(exc).__name__}: {exc}")
         return row
@@ -68,6 +71,8 @@ def run_one(noise: float, seed: int, workdir: Path) -> dict:
         floor_errors=floor.errors, delta1=scene_delta1(sim, run.outcome.full_k_scene), floor_delta1=floor.delta1,
         delta_px=np.sqrt(2.0) * run.report["stages"]["metric_ba"]["rms_px"],
         ratio=err["K_rel"] / floor.errors["K_rel"] if floor.errors["K_rel"] > 0 else None,
+        rms_px=run.report["stages"]["metric_ba"]["rms_px"], floor_rms_px=floor.rms_px,
+        num_observations=len(run.outcome.full_k_scene.observations), num_true_observations=len(sim.scene.observations),
         num_points=run.report["num_points"], seconds=run.seconds,
     )
     return row
@@ -88,6 +93,11 @@ def summarise(rows: list[dict]) -> list[dict]:
                 s[key] = median([r["errors"][key] for r in rs])
                 s["floor_" + key] = median([r["floor_errors"][key] for r in rs])
             s["ratio_max"] = max((r["ratio"] for r in rs if r["ratio"] is not None), default=None)
+            # Seeds where selfcal and the floor ended in different minima (K differs by > 1.5x):
+            # a higher final cost than the floor's means the pipeline stopped in a worse local minimum.
+            off = [r for r in rs if r["ratio"] is not None and not (1 / 1.5 < r["ratio"] < 1.5)]
+            s["off_floor_higher_cost"] = sum(r["rms_px"] > r["floor_rms_px"] * (1 + 1e-6) for r in off)
+            s["off_floor_lower_cost"] = len(off) - s["off_floor_higher_cost"]
         out.append(s)
     return out
 
@@ -97,25 +107,26 @@ def markdown(summary: list[dict], seeds: int) -> str:
         f"Median over {seeds} seeds (*paper*: Hartley's Table 1, one run). K values are medians of the "
         "estimates; errors are medians of per-seed errors. Δ is the final RMS reprojection error per image point (px).",
         "",
-        "| noise | | pu | pv | kv | skew | ku/kv | Δ | fy err | pp err (px) | ‖ΔK‖/kv | floor fy err | floor pp err | floor ‖ΔK‖/kv | ours/floor (median, max) | Δ1 |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
-        "| – | true | 300 | 350 | 2500 | 20 | 0.9 | | | | | | | | | |",
+        "| noise | | pu | pv | kv | skew | ku/kv | Δ | fy err | pp err (px) | ‖ΔK‖/kv | floor fy err | floor pp err | floor ‖ΔK‖/kv | ours/floor (median, max) | off floor: higher / lower cost | Δ1 |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| – | true | 300 | 350 | 2500 | 20 | 0.9 | | | | | | | | | | |",
     ]
     for s in summary:
         n, p = s["noise"], PAPER.get(s["noise"])
         if p:
             pp = float(np.hypot(p[0] - 300, p[1] - 350))
             lines.append(f"| {n:g} | paper | {p[0]:.2f} | {p[1]:.2f} | {p[2]:.1f} | {p[3]:.2f} | {p[4]:.4f} | {p[5]:.2f} | "
-                         f"{abs(p[2] - 2500) / 2500:.2e} | {pp:.1f} | | | | | | |")
+                         f"{abs(p[2] - 2500) / 2500:.2e} | {pp:.1f} | | | | | | | |")
         if not s["ok"]:
-            lines.append(f"| {n:g} | selfcal | failed in all {s['runs']} runs: {'; '.join(s['errors_seen'])} |" + " |" * 14)
+            lines.append(f"| {n:g} | selfcal | failed in all {s['runs']} runs: {'; '.join(s['errors_seen'])} |" + " |" * 15)
             continue
         fail = "" if s["ok"] == s["runs"] else f" ({s['runs'] - s['ok']}/{s['runs']} failed)"
         lines.append(
             f"| {n:g} | selfcal{fail} | {s['pu']:.2f} | {s['pv']:.2f} | {s['kv']:.1f} | {s['skew']:.2f} | "
             f"{s['ku/kv']:.4f} | {s['delta_px']:.2f} | {s['fy_rel']:.2e} | {s['pp_px']:.2f} | {s['K_rel']:.2e} | "
             f"{s['floor_fy_rel']:.2e} | {s['floor_pp_px']:.2f} | {s['floor_K_rel']:.2e} | "
-            f"{fmt(s['ratio'], '.3f')}, {fmt(s['ratio_max'], '.3f')} | {s['delta1']:.2e} |"
+            f"{fmt(s['ratio'], '.3f')}, {fmt(s['ratio_max'], '.3f')} | "
+            f"{s['off_floor_higher_cost']} / {s['off_floor_lower_cost']} | {s['delta1']:.2e} |"
         )
     return "\n".join(lines)
 
@@ -163,7 +174,8 @@ def main(argv=None) -> None:
                 rows.append(r)
                 print(f"noise {noise:4.1f} seed {seed:2d}: " + (
                     f"K {r['errors']['K_rel']:.2e} floor {r['floor_errors']['K_rel']:.2e} fy {r['errors']['fy_rel']:.2e} "
-                    f"pp {r['errors']['pp_px']:.2f} px" if r["ok"] else f"FAILED {r['error']}"), flush=True)
+                    f"pp {r['errors']['pp_px']:.2f} px; rms {r['rms_px']:.4f} floor rms {r['floor_rms_px']:.4f}; "
+                    f"obs {r['num_observations']}/{r['num_true_observations']}" if r["ok"] else f"FAILED {r['error']}"), flush=True)
     summary = summarise(rows)
     table = markdown(summary, args.seeds)
     print(table)

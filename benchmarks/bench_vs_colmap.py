@@ -180,8 +180,11 @@ def plot(summary: dict, path: Path) -> None:
     for i, tool in enumerate(tools):
         for a, metric in zip(ax, ("focal_rel", "pp_px")):
             vals = [summary[k].get(tool, {}).get(metric, np.nan) for k in keys]
-            vals = [np.nan if v is None else max(v, 1e-6) for v in vals]
+            vals = [np.nan if v is None or v <= 0 else v for v in vals]
             a.bar(x + (i - len(tools) / 2 + 0.5) * w, vals, w, label=tool)
+    ax[1].set_ylim(0.1, 1000)
+    ax[1].text(0.02, 0.97, "COLMAP keeps the principal point at the image centre:\n"
+               "its bar is missing (error 0) where that is the truth", transform=ax[1].transAxes, va="top", fontsize=7)
     for a, label in zip(ax, ("relative focal error (median)", "principal point error px (median)")):
         a.set_yscale("log")
         a.set_xticks(x, [f"({k}) {CASES[k].title}" for k in keys], rotation=25, ha="right", fontsize=7)
@@ -200,7 +203,16 @@ def main(argv=None) -> None:
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
     ap.add_argument("--no-docs", action="store_true")
+    ap.add_argument("--from-results", type=Path, default=None, help="re-write table and plot from a saved JSON")
     args = ap.parse_args(argv)
+    if args.from_results:
+        import json
+
+        rows = json.loads(args.from_results.read_text())["rows"]
+        summary = summarise(rows)
+        plot(summary, IMG / "hartley_vs_colmap.png")
+        replace_section(DOCS / "hartley.md", "vs_colmap", markdown(summary, len({r["seed"] for r in rows})))
+        return
     t0 = time.perf_counter()
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_vs_colmap_") as tmp:
