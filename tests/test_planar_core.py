@@ -83,11 +83,12 @@ class TestCost:
         rng = np.random.default_rng(1)
         x, y, q = rng.normal(size=3), rng.normal(size=3), rng.normal(0, 0.1, 5)
         rho = rng.uniform(0.5, 2.0, len(H))
-        w1, w2, r, Jz, Jq = residuals_and_jacobian(H, x, y, q, rho)
+        W, r, Jz, Jq = residuals_and_jacobian(H, x, y, q, rho)
+        assert np.all(W[:, 0, 1] == 0) and np.all(W[:, 1, 0] == 0)  # eq. (12) is diagonal
         h = 1e-6
 
         def res(x, y, q):  # the same weights, held fixed
-            return _weighted(H, x, y, q, w1, w2)
+            return _weighted(H, x, y, q, W[:, 0, 0] ** 2, W[:, 1, 1] ** 2)
 
         fd_z = np.column_stack([(res(*(np.concatenate([x, y]) + h * e).reshape(2, 3), q)
                                  - res(*(np.concatenate([x, y]) - h * e).reshape(2, 3), q)) / (2 * h) for e in np.eye(6)])
@@ -95,6 +96,31 @@ class TestCost:
         assert np.allclose(r, res(x, y, q), atol=1e-14)
         assert np.allclose(Jz, fd_z, atol=1e-7 * np.abs(Jz).max())
         assert np.allclose(Jq, fd_q, atol=1e-7 * np.abs(Jq).max())
+
+
+    def test_propagated_covariance_reduces_to_triggs_section_3(self):
+        """With i.i.d. entries of H (Sigma = eps I) and x . y = 0, the propagated covariance of
+        (e1, e2) is eps [[x^2 a^2 + y^2 b^2, (x^2 - y^2) a.b], [., x^2 b^2 + y^2 a^2]] (§3, the 4 eps
+        of the paper is for |u|^2 - |v|^2 and 2 u.v), whose diagonal is the weighting of (12)."""
+        from selfcal_cli.planar.cost import whitening
+
+        ps = scene(5, 3)
+        H = exact_homographies(ps)
+        rng = np.random.default_rng(2)
+        x, y = gauge_fix(rng.normal(size=3), rng.normal(size=3))
+        K = K_from_q(rng.normal(0, 0.1, 5))
+        eps = 1e-6
+        W = whitening(H, x, y, K, np.ones(5), np.tile(eps * np.eye(9), (5, 1, 1)), eps)
+        V = eps * np.linalg.inv(np.swapaxes(W, 1, 2) @ W)  # W V W^T = eps I
+        C = inverse_calibration(K)
+        a, b = (C @ H @ x) @ C, (C @ H @ y) @ C
+        xx, yy = x @ x, y @ y
+        expected = np.stack([np.stack([xx * np.sum(a * a, 1) + yy * np.sum(b * b, 1), (xx - yy) * np.sum(a * b, 1)], 1),
+                             np.stack([(xx - yy) * np.sum(a * b, 1), xx * np.sum(b * b, 1) + yy * np.sum(a * a, 1)], 1)],
+                            1) * eps
+        assert np.allclose(V, expected, rtol=1e-9, atol=1e-20)
+        D = whitening(H, x, y, K, np.ones(5))
+        assert np.allclose(1.0 / D[:, 0, 0] ** 2, expected[:, 0, 0] / eps, rtol=1e-12)
 
 
 def _weighted(H, x, y, q, w1, w2):

@@ -62,6 +62,16 @@ class TestNoiseFree:
 
 
 class TestNoisy:
+    @pytest.mark.parametrize("weighting", ["triggs", "propagated"])
+    def test_weightings_within_predicted_band(self, weighting):
+        ps = make_planar_scene(PlanarSceneOptions(num_views=15, noise_px=1.0, point_radius=3.0),
+                               rng=np.random.default_rng(12))
+        r = run_planar(_input(ps), PlanarOptions(bundle=False, weighting=weighting, homography_distortion="off"),
+                       rng=np.random.default_rng(0))
+        assert r.report["stages"]["autocalibration"]["weighting"] == weighting
+        c, s = r.report["K_before_bundle"], r.autocalibration.calibration_std
+        assert abs(c["fx"] - ps.triggs[0]) < 5 * s["fx"] and s["fx"] < 0.05 * ps.triggs[0]
+
     def test_within_the_ml_floor_band(self):
         """1 px, 10 views, 30 deg: Triggs' estimate is within a few ML standard deviations
         (the covariance of a bundle adjustment started at the truth, same free parameters)."""

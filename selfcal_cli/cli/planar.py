@@ -92,13 +92,17 @@ def summary_lines(report: dict) -> list[str]:
               help="COLMAP model written (auto: RADIAL, or OPENCV when the aspect ratio is free).")
 @click.option("--nominal-focal", type=click.FloatRange(min=1.0, min_open=True), default=None,
               help="Nominal focal length in pixels (default: the database camera's, or 1.2 x max(w, h)).")
+@click.option("--weighting", type=click.Choice(["triggs", "propagated"]), default="triggs", show_default=True,
+              help="triggs: the i.i.d. weights of eq. (12); propagated: whiten by each H's propagated covariance.")
+@click.option("--lens-distortion", type=click.Choice(["auto", "on", "off"]), default="auto", show_default=True,
+              help="Fit one radial undistortion with the homographies (auto: when a likelihood-ratio test says so).")
 @click.option("--no-bundle", is_flag=True, help="Skip the final distortion-aware bundle adjustment.")
 @seed_option
 @overwrite_option
 @text_option
 @click.pass_context
-def planar(ctx, database, images, output, free, corners, pattern, camera_model, nominal_focal, no_bundle, seed,
-           overwrite, text):
+def planar(ctx, database, images, output, free, corners, pattern, camera_model, nominal_focal, weighting,
+           lens_distortion, no_bundle, seed, overwrite, text):
     """Self-calibrate a camera from views of a plane (Triggs 1998).
 
     Homographies between a key view and the others, the autocalibration
@@ -117,7 +121,8 @@ def planar(ctx, database, images, output, free, corners, pattern, camera_model, 
         raise click.UsageError("--corners chessboard needs --pattern COLSxROWS (inner corners, e.g. 9x6)")
     check_output_available(output, overwrite=overwrite)
     rng = np.random.default_rng(seed)
-    options = PlanarOptions(free=free, camera_model=camera_model, bundle=not no_bundle)
+    options = PlanarOptions(free=free, camera_model=camera_model, bundle=not no_bundle, weighting=weighting,
+                            homography_distortion=lens_distortion)
     progress = _Progress(progress_enabled(ctx) and click.get_text_stream("stderr").isatty())
     try:
         if database is not None:

@@ -28,8 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .cost import (CALIBRATION_NAMES, K_from_q, constraint_residuals, inverse_calibration, planar_cost,
-                   residuals_and_jacobian, weights)
+from .cost import CALIBRATION_NAMES, K_from_q, inverse_calibration, residuals_and_jacobian
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -149,13 +148,13 @@ def _prior(q: np.ndarray, free_idx: np.ndarray, q_prior: np.ndarray, eps: float,
     return np.array(rows), np.array(jac).reshape(len(rows), len(free_idx))
 
 
-def _fixed_weight_cost(H, x, y, q, w1, w2, free_idx, q_prior, eps, options) -> float:
+def _fixed_weight_cost(H, x, y, q, W, free_idx, q_prior, eps, options) -> float:
     CH = inverse_calibration(K_from_q(q)) @ H
     u, v = CH @ x, CH @ y
-    e1 = 0.5 * (np.einsum("ma,ma->m", u, u) - np.einsum("ma,ma->m", v, v))
-    e2 = np.einsum("ma,ma->m", u, v)
+    e = np.stack([0.5 * (np.einsum("ma,ma->m", u, u) - np.einsum("ma,ma->m", v, v)), np.einsum("ma,ma->m", u, v)], 1)
+    r = (W @ e[:, :, None])[..., 0]
     rp, _ = _prior(q, free_idx, q_prior, eps, options)
-    return float(w1 @ (e1 * e1) + w2 @ (e2 * e2) + rp @ rp)
+    return float(np.sum(r * r) + rp @ rp)
 
 
 def autocalibrate(
@@ -168,6 +167,7 @@ def autocalibrate(
     noise_variance: float = 0.0,
     image_weights: np.ndarray | None = None,
     q_prior: np.ndarray | None = None,
+    H_covariance: np.ndarray | None = None,
     options: AutocalibrationOptions = AutocalibrationOptions(),
 ) -> AutocalibrationFit:
     """Minimise eq. (12) over (x, y) and the free calibration parameters.
@@ -184,6 +184,10 @@ def autocalibrate(
     noise_variance : eps, the variance of the entries of H; scales the priors.
     image_weights : (m,) factors ``eps / eps_i`` of each image's terms.
     q_prior : (5,) centre of the priors (default 0: the nominal calibration).
+    H_covariance : (m,9,9) optional covariances of the entries of each H (at
+        its scale): the constraints are then whitened by their propagated
+        covariance in full instead of the diagonal i.i.d. weights of (12)
+        (see :func:`selfcal_cli.planar.cost.whitening`); needs ``noise_variance``.
     """
     H = np.asarray(H, dtype=float)
     if H.ndim != 3 or H.shape[1:] != (3, 3):
@@ -213,16 +217,16 @@ def autocalibrate(
 
     def linearise(x, y, q):
         B = tangent_basis(x, y)
-        w1, w2, r, Jz, Jq = residuals_and_jacobian(H, x, y, q, rho)
+        W, r, Jz, Jq = residuals_and_jacobian(H, x, y, q, rho, H_covariance, eps if eps > 0 else 1.0)
         rp, Jp = _prior(q, free_idx, q_prior, eps, options)
         J = np.zeros((len(r) + len(rp), 4 + len(free_idx)))
         J[: len(r), :4] = Jz @ B
         J[: len(r), 4:] = Jq[:, free_idx]
         J[len(r):, 4:] = Jp
-        return B, w1, w2, np.concatenate([r, rp]), J
+        return B, W, np.concatenate([r, rp]), J
 
     for it in range(1, options.max_iterations + 1):
-        B, w1, w2, r, J = linearise(x, y, q)
+        B, W, r, J = linearise(x, y, q)
         cost = float(r @ r)
         g, N = J.T @ r, J.T @ J
         diag = np.maximum(np.diag(N), options.min_diagonal * max(np.max(np.diag(N)), np.finfo(float).tiny))
@@ -243,7 +247,7 @@ def autocalibrate(
             x_t, y_t = gauge_fix(z[:3], z[3:])
             q_t = q.copy()
             q_t[free_idx] += delta[4:]
-            cost_t = _fixed_weight_cost(H, x_t, y_t, q_t, w1, w2, free_idx, q_prior, eps, options)
+            cost_t = _fixed_weight_cost(H, x_t, y_t, q_t, W, free_idx, q_prior, eps, options)
             if cost_t <= cost:
                 break
             lam *= 10.0
@@ -262,17 +266,15 @@ def autocalibrate(
             converged, reason = True, "cost stalled"
             break
 
-    _, _, _, r, J = linearise(x, y, q)
+    _, _, r, J = linearise(x, y, q)
     try:
         cov = np.linalg.inv(J.T @ J)[4:, 4:]
     except np.linalg.LinAlgError:
         cov = np.full((len(free_idx), len(free_idx)), np.inf)
     K = K_from_q(q)
     rp, _ = _prior(q, free_idx, q_prior, eps, options)
-    w1, w2 = weights(H, x, y, K)
-    e = constraint_residuals(H, x, y, K)
-    residuals = np.sqrt(rho)[:, None] * np.stack([np.sqrt(w1) * e[:, 0], np.sqrt(w2) * e[:, 1]], axis=1)
+    residuals = r[: 2 * m].reshape(m, 2)
     return AutocalibrationFit(
-        q=q, K=K, x=x, y=y, free=free, cost=planar_cost(H, x, y, K, rho), prior_cost=float(rp @ rp),
+        q=q, K=K, x=x, y=y, free=free, cost=float(np.sum(residuals**2)), prior_cost=float(rp @ rp),
         iterations=it, converged=converged, stop_reason=reason, q_covariance_unit=cov, residuals=residuals,
     )

@@ -136,22 +136,63 @@ def batched_cost(H: np.ndarray, x: np.ndarray, y: np.ndarray, K: np.ndarray) -> 
     return np.sum(e1**2 / np.maximum(xx * a2 + yy * b2, tiny) + e2**2 / np.maximum(xx * b2 + yy * a2, tiny), axis=1)
 
 
+def whitening(H: np.ndarray, x: np.ndarray, y: np.ndarray, K: np.ndarray, rho: np.ndarray,
+              H_covariance: np.ndarray | None = None, noise_variance: float = 1.0) -> np.ndarray:
+    """Whitening matrices W (m,2,2) of the constraint pairs ``(e1, e2)`` at the current estimate.
+
+    Without ``H_covariance`` this is Triggs' diagonal weighting of eq. (12),
+    ``W = diag(sqrt(rho w1), sqrt(rho w2))`` (the i.i.d. model of §3, the
+    off-diagonal term dropped). With the covariances Sigma_i (m,9,9) of the
+    entries of each H_i (row-major), the first-order covariance of the pair,
+    ``V_i = G_i Sigma_i G_i^T`` with ``G_i = d(e1, e2)/dH_i``, is used in full:
+    ``W_i = sqrt(eps) L_i^{-1}`` (``V_i = L_i L_i^T``), so that ``W e`` has
+    covariance ``eps I`` as the terms of (12) do (same units for the priors).
+    """
+    C = inverse_calibration(K)
+    CH = C @ H
+    u, v = CH @ x, CH @ y
+    a, b = u @ C, v @ C  # rows (C^T u)^T, (C^T v)^T
+    m = len(H)
+    W = np.zeros((m, 2, 2))
+    tiny = np.finfo(float).tiny
+    if H_covariance is None:
+        xx, yy = x @ x, y @ y
+        a2, b2 = np.einsum("ma,ma->m", a, a), np.einsum("ma,ma->m", b, b)
+        W[:, 0, 0] = np.sqrt(rho / np.maximum(xx * a2 + yy * b2, tiny))
+        W[:, 1, 1] = np.sqrt(rho / np.maximum(xx * b2 + yy * a2, tiny))
+        return W
+    # d e1 / dH_ab = a_a x_b - b_a y_b ;  d e2 / dH_ab = b_a x_b + a_a y_b
+    G = np.stack([(a[:, :, None] * x - b[:, :, None] * y).reshape(m, 9),
+                  (b[:, :, None] * x + a[:, :, None] * y).reshape(m, 9)], axis=1)
+    V = G @ H_covariance @ np.swapaxes(G, 1, 2) / rho[:, None, None]
+    l11 = np.sqrt(np.maximum(V[:, 0, 0], tiny))
+    l21 = V[:, 1, 0] / l11
+    l22 = np.sqrt(np.maximum(V[:, 1, 1] - l21 * l21, tiny))
+    se = np.sqrt(noise_variance)
+    W[:, 0, 0] = se / l11
+    W[:, 1, 0] = -se * l21 / (l11 * l22)
+    W[:, 1, 1] = se / l22
+    return W
+
+
 def residuals_and_jacobian(
-    H: np.ndarray, x: np.ndarray, y: np.ndarray, q: np.ndarray, rho: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Weights of (12) at the current estimate, and the weighted residuals and
-    their derivatives with those weights held fixed (self-consistent
-    reweighting, §3).
+    H: np.ndarray, x: np.ndarray, y: np.ndarray, q: np.ndarray, rho: np.ndarray,
+    H_covariance: np.ndarray | None = None, noise_variance: float = 1.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Whitening of the constraints at the current estimate, and the whitened
+    residuals and their derivatives with that whitening held fixed
+    (self-consistent reweighting, §3).
 
     Parameters
     ----------
     H : (m,3,3).  x, y : (3,).  q : (5,) ``(log f, log a, s, u0, v0)``.
     rho : (m,) per-image factors of the weights.
+    H_covariance, noise_variance : see :func:`whitening` (None: eq. (12)).
 
     Returns
     -------
-    w1, w2 : (m,) the weights ``rho / denominators`` of (12).
-    r : (2m,) residuals ``sqrt(w1) e1, sqrt(w2) e2`` interleaved per image.
+    W : (m,2,2) the whitening (diagonal for eq. (12)).
+    r : (2m,) residuals ``W_i (e1, e2)_i`` interleaved per image.
     J_z : (2m,6) derivatives with respect to the stacked basis ``z = (x, y)``.
     J_q : (2m,5) derivatives with respect to q.
     """
@@ -159,11 +200,7 @@ def residuals_and_jacobian(
     C = inverse_calibration(K)
     CH = C @ H  # (m,3,3)
     u, v = CH @ x, CH @ y  # (m,3)
-    a2, b2 = np.einsum("ma,ma->m", u @ C, u @ C), np.einsum("ma,ma->m", v @ C, v @ C)
-    xx, yy = x @ x, y @ y
-    tiny = np.finfo(float).tiny
-    w1 = rho / np.maximum(xx * a2 + yy * b2, tiny)
-    w2 = rho / np.maximum(xx * b2 + yy * a2, tiny)
+    W = whitening(H, x, y, K, rho, H_covariance, noise_variance)
     m = len(H)
     e1 = 0.5 * (np.einsum("ma,ma->m", u, u) - np.einsum("ma,ma->m", v, v))
     e2 = np.einsum("ma,ma->m", u, v)
@@ -179,7 +216,6 @@ def residuals_and_jacobian(
     dv = np.tensordot(v, M, axes=([1], [2]))
     J[:, 0, 6:] = (du @ u[:, :, None])[..., 0] - (dv @ v[:, :, None])[..., 0]
     J[:, 1, 6:] = (du @ v[:, :, None])[..., 0] + (dv @ u[:, :, None])[..., 0]
-    sw = np.sqrt(np.stack([w1, w2], axis=1))  # (m,2)
-    r = (sw * np.stack([e1, e2], axis=1)).reshape(-1)
-    J = (J * sw[..., None]).reshape(2 * m, 11)
-    return w1, w2, r, J[:, :6], J[:, 6:]
+    r = (W @ np.stack([e1, e2], axis=1)[:, :, None]).reshape(-1)
+    J = (W @ J).reshape(2 * m, 11)
+    return W, r, J[:, :6], J[:, 6:]

@@ -235,6 +235,21 @@ def homography_noise_variance(H: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> 
     return sigma2 * float(np.trace(np.linalg.pinv(J.T @ J, rcond=1e-12, hermitian=True))) / 8.0
 
 
+def homography_covariance(H: np.ndarray, x1: np.ndarray, x2: np.ndarray, *, fd_step: float = 1e-6) -> np.ndarray:
+    """First-order covariance (9,9) of the entries of H (row-major, at H's own scale) fitted to
+    x1 -> x2 (N,2) by the Sampson error: ``sigma^2 B (J^T J)^{-1} B^T`` on the tangent of the
+    unit sphere (the scale of H is not estimated), sigma^2 from the residuals."""
+    scale = np.linalg.norm(H)
+    h = np.asarray(H, float).ravel() / scale
+    B = orthonormal_complement(h)
+    rb = sampson_residuals(np.concatenate([h + fd_step * B.T, h - fd_step * B.T]), x1, x2)
+    J = ((rb[:8] - rb[8:]) / (2.0 * fd_step)).T
+    r = sampson_residuals(h, x1, x2)
+    sigma2 = float(r @ r) / max(len(r) - 8, 1)
+    cov = sigma2 * B @ np.linalg.pinv(J.T @ J, rcond=1e-12, hermitian=True) @ B.T
+    return cov * scale**2
+
+
 def standardised_key_homographies(H_pixels: np.ndarray, standardisation: Standardisation,
                                   key_point: np.ndarray) -> np.ndarray:
     """``T H T^{-1}`` for H (m,3,3) in pixels, normalised to s_2 = 1 and signed so

@@ -182,6 +182,7 @@ def calibrate_with_search(
     q_start: np.ndarray | None = None,
     noise_variance: float = 0.0,
     image_weights: np.ndarray | None = None,
+    H_covariance: np.ndarray | None = None,
     options: InitialisationOptions = InitialisationOptions(),
     fit_options: AutocalibrationOptions = AutocalibrationOptions(),
     search: bool = True,
@@ -194,9 +195,12 @@ def calibrate_with_search(
     free : free calibration parameters.
     q_start : (5,) start and fixed values of ``(log f, log a, s, u0, v0)`` (default nominal 0).
     search : run the focal search and two-phase starts (else the default start only).
+    H_covariance : (m,9,9) optional covariances of the H entries: whiten the
+        constraints by their propagated covariance instead of eq. (12)'s weights.
     """
     q0 = np.zeros(5) if q_start is None else np.asarray(q_start, float)
-    kw = dict(noise_variance=noise_variance, image_weights=image_weights, options=fit_options)
+    kw = dict(noise_variance=noise_variance, image_weights=image_weights, H_covariance=H_covariance,
+              options=fit_options)
     e1, e2 = np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
     starts = [("default", e1, e2, q0)]
     cands: list[FocalCandidate] = []

@@ -26,7 +26,8 @@ from .autocalibration import default_free_parameters, min_views_for
 from .bundle import INTRINSIC_NAMES, PlaneBundleOptions, PlaneBundleState, bundle_adjust_plane, project_plane_points
 from .camera_model import (MODEL_DISTORTION, colmap_intrinsics, pixel_calibration, pixel_calibration_std,
                            resolve_camera_model)
-from .homographies import choose_key_view, fit_homography, homography_noise_variance, standardised_key_homographies
+from .homographies import (choose_key_view, fit_homography, homography_covariance, homography_noise_variance,
+                           standardised_key_homographies)
 from .distortion import colmap_distortion_from_undistortion, fit_homographies_with_distortion, undistort
 from .initialisation import calibrate_with_search
 from .inputs import PlanarInput
@@ -113,8 +114,9 @@ def run_homographies(inp: PlanarInput, options: PlanarOptions, *, rng: np.random
     H = standardised_key_homographies(np.array(Hs), std, key_point)
     eps = np.array([homography_noise_variance(H[k], a, b) for k, (a, b) in enumerate(pairs, 1)])
     eps = np.concatenate([[eps.mean()], eps])
+    cov = np.stack([eps[0] * np.eye(9)] + [homography_covariance(H[k], a, b) for k, (a, b) in enumerate(pairs, 1)])
     return HomographyStage(tracks=tracks, key=key, views=np.array(views), H_pixels=np.array(Hs), H=H,
-                           noise_variance=eps, key_point=key_point, observation_ok=ok, undistortion=c,
+                           noise_variance=eps, H_covariance=cov, key_point=key_point, observation_ok=ok, undistortion=c,
                            distortion=distortion_report, per_view=per_view,
                            dropped=dropped, seconds=time.perf_counter() - t0)
 
@@ -137,8 +139,13 @@ def run_autocalibration(hom: HomographyStage, inp: PlanarInput, options: PlanarO
             f"(Triggs: m >= ceil((n + 4) / 2)); add views or free fewer parameters with --free"
         )
     eps = float(hom.noise_variance.mean())
+    if options.weighting not in ("triggs", "propagated"):
+        raise ValueError(f"{options.weighting=} but expected 'triggs' or 'propagated'.")
+    # Noise-free data have no covariance to whiten by; eq. (12) is exact there.
+    propagated = options.weighting == "propagated" and eps > 0 and np.all(np.linalg.eigvalsh(hom.H_covariance)[:, -1] > 0)
     search = calibrate_with_search(hom.H, free, noise_variance=eps, options=options.initialisation,
-                                   fit_options=options.autocalibration, search=options.search)
+                                   fit_options=options.autocalibration, search=options.search,
+                                   H_covariance=hom.H_covariance if propagated else None)
     fit = search.fit
     theta = fit.q
     cov = np.zeros((5, 5))
@@ -157,7 +164,8 @@ def run_autocalibration(hom: HomographyStage, inp: PlanarInput, options: PlanarO
     return AutocalibrationStage(
         free=free, free_is_default=options.free is None, fit=fit, chosen_start=search.chosen, attempts=attempts,
         calibration=calib, calibration_std=calib_std, angular_spread_deg=search.angular_spread_deg,
-        noise_variance=eps, warnings=tuple(warnings), seconds=time.perf_counter() - t0,
+        noise_variance=eps, weighting="propagated" if propagated else "triggs", warnings=tuple(warnings),
+        seconds=time.perf_counter() - t0,
     )
 
 

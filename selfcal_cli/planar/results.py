@@ -22,6 +22,7 @@ class PlanarOptions:
     camera_model: str = "auto"
     bundle: bool = True  # the final distortion-aware bundle adjustment
     search: bool = True  # the §4 initialisation search (else the default start only)
+    weighting: str = "triggs"  # "triggs": eq. (12); "propagated": whiten by the propagated covariance of each H
     homography_distortion: str = "auto"  # "on", "off" or "auto": fit one radial undistortion with the homographies
     # "auto" keeps the undistortion when its likelihood ratio per non-key view exceeds this. The key view's
     # noise is shared by every pair, so the ratio is not chi-square(2); without distortion (§5 scenes) it is
@@ -47,6 +48,7 @@ class HomographyStage:
     H_pixels: np.ndarray
     H: np.ndarray
     noise_variance: np.ndarray
+    H_covariance: np.ndarray  # (m,9,9) of the standardised H entries (the key view: eps I)
     key_point: np.ndarray
     observation_ok: np.ndarray  # (M,) bool over tracks.observations: not an H outlier
     undistortion: np.ndarray  # (2,) (c1, c2) of distortion.undistort, zeros when not fitted
@@ -71,6 +73,7 @@ class AutocalibrationStage:
     calibration_std: dict[str, float]
     angular_spread_deg: float
     noise_variance: float
+    weighting: str
     warnings: tuple[str, ...]
     seconds: float
 
@@ -82,6 +85,7 @@ class AutocalibrationStage:
             "iterations": self.fit.iterations, "converged": self.fit.converged, "stop_reason": self.fit.stop_reason,
             "chosen_start": self.chosen_start, "attempts": self.attempts,
             "angular_spread_deg": self.angular_spread_deg, "noise_variance_H": self.noise_variance,
+            "weighting": self.weighting,
             "seconds": self.seconds,
         }
 
