@@ -144,9 +144,9 @@ def plot(panel, xs, results, xlabel, path, starts_fail=("default",)):
     styles = {"all 5 free": "-o", "f only": "--s"}
     for mode in MODES:
         ax1.plot(xs, [100 * r[mode]["default"]["rms"] for r in results], styles[mode], label=f"{mode}")
-        if "ml_floor" in results[0][mode]:
-            ax1.plot(xs, [100 * r[mode]["ml_floor"]["rms"] for r in results], ":", color="grey",
-                     label=f"{mode}: ML floor")
+        if "ml_floor" in results[0][mode] and mode == "all 5 free":  # f only: the fixed parameters bias both
+            ax1.plot(xs, [100 * r[mode]["ml_floor"]["rms"] for r in results], ":", color="C0",
+                     label=f"{mode}: ML floor (BA from the truth)")
         for start in starts_fail:
             ax2.plot(xs, [100 * r[mode][start]["failure_rate"] for r in results], styles[mode] if start == "default"
                      else "-", label=f"{mode}, {start} start" if len(starts_fail) > 1 else mode)
@@ -177,7 +177,19 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=200)
     ap.add_argument("--target-trials", type=int, default=1000)
     ap.add_argument("--no-docs", action="store_true")
+    ap.add_argument("--replot", type=Path, default=None, help="only redraw the plots from a planar_fig1.json")
     args = ap.parse_args()
+    if args.replot is not None:
+        data = json.loads(args.replot.read_text())
+        img = ROOT / "docs" / "img"
+        for key, name, label, file, starts in (
+                ("noise", "vs noise (10 views, 30 deg)", "image noise (px)", "noise", ("default",)),
+                ("views", "vs number of images (1 px, 30 deg)", "number of images", "images",
+                 ("default", "search", "2-phase", "selfcal")),
+                ("spread", "vs angular spread (1 px, 10 views)", "angular spread sigma (deg)", "spread", ("default",))):
+            xs = [float(k) for k in data[key]]
+            plot(name, xs, list(data[key].values()), label, img / f"planar_fig1_{file}.png", starts_fail=starts)
+        return
     out_dir = Path(tempfile.gettempdir()) / "selfcal_benchmarks"
     out_dir.mkdir(exist_ok=True)
     img = ROOT / "docs" / "img"
