@@ -100,7 +100,8 @@ def markdown(results: list[dict], args) -> str:
         f"medians; machine: {os.cpu_count()} cores shared with other developers' work (timings are indicative).",
         "",
         "| camera | observations | `selfcal euclidean --camera-model " + args.camera_model + "` s (whole command) "
-        "| `pycolmap.incremental_mapping` s | ratio selfcal/COLMAP | selfcal focal err | COLMAP focal err | points selfcal / COLMAP |",
+        "| `pycolmap.incremental_mapping` s | ratio selfcal/COLMAP | selfcal focal err (model / full K) | COLMAP focal err "
+        "| points selfcal / COLMAP |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
@@ -108,7 +109,8 @@ def markdown(results: list[dict], args) -> str:
         col = r0["colmap_K_errors"]
         lines.append(
             f"| {r['camera']} | {r['observations']} | {r['selfcal_seconds']:.1f} | {r['colmap_seconds']:.1f} | "
-            f"**{r['ratio']:.2f}** | {r0['selfcal_model_K_errors']['focal_rel']:.1e} | "
+            f"**{r['ratio']:.2f}** | {r0['selfcal_model_K_errors']['focal_rel']:.1e} / "
+            f"{r0['selfcal_full_K_errors']['focal_rel']:.1e} | "
             f"{'–' if col is None else format(col['focal_rel'], '.1e')} | {r0['selfcal_points']} / {r0['colmap_points']} |"
         )
     lines += ["", "selfcal per stage (report.json `stages.*.seconds`):", "",
@@ -129,7 +131,14 @@ def main(argv=None) -> None:
     ap.add_argument("--camera-model", default="SIMPLE_RADIAL")
     ap.add_argument("--cameras", nargs="+", default=list(CAMERAS), choices=list(CAMERAS))
     ap.add_argument("--no-docs", action="store_true")
+    ap.add_argument("--from-results", type=Path, default=None, help="re-write the table from a saved JSON")
     args = ap.parse_args(argv)
+    if args.from_results:
+        saved = json.loads(args.from_results.read_text())
+        args.views, args.points = saved["views"], saved["points"]
+        args.repeats = len(saved["results"][0]["runs"])
+        replace_section(DOCS / "hartley.md", "speed", markdown(saved["results"], args))
+        return
     with tempfile.TemporaryDirectory(prefix="bench_speed_") as tmp:
         results = [race(camera, args, Path(tmp)) for camera in args.cameras]
     table = markdown(results, args)
