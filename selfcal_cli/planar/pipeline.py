@@ -88,7 +88,8 @@ def run_homographies(inp: PlanarInput, options: PlanarOptions, *, rng: np.random
         if poor_support and poor_support >= len(dropped) / 2:
             raise DegenerateConfigurationError(
                 f"only {len(views)} of {V} views support a homography with the key view {names[key]} ({detail}); "
-                "the images do not show one dominant plane"
+                "the images do not show one dominant plane (or their matches are unreliable, e.g. on a repetitive "
+                "pattern: try --corners chessboard)"
             )
         raise NotEnoughViewsError(f"only {len(views)} of {V} views of the plane are usable ({detail}); "
                                   "planar autocalibration needs at least 3")
