@@ -1,0 +1,304 @@
+"""SIFT features and verified matches of an image folder, written by pycolmap on the CPU.
+
+The database is COLMAP's own (``PROJECT_DIR/database.db``, written by
+``pycolmap.extract_features`` and ``pycolmap.match_exhaustive`` /
+``match_sequential``), so every later stage and COLMAP itself read the same
+file. Images are grouped by size, one camera per group (COLMAP's
+``CameraMode.SINGLE`` per group): one camera has one size. A group with too
+few images for self-calibration is reported and not extracted. Files that
+OpenCV cannot decode are skipped with a warning before COLMAP sees them, so
+COLMAP is only ever given an explicit list of readable images. Keypoints
+in the database are in COLMAP's pixel convention (centre of the top-left
+pixel at (0.5, 0.5)), also with ``max_image_size`` (COLMAP rescales them to
+the full image).
+
+pycolmap offers no per-image callbacks, so progress is reported per chunk
+of images during extraction and per stage during matching.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+import time
+from collections.abc import Callable, Iterator
+from contextlib import closing, contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError, NotEnoughViewsError
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".webp")
+MATCHERS = ("auto", "exhaustive", "sequential")
+Progress = Callable[[str, int, int], None]
+
+
+@dataclass(frozen=True, kw_only=True)
+class FeatureOptions:
+    """Extraction and matching settings (COLMAP's defaults unless named here)."""
+
+    matcher: str = "auto"  # "auto": exhaustive up to ``exhaustive_max_images`` images, sequential above
+    exhaustive_max_images: int = 100
+    sequential_overlap: int = 10  # each image is matched with this many next ones (and quadratic further ones)
+    max_image_size: int = 1600  # longest side (px) at which SIFT runs; keypoints are rescaled to full size
+    max_num_features: int = 8192
+    camera_model: str = "SIMPLE_RADIAL"  # camera written at extraction (COLMAP's default prior f = 1.2 max(w, h))
+    min_group_size: int = 3  # images of one size needed for a camera group (self-calibration needs 3 views)
+    chunk_size: int = 8  # images per extraction call: the progress granularity
+    num_threads: int = -1  # -1: all cores
+    colmap_log: bool = False  # let COLMAP's glog output through (the CLI's -v)
+
+
+@dataclass(frozen=True)
+class ImageGroup:
+    """Images of one size; ``camera_id`` is the database camera (None when not extracted)."""
+
+    width: int
+    height: int
+    names: tuple[str, ...]
+    camera_id: int | None = None
+
+
+@dataclass(frozen=True)
+class FeatureResult:
+    """What the feature stage wrote into ``database_path`` and what it skipped."""
+
+    database_path: Path
+    groups: tuple[ImageGroup, ...]
+    skipped_groups: tuple[ImageGroup, ...]
+    unreadable: tuple[str, ...]
+    matcher: str
+    num_images: int
+    num_keypoints: int
+    keypoints_per_image: dict[str, int]
+    num_pairs_matched: int
+    num_verified_pairs: int
+    scan_seconds: float
+    extraction_seconds: float
+    matching_seconds: float
+    warnings: tuple[str, ...] = field(default_factory=tuple)
+
+    def report(self) -> dict:
+        kp = np.array(list(self.keypoints_per_image.values()) or [0])
+        return {
+            "matcher": self.matcher,
+            "num_images": self.num_images,
+            "camera_groups": [{"width": g.width, "height": g.height, "num_images": len(g.names),
+                               "camera_id": g.camera_id} for g in self.groups],
+            "skipped_groups": [{"width": g.width, "height": g.height, "images": list(g.names)}
+                               for g in self.skipped_groups],
+            "unreadable": list(self.unreadable),
+            "num_keypoints": self.num_keypoints,
+            "keypoints_per_image": {"min": int(kp.min()), "median": float(np.median(kp)), "max": int(kp.max())},
+            "num_pairs_matched": self.num_pairs_matched,
+            "num_verified_pairs": self.num_verified_pairs,
+            "seconds": {"scan": self.scan_seconds, "extraction": self.extraction_seconds,
+                        "matching": self.matching_seconds},
+        }
+
+
+def list_image_files(image_dir: str | Path) -> list[Path]:
+    """Image files directly inside ``image_dir`` (by suffix, sorted by name; sub-folders are not searched).
+
+    Raises
+    ------
+    InputError
+        The folder does not exist, is a file, or holds no image files.
+    """
+    image_dir = Path(image_dir)
+    if not image_dir.exists():
+        raise InputError(f"image folder not found: {image_dir}")
+    if not image_dir.is_dir():
+        raise InputError(f"{image_dir} is a file; give the folder that holds the images")
+    files = sorted(p for p in image_dir.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES
+                   and not p.name.startswith("."))
+    if not files:
+        raise InputError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {image_dir}")
+    return files
+
+
+def scan_images(files: list[Path]) -> tuple[dict[tuple[int, int], list[str]], list[str]]:
+    """Sizes (w, h) -> names of the files OpenCV decodes, and the names of the others.
+
+    The EXIF orientation is ignored, as COLMAP ignores it, so that the size
+    is the one COLMAP will see.
+    """
+    import cv2
+
+    groups: dict[tuple[int, int], list[str]] = {}
+    unreadable = []
+    for f in files:
+        try:
+            img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)
+        except cv2.error:
+            img = None
+        if img is None or img.size == 0:
+            unreadable.append(f.name)
+            continue
+        groups.setdefault((int(img.shape[1]), int(img.shape[0])), []).append(f.name)
+    return groups, unreadable
+
+
+@contextmanager
+def colmap_logging(verbose: bool) -> Iterator[None]:
+    """COLMAP's glog output: everything with ``verbose``, errors only otherwise (restored after)."""
+    import pycolmap
+
+    old = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = 0 if verbose else 2
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = old
+
+
+def _max_camera_id(database_path: Path) -> int:
+    with closing(sqlite3.connect(database_path)) as conn:
+        row = conn.execute("SELECT max(camera_id) FROM cameras").fetchone()
+    return int(row[0]) if row and row[0] is not None else 0
+
+
+def _extract_group(database_path: Path, image_dir: Path, group: ImageGroup, options: FeatureOptions,
+                   done: int, total: int, progress: Progress | None) -> tuple[ImageGroup, int]:
+    """Extract one size group in chunks, all images on one new camera."""
+    import pycolmap
+
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = int(options.max_image_size)
+    extraction.num_threads = int(options.num_threads)
+    extraction.sift.max_num_features = int(options.max_num_features)
+    camera_id = None
+    names = list(group.names)
+    for start in range(0, len(names), max(1, options.chunk_size)):
+        chunk = names[start:start + max(1, options.chunk_size)]
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = options.camera_model
+        if camera_id is not None:
+            reader.existing_camera_id = camera_id
+        before = _max_camera_id(database_path) if database_path.exists() else 0
+        pycolmap.extract_features(database_path, image_dir, image_names=chunk, camera_mode=pycolmap.CameraMode.SINGLE,
+                                  reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
+        if camera_id is None and _max_camera_id(database_path) > before:
+            camera_id = _max_camera_id(database_path)
+        done += len(chunk)
+        if progress:
+            progress("extracting features", done, total)
+    return ImageGroup(group.width, group.height, group.names, camera_id), done
+
+
+def _database_counts(database_path: Path) -> tuple[dict[str, int], int, int]:
+    """Keypoints per image name, pairs with raw matches, pairs with verified inliers."""
+    with closing(sqlite3.connect(database_path)) as conn:
+        kp = dict(conn.execute(
+            "SELECT images.name, COALESCE(keypoints.rows, 0) FROM images "
+            "LEFT JOIN keypoints ON images.image_id = keypoints.image_id").fetchall())
+        matched = conn.execute("SELECT count(*) FROM matches WHERE rows > 0").fetchone()[0]
+        verified = conn.execute("SELECT count(*) FROM two_view_geometries WHERE rows > 0").fetchone()[0]
+    return {k: int(v) for k, v in kp.items()}, int(matched), int(verified)
+
+
+def _match(database_path: Path, matcher: str, options: FeatureOptions, rng: np.random.Generator) -> None:
+    import pycolmap
+
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = int(options.num_threads)
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = int(rng.integers(0, 2**31 - 1))
+    if matcher == "exhaustive":
+        pycolmap.match_exhaustive(database_path, matching_options=matching, verification_options=verification,
+                                  device=pycolmap.Device.cpu)
+    else:
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = int(options.sequential_overlap)
+        pycolmap.match_sequential(database_path, matching_options=matching, pairing_options=pairing,
+                                  verification_options=verification, device=pycolmap.Device.cpu)
+
+
+def run_features(image_dir: str | Path, database_path: str | Path, options: FeatureOptions = FeatureOptions(), *,
+                 rng: np.random.Generator, progress: Progress | None = None) -> FeatureResult:
+    """Scan, group by size, extract SIFT and match into a new COLMAP database.
+
+    Parameters
+    ----------
+    image_dir : folder of the images (read only; COLMAP image names are file names in it).
+    database_path : the database to create (must not exist yet).
+    options : see :class:`FeatureOptions`.
+    rng : seeds COLMAP's RANSAC of the two-view verification.
+    progress : ``progress(label, done, total)``.
+
+    Raises
+    ------
+    InputError
+        No image files, the database exists, unknown matcher.
+    NotEnoughViewsError
+        Fewer than 3 readable images, or no size group with ``min_group_size`` images.
+    """
+    image_dir, database_path = Path(image_dir), Path(database_path)
+    if options.matcher not in MATCHERS:
+        raise InputError(f"matcher {options.matcher!r} is not one of {', '.join(MATCHERS)}")
+    if database_path.exists():
+        raise InputError(f"{database_path} already exists; the feature stage writes a new database")
+    t0 = time.perf_counter()
+    files = list_image_files(image_dir)
+    sizes, unreadable = scan_images(files)
+    warnings = [f"skipped {name}: not a readable image" for name in unreadable]
+    readable = sum(len(v) for v in sizes.values())
+    if readable < 3:
+        raise NotEnoughViewsError(
+            f"{image_dir} has {readable} readable image(s)" + (f" ({len(unreadable)} unreadable)" if unreadable else "")
+            + "; self-calibration needs at least 3 views of the scene")
+    groups, skipped = [], []
+    for (w, h), names in sorted(sizes.items(), key=lambda kv: (-len(kv[1]), kv[0])):
+        group = ImageGroup(w, h, tuple(names))
+        if len(names) >= options.min_group_size:
+            groups.append(group)
+        else:
+            skipped.append(group)
+            warnings.append(f"skipped {len(names)} image(s) of size {w}x{h} ({', '.join(names[:3])}"
+                            f"{', ...' if len(names) > 3 else ''}): a camera needs at least "
+                            f"{options.min_group_size} images of one size")
+    if not groups:
+        raise NotEnoughViewsError(
+            f"no image size in {image_dir} has {options.min_group_size} images (sizes: "
+            + ", ".join(f"{w}x{h} x{len(n)}" for (w, h), n in sorted(sizes.items()))
+            + "); one camera needs at least 3 views of one size")
+    scan_seconds = time.perf_counter() - t0
+
+    total = sum(len(g.names) for g in groups)
+    t1 = time.perf_counter()
+    database_path.parent.mkdir(parents=True, exist_ok=True)
+    done = 0
+    extracted = []
+    with colmap_logging(options.colmap_log):
+        for group in groups:
+            group, done = _extract_group(database_path, image_dir, group, options, done, total, progress)
+            extracted.append(group)
+        extraction_seconds = time.perf_counter() - t1
+        keypoints, _, _ = _database_counts(database_path)
+        missing = [n for g in extracted for n in g.names if n not in keypoints]
+        warnings += [f"skipped {name}: COLMAP could not read it" for name in missing]
+        empty = [n for n, k in keypoints.items() if k == 0]
+        warnings += [f"{name} has no SIFT features (a blank or featureless image)" for name in empty]
+        num_images = len(keypoints)
+        if num_images < 3:
+            raise NotEnoughViewsError(f"only {num_images} image(s) of {image_dir} could be read by COLMAP; "
+                                      "self-calibration needs at least 3")
+        matcher = options.matcher
+        if matcher == "auto":
+            matcher = "exhaustive" if num_images <= options.exhaustive_max_images else "sequential"
+        t2 = time.perf_counter()
+        if progress:
+            progress(f"matching ({matcher})", 0, 1)
+        _match(database_path, matcher, options, rng)
+        if progress:
+            progress(f"matching ({matcher})", 1, 1)
+        matching_seconds = time.perf_counter() - t2
+    keypoints, matched, verified = _database_counts(database_path)
+    return FeatureResult(
+        database_path=database_path, groups=tuple(extracted), skipped_groups=tuple(skipped),
+        unreadable=tuple(unreadable), matcher=matcher, num_images=num_images,
+        num_keypoints=int(sum(keypoints.values())), keypoints_per_image=keypoints, num_pairs_matched=matched,
+        num_verified_pairs=verified, scan_seconds=scan_seconds, extraction_seconds=extraction_seconds,
+        matching_seconds=matching_seconds, warnings=tuple(warnings),
+    )

@@ -1,0 +1,61 @@
+"""Put the calibrated camera into selfcal's own project database.
+
+``PROJECT_DIR/database.db`` is written by selfcal's feature stage, never a
+user's file, so it is updated here in place with sqlite3: the cameras of
+the calibrated images get the calibrated model and parameters and
+``prior_focal_length = 1``. COLMAP's mapper then starts from these
+intrinsics (and keeps them with ``--Mapper.ba_refine_focal_length 0
+--Mapper.ba_refine_principal_point 0 --Mapper.ba_refine_extra_params 0``).
+The ``cameras`` table is the same in COLMAP 3.8 and 4.x.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from contextlib import closing
+from pathlib import Path
+
+import numpy as np
+
+from ..io.database import CAMERA_MODEL_NAMES
+from ..io.model import colmap_camera_params
+from ..scene import Intrinsics
+
+MODEL_IDS = {name: model_id for model_id, name in CAMERA_MODEL_NAMES.items()}
+
+
+def write_calibrated_cameras(database_path: str | Path, camera_ids: list[int], intrinsics: Intrinsics) -> list[int]:
+    """Set ``camera_ids`` in ``database_path`` to ``intrinsics`` with the prior-focal flag.
+
+    Parameters
+    ----------
+    database_path : selfcal's project database (modified in place).
+    camera_ids : database cameras of the calibrated images.
+    intrinsics : a COLMAP model, or ``FULL_K`` (written as PINHOLE without its skew).
+
+    Returns
+    -------
+    The camera ids that were updated.
+
+    Raises
+    ------
+    ValueError
+        A camera id is not in the database, or its size differs from ``intrinsics``.
+    """
+    model, params = colmap_camera_params(intrinsics)
+    if model not in MODEL_IDS:
+        raise ValueError(f"{model=} is not a COLMAP camera model ({', '.join(MODEL_IDS)}).")
+    blob = np.ascontiguousarray(params, dtype=np.float64).tobytes()
+    updated = []
+    with closing(sqlite3.connect(database_path)) as conn, conn:
+        for camera_id in sorted({int(c) for c in camera_ids}):
+            row = conn.execute("SELECT width, height FROM cameras WHERE camera_id = ?", (camera_id,)).fetchone()
+            if row is None:
+                raise ValueError(f"camera {camera_id} is not in {database_path}.")
+            if (int(row[0]), int(row[1])) != (int(intrinsics.width), int(intrinsics.height)):
+                raise ValueError(f"camera {camera_id} is {row[0]}x{row[1]} but the calibration is for "
+                                 f"{intrinsics.width}x{intrinsics.height}.")
+            conn.execute("UPDATE cameras SET model = ?, params = ?, prior_focal_length = 1 WHERE camera_id = ?",
+                         (MODEL_IDS[model], blob, camera_id))
+            updated.append(camera_id)
+    return updated

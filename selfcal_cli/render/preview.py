@@ -1,0 +1,173 @@
+"""``preview.png``: the point cloud and the camera frusta, rendered offscreen with Open3D.
+
+Open3D's offscreen renderer (Filament) needs Vulkan or EGL, and where
+neither works it may abort the whole process, so the picture is always
+rendered by a child process::
+
+    python -m selfcal_cli.render.preview SCENE.npz OUTPUT.png --width W --height H
+
+The parent (:func:`render_preview`) writes the scene to a temporary
+``.npz``, runs the child with a timeout and turns any failure (no
+Vulkan/EGL, a crash, a missing open3d) into a warning: no picture, never a
+failed run. The child preloads libusb-1.0 from the ``libusb_package``
+wheel, which open3d's import needs.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+DEFAULT_SIZE = (960, 720)
+DEFAULT_TIMEOUT_S = 120.0
+
+
+@dataclass(frozen=True)
+class PreviewResult:
+    path: Path | None  # the PNG, None when nothing was rendered
+    warning: str | None
+    seconds: float
+
+
+def _child_command(scene_npz: Path, output_png: Path, width: int, height: int) -> list[str]:
+    return [sys.executable, "-m", "selfcal_cli.render.preview", str(scene_npz), str(output_png),
+            "--width", str(width), "--height", str(height)]
+
+
+def render_preview(X: np.ndarray, colors: np.ndarray | None, R: np.ndarray, t: np.ndarray, K: np.ndarray,
+                   image_size: tuple[int, int], output_png: str | Path, *, size: tuple[int, int] = DEFAULT_SIZE,
+                   timeout: float = DEFAULT_TIMEOUT_S) -> PreviewResult:
+    """Render points X (N,3) with colours (N,3) uint8 and cameras R (V,3,3), t (V,3) (cam_from_world).
+
+    ``K`` (3,3) and ``image_size`` (w, h) shape the frusta. Returns a
+    warning instead of raising whenever the child fails.
+    """
+    t0 = time.perf_counter()
+    output_png = Path(output_png)
+    X = np.asarray(X, float).reshape(-1, 3)
+    if colors is None:
+        colors = np.full((len(X), 3), 128, np.uint8)
+    with tempfile.TemporaryDirectory(prefix="selfcal-preview-") as tmp:
+        scene = Path(tmp) / "scene.npz"
+        np.savez(scene, X=X, colors=np.asarray(colors, np.uint8), R=np.asarray(R, float),
+                 t=np.asarray(t, float), K=np.asarray(K, float), image_size=np.asarray(image_size, int))
+        env = dict(os.environ)
+        env.setdefault("QT_QPA_PLATFORM", "offscreen")
+        try:
+            proc = subprocess.run(_child_command(scene, output_png, *size), capture_output=True, text=True,
+                                  timeout=timeout, env=env)
+        except subprocess.TimeoutExpired:
+            output_png.unlink(missing_ok=True)
+            return PreviewResult(None, f"no preview.png: the Open3D renderer did not finish within {timeout:g} s",
+                                 time.perf_counter() - t0)
+        except OSError as exc:
+            return PreviewResult(None, f"no preview.png: could not start the renderer ({exc})", time.perf_counter() - t0)
+    if proc.returncode != 0 or not output_png.is_file() or output_png.stat().st_size == 0:
+        output_png.unlink(missing_ok=True)
+        lines = [line.strip() for line in (proc.stderr + proc.stdout).splitlines() if line.strip()]
+        last = lines[-1][:200] if lines else "no output"
+        how = f"exit code {proc.returncode}" if proc.returncode >= 0 else f"killed by signal {-proc.returncode}"
+        return PreviewResult(None, f"no preview.png: offscreen rendering with Open3D failed ({how}: {last}); "
+                                   "it needs Vulkan or EGL (e.g. apt-get install libvulkan1 mesa-vulkan-drivers)",
+                             time.perf_counter() - t0)
+    return PreviewResult(output_png, None, time.perf_counter() - t0)
+
+
+def view_from_cameras(X: np.ndarray, R: np.ndarray, t: np.ndarray, *, fov_deg: float = 60.0):
+    """Eye, target and up vector that show the points and the cameras.
+
+    The target is the median point; "up" is minus the mean camera y axis
+    (COLMAP cameras look down +z with y pointing down in the image). Seen
+    from behind the cameras, or, when they surround the scene (a ring),
+    obliquely from above.
+    """
+    centres = -np.einsum("vji,vj->vi", R, t)
+    target = np.median(X, axis=0) if len(X) else centres.mean(axis=0)
+    radius = float(np.percentile(np.linalg.norm(X - target, axis=1), 90)) if len(X) else 1.0
+    up = -R[:, 1, :].mean(axis=0)
+    up = up / max(np.linalg.norm(up), 1e-12)
+    offsets = centres - target
+    reach = max(float(np.linalg.norm(offsets, axis=1).max()) if len(centres) else 0.0, radius, 1e-9)
+    d = offsets.mean(axis=0)
+    d = d - up * (d @ up)
+    if np.linalg.norm(d) < 0.3 * reach:  # cameras all around: look from above at 45 degrees
+        side = np.cross(up, [1.0, 0.0, 0.0])
+        if np.linalg.norm(side) < 0.1:
+            side = np.cross(up, [0.0, 1.0, 0.0])
+        d = side
+    d = d / np.linalg.norm(d)
+    distance = 1.05 * reach / np.tan(np.radians(fov_deg) / 2)
+    eye = target + distance * (0.8 * d + 0.6 * up)
+    return eye, target, up, reach
+
+
+def _render(scene_npz: Path, output_png: Path, width: int, height: int) -> None:
+    """The child: preload libusb, import open3d, draw and save (may abort the process; that is why it is one)."""
+    import ctypes
+
+    try:
+        import libusb_package
+
+        lib = libusb_package.get_library_path()
+        if lib is not None:
+            ctypes.CDLL(str(lib), mode=ctypes.RTLD_GLOBAL)
+    except (ImportError, OSError):
+        pass
+    import open3d as o3d
+
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    data = np.load(scene_npz)
+    X, colors, R, t, K = data["X"], data["colors"], data["R"], data["t"], data["K"]
+    w_img, h_img = (int(v) for v in data["image_size"])
+    finite = np.isfinite(X).all(axis=1)
+    X, colors = X[finite], colors[finite]
+    eye, target, up, reach = view_from_cameras(X, R, t)
+    renderer = o3d.visualization.rendering.OffscreenRenderer(width, height)
+    renderer.scene.set_background([1.0, 1.0, 1.0, 1.0])
+    points = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(X))
+    points.colors = o3d.utility.Vector3dVector(colors.astype(float) / 255.0)
+    material = o3d.visualization.rendering.MaterialRecord()
+    material.shader, material.point_size = "defaultUnlit", 4.0
+    renderer.scene.add_geometry("points", points, material)
+    lines = o3d.visualization.rendering.MaterialRecord()
+    lines.shader, lines.line_width = "unlitLine", 2.0
+    K_draw = np.array(K, float)
+    K_draw[0, 1] = 0.0  # Open3D's frustum has no skew
+    for v in range(len(R)):
+        extrinsic = np.eye(4)
+        extrinsic[:3, :3], extrinsic[:3, 3] = R[v], t[v]
+        frustum = o3d.geometry.LineSet.create_camera_visualization(w_img, h_img, K_draw, extrinsic, 0.12 * reach)
+        frustum.paint_uniform_color([0.85, 0.1, 0.1])
+        renderer.scene.add_geometry(f"camera{v}", frustum, lines)
+    renderer.setup_camera(60.0, target, eye, up)
+    image = renderer.render_to_image()
+    if not o3d.io.write_image(str(output_png), image):
+        raise RuntimeError(f"open3d could not write {output_png}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    parser = argparse.ArgumentParser(description="Render a selfcal scene (.npz) offscreen into a PNG (child process).")
+    parser.add_argument("scene_npz", type=Path)
+    parser.add_argument("output_png", type=Path)
+    parser.add_argument("--width", type=int, default=DEFAULT_SIZE[0])
+    parser.add_argument("--height", type=int, default=DEFAULT_SIZE[1])
+    args = parser.parse_args(argv)
+    try:
+        _render(args.scene_npz, args.output_png, args.width, args.height)
+    except Exception as exc:  # the parent only needs the reason, as its last line
+        print(f"{type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
