@@ -1,9 +1,11 @@
 """The list of subcommands, one module each."""
 
+from .batch import batch
 from .euclidean import euclidean
 from .evaluate import evaluate
 from .import_tracks import import_tracks
 from .planar import planar
+from .run import run
 from .simulate import simulate
 from . import simulate_planar  # noqa: F401,E402  (registers `selfcal simulate planar`)
 
@@ -11,4 +13,4 @@ from . import simulate_planar  # noqa: F401,E402  (registers `selfcal simulate p
 # own module (selfcal_cli/cli/simulate_planar.py: `simulate.add_command(planar)`);
 # import that module here, after `simulate`.
 
-COMMANDS = [euclidean, planar, simulate, evaluate, import_tracks]
+COMMANDS = [euclidean, planar, run, batch, simulate, evaluate, import_tracks]

@@ -84,27 +84,36 @@ def view_from_cameras(X: np.ndarray, R: np.ndarray, t: np.ndarray, *, fov_deg: f
     """Eye, target and up vector that show the points and the cameras.
 
     The target is the median point; "up" is minus the mean camera y axis
-    (COLMAP cameras look down +z with y pointing down in the image). Seen
-    from behind the cameras, or, when they surround the scene (a ring),
-    obliquely from above.
+    (COLMAP cameras look down +z with y pointing down in the image). The
+    view looks along the direction in which points and cameras spread least
+    (the normal of a plane, the axis of a ring), from the cameras' side and
+    tilted towards "up"; the sphere around points and cameras fills it.
     """
     centres = -np.einsum("vji,vj->vi", R, t)
-    target = np.median(X, axis=0) if len(X) else centres.mean(axis=0)
-    radius = float(np.percentile(np.linalg.norm(X - target, axis=1), 90)) if len(X) else 1.0
+    middle = np.median(X, axis=0) if len(X) else centres.mean(axis=0)
+    if len(X):
+        near = np.linalg.norm(X - middle, axis=1) <= np.percentile(np.linalg.norm(X - middle, axis=1), 95)
+        shown = np.vstack([X[near], centres])
+        # as many points as cameras for the spread, so that the cameras count as much as the points
+        balanced = np.vstack([X[near][:: max(1, int(near.sum()) // max(len(centres), 1))], centres])
+    else:
+        shown = balanced = centres
+    target = (shown.min(axis=0) + shown.max(axis=0)) / 2
+    reach = max(float(np.linalg.norm(shown - target, axis=1).max()), 1e-9)
     up = -R[:, 1, :].mean(axis=0)
     up = up / max(np.linalg.norm(up), 1e-12)
-    offsets = centres - target
-    reach = max(float(np.linalg.norm(offsets, axis=1).max()) if len(centres) else 0.0, radius, 1e-9)
-    d = offsets.mean(axis=0)
-    d = d - up * (d @ up)
-    if np.linalg.norm(d) < 0.3 * reach:  # cameras all around: look from above at 45 degrees
-        side = np.cross(up, [1.0, 0.0, 0.0])
-        if np.linalg.norm(side) < 0.1:
-            side = np.cross(up, [0.0, 1.0, 0.0])
-        d = side
+    # Look along the direction in which the points and cameras spread least, from the cameras' side.
+    _, _, Vt = np.linalg.svd(balanced - balanced.mean(axis=0), full_matrices=False)
+    d = Vt[-1] if len(Vt) == 3 else up
+    if d @ ((centres - middle).mean(axis=0) + 1e-9 * up) < 0:
+        d = -d
+    if abs(d @ up) > 0.95:  # seen from above: "up" in the picture is the largest spread
+        up = Vt[0] - d * (Vt[0] @ d)
+        up = up / np.linalg.norm(up)
+    d = d + 0.35 * (up - d * (d @ up))
     d = d / np.linalg.norm(d)
-    distance = 1.05 * reach / np.tan(np.radians(fov_deg) / 2)
-    eye = target + distance * (0.8 * d + 0.6 * up)
+    distance = 1.05 * reach / np.sin(np.radians(fov_deg) / 2)
+    eye = target + distance * d
     return eye, target, up, reach
 
 
@@ -131,6 +140,7 @@ def _render(scene_npz: Path, output_png: Path, width: int, height: int) -> None:
     eye, target, up, reach = view_from_cameras(X, R, t)
     renderer = o3d.visualization.rendering.OffscreenRenderer(width, height)
     renderer.scene.set_background([1.0, 1.0, 1.0, 1.0])
+    renderer.scene.view.set_post_processing(False)  # no tone mapping: white stays white
     points = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(X))
     points.colors = o3d.utility.Vector3dVector(colors.astype(float) / 255.0)
     material = o3d.visualization.rendering.MaterialRecord()

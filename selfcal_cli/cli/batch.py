@@ -1,0 +1,197 @@
+"""`selfcal batch ROOT --jobs N`: `selfcal run` on every image folder under ROOT, in parallel.
+
+Every folder under ROOT that directly holds image files is a dataset; its
+project is ``PROJECTS/<relative path, '/' -> '__'>`` (PROJECTS defaults to
+``ROOT/selfcal_projects``). Each dataset runs as its own ``selfcal run``
+process (a crash or a hang of one cannot take the others down), with its
+output in ``PROJECTS/<name>.log``. A failure is recorded and the batch
+carries on; a dataset whose ``report.json`` exists is skipped (resume)
+unless ``--overwrite``. The summary table goes to
+``ROOT/selfcal_summary.csv`` and ``ROOT/selfcal_summary.json``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+
+import click
+
+from .options import echo, overwrite_option, progress_enabled, seed_option, text_option
+from .run import run_options
+
+SUMMARY_NAME = "selfcal_summary"
+DEFAULT_PROJECTS = "selfcal_projects"
+CSV_COLUMNS = ("dataset", "status", "error", "scene", "decision_source", "camera_model", "fx", "fy", "cx", "cy",
+               "skew", "fx_std", "fy_std", "cx_std", "cy_std", "skew_std", "rms_px", "num_images",
+               "num_registered_images", "num_points", "num_warnings", "warnings", "seconds", "image_dir",
+               "project_dir")
+
+
+@dataclass(frozen=True)
+class Dataset:
+    name: str
+    image_dir: Path
+    project_dir: Path
+
+
+def _is_project(folder: Path) -> bool:
+    return (folder / "report.json").is_file() and (folder / "database.db").is_file()
+
+
+def find_datasets(root: Path, projects: Path) -> list[Dataset]:
+    """Folders under ``root`` (itself included) that directly hold image files; not hidden, not projects."""
+    from ..features.extract_match import IMAGE_SUFFIXES
+
+    root, projects = root.resolve(), projects.resolve()
+    found = []
+    for folder, dirs, files in os.walk(root):
+        here = Path(folder)
+        dirs[:] = sorted(d for d in dirs if not d.startswith(".") and (here / d).resolve() != projects
+                         and not _is_project(here / d))
+        if any(f.lower().endswith(IMAGE_SUFFIXES) and not f.startswith(".") for f in files):
+            rel = here.relative_to(root)
+            name = root.name if rel == Path(".") else "__".join(rel.parts)
+            found.append(Dataset(name, here, projects / name))
+    return found
+
+
+def _run_command(dataset: Dataset, run_args: list[str]) -> list[str]:
+    program = "import sys; from selfcal_cli.cli.main import cli; sys.exit(cli(prog_name='selfcal'))"
+    return [sys.executable, "-c", program, "run", str(dataset.image_dir), str(dataset.project_dir), *run_args]
+
+
+def _error_line(text: str) -> str:
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    errors = [line for line in lines if line.startswith("Error:")]
+    return (errors[-1] if errors else lines[-1] if lines else "no output")[:500]
+
+
+def run_dataset(dataset: Dataset, run_args: list[str], *, timeout: float | None) -> dict:
+    """One `selfcal run` subprocess; its status, error line and wall time (never raises)."""
+    t0 = time.perf_counter()
+    log = dataset.project_dir.parent / f"{dataset.name}.log"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        proc = subprocess.run(_run_command(dataset, run_args), capture_output=True, text=True, timeout=timeout)
+        log.write_text(proc.stdout + proc.stderr, encoding="utf-8")
+        status = "ok" if proc.returncode == 0 else "failed"
+        error = "" if proc.returncode == 0 else _error_line(proc.stderr or proc.stdout)
+    except subprocess.TimeoutExpired:
+        status, error = "failed", f"Error: timed out after {timeout:g} s"
+    return {"dataset": dataset.name, "status": status, "error": error, "wall_seconds": time.perf_counter() - t0}
+
+
+def summary_row(dataset: Dataset, outcome: dict) -> dict:
+    """One row of the summary: the run's outcome plus the figures of its report.json."""
+    row = {"dataset": dataset.name, "status": outcome["status"], "error": outcome.get("error", ""),
+           "image_dir": str(dataset.image_dir), "project_dir": str(dataset.project_dir),
+           "seconds": outcome.get("wall_seconds")}
+    report_path = dataset.project_dir / "report.json"
+    if outcome["status"] in ("ok", "resumed") and report_path.is_file():
+        report = json.loads(report_path.read_text(encoding="utf-8"))
+        c, s = report["calibration"], report.get("calibration_std", {})
+        row.update(scene=report["scene_type"]["pipeline_used"], decision_source=report["scene_type"]["source"],
+                   decision_reason=report["scene_type"]["reason"], camera_model=report["camera_model"],
+                   rms_px=report["rms_px"], num_images=report["num_images"],
+                   num_registered_images=report["num_registered_images"], num_points=report["num_points"],
+                   warnings=report["warnings"], num_warnings=len(report["warnings"]),
+                   K=[[c["fx"], c["skew"], c["cx"]], [0.0, c["fy"], c["cy"]], [0.0, 0.0, 1.0]])
+        for key in ("fx", "fy", "cx", "cy", "skew"):
+            row[key] = c[key]
+            row[f"{key}_std"] = s.get(key)
+        if outcome["status"] == "resumed":
+            row["seconds"] = report.get("seconds")
+    return row
+
+
+def write_summary(root: Path, rows: list[dict]) -> tuple[Path, Path]:
+    """ROOT/selfcal_summary.json (every field) and .csv (CSV_COLUMNS, warnings joined by ' | ')."""
+    from ..io.report import write_report
+
+    json_path = write_report(root / f"{SUMMARY_NAME}.json", {"datasets": rows})
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=CSV_COLUMNS, extrasaction="ignore", lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        flat = dict(row)
+        flat["warnings"] = " | ".join(row.get("warnings", []))
+        writer.writerow(flat)
+    csv_path = root / f"{SUMMARY_NAME}.csv"
+    tmp = csv_path.with_name(f".{csv_path.name}.tmp")
+    tmp.write_text(buffer.getvalue(), encoding="utf-8")
+    os.replace(tmp, csv_path)
+    return csv_path, json_path
+
+
+def _run_args(matcher, max_image_size, camera_model, scene, num_threads, no_preview, seed, overwrite, text) -> list[str]:
+    args = ["--matcher", matcher, "--max-image-size", str(max_image_size), "--camera-model", camera_model,
+            "--scene", scene, "--num-threads", str(num_threads), "--seed", str(seed)]
+    args += ["--no-preview"] * bool(no_preview) + ["--overwrite"] * bool(overwrite) + ["--text"] * bool(text)
+    return args
+
+
+@click.command()
+@click.argument("root", type=click.Path(path_type=Path))
+@click.option("--jobs", "-j", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Datasets processed at the same time.")
+@click.option("--projects", type=click.Path(path_type=Path, file_okay=False), default=None,
+              help=f"Folder of the projects (default ROOT/{DEFAULT_PROJECTS}).")
+@click.option("--timeout", type=click.FloatRange(min=1), default=None, help="Seconds allowed per dataset.")
+@run_options
+@seed_option
+@overwrite_option
+@text_option
+@click.pass_context
+def batch(ctx, root, jobs, projects, timeout, matcher, max_image_size, camera_model, scene, num_threads, no_preview,
+          seed, overwrite, text):
+    """Run `selfcal run` on every image folder under ROOT, JOBS at a time.
+
+    Carries on after a failure; datasets whose project has a report.json
+    are skipped unless --overwrite. Writes ROOT/selfcal_summary.csv and
+    .json: each dataset's K, standard deviations, RMS, scene decision,
+    warnings, seconds and status or error. Exits 1 when a dataset failed.
+    """
+    from ..errors import InputError
+
+    if not root.is_dir():
+        raise InputError(f"batch root not found or not a folder: {root}")
+    projects = projects if projects is not None else root / DEFAULT_PROJECTS
+    datasets = find_datasets(root, projects)
+    if not datasets:
+        raise InputError(f"no image folders under {root}")
+    if num_threads == -1:  # share the cores between the parallel runs
+        num_threads = max(1, (os.cpu_count() or 1) // jobs)
+    run_args = _run_args(matcher, max_image_size, camera_model, scene, num_threads, no_preview, seed, overwrite, text)
+    todo = [d for d in datasets if overwrite or not (d.project_dir / "report.json").is_file()]
+    outcomes = {d.name: {"dataset": d.name, "status": "resumed", "error": ""} for d in datasets if d not in todo}
+    echo(ctx, f"{len(datasets)} datasets under {root}: {len(todo)} to run, {len(outcomes)} already done; "
+              f"{jobs} at a time")
+    show_bar = progress_enabled(ctx) and click.get_text_stream("stderr").isatty()
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        futures = {pool.submit(run_dataset, d, run_args, timeout=timeout): d for d in todo}
+        with click.progressbar(length=len(futures), label="datasets", file=click.get_text_stream("stderr"),
+                               hidden=not show_bar) as bar:
+            for future in as_completed(futures):
+                d = futures[future]
+                outcomes[d.name] = future.result()
+                o = outcomes[d.name]
+                echo(ctx, f"{o['status']:>6}  {d.name}  ({o['wall_seconds']:.1f} s)"
+                          + (f"  {o['error']}" if o["error"] else ""))
+                bar.update(1)
+    rows = [summary_row(d, outcomes[d.name]) for d in datasets]
+    csv_path, json_path = write_summary(root, rows)
+    failed = [r["dataset"] for r in rows if r["status"] == "failed"]
+    echo(ctx, f"{len(rows) - len(failed)} ok, {len(failed)} failed; wrote {csv_path} and {json_path}")
+    if failed:
+        click.echo(f"Error: {len(failed)} of {len(rows)} datasets failed ({', '.join(failed)}); see {csv_path}",
+                   err=True)
+        ctx.exit(1)

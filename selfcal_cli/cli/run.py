@@ -1,0 +1,131 @@
+"""`selfcal run IMAGE_DIR PROJECT_DIR`: from a folder of photos to a calibrated COLMAP project."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+import numpy as np
+
+from .options import echo, overwrite_option, progress_enabled, seed_option, text_option, verbosity_from_context
+
+
+class StageProgress:
+    """One click progress bar per stage (features, matching, registration), on a terminal only."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled and click.get_text_stream("stderr").isatty()
+        self.bar, self.label, self.done = None, None, 0
+
+    def __call__(self, label: str, k: int, n: int) -> None:
+        if not self.enabled:
+            return
+        if label != self.label:
+            self.close()
+            self.bar = click.progressbar(length=max(n, 1), label=label, file=click.get_text_stream("stderr"))
+            self.bar.__enter__()
+            self.label, self.done = label, 0
+        self.bar.update(k - self.done)
+        self.done = k
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.__exit__(None, None, None)
+            self.bar, self.label = None, None
+
+
+def run_options(f):
+    """The options `selfcal run` shares with `selfcal batch` (they are passed on to each run)."""
+    decorators = [
+        click.option("--matcher", type=click.Choice(["auto", "exhaustive", "sequential"]), default="auto",
+                     show_default=True, help="Pairs to match: all (exhaustive), or neighbours in name order "
+                                             "(sequential, for video); auto: exhaustive up to 100 images."),
+        click.option("--max-image-size", type=click.IntRange(min=100), default=1600, show_default=True,
+                     help="Longest image side (px) at which SIFT runs; keypoints are scaled back to full size."),
+        click.option("--camera-model", type=click.Choice(["auto", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL",
+                                                          "RADIAL", "OPENCV"]), default="auto", show_default=True,
+                     help="COLMAP model of the calibrated camera (auto: PINHOLE for general scenes, RADIAL/OPENCV "
+                          "for planes)."),
+        click.option("--scene", type=click.Choice(["auto", "planar", "general"]), default="auto", show_default=True,
+                     help="Scene type; auto decides from the image pairs (homography against fundamental matrix)."),
+        click.option("--num-threads", type=int, default=-1, show_default=True,
+                     help="Threads of feature extraction and matching (-1: all cores)."),
+        click.option("--no-preview", is_flag=True, help="Do not render preview.png."),
+    ]
+    for decorator in reversed(decorators):
+        f = decorator(f)
+    return f
+
+
+def build_run_options(*, matcher, max_image_size, camera_model, scene, num_threads, no_preview, text, overwrite,
+                      colmap_log: bool, seed: int | None = None):
+    from ..features.extract_match import FeatureOptions
+    from ..pipelines.run import RunOptions
+    from ..pipelines.scene_type import SceneTypeOptions
+
+    features = FeatureOptions(matcher=matcher, max_image_size=max_image_size, num_threads=num_threads,
+                              camera_model="SIMPLE_RADIAL" if camera_model == "auto" else camera_model,
+                              colmap_log=colmap_log)
+    return RunOptions(features=features, scene=SceneTypeOptions(override=None if scene == "auto" else scene),
+                      camera_model=camera_model, preview=not no_preview, text=text, overwrite=overwrite,
+                      seed=seed)
+
+
+def summary_lines(report: dict) -> list[str]:
+    st = report["scene_type"]
+    c, s = report["calibration"], report.get("calibration_std", {})
+    lines = [
+        f"{report['num_images']} images, {report['features']['num_verified_pairs']} verified pairs "
+        f"({report['features']['matcher']} matching)",
+        f"scene: {st['pipeline_used']} ({st['source']}: {st['reason']})",
+        f"registered {report['num_registered_images']} images, {report['num_points']} points, "
+        f"rms {report['rms_px']:.3f} px",
+        f"calibration (COLMAP pixels, {report['camera_model']}):",
+    ]
+    for key in ("fx", "fy", "cx", "cy", "skew"):
+        lines.append(f"  {key:>4} = {c[key]:10.3f}  ± {s.get(key, 0.0):.3f}")
+    stages = report["stages"]
+    lines.append("seconds: " + ", ".join(f"{k} {v['seconds']:.1f}" for k, v in stages.items()
+                                        if v.get("seconds") is not None) + f", total {report['seconds']:.1f}")
+    lines += [f"warning: {w}" for w in report["warnings"]]
+    return lines
+
+
+@click.command()
+@click.argument("image_dir", type=click.Path(path_type=Path))
+@click.argument("project_dir", type=click.Path(path_type=Path))
+@run_options
+@seed_option
+@overwrite_option
+@text_option
+@click.pass_context
+def run(ctx, image_dir, project_dir, matcher, max_image_size, camera_model, scene, num_threads, no_preview, seed,
+        overwrite, text):
+    """Calibrate the camera of a folder of photos and write a COLMAP project.
+
+    \b
+    PROJECT_DIR/database.db   SIFT features and verified matches; its camera
+                              holds the calibration (prior_focal_length = 1)
+    PROJECT_DIR/sparse/0      COLMAP model (colmap image_undistorter reads it)
+    PROJECT_DIR/points.ply    point cloud coloured from the images
+    PROJECT_DIR/report.json   calibration, scene-type decision and evidence, times
+    PROJECT_DIR/preview.png   points and cameras (Open3D, offscreen)
+
+    The scene type (planar or general) is decided from the image pairs; the
+    images are never modified.
+    """
+    from ..pipelines.run import run_project
+
+    options = build_run_options(matcher=matcher, max_image_size=max_image_size, camera_model=camera_model,
+                                scene=scene, num_threads=num_threads, no_preview=no_preview, text=text,
+                                overwrite=overwrite, colmap_log=verbosity_from_context(ctx) >= 1, seed=seed)
+    progress = StageProgress(progress_enabled(ctx))
+    try:
+        outcome = run_project(image_dir, project_dir, options, rng=np.random.default_rng(seed), progress=progress)
+    finally:
+        progress.close()
+    for line in summary_lines(outcome.report):
+        echo(ctx, line)
+    written = [name for name in ("database.db", "sparse/0", "points.ply", "report.json", "preview.png")
+               if (project_dir / name).exists()]
+    echo(ctx, f"wrote {project_dir}: " + ", ".join(written))
