@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from scipy.stats import chi2
 
 from ..errors import DegenerateConfigurationError, InputError, NotEnoughViewsError
 from ..geometry.camera import params_from_K
@@ -43,6 +44,7 @@ class EuclideanOptions:
     metric_ba: MetricBAOptions = field(default_factory=MetricBAOptions)
     skew_significance: float = 3.0  # warn when |skew| exceeds this many standard deviations
     single_axis_threshold_deg: float = 2.0  # rotation axes spread below this: one-axis motion
+    pixel_model_confidence: float = 0.99  # chi-square test of square pixels and zero skew against the full K
 
 
 @dataclass
@@ -162,7 +164,8 @@ def run_euclidean(
         rms_px=proj.rms_px, num_registered_images=len(reg), num_points=len(pts), num_observations=len(sub),
         initial_pair=[db.images[int(tracks.image_ids[proj.initial_pair.view1])].name,
                       db.images[int(tracks.image_ids[proj.initial_pair.view2])].name],
-        initial_pair_h_inlier_ratio=proj.initial_pair.H_inlier_ratio, num_ba_runs=proj.num_ba_runs,
+        initial_pair_h_inlier_ratio=proj.initial_pair.H_inlier_ratio,
+        initial_pair_parallax_ratio=proj.initial_pair.parallax_ratio, num_ba_runs=proj.num_ba_runs,
         ba_iterations=proj.ba_iterations, num_rejected_observations=proj.num_rejected_observations,
         seconds=proj.seconds,
     )
@@ -211,16 +214,42 @@ def run_euclidean(
         rms_px_initial=full.rms_px_initial, rms_px=full.rms_px_final, iterations=full.iterations,
         K=full.scene.intrinsics.K, std=full.intrinsics_std, seconds=full.seconds,
     )
+    if not square:
+        selection = _select_pixel_model(full, options)
+        if selection["figures"]["delta_chi2"] < 0:
+            # The constrained fit beat the 5-parameter one, so the latter sat
+            # in a local minimum of a flat valley: restart it from there.
+            sq = selection["scene"]
+            restart = run_metric_bundle_adjustment(
+                MetricScene(Intrinsics("FULL_K", width, height, np.append(np.asarray(sq.intrinsics.params)[[0, 0, 1, 2]], 0.0)),
+                            sq.R, sq.t, sq.X, sq.observations, sq.image_ids, sq.image_names),
+                options.metric_ba,
+            )
+            if restart.rms_px_final < full.rms_px_final:
+                full = restart
+                stages["metric_ba"].update(rms_px=full.rms_px_final, K=full.scene.intrinsics.K, std=full.intrinsics_std,
+                                           restarted_from_square_pixels=True)
+                selection = _select_pixel_model(full, options)
+        stages["pixel_model_test"] = selection["figures"]
     full_scene = full.scene
     K_full = full_scene.intrinsics.K
+    if not square and selection["square"]:
+        # The data do not ask for aspect or skew (a likelihood-ratio test):
+        # the written camera keeps square pixels rather than drift in a valley.
+        camera_model = SQUARE_PIXEL_MODELS.get(camera_model, camera_model)
+        full_scene = selection["scene"]
+        warnings.append(
+            f"these views do not determine aspect ratio and skew (square pixels cost {selection['figures']['delta_chi2']:.2f}"
+            f" in chi-square, below {selection['figures']['threshold']:.2f}); the camera is written as {camera_model}"
+        )
     skew_std = full.intrinsics_std.get("skew", 0.0)
-    if not square and abs(K_full[0, 1]) > options.skew_significance * max(skew_std, 1e-12):
+    if full_scene is full.scene and not square and abs(K_full[0, 1]) > options.skew_significance * max(skew_std, 1e-12):
         warnings.append(
             f"the camera has a significant skew ({K_full[0, 1]:.3g} px, std {skew_std:.2g}); COLMAP models cannot "
             f"hold skew, so the {options.camera_model} model is fitted without it"
         )
 
-    model_intr = intrinsics_from_K(K_full, camera_model, width, height)
+    model_intr = intrinsics_from_K(full_scene.intrinsics.K, camera_model, width, height)
     final = run_metric_bundle_adjustment(
         MetricScene(model_intr, full_scene.R, full_scene.t, full_scene.X, full_scene.observations,
                     full_scene.image_ids, full_scene.image_names),
@@ -272,6 +301,33 @@ def run_euclidean(
     for message in warnings:
         logger.warning("warning: %s", message)
     return EuclideanOutcome(scene=final.scene, full_k_scene=full_scene, database=db, report=report)
+
+
+def _select_pixel_model(full, options: EuclideanOptions) -> dict:
+    """Likelihood-ratio test of square pixels and zero skew against the full K.
+
+    The square-pixel fit (SIMPLE_PINHOLE, 2 fewer parameters) started from
+    the full-K solution is accepted when its cost exceeds the full fit's by
+    less than the chi-square quantile with 2 dof, in units of the noise
+    variance the full fit estimates.
+    """
+    intr = full.scene.intrinsics
+    K = full.scene.intrinsics.K
+    sq = run_metric_bundle_adjustment(
+        MetricScene(intrinsics_from_K(K, "SIMPLE_PINHOLE", intr.width, intr.height), full.scene.R, full.scene.t,
+                    full.scene.X, full.scene.observations, full.scene.image_ids, full.scene.image_names),
+        replace(options.metric_ba, compute_covariance=False),
+    )
+    n = 2 * full.num_observations
+    sigma2 = max(full.sigma_px or full.rms_px_final, 1e-12) ** 2
+    delta = n * (sq.rms_px_final**2 - full.rms_px_final**2) / sigma2
+    threshold = float(chi2.ppf(options.pixel_model_confidence, df=2))
+    return {
+        "square": bool(delta < threshold),
+        "scene": sq.scene,
+        "figures": {"delta_chi2": float(delta), "threshold": threshold, "square_pixels_accepted": bool(delta < threshold),
+                    "rms_px_square": sq.rms_px_final, "seconds": sq.seconds},
+    }
 
 
 def _param_names(model: str) -> list[str]:

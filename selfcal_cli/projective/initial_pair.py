@@ -1,7 +1,13 @@
 """Choice of the initial pair and the scene-degeneracy tests that go with it.
 
 A good initial pair has many common tracks and real parallax: its matches
-must not all fit one homography. When every well-matched pair fits a
+must not all fit one homography. Parallax is measured without a pixel
+threshold, as the ratio of the median homography transfer error to the
+median Sampson error of F on the F inliers. When a homography explains the
+pair (plane or pure rotation) that ratio is the noise's own, about 2-4;
+real parallax makes it large (small-baseline real pairs of the Middlebury
+temple give 14-31 at 0.05-0.08 px Sampson error, while an inlier-count
+ratio at COLMAP's 4 px calls the same pairs planar). When every well-matched pair fits a
 homography the scene is planar or the camera only rotated; the two are told
 apart by the homography itself: for a pure rotation H ~ K R K^-1 is
 conjugate to a rotation, so its eigenvalues (det-normalised) all have
@@ -15,11 +21,13 @@ from dataclasses import dataclass
 import numpy as np
 import pycolmap
 
-from .two_view import transfer_error
+from .two_view import sampson_distance_sq, transfer_error
 
 # COLMAP's two-view geometry default: a pair is planar/panoramic when a
 # homography explains at least this fraction of the fundamental inliers.
 DEFAULT_MAX_H_INLIER_RATIO = 0.8
+# Median H error / median F error above this: the pair has parallax.
+DEFAULT_MIN_PARALLAX_RATIO = 6.0
 
 
 @dataclass(frozen=True)
@@ -28,7 +36,8 @@ class PairStatistics:
     view2: int
     num_common: int
     num_F_inliers: int
-    H_inlier_ratio: float
+    H_inlier_ratio: float  # COLMAP's statistic, reported for reference
+    parallax_ratio: float  # median H transfer error / median Sampson error (0 if unknown)
     rotation_like: bool  # H is conjugate to a rotation (pure rotation)
     F: np.ndarray | None  # pixel F, x2^T F x1 = 0
     F_inliers: np.ndarray | None  # bool, over the (sub)sampled correspondences
@@ -70,11 +79,14 @@ def pair_statistics(
     f = pycolmap.estimate_fundamental_matrix(x1, x2, ransac) if n >= 8 else None
     h = pycolmap.estimate_homography_matrix(x1, x2, ransac) if n >= 4 else None
     if f is None:
-        return PairStatistics(view1, view2, num_common, 0, 1.0, False, None, None)
+        return PairStatistics(view1, view2, num_common, 0, 1.0, 0.0, False, None, None)
+    F = np.asarray(f["F"])
     f_inl = np.asarray(f["inlier_mask"], bool)
     if h is None:
-        return PairStatistics(view1, view2, num_common, int(f_inl.sum()), 0.0, False, np.asarray(f["F"]), f_inl)
+        return PairStatistics(view1, view2, num_common, int(f_inl.sum()), 0.0, np.inf, False, F, f_inl)
     H = np.asarray(h["H"])
-    h_inl = transfer_error(H, x1, x2) < max_error_px
-    ratio = float((h_inl & f_inl).sum() / max(f_inl.sum(), 1))
-    return PairStatistics(view1, view2, num_common, int(f_inl.sum()), ratio, is_rotation_like(H), np.asarray(f["F"]), f_inl)
+    h_err = transfer_error(H, x1, x2)
+    ratio = float((h_err[f_inl] < max_error_px).sum() / max(f_inl.sum(), 1))
+    f_med = np.median(np.sqrt(sampson_distance_sq(F, x1[f_inl], x2[f_inl])))
+    parallax = float(np.median(h_err[f_inl]) / max(f_med, 1e-12))
+    return PairStatistics(view1, view2, num_common, int(f_inl.sum()), ratio, parallax, is_rotation_like(H), F, f_inl)

@@ -23,7 +23,7 @@ import numpy as np
 from ..errors import DegenerateConfigurationError, NotEnoughViewsError
 from ..scene import Observations
 from .bundle import ProjectiveBAOptions, reject_outliers, run_projective_bundle_adjustment
-from .initial_pair import DEFAULT_MAX_H_INLIER_RATIO, PairStatistics, covisibility, pair_statistics
+from .initial_pair import DEFAULT_MIN_PARALLAX_RATIO, PairStatistics, covisibility, pair_statistics
 from .resection import MIN_SAMPLE_SIZE, resection_ransac
 from .signs import fix_signs
 from .triangulation import reprojection_errors, triangulate_dlt
@@ -42,7 +42,7 @@ class ProjectiveOptions:
     outlier_sigma_factor: float = 4.0  # after BA, reject errors above this many sigma ...
     min_outlier_threshold_px: float = 1.0  # ... but never below this many pixels
     min_resection_points: int = 12  # >= MIN_SAMPLE_SIZE, margin for RANSAC
-    max_h_inlier_ratio: float = DEFAULT_MAX_H_INLIER_RATIO
+    min_parallax_ratio: float = DEFAULT_MIN_PARALLAX_RATIO
     num_pairs_tested: int = 12  # best-connected pairs tested for the initial pair and for planarity
     planar_pair_fraction: float = 0.75  # this share of homography-like tested pairs means a degenerate scene
     ba_growth: float = 1.3  # global BA when the model grew by this factor
@@ -103,23 +103,23 @@ def _select_initial_pair(state: _State, width: int, height: int, options: Projec
             "no pair of images shares enough matched points to start a reconstruction; "
             "match more features (e.g. COLMAP exhaustive_matcher) or add overlapping views"
         )
-    homography_like = [s for s in tested if s.F is None or s.H_inlier_ratio >= options.max_h_inlier_ratio]
-    ratios = ", ".join(f"{s.H_inlier_ratio:.2f}" for s in tested[:6])
+    homography_like = [s for s in tested if s.F is None or s.parallax_ratio < options.min_parallax_ratio]
+    ratios = ", ".join(f"{s.parallax_ratio:.1f}" for s in tested[:6])
     # One pair with parallax is not enough evidence against a plane: RANSAC on
     # a noisy planar pair can miss the homography. Decide on the tested pairs.
     if len(homography_like) >= options.planar_pair_fraction * len(tested):
         if np.mean([s.rotation_like for s in homography_like]) > 0.5:
             raise DegenerateConfigurationError(
                 f"pure camera rotation: a homography conjugate to a rotation explains the matches of "
-                f"{len(homography_like)}/{len(tested)} tested pairs (H/F inlier ratios {ratios}); a rotating camera "
+                f"{len(homography_like)}/{len(tested)} tested pairs (parallax ratios {ratios}, below {options.min_parallax_ratio:g}); a rotating camera "
                 "gives no 3-D structure, so Hartley's method cannot calibrate it"
             )
         raise DegenerateConfigurationError(
             f"planar scene: one homography explains the matches of {len(homography_like)}/{len(tested)} tested "
-            f"pairs (H/F inlier ratios {ratios}); use `selfcal planar` for views of a plane"
+            f"pairs (parallax ratios {ratios}, below {options.min_parallax_ratio:g}); use `selfcal planar` for views of a plane"
         )
     # The best-connected pair with parallax wins.
-    return next(s for s in tested if s.F is not None and s.H_inlier_ratio < options.max_h_inlier_ratio)
+    return next(s for s in tested if s.F is not None and s.parallax_ratio >= options.min_parallax_ratio)
 
 
 def _common(obs: Observations, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
