@@ -85,31 +85,32 @@ def view_from_cameras(X: np.ndarray, R: np.ndarray, t: np.ndarray, *, fov_deg: f
 
     The target is the median point; "up" is minus the mean camera y axis
     (COLMAP cameras look down +z with y pointing down in the image). The
-    view looks along the direction in which points and cameras spread least
-    (the normal of a plane, the axis of a ring), from the cameras' side and
-    tilted towards "up"; the sphere around points and cameras fills it.
+    eye is behind the cameras along their mean viewing direction or, when
+    they surround the scene (a ring), on the ring's axis; tilted towards
+    "up"; the sphere around points and cameras fills the view.
     """
     centres = -np.einsum("vji,vj->vi", R, t)
     middle = np.median(X, axis=0) if len(X) else centres.mean(axis=0)
     if len(X):
         near = np.linalg.norm(X - middle, axis=1) <= np.percentile(np.linalg.norm(X - middle, axis=1), 95)
         shown = np.vstack([X[near], centres])
-        # as many points as cameras for the spread, so that the cameras count as much as the points
-        balanced = np.vstack([X[near][:: max(1, int(near.sum()) // max(len(centres), 1))], centres])
     else:
-        shown = balanced = centres
+        shown = centres
     target = (shown.min(axis=0) + shown.max(axis=0)) / 2
     reach = max(float(np.linalg.norm(shown - target, axis=1).max()), 1e-9)
     up = -R[:, 1, :].mean(axis=0)
     up = up / max(np.linalg.norm(up), 1e-12)
-    # Look along the direction in which the points and cameras spread least, from the cameras' side.
-    _, _, Vt = np.linalg.svd(balanced - balanced.mean(axis=0), full_matrices=False)
-    d = Vt[-1] if len(Vt) == 3 else up
-    if d @ ((centres - middle).mean(axis=0) + 1e-9 * up) < 0:
-        d = -d
-    if abs(d @ up) > 0.95:  # seen from above: "up" in the picture is the largest spread
-        up = Vt[0] - d * (Vt[0] @ d)
-        up = up / np.linalg.norm(up)
+    view = R[:, 2, :].mean(axis=0)  # mean viewing direction (camera z axes in the world)
+    if np.linalg.norm(view) > 0.5:  # the cameras look the same way: look over their shoulders, a little higher
+        d = -view / np.linalg.norm(view)
+    else:  # the cameras surround the scene (a ring): look along the ring's axis, from its camera side
+        _, _, Vt = np.linalg.svd(centres - centres.mean(axis=0), full_matrices=False)
+        d = Vt[-1] if len(Vt) == 3 else up
+        if d @ up < 0:
+            d = -d
+    if abs(d @ up) > 0.95:  # seen from above: "up" in the picture is the cameras' mean x axis turned
+        up = np.cross(d, R[:, 0, :].mean(axis=0))
+        up = up / max(np.linalg.norm(up), 1e-12)
     d = d + 0.35 * (up - d * (d @ up))
     d = d / np.linalg.norm(d)
     distance = 1.05 * reach / np.sin(np.radians(fov_deg) / 2)
