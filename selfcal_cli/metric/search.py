@@ -24,6 +24,7 @@ class PlaneSearchOptions:
     num_samples: int = 400  # candidate planes drawn from each cheiral region
     num_refined: int = 6  # best PD candidates refined by the §7 LM
     square_pixels: bool = False  # restrict K to fx = fy, skew 0 (Hartley footnote 2)
+    centred_principal_point: bool = False  # also fix the principal point at the image centre (frame origin)
 
 
 @dataclass(frozen=True)
@@ -74,7 +75,10 @@ def search_plane_at_infinity(
     refined = []
     for cost, det_sign, K, v in scored[: options.num_refined]:
         try:
-            res = refine_upgrade(P, K, v, reference_view=reference_view, square_pixels=options.square_pixels)
+            res = refine_upgrade(
+                P, K, v, reference_view=reference_view, square_pixels=options.square_pixels,
+                centred=options.centred_principal_point,
+            )
         except np.linalg.LinAlgError:
             continue
         if np.all(np.isfinite(res.K)) and np.all(np.diag(res.K) > 0):

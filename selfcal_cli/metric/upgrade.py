@@ -20,13 +20,15 @@ from ..optim.lm import LMOptions, levenberg_marquardt
 _UPPER = np.triu_indices(3)
 
 
-def pack(K: np.ndarray, v: np.ndarray, *, square_pixels: bool = False) -> np.ndarray:
+def pack(K: np.ndarray, v: np.ndarray, *, square_pixels: bool = False, centred: bool = False) -> np.ndarray:
     """The 8 parameters (fx, s, cx, fy, cy, v1, v2, v3), or 6 (f, cx, cy, v) for square pixels.
 
     Square pixels and zero skew is the restriction of Hartley's footnote 2;
     the pipeline uses it when the motion leaves the full K undetermined.
     """
     K = K / K[2, 2]
+    if centred:  # square pixels, zero skew and the principal point at the origin
+        return np.array([np.sqrt(abs(K[0, 0] * K[1, 1])), *v])
     if square_pixels:
         return np.array([np.sqrt(abs(K[0, 0] * K[1, 1])), K[0, 2], K[1, 2], *v])
     return np.array([K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2], *v])
@@ -34,6 +36,8 @@ def pack(K: np.ndarray, v: np.ndarray, *, square_pixels: bool = False) -> np.nda
 
 def unpack(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Inverse of :func:`pack` (the length tells which parametrisation)."""
+    if len(p) == 4:
+        return np.diag([p[0], p[0], 1.0]), np.asarray(p[1:4])
     if len(p) == 6:
         K = np.array([[p[0], 0.0, p[1]], [0.0, p[0], p[2]], [0.0, 0.0, 1.0]])
         return K, np.asarray(p[3:6])
@@ -67,13 +71,14 @@ class UpgradeResult:
 def refine_upgrade(
     P: np.ndarray, K0: np.ndarray, v0: np.ndarray, *, reference_view: int, options: LMOptions | None = None,
     square_pixels: bool = False,
+    centred: bool = False,
 ) -> UpgradeResult:
     """Minimise cost (5) over (K, v) from a starting point (Hartley §7, §10 step 4)."""
     others = np.arange(len(P)) != reference_view
     P_others = np.asarray(P, float)[others]
     result = levenberg_marquardt(
         lambda p: upgrade_residuals(p, P_others),
-        pack(K0, v0, square_pixels=square_pixels),
+        pack(K0, v0, square_pixels=square_pixels, centred=centred),
         options=options or LMOptions(max_iterations=200, min_increment=1e-14),
     )
     K, v = unpack(result.x)

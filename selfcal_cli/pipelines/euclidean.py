@@ -44,6 +44,7 @@ class EuclideanOptions:
     metric_ba: MetricBAOptions = field(default_factory=MetricBAOptions)
     skew_significance: float = 3.0  # warn when |skew| exceeds this many standard deviations
     single_axis_threshold_deg: float = 2.0  # rotation axes spread below this: one-axis motion
+    max_principal_point_std: float = 0.05  # of max(w,h): above it the principal point counts as undetermined
     pixel_model_confidence: float = 0.99  # chi-square test of square pixels and zero skew against the full K
 
 
@@ -199,6 +200,11 @@ def run_euclidean(
     sub = Observations(sub.view[keep], new_index[sub.point[keep]], sub.x[keep], sub.keypoint[keep])
     t_norm, X_norm = _normalize_world(up.R, up.t, up.X[finite])
     square = options.search.square_pixels
+    centred = options.search.centred_principal_point
+    if centred:  # the principal point is the image centre, exactly
+        K_upgrade[0, 2], K_upgrade[1, 2] = width / 2.0, height / 2.0
+    ba_options = replace(options.metric_ba, fixed_intrinsics=options.metric_ba.fixed_intrinsics + ("cx", "cy")) if centred \
+        else options.metric_ba
     camera_model = SQUARE_PIXEL_MODELS.get(options.camera_model, options.camera_model) if square else options.camera_model
     scene = MetricScene(
         intrinsics=intrinsics_from_K(K_upgrade, "SIMPLE_PINHOLE", width, height) if square else
@@ -207,9 +213,7 @@ def run_euclidean(
         image_names=[db.images[int(i)].name for i in tracks.image_ids[reg]],
     )
 
-    full = run_metric_bundle_adjustment(
-        scene, options.metric_ba, callback=(lambda *a: None),
-    )
+    full = run_metric_bundle_adjustment(scene, ba_options)
     stages["metric_ba"] = _stage_figures(
         rms_px_initial=full.rms_px_initial, rms_px=full.rms_px_final, iterations=full.iterations,
         K=full.scene.intrinsics.K, std=full.intrinsics_std, seconds=full.seconds,
@@ -253,7 +257,7 @@ def run_euclidean(
     final = run_metric_bundle_adjustment(
         MetricScene(model_intr, full_scene.R, full_scene.t, full_scene.X, full_scene.observations,
                     full_scene.image_ids, full_scene.image_names),
-        options.metric_ba,
+        ba_options,
     )
     stages["final_ba"] = _stage_figures(
         camera_model=camera_model, rms_px_initial=final.rms_px_initial, rms_px=final.rms_px_final,
@@ -276,6 +280,19 @@ def run_euclidean(
         outcome.report["warnings"].insert(0, message)
         outcome.report["degeneracy"]["unconstrained_full_K"] = K_full
         return outcome
+    if square and not centred and _principal_point_undetermined(final, width, height, options):
+        # Even with square pixels a short single-axis arc leaves the principal
+        # point free (Sturm's critical motions): fix it at the image centre.
+        message = (
+            f"the principal point is not determined either (cx {final.scene.intrinsics.K[0, 2]:.0f} ± "
+            f"{final.intrinsics_std.get('cx', 0):.0f} px, cy {final.scene.intrinsics.K[1, 2]:.0f} ± "
+            f"{final.intrinsics_std.get('cy', 0):.0f} px); re-calibrated with it fixed at the image centre"
+        )
+        logger.info(message)
+        constrained = replace(options, search=replace(options.search, centred_principal_point=True))
+        outcome = run_euclidean(database_path, constrained, rng=rng, progress=progress)
+        outcome.report["warnings"].insert(0, message)
+        return outcome
 
     K_final = final.scene.intrinsics.K
     calib = params_from_K(K_final)
@@ -286,6 +303,7 @@ def run_euclidean(
         "image_size": [width, height],
         "camera_model": camera_model,
         "square_pixels_assumed": square,
+        "principal_point_fixed_at_centre": centred,
         "calibration": calib,
         "calibration_std": _calibration_std(camera_model, std),
         "camera_params": dict(zip(_param_names(camera_model), final.scene.intrinsics.params)),
@@ -301,6 +319,15 @@ def run_euclidean(
     for message in warnings:
         logger.warning("warning: %s", message)
     return EuclideanOutcome(scene=final.scene, full_k_scene=full_scene, database=db, report=report)
+
+
+def _principal_point_undetermined(final, width: int, height: int, options: EuclideanOptions) -> bool:
+    """Principal point outside the image or with a std above a share of its size."""
+    K = final.scene.intrinsics.K
+    std = final.intrinsics_std
+    limit = options.max_principal_point_std * max(width, height)
+    outside = not (0 <= K[0, 2] <= width and 0 <= K[1, 2] <= height)
+    return outside or std.get("cx", 0.0) > limit or std.get("cy", 0.0) > limit
 
 
 def _select_pixel_model(full, options: EuclideanOptions) -> dict:

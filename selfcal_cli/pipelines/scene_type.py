@@ -13,8 +13,10 @@ with r = 4 (two image points), d = 3, k = 7 for F and d = 2, k = 8 for H,
 and e the Sampson distance to the model's variety. A pair is
 
 - *planar*: H wins and H is no conjugate of a rotation (the plane seen with parallax);
-- *no parallax*: H wins and H ~ K R K^-1 (pure rotation or near-duplicate
-  views): it says nothing about the scene, only about the motion;
+- *no parallax*: H ~ K R K^-1 (pure rotation or near-duplicate views) and
+  H wins or loses only by the margin that a degenerate F gains by fitting
+  noise with its free epipole: it says nothing about the scene, only about
+  the motion;
 - *general*: F wins.
 
 The scene is planar when the planar pairs are at least ``planar_share`` of
@@ -50,6 +52,9 @@ class SceneTypeOptions:
     min_sigma_px: float = 0.25  # floor of the noise level estimated from the F residuals
     gric_lambda3: float = 2.0
     rotation_tolerance: float = 0.02  # eigenvalue-modulus tolerance of is_rotation_like
+    # With no parallax F is degenerate (F = [e']x H for any e') and its free epipole absorbs part of the
+    # noise, so GRIC favours F by up to ~0.4 per point; a rotation-like H within this margin counts as "no parallax".
+    degenerate_margin_per_point: float = 0.7
 
 
 @dataclass(frozen=True)
@@ -152,7 +157,10 @@ def pair_evidence(x1: np.ndarray, x2: np.ndarray, names: tuple[str, str], colmap
     gH = gric(eH, sigma, d=2, k=8, lambda3=options.gric_lambda3)
     ratio = float((f_inl & (eH < options.max_error_px ** 2)).sum() / max(int(f_inl.sum()), 1))
     rotation = is_rotation_like(H, tolerance=options.rotation_tolerance)
-    kind = "general" if gF < gH else ("no_parallax" if rotation else "planar")
+    if rotation and gH - gF < options.degenerate_margin_per_point * len(x1):
+        kind = "no_parallax"
+    else:
+        kind = "general" if gF < gH else "planar"
     return PairEvidence(image1=names[0], image2=names[1], num_matches=num_matches, colmap_config=colmap_config,
                         H_F_inlier_ratio=ratio, sigma_px=sigma, gric_F=gF, gric_H=gH, H_rotation_like=rotation,
                         kind=kind)

@@ -19,6 +19,8 @@ from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components
 
 from ..errors import DegenerateConfigurationError, NotEnoughViewsError
 from ..scene import Observations
@@ -88,6 +90,14 @@ def _select_initial_pair(state: _State, width: int, height: int, options: Projec
     obs = state.obs
     V = len(state.P)
     C = covisibility(obs.view, obs.point, V, len(state.X_h))
+    # Start inside the largest group of views linked by well-matched pairs;
+    # views outside it cannot be reached by resection anyway.
+    strong = C >= 2 * options.min_resection_points
+    _, label = connected_components(csr_matrix(strong), directed=False)
+    links = np.bincount(label, weights=C.sum(axis=1))  # ties in size go to the better-matched group
+    main = int(np.lexsort((links, np.bincount(label)))[-1])
+    in_main = label == main
+    C = np.where(np.outer(in_main, in_main), C, 0)
     iu = np.triu_indices(V, 1)
     order = np.argsort(-C[iu])[: options.num_pairs_tested]
     tested: list[PairStatistics] = []
