@@ -1,0 +1,73 @@
+"""`selfcal batch`: discovery, parallel runs that carry on after a failure, resume, summary tables."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from selfcal_cli.cli.batch import find_datasets
+from selfcal_cli.cli.main import cli
+
+from test_run_images import planar_views, requires_temple
+
+
+def test_find_datasets_skips_projects_and_hidden(tmp_path):
+    for rel in ("a", "b/c", ".hidden", "selfcal_projects/a"):
+        (tmp_path / rel).mkdir(parents=True)
+        cv2.imwrite(str(tmp_path / rel / "x.png"), np.zeros((4, 4), np.uint8))
+    (tmp_path / "b" / "notes.txt").write_text("no images here")
+    found = find_datasets(tmp_path, tmp_path / "selfcal_projects")
+    assert [(d.name, d.image_dir.name) for d in found] == [("a", "a"), ("b__c", "c")]
+    assert found[1].project_dir == (tmp_path / "selfcal_projects" / "b__c").resolve()
+
+
+def test_no_image_folders(tmp_path):
+    result = CliRunner().invoke(cli, ["batch", str(tmp_path)])
+    assert result.exit_code != 0 and "no image folders" in result.output
+
+
+@pytest.mark.slow
+@requires_temple
+def test_batch_finishes_the_good_folders_and_reports_the_broken_one(tmp_path):
+    root = tmp_path / "root"
+    truths = {name: planar_views(root / name, size=(480, 360), num_views=6, seed=seed,
+                                 K=np.array([[600.0, 0, 240], [0, 600, 180], [0, 0, 1]]))
+              for seed, name in enumerate(("plane_a", "plane_b"))}
+    broken = root / "broken"
+    broken.mkdir()
+    cv2.imwrite(str(broken / "only.png"), np.full((100, 100), 90, np.uint8))
+    (broken / "corrupt.png").write_bytes(b"\x89PNG not really")
+    (broken / "corrupt2.jpg").write_bytes(b"nope")
+    args = ["batch", str(root), "--jobs", "2", "--no-preview", "--max-image-size", "480"]
+    result = CliRunner().invoke(cli, args)
+    assert result.exit_code == 1, result.output
+    assert "1 of 3 datasets failed (broken)" in result.output
+
+    rows = {r["dataset"]: r for r in csv.DictReader(open(root / "selfcal_summary.csv"))}
+    assert set(rows) == {"plane_a", "plane_b", "broken"}
+    assert rows["broken"]["status"] == "failed" and "1 readable image" in rows["broken"]["error"]
+    for name in truths:
+        row = rows[name]
+        assert row["status"] == "ok" and row["scene"] == "planar", row
+        assert abs(float(row["fx"]) / 600 - 1) < 0.02 and abs(float(row["fy"]) / 600 - 1) < 0.02, row
+        assert float(row["fx_std"]) > 0 and float(row["rms_px"]) < 1.0 and float(row["seconds"]) > 0
+        assert (root / "selfcal_projects" / name / "sparse" / "0").is_dir()
+    summary = json.loads((root / "selfcal_summary.json").read_text())["datasets"]
+    assert {d["dataset"]: d["status"] for d in summary} == {"broken": "failed", "plane_a": "ok", "plane_b": "ok"}
+    ok = next(d for d in summary if d["dataset"] == "plane_a")
+    assert np.asarray(ok["K"]).shape == (3, 3) and isinstance(ok["warnings"], list)
+    assert (root / "selfcal_projects" / "broken.log").read_text().strip().endswith(rows["broken"]["error"])
+
+    # resume: the finished projects are not run again, the broken one is retried and fails again
+    stamp = (root / "selfcal_projects" / "plane_a" / "report.json").stat().st_mtime_ns
+    again = CliRunner().invoke(cli, args)
+    assert again.exit_code == 1 and "1 to run, 2 already done" in again.output
+    assert (root / "selfcal_projects" / "plane_a" / "report.json").stat().st_mtime_ns == stamp
+    rows = {r["dataset"]: r for r in csv.DictReader(open(root / "selfcal_summary.csv"))}
+    assert rows["plane_a"]["status"] == "resumed" and rows["plane_a"]["fx"] != ""
