@@ -1,0 +1,144 @@
+"""Stages of `selfcal run` on their own: image scan and feature extraction, the project database, the preview."""
+
+from __future__ import annotations
+
+import sqlite3
+import sys
+from contextlib import closing
+
+import cv2
+import numpy as np
+import pytest
+
+from selfcal_cli.errors import InputError, NotEnoughViewsError
+from selfcal_cli.features.extract_match import FeatureOptions, run_features, scan_images
+from selfcal_cli.io.database import read_database
+from selfcal_cli.io.project_db import write_calibrated_cameras
+from selfcal_cli.render import preview as preview_module
+from selfcal_cli.render.preview import render_preview, view_from_cameras
+from selfcal_cli.scene import Intrinsics
+
+from test_run_images import TEMPLE, requires_temple
+
+
+def _texture(rng, h, w):
+    return cv2.GaussianBlur(rng.integers(0, 255, (h, w), dtype=np.uint8), (5, 5), 0)
+
+
+def test_scan_groups_by_size_and_skips_unreadable(tmp_path):
+    rng = np.random.default_rng(0)
+    for name, (h, w) in {"a.png": (40, 60), "b.png": (40, 60), "c.jpg": (50, 30)}.items():
+        cv2.imwrite(str(tmp_path / name), _texture(rng, h, w))
+    (tmp_path / "d.png").write_bytes(b"garbage")
+    groups, unreadable = scan_images(sorted(tmp_path.iterdir()))
+    assert groups == {(60, 40): ["a.png", "b.png"], (30, 50): ["c.jpg"]}
+    assert unreadable == ["d.png"]
+
+
+@requires_temple
+def test_features_one_camera_per_size_group(tmp_path):
+    """Four temple views and two of another size: the pair of small ones is reported and skipped."""
+    images = tmp_path / "images"
+    images.mkdir()
+    for i in range(1, 5):
+        cv2.imwrite(str(images / f"t{i}.png"), cv2.imread(str(TEMPLE / f"templeR{i:04d}.png"))[::2, ::2])
+    for i in range(2):
+        cv2.imwrite(str(images / f"s{i}.png"), cv2.imread(str(TEMPLE / "templeR0001.png"))[:100, :100])
+    (images / "broken.png").write_bytes(b"no")
+    source = {p.name: p.read_bytes() for p in images.iterdir()}
+    result = run_features(images, tmp_path / "database.db", FeatureOptions(max_image_size=320, chunk_size=3),
+                          rng=np.random.default_rng(0), progress=None)
+    assert [(g.width, g.height, len(g.names)) for g in result.groups] == [(320, 240, 4)]
+    assert [(g.width, g.height) for g in result.skipped_groups] == [(100, 100)]
+    assert result.unreadable == ("broken.png",)
+    assert any("100x100" in w for w in result.warnings) and any("broken.png" in w for w in result.warnings)
+    db = read_database(tmp_path / "database.db")
+    assert len(db.cameras) == 1 and {img.camera_id for img in db.images.values()} == {1}  # 2 chunks, 1 camera
+    cam = db.cameras[1]
+    assert (cam.width, cam.height) == (320, 240) and cam.params[0] == pytest.approx(1.2 * 320)
+    assert result.num_verified_pairs == db.num_verified_pairs == 6 and result.matcher == "exhaustive"
+    kp = np.concatenate(list(db.keypoints.values()))
+    assert kp.min() >= 0 and kp[:, 0].max() <= 320 and kp[:, 1].max() <= 240
+    assert {p.name: p.read_bytes() for p in images.iterdir()} == source
+
+
+def test_features_refuse(tmp_path):
+    with pytest.raises(InputError, match="matcher"):
+        run_features(tmp_path, tmp_path / "db", FeatureOptions(matcher="vocab"), rng=np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    for k in range(3):
+        cv2.imwrite(str(tmp_path / f"{k}.png"), _texture(rng, 40 + 10 * k, 60))
+    with pytest.raises(NotEnoughViewsError, match="no image size"):
+        run_features(tmp_path, tmp_path / "db", rng=np.random.default_rng(0))
+
+
+def _database(path, width=640, height=480):
+    with closing(sqlite3.connect(path)) as conn, conn:
+        conn.execute("CREATE TABLE cameras (camera_id INTEGER PRIMARY KEY, model INTEGER, width INTEGER, "
+                     "height INTEGER, params BLOB, prior_focal_length INTEGER)")
+        conn.execute("INSERT INTO cameras VALUES (1, 2, ?, ?, ?, 0)",
+                     (width, height, np.array([768.0, 320, 240, 0]).tobytes()))
+
+
+def test_project_db_camera(tmp_path):
+    _database(tmp_path / "database.db")
+    intr = Intrinsics("FULL_K", 640, 480, np.array([1500.0, 1490.0, 300.5, 250.5, 3.0]))
+    assert write_calibrated_cameras(tmp_path / "database.db", [1, 1], intr) == [1]
+    with closing(sqlite3.connect(tmp_path / "database.db")) as conn:
+        model, params, prior = conn.execute("SELECT model, params, prior_focal_length FROM cameras").fetchone()
+    assert model == 1 and prior == 1  # PINHOLE, skew dropped
+    np.testing.assert_array_equal(np.frombuffer(params, np.float64), [1500.0, 1490.0, 300.5, 250.5])
+    with pytest.raises(ValueError, match="320x240"):
+        write_calibrated_cameras(tmp_path / "database.db", [1], Intrinsics("SIMPLE_PINHOLE", 320, 240,
+                                                                            np.array([1.0, 2.0, 3.0])))
+    with pytest.raises(ValueError, match="camera 7"):
+        write_calibrated_cameras(tmp_path / "database.db", [7], intr)
+
+
+def _ring_scene(n=8):
+    angles = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    R, t = [], []
+    for a in angles:
+        C = np.array([3 * np.cos(a), 3 * np.sin(a), 0.0])
+        z = -C / np.linalg.norm(C)
+        y = np.array([0.0, 0.0, -1.0])
+        x = np.cross(y, z)
+        Ri = np.array([x, y, z])
+        R.append(Ri)
+        t.append(-Ri @ C)
+    X = np.random.default_rng(0).uniform(-0.5, 0.5, (300, 3))
+    return X, np.array(R), np.array(t)
+
+
+def test_view_of_a_ring_looks_along_its_axis():
+    X, R, t = _ring_scene()
+    eye, target, up, reach = view_from_cameras(X, R, t)
+    d = (eye - target) / np.linalg.norm(eye - target)
+    assert d @ np.array([0, 0, 1.0]) > 0.9  # from above the ring (world up is +z: camera y is -z)
+    assert reach == pytest.approx(3.0, rel=0.1)
+
+
+def test_preview_crash_is_a_warning(tmp_path, monkeypatch):
+    """The renderer process aborting (as Open3D does without Vulkan/EGL) leaves a warning and no picture."""
+    X, R, t = _ring_scene()
+    monkeypatch.setattr(preview_module, "_child_command",
+                        lambda *a: [sys.executable, "-c", "import os; os.abort()"])
+    res = render_preview(X, None, R, t, np.eye(3) * 500, (640, 480), tmp_path / "preview.png")
+    assert res.path is None and not (tmp_path / "preview.png").exists()
+    assert "no preview.png" in res.warning and "signal" in res.warning
+
+
+@pytest.mark.slow
+def test_preview_renders(tmp_path):
+    """With a working offscreen renderer the picture shows the points and the frusta (else: a warning)."""
+    X, R, t = _ring_scene()
+    colors = np.tile(np.array([[0, 0, 255]], np.uint8), (len(X), 1))
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    res = render_preview(X, colors, R, t, K, (640, 480), tmp_path / "preview.png", size=(320, 240))
+    if res.path is None:
+        pytest.skip(f"offscreen rendering unavailable here: {res.warning}")
+    image = cv2.imread(str(res.path))
+    assert image.shape == (240, 320, 3)
+    blue = (image[:, :, 0] > 150) & (image[:, :, 2] < 100)
+    red = (image[:, :, 2] > 150) & (image[:, :, 0] < 100)
+    assert blue.sum() > 100 and red.sum() > 20
