@@ -10,5 +10,7 @@ if ! command -v colmap >/dev/null 2>&1; then
         echo "note: no colmap binary and no root apt-get; the COLMAP 3.8 interoperability tests will be skipped" >&2
     fi
 fi
+# Vulkan (Mesa lavapipe) for the Open3D offscreen preview of `selfcal run`; without it the preview is a warning.
+if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1 && ! dpkg -s mesa-vulkan-drivers >/dev/null 2>&1; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libvulkan1 mesa-vulkan-drivers >/dev/null || echo "note: no Vulkan; preview.png tests will skip" >&2; fi
 python3 -m pip install -q -e ".[test]"
 python3 -m pytest -m "" -q "$@"
