@@ -4,7 +4,13 @@ The house is a near-critical sequence: the supplied cameras rotate about
 one axis to within 1.7 deg, which leaves the full K undetermined (Hartley
 §11.3 found k_u/k_v = 0.57 on his house). selfcal must fit the tracks to
 sub-pixel accuracy, detect the single-axis motion and fall back to square
-pixels and zero skew.
+pixels and zero skew, and then (the principal point being undetermined
+as well) fix the principal point at the image centre.
+
+The supplied cameras and points live in a left-handed frame: with the
+supplied P scaled so that det P[:, :3] > 0, every supplied point has a
+negative depth. The structure is therefore compared after a similarity
+that includes a mirror.
 """
 
 from __future__ import annotations
@@ -34,6 +40,31 @@ def test_house_end_to_end(vgg_house_dir, tmp_path):
     assert any("share one axis" in w for w in report["warnings"])
     rec = pycolmap.Reconstruction(str(tmp_path / "out" / "sparse" / "0"))
     assert rec.compute_mean_reprojection_error() < 1.0
-    # The principal point's x is determined by the motion even here (supplied cameras: 388-480 px).
-    assert 370 < report["calibration"]["cx"] < 430
-    assert np.isfinite(report["calibration_std"]["fx"])
+    assert report["principal_point_fixed_at_centre"] is True
+    # Supplied per-view K drift from fx 666 to 594 (data README); ours is one K.
+    assert 560 < report["calibration"]["fx"] < 760
+    _check_structure(rec, vgg_house_dir)
+
+
+def _check_structure(rec, data_dir):
+    """Δ1 against house.p3d after a mirrored similarity, relative to the scene's RMS radius."""
+    from selfcal_cli.geometry.alignment import umeyama
+
+    rows = [line.split() for line in (data_dir / "2D" / "house.nview-corners").read_text().splitlines()]
+    track_of = {(v, int(c)): j for j, row in enumerate(rows) for v, c in enumerate(row) if c != "*"}
+    X_true = np.loadtxt(data_dir / "3D" / "house.p3d")
+    view_of = {im.image_id: int(im.name.split(".")[1]) for im in rec.images.values()}
+    ours, truth = [], []
+    for p in rec.points3D.values():
+        e = p.track.elements[0]
+        j = track_of.get((view_of[e.image_id], e.point2D_idx))
+        if j is not None:
+            ours.append(p.xyz * np.array([1.0, 1.0, -1.0]))  # mirror: the supplied frame is left-handed
+            truth.append(X_true[j])
+    ours, truth = np.array(ours), np.array(truth)
+    S = umeyama(ours, truth)
+    rms = np.sqrt(np.mean(np.sum((S.apply(ours) - truth) ** 2, axis=1)))
+    radius = np.sqrt(np.mean(np.sum((truth - truth.mean(0)) ** 2, axis=1)))
+    # Measured 5.0% (an affine alignment, which absorbs any K error, gives 3.7%).
+    assert len(ours) > 600
+    assert rms / radius < 0.08

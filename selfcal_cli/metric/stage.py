@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import EstimationError
-from ..geometry.camera import rq
+from ..geometry.rotation import nearest_rotation
 from ..quasi_affine.stage import QuasiAffineResult
 from .search import PlaneSearchOptions, search_plane_at_infinity
 from .upgrade import upgrade_residuals, pack
@@ -65,13 +65,15 @@ def euclidean_reconstruction(P: np.ndarray, X_h: np.ndarray, K: np.ndarray, v: n
         Pe, Xe = Pe @ D, Xe @ D
     R = np.empty((len(P), 3, 3))
     t = np.empty((len(P), 3))
+    K_inv = np.linalg.inv(K)
     for i, Pi in enumerate(Pe):
-        U, Q = rq(Pi[:, :3])
-        if np.linalg.det(Q) < 0:  # this camera alone disagrees: best rotation
-            Q = -Q
-            U = -U
-        R[i] = Q
-        t[i] = np.linalg.solve(U, Pi[:, 3])
+        # With the shared K, K^-1 P_i = lambda_i [R_i | t_i] up to noise; the
+        # closest rotation to K^-1 A_i / lambda_i fits the shared K better than
+        # the R of each camera's own RQ split (whose K'_i differs from K).
+        B = K_inv @ Pi
+        lam = np.cbrt(np.linalg.det(B[:, :3]))
+        R[i] = nearest_rotation(B[:, :3] / lam)
+        t[i] = B[:, 3] / lam
     with np.errstate(divide="ignore", invalid="ignore"):
         X = Xe[:, :3] / Xe[:, 3:]
     # Points on the far side of the plane at infinity are unusable.
