@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 import sqlite3
 from contextlib import closing
 from pathlib import Path
@@ -165,6 +166,23 @@ class TestPlanarImageSet:
         assert rec.num_reg_images() >= 5
         cam = next(iter(rec.cameras.values()))
         np.testing.assert_allclose(cam.params, next(iter(ours.cameras.values())).params, rtol=1e-9)
+
+    def test_colmap38_mapper_continues_from_project_database(self, planar_project, colmap_binary, tmp_path):
+        """The Debian COLMAP 3.8 mapper reads selfcal's project database and keeps the calibrated camera."""
+        root, _, _, _ = planar_project
+        db = tmp_path / "database.db"
+        shutil.copyfile(root / "project" / "database.db", db)
+        (tmp_path / "sparse").mkdir()
+        run_colmap(colmap_binary, "mapper", "--database_path", str(db), "--image_path", str(root / "images"),
+                   "--output_path", str(tmp_path / "sparse"), "--Mapper.ba_refine_focal_length", "0",
+                   "--Mapper.ba_refine_principal_point", "0", "--Mapper.ba_refine_extra_params", "0")
+        models = sorted((tmp_path / "sparse").iterdir())
+        assert models, "COLMAP 3.8 wrote no model"
+        rec = pycolmap.Reconstruction(str(models[0]))
+        ours = pycolmap.Reconstruction(str(root / "project" / "sparse" / "0"))
+        assert rec.num_reg_images() >= 5
+        np.testing.assert_allclose(next(iter(rec.cameras.values())).params, next(iter(ours.cameras.values())).params,
+                                   rtol=1e-6)
 
     def test_colmap38_image_undistorter_accepts_sparse0(self, planar_project, colmap_binary, tmp_path):
         root, _, _, _ = planar_project

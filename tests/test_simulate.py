@@ -15,8 +15,8 @@ from selfcal_cli.cli.main import cli
 from selfcal_cli.errors import InputError
 from selfcal_cli.geometry.camera import P_from_KRt, project
 from selfcal_cli.io.database import read_database
+from selfcal_cli.io.project_db import COLMAP38_IMAGE_PRIOR_COLUMNS
 from selfcal_cli.simulate.database_writer import (
-    COLMAP38_IMAGE_PRIOR_COLUMNS,
     VerificationOptions,
     simulated_pairs,
     verify_pair,

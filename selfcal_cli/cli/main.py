@@ -33,6 +33,8 @@ def cli(ctx: click.Context, verbose: int, quiet: int) -> None:
     """Self-calibrate cameras from uncalibrated views and hand the result to COLMAP.
 
     \b
+    run            image folder -> features -> planar or general -> COLMAP project
+    batch          `run` on every image folder under a root, in parallel
     euclidean      Hartley's method on a COLMAP database of a general 3-D scene
     planar         Triggs' method on views of a plane
     simulate       write synthetic databases with ground truth

@@ -24,6 +24,22 @@ from ..scene import Intrinsics
 MODEL_IDS = {name: model_id for model_id, name in CAMERA_MODEL_NAMES.items()}
 
 
+# The pose-prior columns of COLMAP 3.8's `images` table (src/base/database.cc).
+COLMAP38_IMAGE_PRIOR_COLUMNS = ("prior_qw", "prior_qx", "prior_qy", "prior_qz", "prior_tx", "prior_ty", "prior_tz")
+
+
+def add_colmap38_image_columns(path: Path) -> None:
+    """Add COLMAP 3.8's (empty) ``images.prior_*`` columns to a database we created."""
+    with closing(sqlite3.connect(str(path))) as conn:
+        have = {row[1] for row in conn.execute("PRAGMA table_info(images)")}
+        if not have:  # no images table: nothing 3.8 would read
+            return
+        with conn:
+            for column in COLMAP38_IMAGE_PRIOR_COLUMNS:
+                if column not in have:
+                    conn.execute(f"ALTER TABLE images ADD COLUMN {column} REAL")
+
+
 def write_calibrated_cameras(database_path: str | Path, camera_ids: list[int], intrinsics: Intrinsics) -> list[int]:
     """Set ``camera_ids`` in ``database_path`` to ``intrinsics`` with the prior-focal flag.
 
@@ -58,4 +74,7 @@ def write_calibrated_cameras(database_path: str | Path, camera_ids: list[int], i
             conn.execute("UPDATE cameras SET model = ?, params = ?, prior_focal_length = 1 WHERE camera_id = ?",
                          (MODEL_IDS[model], blob, camera_id))
             updated.append(camera_id)
+    # pycolmap 4 wrote this database; with the 3.8 columns back, the Debian
+    # COLMAP 3.8 mapper can carry on from it as well.
+    add_colmap38_image_columns(Path(database_path))
     return updated

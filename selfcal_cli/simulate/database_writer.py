@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from ..io.project_db import add_colmap38_image_columns
 from .general import GeneralScene, GeneralSceneOptions
 
 # COLMAP's ImageReaderOptions::default_focal_length_factor.
@@ -205,20 +206,6 @@ def write_new_database(
         db.close()
     add_colmap38_image_columns(path)
     return image_ids
-
-
-# The pose-prior columns of COLMAP 3.8's `images` table (src/base/database.cc).
-COLMAP38_IMAGE_PRIOR_COLUMNS = ("prior_qw", "prior_qx", "prior_qy", "prior_qz", "prior_tx", "prior_ty", "prior_tz")
-
-
-def add_colmap38_image_columns(path: Path) -> None:
-    """Add COLMAP 3.8's (empty) ``images.prior_*`` columns to a database we created."""
-    with closing(sqlite3.connect(str(path))) as conn:
-        have = {row[1] for row in conn.execute("PRAGMA table_info(images)")}
-        with conn:
-            for column in COLMAP38_IMAGE_PRIOR_COLUMNS:
-                if column not in have:
-                    conn.execute(f"ALTER TABLE images ADD COLUMN {column} REAL")
 
 
 @dataclass(frozen=True)
