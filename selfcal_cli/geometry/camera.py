@@ -46,6 +46,18 @@ def rq(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return U * signs, signs[:, None] * Q
 
 
+def rq_batch(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`rq` of a stack of matrices M (...,3,3), vectorised."""
+    M = np.asarray(M, dtype=float)
+    flip = np.eye(3)[::-1]
+    q, r = np.linalg.qr(np.swapaxes(flip @ M, -1, -2))
+    U = flip @ np.swapaxes(r, -1, -2) @ flip
+    Q = flip @ np.swapaxes(q, -1, -2)
+    signs = np.sign(np.diagonal(U, axis1=-2, axis2=-1))
+    signs = np.where(signs == 0, 1.0, signs)
+    return U * signs[..., None, :], signs[..., :, None] * Q
+
+
 def P_from_KRt(K: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Projection matrix ``P = K [R | t]`` of shape (3,4).
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry.camera import rq
+from ..geometry.camera import rq_batch
 from ..optim.lm import LMOptions, levenberg_marquardt
 
 _UPPER = np.triu_indices(3)
@@ -48,15 +48,12 @@ def unpack(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def upgrade_residuals(p: np.ndarray, P_others: np.ndarray) -> np.ndarray:
     """Residual vector (6(V-1),) of cost (5): upper triangle of alpha_i X_i - I."""
     K, v = unpack(p)
-    K_inv = np.linalg.inv(K)
     W = (P_others[:, :, :3] - P_others[:, :, 3:] * v[None, None, :]) @ K
-    res = np.empty((len(W), 6))
-    for i, Wi in enumerate(W):
-        K_i, _ = rq(Wi)
-        X = K_inv @ K_i
-        alpha = np.sqrt(3.0 / np.sum(np.diag(X) ** 2))
-        res[i] = (alpha * X - np.eye(3))[_UPPER]
-    return res.ravel()
+    K_i, _ = rq_batch(W)
+    X = np.linalg.inv(K) @ K_i
+    alpha = np.sqrt(3.0 / np.sum(np.diagonal(X, axis1=1, axis2=2) ** 2, axis=1))
+    res = alpha[:, None, None] * X - np.eye(3)
+    return res[:, _UPPER[0], _UPPER[1]].ravel()
 
 
 @dataclass(frozen=True)
@@ -79,7 +76,8 @@ def refine_upgrade(
     result = levenberg_marquardt(
         lambda p: upgrade_residuals(p, P_others),
         pack(K0, v0, square_pixels=square_pixels, centred=centred),
-        options=options or LMOptions(max_iterations=200, min_increment=1e-14),
+        # A relative cost decrease of 1e-12 is far below what the noise resolves.
+        options=options or LMOptions(max_iterations=200, min_increment=1e-14, function_tolerance=1e-12),
     )
     K, v = unpack(result.x)
     # Upper-triangular K with a negative diagonal entry is the same conic;

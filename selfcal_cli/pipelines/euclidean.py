@@ -41,7 +41,9 @@ class EuclideanOptions:
     camera_model: str = "PINHOLE"
     projective: ProjectiveOptions = field(default_factory=ProjectiveOptions)
     search: PlaneSearchOptions = field(default_factory=PlaneSearchOptions)
-    metric_ba: MetricBAOptions = field(default_factory=MetricBAOptions)
+    # A relative cost decrease of 1e-10 per step is far below what the noise
+    # resolves; the BA's default (1e-12) crawls along flat valleys of K.
+    metric_ba: MetricBAOptions = field(default_factory=lambda: MetricBAOptions(function_tolerance=1e-10))
     skew_significance: float = 3.0  # warn when |skew| exceeds this many standard deviations
     single_axis_threshold_deg: float = 2.0  # rotation axes spread below this: one-axis motion
     max_principal_point_std: float = 0.05  # of max(w,h): above it the principal point counts as undetermined

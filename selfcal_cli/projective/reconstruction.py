@@ -48,6 +48,7 @@ class ProjectiveOptions:
     num_pairs_tested: int = 12  # best-connected pairs tested for the initial pair and for planarity
     planar_pair_fraction: float = 0.75  # this share of homography-like tested pairs means a degenerate scene
     ba_growth: float = 1.3  # global BA when the model grew by this factor
+    intermediate_ba_iterations: int = 100
     ba: ProjectiveBAOptions = field(default_factory=ProjectiveBAOptions)
 
 
@@ -184,8 +185,14 @@ def _orient_second_camera(state: _State, a: int, b: int) -> None:
         state.P[b] = -state.P[b]
 
 
-def _bundle(state: _State, options: ProjectiveOptions, fixed_view: int, scale: float) -> tuple[float, int, int]:
-    """Global projective BA on the usable observations, then outlier rejection."""
+def _bundle(
+    state: _State, options: ProjectiveOptions, fixed_view: int, scale: float, *, final: bool = True
+) -> tuple[float, int, int]:
+    """Global projective BA on the usable observations, then outlier rejection.
+
+    While the model grows, a BA only has to keep it consistent for the next
+    resections, so it runs at most ``intermediate_ba_iterations``.
+    """
     use = state.usable()
     views = np.flatnonzero(state.registered)
     tracks = np.flatnonzero(state.triangulated)
@@ -196,7 +203,9 @@ def _bundle(state: _State, options: ProjectiveOptions, fixed_view: int, scale: f
     idx = np.flatnonzero(use)
     sub = Observations(vmap[state.obs.view[idx]], tmap[state.obs.point[idx]], state.xn[idx])
     result = run_projective_bundle_adjustment(
-        state.P[views], state.X_h[tracks], sub, replace(options.ba, pixel_scale=1.0 / scale),
+        state.P[views], state.X_h[tracks], sub,
+        replace(options.ba, pixel_scale=1.0 / scale,
+                max_iterations=options.ba.max_iterations if final else options.intermediate_ba_iterations),
         fixed_views=(int(vmap[fixed_view]),),
     )
     state.P[views] = result.P
@@ -287,7 +296,7 @@ def run_projective_reconstruction(
         _triangulate_new(state, max_err_n)
         failed = {}  # new points may rescue views that failed before
         if state.registered.sum() >= options.ba_growth * last_ba_size:
-            rms, r, it = _bundle(state, options, a, scale)
+            rms, r, it = _bundle(state, options, a, scale, final=False)
             num_ba, rejected, iterations = num_ba + 1, rejected + r, iterations + it
             last_ba_size = int(state.registered.sum())
         if progress:
