@@ -7,30 +7,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from .options import echo, overwrite_option, progress_enabled, seed_option, text_option
-
-
-class _StageProgress:
-    """A click progress bar for the registration loop, silent with -q."""
-
-    def __init__(self, enabled: bool):
-        # A bar only on a terminal: batch logs get the summary, not the label.
-        self.enabled = enabled and click.get_text_stream("stderr").isatty()
-        self.bar = None
-        self.done = 0
-
-    def __call__(self, stage: str, k: int, n: int) -> None:
-        if not self.enabled:
-            return
-        if self.bar is None:
-            self.bar = click.progressbar(length=n, label="registering views", file=click.get_text_stream("stderr"))
-            self.bar.__enter__()
-        self.bar.update(k - self.done)
-        self.done = k
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.__exit__(None, None, None)
+from .options import StageProgress, echo, overwrite_option, progress_enabled, seed_option, text_option
 
 
 def summary_lines(report: dict) -> list[str]:
@@ -76,7 +53,7 @@ def euclidean(ctx, database, output, image_path, camera_model, seed, overwrite, 
 
     check_output_available(output, overwrite=overwrite)  # fail before the work, not after it
     rng = np.random.default_rng(seed)
-    progress = _StageProgress(progress_enabled(ctx))
+    progress = StageProgress(progress_enabled(ctx))
     try:
         outcome = run_euclidean(database, EuclideanOptions(camera_model=camera_model), rng=rng, progress=progress)
     finally:

@@ -35,3 +35,27 @@ def echo(ctx: click.Context, message: str) -> None:
 
 def progress_enabled(ctx: click.Context) -> bool:
     return verbosity_from_context(ctx) >= 0
+
+
+class StageProgress:
+    """One click progress bar per stage (features, matching, registration), on a terminal only."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled and click.get_text_stream("stderr").isatty()
+        self.bar, self.label, self.done = None, None, 0
+
+    def __call__(self, label: str, k: int, n: int) -> None:
+        if not self.enabled:
+            return
+        if label != self.label:
+            self.close()
+            self.bar = click.progressbar(length=max(n, 1), label=label, file=click.get_text_stream("stderr"))
+            self.bar.__enter__()
+            self.label, self.done = label, 0
+        self.bar.update(k - self.done)
+        self.done = k
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.__exit__(None, None, None)
+            self.bar, self.label = None, None

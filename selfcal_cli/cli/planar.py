@@ -7,33 +7,9 @@ from pathlib import Path
 import click
 import numpy as np
 
-from .options import echo, overwrite_option, progress_enabled, seed_option, text_option
+from .options import StageProgress, echo, overwrite_option, progress_enabled, seed_option, text_option
 
 FREE_CHOICES = ("f", "a", "s", "u0", "v0")
-
-
-class _Progress:
-    """click progress bars for the long loops (features, matching), silent with -q."""
-
-    def __init__(self, enabled: bool):
-        self.enabled = enabled
-        self.bar, self.label, self.done = None, None, 0
-
-    def __call__(self, label: str, k: int, n: int) -> None:
-        if not self.enabled:
-            return
-        if label != self.label:
-            self.close()
-            self.bar = click.progressbar(length=n, label=label, file=click.get_text_stream("stderr"))
-            self.bar.__enter__()
-            self.label, self.done = label, 0
-        self.bar.update(k - self.done)
-        self.done = k
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.__exit__(None, None, None)
-            self.bar = None
 
 
 def _parse_free(ctx, param, value):
@@ -123,7 +99,7 @@ def planar(ctx, database, images, output, free, corners, pattern, camera_model, 
     rng = np.random.default_rng(seed)
     options = PlanarOptions(free=free, camera_model=camera_model, bundle=not no_bundle, weighting=weighting,
                             homography_distortion=lens_distortion)
-    progress = _Progress(progress_enabled(ctx) and click.get_text_stream("stderr").isatty())
+    progress = StageProgress(progress_enabled(ctx))
     try:
         if database is not None:
             from ..planar.inputs import input_from_database

@@ -146,7 +146,7 @@ def run_euclidean(
 
     proj = run_projective_reconstruction(
         obs, V, tracks.num_tracks, width, height, options.projective, rng=rng,
-        progress=(lambda k, n: progress("projective", k, n)) if progress else None,
+        progress=(lambda k, n: progress("registering views", k, n)) if progress else None,
     )
     reg = np.flatnonzero(proj.registered)
     if len(reg) < MIN_VIEWS:
