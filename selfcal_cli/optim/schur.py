@@ -186,6 +186,30 @@ class _Engine:
         self.free = np.concatenate([self.free_frame.ravel(), self.free_shared])
         self.bounds = np.searchsorted(self.point, np.arange(0, N + 1))
         self.unique_pairs = len(np.unique(self.point * V + self.view)) == M
+        self.chunks = self._point_chunks()
+
+    def _point_chunks(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+        """Chunks of points ordered by the first view that sees them.
+
+        A chunk's points then share few views (a ring, a sequence), and the
+        chunk's part of the reduced system is a GEMM over those views only.
+        Each chunk: (observation indices, point slot in chunk, its views, its points).
+        """
+        V, N = self.V, self.N
+        first_view = np.full(N, V)
+        np.minimum.at(first_view, self.point, self.view)
+        perm = np.argsort(first_view, kind="stable")
+        rank = np.empty(N, dtype=np.int64)
+        rank[perm] = np.arange(N)
+        obs_rank = rank[self.point]
+        by_rank = np.argsort(obs_rank, kind="stable")
+        edges = np.searchsorted(obs_rank[by_rank], np.arange(0, N + 1))
+        chunks = []
+        for j0 in range(0, N, self.opt.chunk_points):
+            j1 = min(j0 + self.opt.chunk_points, N)
+            idx = by_rank[edges[j0]:edges[j1]]
+            chunks.append((idx, obs_rank[idx] - j0, np.unique(self.view[idx]), perm[j0:j1]))
+        return chunks
 
     def cost(self, r: np.ndarray) -> float:
         rho, _ = _loss(self.w * np.einsum("mk,mk->m", r, r), self.opt.loss, self.opt.loss_scale)
@@ -244,20 +268,19 @@ class _Engine:
         HW = blk["W"] @ F[self.point]  # (M,c,p): W_m F_j
         HS = blk["Sj"] @ F if s else None
         cols = np.arange(c)
-        for j0 in range(0, self.N, self.opt.chunk_points):
-            j1 = min(j0 + self.opt.chunk_points, self.N)
-            o0, o1 = self.bounds[j0], self.bounds[j1]
-            H = np.zeros((D, j1 - j0, p))
-            rows = self.view[o0:o1, None] * c + cols
-            loc = (self.point[o0:o1] - j0)[:, None]
+        for idx, slot, views, points in self.chunks:
+            nv = len(views)
+            H = np.zeros((nv * c + s, len(points), p))
+            rows = np.searchsorted(views, self.view[idx])[:, None] * c + cols
             if self.unique_pairs:
-                H[rows, loc] = HW[o0:o1]
+                H[rows, slot[:, None]] = HW[idx]
             else:
-                np.add.at(H, (rows, loc), HW[o0:o1])
+                np.add.at(H, (rows, slot[:, None]), HW[idx])
             if s:
-                H[V * c:] = np.swapaxes(HS[j0:j1], 0, 1)
-            H2 = H.reshape(D, -1)
-            U -= H2 @ H2.T
+                H[nv * c:] = np.swapaxes(HS[points], 0, 1)
+            H2 = H.reshape(nv * c + s, -1)
+            at = np.concatenate([(views[:, None] * c + cols).ravel(), V * c + np.arange(s)])
+            U[np.ix_(at, at)] -= H2 @ H2.T
         return U, b, Vinv
 
     def solve(self, blk: dict, lam: float):

@@ -231,6 +231,8 @@ def run_euclidean(
                             sq.R, sq.t, sq.X, sq.observations, sq.image_ids, sq.image_names),
                 options.metric_ba,
             )
+            stages["metric_ba"]["seconds"] += restart.seconds
+            stages["metric_ba"]["restart_iterations"] = restart.iterations
             if restart.rms_px_final < full.rms_px_final:
                 full = restart
                 stages["metric_ba"].update(rms_px=full.rms_px_final, K=full.scene.intrinsics.K, std=full.intrinsics_std,
