@@ -17,7 +17,7 @@ from typing import Callable
 import numpy as np
 from scipy.stats import chi2
 
-from ..errors import DegenerateConfigurationError, InputError, NotEnoughViewsError
+from ..errors import InputError, NotEnoughViewsError
 from ..geometry.camera import params_from_K
 from ..io.database import DatabaseContents, read_database
 from ..metric.bundle import MetricBAOptions, run_metric_bundle_adjustment
@@ -42,8 +42,9 @@ class EuclideanOptions:
     projective: ProjectiveOptions = field(default_factory=ProjectiveOptions)
     search: PlaneSearchOptions = field(default_factory=PlaneSearchOptions)
     # A relative cost decrease of 1e-10 per step is far below what the noise
-    # resolves; the BA's default (1e-12) crawls along flat valleys of K.
-    metric_ba: MetricBAOptions = field(default_factory=lambda: MetricBAOptions(function_tolerance=1e-10))
+    # resolves; the BA's default (1e-12) crawls along flat valleys of K. (A cap
+    # of 40 iterations saved 15 s on the temple but cost accuracy with 3 views.)
+    metric_ba: MetricBAOptions = field(default_factory=lambda: MetricBAOptions(function_tolerance=1e-10, max_iterations=100))
     skew_significance: float = 3.0  # warn when |skew| exceeds this many standard deviations
     single_axis_threshold_deg: float = 2.0  # rotation axes spread below this: one-axis motion
     max_principal_point_std: float = 0.05  # of max(w,h): above it the principal point counts as undetermined
@@ -102,20 +103,28 @@ def _stage_figures(**figures) -> dict:
     return {k: v for k, v in figures.items() if v is not None}
 
 
-def run_euclidean(
-    database_path: Path,
-    options: EuclideanOptions,
-    *,
-    rng: np.random.Generator,
-    progress: Callable[[str, int, int], None] | None = None,
-) -> EuclideanOutcome:
-    """Self-calibrate and reconstruct from a COLMAP database (never written to)."""
-    if options.camera_model not in SUPPORTED_CAMERA_MODELS:
-        raise InputError(f"camera model {options.camera_model!r} is not supported; use one of {', '.join(SUPPORTED_CAMERA_MODELS)}")
-    t0 = time.perf_counter()
+@dataclass(frozen=True)
+class _Prepared:
+    """Everything up to the quasi-affine frame; it does not depend on K's constraints."""
+
+    db: DatabaseContents
+    tracks: object
+    proj: object
+    reg: np.ndarray
+    pts: np.ndarray
+    sub: Observations
+    qa: object
+    width: int
+    height: int
+    stages: dict
+    warnings: list
+
+
+def _prepare(database_path: Path, options: EuclideanOptions, *, rng, progress) -> _Prepared:
+    """Read the database, build tracks, reconstruct projectively, solve the cheiral LP."""
     stages: dict[str, dict] = {}
     warnings: list[str] = []
-
+    t0 = time.perf_counter()
     db = read_database(database_path)
     width, height, image_ids, w = _select_camera(db)
     warnings += w
@@ -181,6 +190,31 @@ def run_euclidean(
         num_feasible_sign_cases=len(qa.regions), det_sign=qa.regions[0].det_sign, margin=qa.regions[0].margin,
         v=qa.v, num_violating_observations=qa.num_violating_observations, seconds=qa.seconds,
     )
+
+    return _Prepared(db, tracks, proj, reg, pts, sub, qa, width, height, stages, warnings)
+
+
+def run_euclidean(
+    database_path: Path,
+    options: EuclideanOptions,
+    *,
+    rng: np.random.Generator,
+    progress: Callable[[str, int, int], None] | None = None,
+    _prepared: "_Prepared | None" = None,
+) -> EuclideanOutcome:
+    """Self-calibrate and reconstruct from a COLMAP database (never written to).
+
+    ``_prepared`` is the projective and quasi-affine work of an earlier pass:
+    a re-calibration under stronger constraints starts from it.
+    """
+    if options.camera_model not in SUPPORTED_CAMERA_MODELS:
+        raise InputError(f"camera model {options.camera_model!r} is not supported; use one of {', '.join(SUPPORTED_CAMERA_MODELS)}")
+    t0 = time.perf_counter()
+    prep = _prepared or _prepare(database_path, options, rng=rng, progress=progress)
+    stages = {name: dict(figures) for name, figures in prep.stages.items()}
+    warnings = list(prep.warnings)
+    db, tracks, proj, reg, pts, sub, qa = prep.db, prep.tracks, prep.proj, prep.reg, prep.pts, prep.sub, prep.qa
+    width, height = prep.width, prep.height
 
     up = run_metric_upgrade(qa, options.search, rng=rng)
     T_inv = np.linalg.inv(proj.T)
@@ -280,7 +314,7 @@ def run_euclidean(
         )
         logger.info(message)
         constrained = replace(options, search=replace(options.search, square_pixels=True))
-        outcome = run_euclidean(database_path, constrained, rng=rng, progress=progress)
+        outcome = run_euclidean(database_path, constrained, rng=rng, progress=progress, _prepared=prep)
         outcome.report["warnings"].insert(0, message)
         outcome.report["degeneracy"]["unconstrained_full_K"] = K_full
         return outcome
@@ -294,7 +328,7 @@ def run_euclidean(
         )
         logger.info(message)
         constrained = replace(options, search=replace(options.search, centred_principal_point=True))
-        outcome = run_euclidean(database_path, constrained, rng=rng, progress=progress)
+        outcome = run_euclidean(database_path, constrained, rng=rng, progress=progress, _prepared=prep)
         outcome.report["warnings"].insert(0, message)
         return outcome
 

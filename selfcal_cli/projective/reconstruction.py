@@ -49,7 +49,9 @@ class ProjectiveOptions:
     planar_pair_fraction: float = 0.75  # this share of homography-like tested pairs means a degenerate scene
     ba_growth: float = 1.3  # global BA when the model grew by this factor
     intermediate_ba_iterations: int = 100
-    ba: ProjectiveBAOptions = field(default_factory=ProjectiveBAOptions)
+    # Steps that lower the cost by less than 1e-10 of itself change nothing the
+    # noise resolves; the default 1e-12 lets LM crawl along the 4-dof gauge.
+    ba: ProjectiveBAOptions = field(default_factory=lambda: ProjectiveBAOptions(function_tolerance=1e-10))
 
 
 @dataclass(frozen=True)
