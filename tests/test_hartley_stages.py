@@ -128,3 +128,19 @@ class TestNoisy:
         assert abs(K[1, 1] / sc.K[1, 1] - 1) < 0.01
         assert abs(K[0, 0] / K[1, 1] - 0.9) < 0.01
         assert delta1 < 6e-3
+
+
+class TestPlausibility:
+    def test_false_minimum_is_flagged(self):
+        from selfcal_cli.pipelines.euclidean import EuclideanOptions, _plausibility_warnings
+
+        bad = K_from_params(230, 1150, 170, 140)
+        out = _plausibility_warnings(bad, bad, {"fx": 40.0, "fy": 90.0}, EuclideanOptions())
+        assert any("implausible aspect" in w for w in out)
+        assert any("fx is poorly determined" in w for w in out)
+
+    def test_table2_camera_is_not_flagged(self):
+        from selfcal_cli.pipelines.euclidean import EuclideanOptions, _plausibility_warnings
+
+        K = K_from_params(900, 1000, 500, 400, -50)
+        assert _plausibility_warnings(K, K, {"fx": 1.0, "fy": 1.0}, EuclideanOptions()) == []

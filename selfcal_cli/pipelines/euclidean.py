@@ -47,6 +47,8 @@ class EuclideanOptions:
     metric_ba: MetricBAOptions = field(default_factory=lambda: MetricBAOptions(function_tolerance=1e-10, max_iterations=100))
     skew_significance: float = 3.0  # warn when |skew| exceeds this many standard deviations
     single_axis_threshold_deg: float = 2.0  # rotation axes spread below this: one-axis motion
+    max_plausible_aspect: float = 1.5  # fx/fy beyond [1/1.5, 1.5] is reported as implausible
+    max_relative_focal_std: float = 0.05  # a focal std above this share is reported
     max_principal_point_std: float = 0.05  # of max(w,h): above it the principal point counts as undetermined
     pixel_model_confidence: float = 0.99  # chi-square test of square pixels and zero skew against the full K
 
@@ -335,6 +337,7 @@ def run_euclidean(
     K_final = final.scene.intrinsics.K
     calib = params_from_K(K_final)
     std = final.intrinsics_std
+    warnings += _plausibility_warnings(K_final, full.scene.intrinsics.K, std, options)
     report = {
         "method": "hartley-euclidean",
         "database": str(database_path),
@@ -357,6 +360,23 @@ def run_euclidean(
     for message in warnings:
         logger.warning("warning: %s", message)
     return EuclideanOutcome(scene=final.scene, full_k_scene=full_scene, database=db, report=report)
+
+
+def _plausibility_warnings(K: np.ndarray, K_full: np.ndarray, std: dict, options: EuclideanOptions) -> list[str]:
+    """Flag a calibration that the views do not pin down or that looks like a false minimum."""
+    out = []
+    for name, K_ in (("written", K), ("full 5-parameter", K_full)):
+        aspect = K_[0, 0] / K_[1, 1]
+        if not (1.0 / options.max_plausible_aspect <= aspect <= options.max_plausible_aspect):
+            out.append(
+                f"the {name} K has an implausible aspect ratio fx/fy = {aspect:.3f}: probably a false minimum of a "
+                "near-critical sequence (narrow field of view, few rotation axes); do not trust this calibration"
+            )
+    for key in ("fx", "fy", "f"):
+        value = K[0, 0] if key in ("fx", "f") else K[1, 1]
+        if key in std and std[key] > options.max_relative_focal_std * value:
+            out.append(f"{key} is poorly determined ({value:.1f} ± {std[key]:.1f} px)")
+    return out
 
 
 def _principal_point_undetermined(final, width: int, height: int, options: EuclideanOptions) -> bool:
