@@ -95,8 +95,30 @@ def reprojection_residuals(P: np.ndarray, X_h: np.ndarray, obs: Observations) ->
     return x_h[:, :2] / x_h[:, 2:] - obs.x
 
 
-def _problem(obs: Observations, V: int, N: int, fixed_views) -> BundleProblem:
+def gauge_fixing_basis(P_g: np.ndarray) -> np.ndarray:
+    """Tangent basis (12,11) of camera P_g whose first 4 columns span the projective gauge.
+
+    With the reference camera fixed at [I | 0], the transforms left free are
+    H^-1 = [[l I, 0], [a^T, b]]; they move P_g = [A | m] to
+    [l A + m a^T | b m], i.e. along m e_k^T (k = 0, 1, 2) and [0 | m] (the
+    direction [A | 0] is the same modulo the overall scale). Holding these 4
+    parameters fixed removes the gauge, which damping alone only absorbs:
+    on near-affine (narrow field of view) data LM otherwise crawls along it.
+    """
+    B = orthonormal_complement(P_g)
+    m = P_g.reshape(3, 4)[:, 3]
+    G = np.zeros((4, 3, 4))
+    for k in range(4):
+        G[k, :, k] = m
+    Q, _ = np.linalg.qr(B.T @ G.reshape(4, 12).T, mode="complete")
+    return B @ Q
+
+
+def _problem(obs: Observations, V: int, N: int, fixed_views, gauge_view: int | None = None) -> BundleProblem:
     view, point = np.asarray(obs.view), np.asarray(obs.point)
+
+    def camera_basis(v: int, p: np.ndarray) -> np.ndarray:
+        return gauge_fixing_basis(p) if v == gauge_view else orthonormal_complement(p)
     order = np.argsort(view, kind="stable")
     by_view = np.split(order, np.searchsorted(view[order], np.arange(1, V)))
 
@@ -117,13 +139,13 @@ def _problem(obs: Observations, V: int, N: int, fixed_views) -> BundleProblem:
         B_X = sphere_tangent_bases(X)  # (N,4,3)
         J_frame = np.empty((len(w), 2, 11))
         for v, rows in enumerate(by_view):  # one GEMM per view with its basis (12,11)
-            J_frame[rows] = J_P[rows] @ orthonormal_complement(P[v])
+            J_frame[rows] = J_P[rows] @ camera_basis(v, P[v])
         J_point = (D @ Pm[view]) @ B_X[point]
         return Linearization(x_h[:, :2] / w[:, None] - obs.x, J_frame, None, J_point)
 
     def retract(state, d_frame, d_shared, d_point):
         P, X = state
-        B_P = np.stack([orthonormal_complement(p) for p in P])
+        B_P = np.stack([camera_basis(v, p) for v, p in enumerate(P)])
         P_new = P + np.einsum("vij,vj->vi", B_P, d_frame)
         X_new = X + np.einsum("nij,nj->ni", sphere_tangent_bases(X), d_point)
         return (
@@ -133,6 +155,8 @@ def _problem(obs: Observations, V: int, N: int, fixed_views) -> BundleProblem:
 
     fixed = np.zeros((V, 11), bool)
     fixed[list(fixed_views)] = True
+    if gauge_view is not None:
+        fixed[gauge_view, :4] = True
     return BundleProblem(view, point, V, N, 11, 0, 3, residuals, linearize, retract, fixed_frame=fixed)
 
 
@@ -143,6 +167,7 @@ def run_projective_bundle_adjustment(
     options: ProjectiveBAOptions = ProjectiveBAOptions(),
     *,
     fixed_views=(0,),
+    gauge_view: int | None = None,
     callback=None,
 ) -> ProjectiveBAResult:
     """Refine a projective reconstruction by LM (Hartley §6, §4.4).
@@ -154,6 +179,9 @@ def run_projective_bundle_adjustment(
     obs : observations in the coordinates the cameras map to.
     options : :class:`ProjectiveBAOptions`.
     fixed_views : views held fixed.
+    gauge_view : a second view whose 4 gauge parameters are held fixed, which
+        (with a fixed view at [I | 0]) removes the projective gauge; None
+        leaves the gauge to the damping, as Hartley §6 does.
     callback : per-iteration callback, see ``optim.schur.solve_bundle``.
 
     Returns
@@ -185,7 +213,7 @@ def run_projective_bundle_adjustment(
         loss_scale=options.loss_scale_px / s,
         chunk_points=options.chunk_points,
     )
-    res = solve_bundle(_problem(obs, V, N, fixed_views), state0, sopt, callback=callback)
+    res = solve_bundle(_problem(obs, V, N, fixed_views, gauge_view), state0, sopt, callback=callback)
     P_out = res.state[0].reshape(V, 3, 4) * p_norm[:, None, None]
     P_out[list(fixed_views)] = P[list(fixed_views)]
     X_out = res.state[1] * x_norm[:, None]

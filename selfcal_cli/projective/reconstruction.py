@@ -208,7 +208,7 @@ def _bundle(
         state.P[views], state.X_h[tracks], sub,
         replace(options.ba, pixel_scale=1.0 / scale,
                 max_iterations=options.ba.max_iterations if final else options.intermediate_ba_iterations),
-        fixed_views=(int(vmap[fixed_view]),),
+        fixed_views=(int(vmap[fixed_view]),), gauge_view=int(vmap[state.order[1]]),
     )
     state.P[views] = result.P
     state.X_h[tracks] = result.X_h
