@@ -139,6 +139,40 @@ def _whitener(weights, n: int):
     raise ValueError(f"{W.shape=} but expected ({n},) or ({n},{n}).")
 
 
+@dataclass(frozen=True)
+class DampedTrial:
+    """Outcome of one LM iteration's search over λ (see :func:`damped_iteration`)."""
+
+    cost: float
+    step: float
+    payload: object  # whatever try_step returned beside cost and step (the trial state)
+    lam: float
+    trials: int
+    termination: str | None  # None: the cost decreased and the step is accepted
+
+
+def damped_iteration(try_step, cost: float, lam: float, options) -> DampedTrial:
+    """One iteration of Hartley §4.2: solve the augmented equations, raising λ
+    by ``lambda_factor`` until the cost decreases.
+
+    ``try_step(lam) -> (cost_new, step_norm, payload)``. Gives up with
+    "small_increment" when the step is below ``min_increment`` or with
+    "lambda_overflow" when λ passes ``max_lambda``. Shared by the dense LM
+    and the Schur bundle solver, so they take the same steps.
+    """
+    trials = 0
+    while True:
+        trials += 1
+        cost_new, step, payload = try_step(lam)
+        if cost_new < cost:
+            return DampedTrial(cost_new, step, payload, lam, trials, None)
+        if step < options.min_increment:
+            return DampedTrial(cost_new, step, payload, lam, trials, "small_increment")
+        lam *= options.lambda_factor
+        if lam > options.max_lambda:
+            return DampedTrial(cost_new, step, payload, lam, trials, "lambda_overflow")
+
+
 def levenberg_marquardt(
     fun: Callable[[np.ndarray], np.ndarray],
     x0: np.ndarray,
@@ -198,27 +232,22 @@ def levenberg_marquardt(
         Jw, ew = whiten(J), whiten(y - f)
         N, g = Jw.T @ Jw, Jw.T @ ew
         it += 1
-        while True:  # one LM iteration: raise λ until the error decreases
+
+        def try_step(lam, N=N, g=g, x=x):
             delta = solve_augmented(N, g, lam, options.min_diagonal)
-            x_new = x + delta
-            f_new = np.asarray(fun(x_new), dtype=float).ravel()
-            nfev += 1
+            f_new = np.asarray(fun(x + delta), dtype=float).ravel()
             cost_new = cost_of(f_new) if np.all(np.isfinite(f_new)) else np.inf
-            step = float(np.linalg.norm(delta))
-            if cost_new < cost:
-                break
-            if step < options.min_increment:
-                termination = "small_increment"
-                break
-            lam *= options.lambda_factor
-            if lam > options.max_lambda:
-                termination = "lambda_overflow"
-                break
-        if cost_new >= cost:  # no decrease found
+            return cost_new, float(np.linalg.norm(delta)), (x + delta, f_new)
+
+        trial = damped_iteration(try_step, cost, lam, options)
+        nfev += trial.trials
+        lam = trial.lam
+        if trial.termination is not None:  # no decrease found
+            termination = trial.termination
             break
         lam /= options.lambda_factor
-        decrease = cost - cost_new
-        x, f, cost = x_new, f_new, cost_new
+        step, decrease = trial.step, cost - trial.cost
+        (x, f), cost = trial.payload, trial.cost
         if callback is not None:
             x_mod = callback(x.copy())
             if x_mod is not None:

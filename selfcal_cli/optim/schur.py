@@ -34,7 +34,7 @@ try:  # small dense LAPACK calls are far slower with BLAS threads on a shared 2-
 except ImportError:  # pragma: no cover - optional
     threadpool_limits = None
 
-from .lm import solve_augmented
+from .lm import damped_iteration, solve_augmented
 
 __all__ = ["Linearization", "BundleProblem", "SchurOptions", "SchurIteration", "SchurResult", "solve_bundle"]
 
@@ -360,30 +360,24 @@ def _solve_bundle(problem: BundleProblem, state0, options: SchurOptions, callbac
             break
         blk = eng.normal_blocks(problem.linearize(state))
         it += 1
-        trials = 0
-        while True:
-            trials += 1
+
+        def try_step(lam, blk=blk, state=state):
             d_frame, d_shared, d_point = eng.solve(blk, lam)
             step = float(np.sqrt((d_frame**2).sum() + (d_shared**2).sum() + (d_point**2).sum()))
             new_state = problem.retract(state, d_frame, d_shared, d_point)
             r_new = eng.residuals(new_state)
-            cost_new = eng.cost(r_new) if np.all(np.isfinite(r_new)) else np.inf
-            if cost_new < cost:
-                break
-            if step < options.min_increment:
-                termination = "small_increment"
-                break
-            lam *= options.lambda_factor
-            if lam > options.max_lambda:
-                termination = "lambda_overflow"
-                break
-        if cost_new >= cost:
+            return (eng.cost(r_new) if np.all(np.isfinite(r_new)) else np.inf), step, new_state
+
+        trial = damped_iteration(try_step, cost, lam, options)
+        lam = trial.lam
+        if trial.termination is not None:  # no decrease found
+            termination = trial.termination
             break
         lam /= options.lambda_factor
-        decrease = cost - cost_new
-        state, cost = new_state, cost_new
+        step, decrease = trial.step, cost - trial.cost
+        state, cost = trial.payload, trial.cost
         history.append(cost)
-        if callback is not None and callback(SchurIteration(it, cost, lam, step, trials)):
+        if callback is not None and callback(SchurIteration(it, cost, lam, step, trial.trials)):
             termination = "callback"
             break
         if step < options.min_increment:
