@@ -24,6 +24,17 @@ def colmap_binary() -> Path:
     return COLMAP38
 
 
+def assert_one_line_error(result, *needles: str) -> None:
+    """A CLI failure: non-zero exit, one line starting "Error:", no traceback, naming ``needles``."""
+    assert result.exit_code != 0, result.output
+    lines = [line for line in result.output.strip().splitlines() if line]
+    assert len(lines) == 1, result.output
+    assert lines[0].startswith("Error:"), result.output
+    assert "Traceback" not in result.output
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+
+
 def run_colmap(colmap: Path, *args: str, timeout: float = 120) -> subprocess.CompletedProcess:
     """Run a COLMAP 3.8 subcommand; fail the test with its output if it fails."""
     env = dict(os.environ, QT_QPA_PLATFORM="offscreen")

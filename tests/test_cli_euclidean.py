@@ -5,7 +5,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
 import sqlite3
 import stat
 from contextlib import closing
@@ -18,7 +17,7 @@ from click.testing import CliRunner
 
 from selfcal_cli.cli.main import cli
 
-from conftest import run_colmap
+from conftest import assert_one_line_error, run_colmap
 
 
 def _sha(path: Path) -> str:
@@ -35,14 +34,6 @@ def _simulate(folder: Path, *extra: str) -> Path:
     return folder / "database.db"
 
 
-def _assert_one_line_error(result, *needles: str):
-    assert result.exit_code != 0
-    lines = [line for line in result.output.strip().splitlines() if line]
-    assert len(lines) == 1, result.output
-    assert lines[0].startswith("Error:"), result.output
-    assert "Traceback" not in result.output
-    for needle in needles:
-        assert needle in lines[0], lines[0]
 
 
 @pytest.fixture(scope="module")
@@ -147,26 +138,26 @@ class TestColmap38Database:
 class TestBadInput:
     def test_missing_file(self, tmp_path):
         r = _run("euclidean", "--database", str(tmp_path / "nope.db"), "--output", str(tmp_path / "o"))
-        _assert_one_line_error(r, "not found")
+        assert_one_line_error(r, "not found")
         assert not (tmp_path / "o").exists()
 
     def test_not_a_database(self, tmp_path):
         f = tmp_path / "x.db"
         f.write_text("hello, I am not SQLite\n" * 100)
         r = _run("euclidean", "--database", str(f), "--output", str(tmp_path / "o"))
-        _assert_one_line_error(r, "not a COLMAP database")
+        assert_one_line_error(r, "not a COLMAP database")
 
     def test_sqlite_without_colmap_tables(self, tmp_path):
         f = tmp_path / "x.db"
         sqlite3.connect(f).execute("CREATE TABLE t (a)").connection.commit()
         r = _run("euclidean", "--database", str(f), "--output", str(tmp_path / "o"))
-        _assert_one_line_error(r, "not a COLMAP database")
+        assert_one_line_error(r, "not a COLMAP database")
 
     def test_empty_database(self, tmp_path):
         f = tmp_path / "empty.db"
         pycolmap.Database.open(str(f)).close()
         r = _run("euclidean", "--database", str(f), "--output", str(tmp_path / "o"))
-        _assert_one_line_error(r, "no images")
+        assert_one_line_error(r, "no images")
 
     @pytest.mark.parametrize("views", ["1", "2"])
     def test_too_few_images(self, tmp_path, views):
@@ -176,21 +167,21 @@ class TestBadInput:
             with sqlite3.connect(db) as c:
                 c.execute("DELETE FROM images WHERE image_id = 2")
         r = _run("euclidean", "--database", str(db), "--output", str(tmp_path / "o"))
-        _assert_one_line_error(r, "at least 3")
+        assert_one_line_error(r, "at least 3")
 
     def test_no_verified_pairs(self, tmp_path):
         db = _simulate(tmp_path / "s", "--views", "5")
         with sqlite3.connect(db) as c:
             c.execute("DELETE FROM two_view_geometries")
         r = _run("euclidean", "--database", str(db), "--output", str(tmp_path / "o"))
-        _assert_one_line_error(r, "no verified image pairs")
+        assert_one_line_error(r, "no verified image pairs")
 
     def test_existing_output(self, tmp_path):
         db = _simulate(tmp_path / "s", "--views", "5")
         (tmp_path / "o").mkdir()
         (tmp_path / "o" / "keep.txt").write_text("mine")
         r = _run("euclidean", "--database", str(db), "--output", str(tmp_path / "o"))
-        _assert_one_line_error(r, "--overwrite")
+        assert_one_line_error(r, "--overwrite")
         assert (tmp_path / "o" / "keep.txt").read_text() == "mine"
 
     def test_overwrite_replaces(self, tmp_path):
@@ -204,10 +195,10 @@ class TestBadInput:
     def test_planar_scene(self, tmp_path):
         db = _simulate(tmp_path / "s", "--planar-points", "--points", "80")
         r = _run("euclidean", "--database", str(db), "--output", str(tmp_path / "o"))
-        _assert_one_line_error(r, "planar scene", "selfcal planar")
+        assert_one_line_error(r, "planar scene", "selfcal planar")
         assert not (tmp_path / "o").exists()
 
     def test_pure_rotation(self, tmp_path):
         db = _simulate(tmp_path / "s", "--pure-rotation", "--points", "80")
         r = _run("euclidean", "--database", str(db), "--output", str(tmp_path / "o"))
-        _assert_one_line_error(r, "pure camera rotation")
+        assert_one_line_error(r, "pure camera rotation")

@@ -16,6 +16,7 @@ from selfcal_cli.cli.main import cli
 from selfcal_cli.io.database import read_database
 from selfcal_cli.io.ply import read_ply
 from selfcal_cli.simulate.planar import PlanarSceneOptions, make_planar_scene, plane_texture, render_plane_images
+from conftest import assert_one_line_error
 
 
 def _sha(path: Path) -> str:
@@ -26,14 +27,6 @@ def _run(*args: str):
     return CliRunner().invoke(cli, list(args), catch_exceptions=False)
 
 
-def _assert_one_line_error(result, *needles: str):
-    assert result.exit_code != 0
-    lines = [line for line in result.output.strip().splitlines() if line]
-    assert len(lines) == 1, result.output
-    assert lines[0].startswith("Error"), result.output
-    assert "Traceback" not in result.output
-    for needle in needles:
-        assert needle in lines[0], lines[0]
 
 
 def _simulate(folder: Path, *extra: str) -> Path:
@@ -181,29 +174,29 @@ class TestBadInput:
     def test_fewer_views_than_the_free_parameters_need(self, tmp_path):
         db = _simulate(tmp_path / "sim", "--views", "4")
         result = _run("planar", "--database", str(db), "--output", str(tmp_path / "out"), "--free", "f,a,s,u0,v0")
-        _assert_one_line_error(result, "need at least 5")
+        assert_one_line_error(result, "need at least 5")
         assert not (tmp_path / "out").exists()
 
     def test_a_3d_scene_has_no_plane(self, tmp_path):
         assert _run("-q", "simulate", "general", str(tmp_path / "sim"), "--views", "6").exit_code == 0
         result = _run("planar", "--database", str(tmp_path / "sim" / "database.db"), "--output", str(tmp_path / "o"))
-        _assert_one_line_error(result, "dominant plane")
+        assert_one_line_error(result, "dominant plane")
 
     def test_folder_without_images(self, tmp_path):
         (tmp_path / "empty").mkdir()
         (tmp_path / "empty" / "readme.txt").write_text("no images here")
         result = _run("planar", "--images", str(tmp_path / "empty"), "--output", str(tmp_path / "out"))
-        _assert_one_line_error(result, "no images")
+        assert_one_line_error(result, "no images")
 
     def test_chessboard_not_found(self, tmp_path):
         folder, _ = _images(tmp_path / "imgs", "blobs", views=3)
         result = _run("planar", "--images", str(folder), "--corners", "chessboard", "--pattern", "9x6",
                       "--output", str(tmp_path / "out"))
-        _assert_one_line_error(result, "chessboard 9x6", "not found")
+        assert_one_line_error(result, "chessboard 9x6", "not found")
 
     def test_missing_database(self, tmp_path):
         result = _run("planar", "--database", str(tmp_path / "nope.db"), "--output", str(tmp_path / "out"))
-        _assert_one_line_error(result, "database not found")
+        assert_one_line_error(result, "database not found")
 
     @pytest.mark.parametrize("args", [[], ["--database", "a.db", "--images", "b"]])
     def test_exactly_one_source(self, tmp_path, args):
@@ -222,5 +215,5 @@ class TestBadInput:
         root, db, *_ = database_run
         report = (root / "out" / "report.json").read_bytes()
         result = _run("planar", "--database", str(db), "--output", str(root / "out"))
-        _assert_one_line_error(result, "--overwrite")
+        assert_one_line_error(result, "--overwrite")
         assert (root / "out" / "report.json").read_bytes() == report

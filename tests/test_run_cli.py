@@ -17,7 +17,7 @@ from click.testing import CliRunner
 
 from selfcal_cli.cli.main import cli
 
-from conftest import run_colmap
+from conftest import assert_one_line_error, run_colmap
 from test_run_images import PLANE_K, TEMPLE, TEMPLE_K, crop_images, planar_views, requires_temple
 
 
@@ -29,29 +29,23 @@ def _hashes(folder: Path) -> dict[str, str]:
     return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir())}
 
 
-def _assert_one_line_error(result, *needles: str):
-    assert result.exit_code != 0, result.output
-    lines = [line for line in result.output.strip().splitlines() if line]
-    assert len(lines) == 1 and lines[0].startswith("Error:"), result.output
-    for needle in needles:
-        assert needle in lines[0], lines[0]
 
 
 class TestBadInput:
     def test_empty_folder(self, tmp_path):
         (tmp_path / "images").mkdir()
-        _assert_one_line_error(_run("-q", "run", str(tmp_path / "images"), str(tmp_path / "p")), "no images")
+        assert_one_line_error(_run("-q", "run", str(tmp_path / "images"), str(tmp_path / "p")), "no images")
         assert not (tmp_path / "p").exists()
 
     def test_missing_folder(self, tmp_path):
-        _assert_one_line_error(_run("run", str(tmp_path / "nope"), str(tmp_path / "p")), "not found")
+        assert_one_line_error(_run("run", str(tmp_path / "nope"), str(tmp_path / "p")), "not found")
 
     def test_fewer_than_three_images(self, tmp_path):
         images = tmp_path / "images"
         images.mkdir()
         for k in range(2):
             cv2.imwrite(str(images / f"{k}.png"), np.full((60, 80), 128, np.uint8))
-        _assert_one_line_error(_run("run", str(images), str(tmp_path / "p")), "2 image(s)", "at least 3")
+        assert_one_line_error(_run("run", str(images), str(tmp_path / "p")), "2 image(s)", "at least 3")
 
     def test_unreadable_files_leave_too_few(self, tmp_path):
         images = tmp_path / "images"
@@ -59,7 +53,7 @@ class TestBadInput:
         cv2.imwrite(str(images / "a.png"), np.full((60, 80), 128, np.uint8))
         for k in range(3):
             (images / f"broken{k}.jpg").write_bytes(b"not an image")
-        _assert_one_line_error(_run("run", str(images), str(tmp_path / "p")), "1 readable image", "3 unreadable")
+        assert_one_line_error(_run("run", str(images), str(tmp_path / "p")), "1 readable image", "3 unreadable")
 
     def test_no_matches(self, tmp_path):
         """Independent noise images: SIFT finds features, but no pair survives verification."""
@@ -71,7 +65,7 @@ class TestBadInput:
             cv2.imwrite(str(images / f"noise{k}.png"), noise)
         before = _hashes(images)
         result = _run("run", str(images), str(tmp_path / "p"), "--no-preview")
-        _assert_one_line_error(result, "no two images", "matched")
+        assert_one_line_error(result, "no two images", "matched")
         assert not (tmp_path / "p").exists()
         assert [p.name for p in tmp_path.iterdir()] == ["images"]  # no staging folder left behind
         assert _hashes(images) == before
@@ -83,7 +77,7 @@ class TestBadInput:
             cv2.imwrite(str(images / f"{k}.png"), np.full((60, 80), 128, np.uint8))
         (tmp_path / "p").mkdir()
         (tmp_path / "p" / "keep.txt").write_text("x")
-        _assert_one_line_error(_run("run", str(images), str(tmp_path / "p")), "already exists", "--overwrite")
+        assert_one_line_error(_run("run", str(images), str(tmp_path / "p")), "already exists", "--overwrite")
         assert (tmp_path / "p" / "keep.txt").read_text() == "x"
 
     def test_project_must_not_hold_the_images(self, tmp_path):
@@ -91,7 +85,7 @@ class TestBadInput:
         images.mkdir()
         for k in range(3):
             cv2.imwrite(str(images / f"{k}.png"), np.full((60, 80), 128, np.uint8))
-        _assert_one_line_error(_run("run", str(images), str(tmp_path), "--overwrite"), "holds the image folder")
+        assert_one_line_error(_run("run", str(images), str(tmp_path), "--overwrite"), "holds the image folder")
         assert len(list(images.iterdir())) == 3
 
 
