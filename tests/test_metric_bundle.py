@@ -9,7 +9,13 @@ import pytest
 from selfcal_cli.errors import InputError
 from selfcal_cli.geometry.alignment import umeyama
 from selfcal_cli.geometry.rotation import rotation_from_axis_angle
-from selfcal_cli.metric.bundle import MetricBAOptions, metric_residuals, run_metric_bundle_adjustment
+from selfcal_cli.geometry.camera import max_triangulation_angle_deg
+from selfcal_cli.metric.bundle import (
+    MetricBAOptions,
+    linearized_refinement,
+    metric_residuals,
+    run_metric_bundle_adjustment,
+)
 from selfcal_cli.metric.camera_models import (
     MODELS,
     K_from_intrinsics,
@@ -173,3 +179,62 @@ class TestMetricBA:
         ms = float(np.mean(np.square(z)))
         # 60 approximately χ²₁ values: mean 1 with spread sqrt(2/60) ≈ 0.18 (correlated, so allow more)
         assert 0.4 < ms < 1.8, ms
+
+
+class TestLinearizedRefinement:
+    """Rao's score statistic at the square-pixel optimum against the likelihood ratio."""
+
+    @staticmethod
+    def _square_then_full(truth_params, seed):
+        rng = np.random.default_rng(seed)
+        truth = make_scene(rng, 8, 150, 1.0, params=truth_params)
+        f0 = 0.5 * (truth_params[0] + truth_params[1])
+        start = perturb(rng, truth, params0=[f0, truth_params[2], truth_params[3], 0.0])
+        start = dataclasses.replace(start, intrinsics=Intrinsics("FULL_K", 1000, 800, start.intrinsics.params[[0, 0, 1, 2, 3]]))
+        sq = run_metric_bundle_adjustment(dataclasses.replace(
+            start, intrinsics=intrinsics_from_K(start.intrinsics.K, "SIMPLE_PINHOLE", 1000, 800)))
+        f, cx, cy = sq.scene.intrinsics.params
+        as_full = dataclasses.replace(sq.scene, intrinsics=Intrinsics("FULL_K", 1000, 800, np.array([f, f, cx, cy, 0.0])))
+        return truth, sq, as_full
+
+    def test_score_agrees_with_likelihood_ratio_under_square_pixels(self):
+        for seed in (20, 21, 22):
+            truth, sq, as_full = self._square_then_full([850.0, 850.0, 500.0, 400.0, 0.0], seed)
+            lin = linearized_refinement(as_full)
+            full = run_metric_bundle_adjustment(as_full)
+            lr = (sq.rms_px_final**2 - full.rms_px_final**2) * 2 * full.num_observations / full.sigma_px**2
+            score = lin.decrease / lin.sigma_px**2
+            # asymptotically equal; at 1 px on 8 views the two differ by a few percent of one χ² unit
+            assert score == pytest.approx(lr, abs=0.05 * max(lr, 1.0)), (score, lr)
+            assert lin.sigma_px == pytest.approx(full.sigma_px, rel=1e-3)
+            # the one-step K is the converged full K to well within its std
+            names = params_names("FULL_K")
+            for n, a, b in zip(names, lin.params, full.scene.intrinsics.params):
+                assert abs(a - b) < 0.1 * full.intrinsics_std[n], (n, a, b, full.intrinsics_std[n])
+                assert lin.intrinsics_std[n] == pytest.approx(full.intrinsics_std[n], rel=0.05)
+
+    def test_score_rejects_square_pixels_of_a_stretched_camera(self):
+        _, sq, as_full = self._square_then_full([900.0, 810.0, 500.0, 400.0, 0.0], 23)
+        lin = linearized_refinement(as_full)
+        assert lin.decrease / lin.sigma_px**2 > 1e3
+        assert lin.params[0] / lin.params[1] == pytest.approx(900 / 810, rel=0.02)
+
+    def test_noise_free_score_is_zero_at_the_truth(self):
+        truth = make_scene(np.random.default_rng(24), 6, 100, 0.0)
+        lin = linearized_refinement(truth)
+        assert lin.decrease < 1e-15 and np.allclose(lin.params, truth.intrinsics.params, rtol=1e-12)
+
+
+class TestTriangulationAngle:
+    def test_two_rays_exact_and_bound_for_more(self):
+        C = np.array([[-1.0, 0, 0], [1.0, 0, 0], [0.0, 0, 0]])
+        R = np.stack([np.eye(3)] * 3)
+        t = -C  # x_cam = X - C
+        X = np.array([[0.0, 0.0, 4.0], [0.3, 0.0, 2.0]])
+        view, point = np.array([0, 1, 0, 1, 2]), np.array([0, 0, 1, 1, 1])
+        angle = max_triangulation_angle_deg(R, t, X, view, point)
+        assert angle[0] == pytest.approx(np.degrees(2 * np.arctan(1 / 4)), rel=1e-12)
+        rays = X[1] - C
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        pairwise = np.degrees(np.arccos(np.clip(rays @ rays.T, -1, 1))).max()
+        assert pairwise <= angle[1] <= 2 * pairwise

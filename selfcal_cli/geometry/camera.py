@@ -104,3 +104,23 @@ def project(P: np.ndarray, X: np.ndarray) -> np.ndarray:
 def depths(P: np.ndarray, X_h: np.ndarray) -> np.ndarray:
     """The third coordinate w of ``P @ X_h`` for each row of X_h (Hartley §9)."""
     return np.asarray(X_h, float) @ np.asarray(P, float)[2]
+
+
+def max_triangulation_angle_deg(R: np.ndarray, t: np.ndarray, X: np.ndarray, view: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """Per point (N,), an upper bound on the largest angle between two of its viewing rays.
+
+    Twice the largest angle between a ray and the point's mean ray: the
+    largest pairwise angle lies between that and half of it. Poses are
+    cam_from_world (R (V,3,3), t (V,3)); observation m sees X[point[m]] from
+    view[m].
+    """
+    C = -np.einsum("vji,vj->vi", R, t)
+    rays = X[point] - C[view]
+    rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-300)
+    mean = np.zeros_like(X)
+    np.add.at(mean, point, rays)
+    mean /= np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-300)
+    deviation = np.arccos(np.clip(np.einsum("mi,mi->m", rays, mean[point]), -1.0, 1.0))
+    largest = np.zeros(len(X))
+    np.maximum.at(largest, point, deviation)
+    return np.degrees(np.minimum(2.0 * largest, np.pi))

@@ -24,11 +24,14 @@ import numpy as np
 
 from ..errors import InputError
 from ..geometry.rotation import rotation_from_axis_angle
-from ..optim.schur import BundleProblem, Linearization, SchurOptions, solve_bundle
+from ..optim.schur import BundleProblem, Linearization, SchurOptions, gauss_newton_step, solve_bundle
 from ..scene import Intrinsics, MetricScene
 from .camera_models import params_names, project_normalized_jacobians
 
-__all__ = ["MetricBAOptions", "MetricBAResult", "run_metric_bundle_adjustment", "metric_residuals"]
+__all__ = [
+    "MetricBAOptions", "MetricBAResult", "LinearizedRefinement", "run_metric_bundle_adjustment",
+    "linearized_refinement", "metric_residuals",
+]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -199,4 +202,45 @@ def run_metric_bundle_adjustment(
         sigma_px=None if res.sigma2 is None else float(np.sqrt(res.sigma2)),
         residuals_px=r1,
         num_observations=len(obs),
+    )
+
+
+@dataclass(frozen=True)
+class LinearizedRefinement:
+    """One undamped Gauss–Newton step of the metric BA, not applied.
+
+    ``decrease`` is the cost decrease (px²) the linear model predicts;
+    ``params`` the intrinsics after the step; ``intrinsics_std`` their
+    standard deviations from ``σ² N⁻¹`` with ``σ² = (cost − decrease) /
+    (2M − dof)``, the noise variance of the refined model.
+    """
+
+    cost: float
+    decrease: float
+    params: np.ndarray
+    intrinsics_std: dict[str, float]
+    sigma_px: float
+
+
+def linearized_refinement(scene: MetricScene, options: MetricBAOptions = MetricBAOptions()) -> LinearizedRefinement:
+    """Linearise the metric BA of ``scene`` once (e.g. a richer camera model at a constrained optimum).
+
+    At the optimum of a constrained model, ``decrease / σ²`` is Rao's score
+    statistic for the released parameters: asymptotically the likelihood
+    ratio, without iterating the richer model (slow along flat valleys).
+    """
+    names = params_names(scene.intrinsics.model)
+    fixed_shared = np.array([n in options.fixed_intrinsics for n in names])
+    gauge = _gauge_mask(scene, options)
+    problem = _problem(scene, gauge, fixed_shared)
+    state = (np.asarray(scene.intrinsics.params, float), np.asarray(scene.R, float), np.asarray(scene.t, float),
+             np.asarray(scene.X, float))
+    step = gauss_newton_step(problem, state, SchurOptions(chunk_points=options.chunk_points))
+    M = len(scene.observations)
+    dof = int((~gauge).sum() + (~fixed_shared).sum() + 3 * len(scene.X))
+    sigma2 = max(step.cost - step.decrease, 0.0) / max(2 * M - dof, 1)
+    std = np.sqrt(np.maximum(np.diag(step.covariance_shared), 0.0) * sigma2)
+    return LinearizedRefinement(
+        cost=step.cost, decrease=step.decrease, params=np.asarray(scene.intrinsics.params, float) + step.d_shared,
+        intrinsics_std={n: float(v) for n, v in zip(names, std)}, sigma_px=float(np.sqrt(sigma2)),
     )

@@ -36,7 +36,10 @@ except ImportError:  # pragma: no cover - optional
 
 from .lm import damped_iteration, solve_augmented
 
-__all__ = ["Linearization", "BundleProblem", "SchurOptions", "SchurIteration", "SchurResult", "solve_bundle"]
+__all__ = [
+    "Linearization", "BundleProblem", "SchurOptions", "SchurIteration", "SchurResult", "GaussNewtonStep",
+    "solve_bundle", "gauss_newton_step",
+]
 
 
 @dataclass(frozen=True)
@@ -310,6 +313,53 @@ class _Engine:
         cov = np.zeros((self.D, self.D))
         cov[np.ix_(f, f)] = sigma2 * pinv
         return cov, sigma2, dof, deficiency
+
+
+@dataclass(frozen=True)
+class GaussNewtonStep:
+    """The undamped step at one state and what the linear model predicts.
+
+    ``decrease`` is the cost decrease the Gauss–Newton model predicts for the
+    full step, ``gᵀ N⁻¹ g``; divided by the noise variance it is Rao's score
+    statistic of the parameters that were held fixed at a constrained
+    optimum. ``d_shared`` is the step of the shared block; ``covariance`` the
+    ``(s,s)`` block of ``N⁻¹`` (unscaled, zeros on fixed parameters).
+    """
+
+    cost: float
+    decrease: float
+    d_shared: np.ndarray
+    covariance_shared: np.ndarray
+
+
+def gauss_newton_step(problem: BundleProblem, state, options: SchurOptions = SchurOptions()) -> GaussNewtonStep:
+    """One undamped Gauss–Newton solve at ``state`` (no iteration, nothing retracted).
+
+    The gauge must be fixed through ``fixed_frame``: N is inverted as it is.
+    """
+    if threadpool_limits is not None and options.blas_threads is not None:
+        with threadpool_limits(limits=options.blas_threads):
+            return _gauss_newton_step(problem, state, options)
+    return _gauss_newton_step(problem, state, options)
+
+
+def _gauss_newton_step(problem: BundleProblem, state, options: SchurOptions) -> GaussNewtonStep:
+    eng = _Engine(problem, options)
+    lin = problem.linearize(state)
+    blk = eng.normal_blocks(lin)
+    S, b, Vinv = eng.reduced_system(blk, 0.0)
+    f = eng.free
+    Sf = S[np.ix_(f, f)]
+    Sinv = np.zeros_like(S)
+    Sinv[np.ix_(f, f)] = np.linalg.pinv(Sf, hermitian=True)
+    dc = Sinv @ b
+    # gᵀ N⁻¹ g after eliminating the points: the reduced part plus gpᵀ V⁻¹ gp
+    decrease = float(b @ dc + np.einsum("ni,nij,nj->", blk["gp"], Vinv, blk["gp"]))
+    s0 = eng.V * eng.c
+    return GaussNewtonStep(
+        cost=eng.cost(np.asarray(lin.residuals, float)[eng.order]), decrease=decrease,
+        d_shared=dc[s0:], covariance_shared=Sinv[s0:, s0:],
+    )
 
 
 def _inverse_sqrt(Vb: np.ndarray) -> np.ndarray:

@@ -18,9 +18,9 @@ import numpy as np
 from scipy.stats import chi2
 
 from ..errors import InputError, NotEnoughViewsError
-from ..geometry.camera import params_from_K
+from ..geometry.camera import max_triangulation_angle_deg, params_from_K
 from ..io.database import DatabaseContents, read_database
-from ..metric.bundle import MetricBAOptions, run_metric_bundle_adjustment
+from ..metric.bundle import MetricBAOptions, linearized_refinement, run_metric_bundle_adjustment
 from ..metric.camera_models import intrinsics_from_K
 from ..metric.search import PlaneSearchOptions
 from ..metric.stage import run_metric_upgrade
@@ -49,6 +49,10 @@ class EuclideanOptions:
     single_axis_threshold_deg: float = 2.0  # rotation axes spread below this: one-axis motion
     max_plausible_aspect: float = 1.5  # fx/fy beyond [1/1.5, 1.5] is reported as implausible
     max_relative_focal_std: float = 0.05  # a focal std above this share is reported
+    # Points whose rays meet at less than this have a depth the noise barely
+    # fixes (a depth std above 1 % at 0.2 px and f = 1500); one such point can stall the metric BA
+    # (COLMAP's mapper drops points below 1.5 deg). Kept if most points are such.
+    min_triangulation_angle_deg: float = 1.0
     max_principal_point_std: float = 0.05  # of max(w,h): above it the principal point counts as undetermined
     pixel_model_confidence: float = 0.99  # chi-square test of square pixels and zero skew against the full K
 
@@ -232,6 +236,7 @@ def run_euclidean(
     finite = ~np.isnan(up.X).any(axis=1)
     if (~finite).any():
         warnings.append(f"{int((~finite).sum())} points lay beyond the recovered plane at infinity and were dropped")
+    finite &= _enough_parallax(up, sub, finite, options, stages)
     new_index = -np.ones(len(pts), dtype=np.int64)
     new_index[finite] = np.arange(finite.sum())
     keep = finite[sub.point]
@@ -251,43 +256,30 @@ def run_euclidean(
         image_names=[db.images[int(i)].name for i in tracks.image_ids[reg]],
     )
 
-    full = run_metric_bundle_adjustment(scene, ba_options)
-    stages["metric_ba"] = _stage_figures(
-        rms_px_initial=full.rms_px_initial, rms_px=full.rms_px_final, iterations=full.iterations,
-        K=full.scene.intrinsics.K, std=full.intrinsics_std, seconds=full.seconds,
-    )
-    if not square:
-        selection = _select_pixel_model(full, options)
-        if selection["figures"]["delta_chi2"] < 0:
-            # The constrained fit beat the 5-parameter one, so the latter sat
-            # in a local minimum of a flat valley: restart it from there.
-            sq = selection["scene"]
-            restart = run_metric_bundle_adjustment(
-                MetricScene(Intrinsics("FULL_K", width, height, np.append(np.asarray(sq.intrinsics.params)[[0, 0, 1, 2]], 0.0)),
-                            sq.R, sq.t, sq.X, sq.observations, sq.image_ids, sq.image_names),
-                options.metric_ba,
-            )
-            stages["metric_ba"]["seconds"] += restart.seconds
-            stages["metric_ba"]["restart_iterations"] = restart.iterations
-            if restart.rms_px_final < full.rms_px_final:
-                full = restart
-                stages["metric_ba"].update(rms_px=full.rms_px_final, K=full.scene.intrinsics.K, std=full.intrinsics_std,
-                                           restarted_from_square_pixels=True)
-                selection = _select_pixel_model(full, options)
+    if square:
+        full = run_metric_bundle_adjustment(scene, ba_options)
+        stages["metric_ba"] = _metric_ba_figures(full)
+        selection = None
+    else:
+        # Square pixels first: that BA converges in a few tens of steps, while
+        # the 5-parameter one crawls along flat valleys of fx or skew when the
+        # views barely determine them. The full K is then fitted only when a
+        # score test says the data ask for it.
+        full, selection = _fit_pixel_model(scene, ba_options, options, stages)
         stages["pixel_model_test"] = selection["figures"]
     full_scene = full.scene
-    K_full = full_scene.intrinsics.K
-    if not square and selection["square"]:
-        # The data do not ask for aspect or skew (a likelihood-ratio test):
-        # the written camera keeps square pixels rather than drift in a valley.
+    K_full = selection["K_full"] if selection else full_scene.intrinsics.K
+    if selection and selection["square"]:
+        # The data do not ask for aspect or skew (a score or likelihood-ratio
+        # test): the written camera keeps square pixels rather than drift in a valley.
         camera_model = SQUARE_PIXEL_MODELS.get(camera_model, camera_model)
-        full_scene = selection["scene"]
         warnings.append(
-            f"these views do not determine aspect ratio and skew (square pixels cost {selection['figures']['delta_chi2']:.2f}"
+            f"these views do not determine aspect ratio and skew (square pixels cost {selection['figures']['statistic']:.2f}"
             f" in chi-square, below {selection['figures']['threshold']:.2f}); the camera is written as {camera_model}"
         )
-    skew_std = full.intrinsics_std.get("skew", 0.0)
-    if full_scene is full.scene and not square and abs(K_full[0, 1]) > options.skew_significance * max(skew_std, 1e-12):
+    full_std = selection["std_full"] if selection else full.intrinsics_std
+    skew_std = full_std.get("skew", 0.0)
+    if selection and not selection["square"] and abs(K_full[0, 1]) > options.skew_significance * max(skew_std, 1e-12):
         warnings.append(
             f"the camera has a significant skew ({K_full[0, 1]:.3g} px, std {skew_std:.2g}); COLMAP models cannot "
             f"hold skew, so the {options.camera_model} model is fitted without it"
@@ -308,7 +300,8 @@ def run_euclidean(
     spread = rotation_axis_spread(final.scene.R)
     if spread is not None and spread < options.single_axis_threshold_deg and not square:
         # Hartley §11.3: the scene may be stretched along the common axis, so
-        # aspect and skew are free. Calibrate again with them fixed (§7 footnote 2).
+        # aspect and skew are free, and so is the full-K upgrade this pass
+        # started from. Calibrate again from an upgrade with them fixed (§7 footnote 2).
         message = (
             f"all relative rotations share one axis (spread {spread:.2f} deg): the full K is not determined "
             f"(Hartley §11.3; it gave fx/fy = {K_full[0, 0] / K_full[1, 1]:.3f}); re-calibrated assuming square "
@@ -337,7 +330,7 @@ def run_euclidean(
     K_final = final.scene.intrinsics.K
     calib = params_from_K(K_final)
     std = final.intrinsics_std
-    warnings += _plausibility_warnings(K_final, full.scene.intrinsics.K, std, options)
+    warnings += _plausibility_warnings(K_final, K_full, std, options)
     report = {
         "method": "hartley-euclidean",
         "database": str(database_path),
@@ -349,7 +342,8 @@ def run_euclidean(
         "calibration_std": _calibration_std(camera_model, std),
         "camera_params": dict(zip(_param_names(camera_model), final.scene.intrinsics.params)),
         "upgrade": {"K": K_upgrade},
-        "full_K": {"K": K_full, "std": full.intrinsics_std},
+        "full_K": {"K": K_full, "std": full_std,
+                   "estimate": selection["full_estimate"] if selection else "square pixels assumed"},
         "stages": stages,
         "num_registered_images": len(reg),
         "num_points": int(len(final.scene.X)),
@@ -360,6 +354,22 @@ def run_euclidean(
     for message in warnings:
         logger.warning("warning: %s", message)
     return EuclideanOutcome(scene=final.scene, full_k_scene=full_scene, database=db, report=report)
+
+
+def _enough_parallax(up, sub: Observations, finite: np.ndarray, options: EuclideanOptions, stages: dict) -> np.ndarray:
+    """Mask of the points whose rays meet at no less than the minimum triangulation angle.
+
+    Unless that would drop more than half of the points (a short baseline
+    throughout: then every point counts).
+    """
+    X = np.where(finite[:, None], up.X, 0.0)
+    angle = max_triangulation_angle_deg(up.R, up.t, X, sub.view, sub.point)
+    keep = ~finite | (angle >= options.min_triangulation_angle_deg)
+    dropped = int((~keep).sum())
+    if dropped > 0.5 * finite.sum():
+        keep, dropped = np.ones(len(keep), bool), 0
+    stages["metric_upgrade"]["num_low_parallax_points_dropped"] = dropped
+    return keep
 
 
 def _plausibility_warnings(K: np.ndarray, K_full: np.ndarray, std: dict, options: EuclideanOptions) -> list[str]:
@@ -388,30 +398,62 @@ def _principal_point_undetermined(final, width: int, height: int, options: Eucli
     return outside or std.get("cx", 0.0) > limit or std.get("cy", 0.0) > limit
 
 
-def _select_pixel_model(full, options: EuclideanOptions) -> dict:
-    """Likelihood-ratio test of square pixels and zero skew against the full K.
-
-    The square-pixel fit (SIMPLE_PINHOLE, 2 fewer parameters) started from
-    the full-K solution is accepted when its cost exceeds the full fit's by
-    less than the chi-square quantile with 2 dof, in units of the noise
-    variance the full fit estimates.
-    """
-    intr = full.scene.intrinsics
-    K = full.scene.intrinsics.K
-    sq = run_metric_bundle_adjustment(
-        MetricScene(intrinsics_from_K(K, "SIMPLE_PINHOLE", intr.width, intr.height), full.scene.R, full.scene.t,
-                    full.scene.X, full.scene.observations, full.scene.image_ids, full.scene.image_names),
-        replace(options.metric_ba, compute_covariance=False),
+def _metric_ba_figures(result) -> dict:
+    return _stage_figures(
+        camera_model=result.scene.intrinsics.model, rms_px_initial=result.rms_px_initial, rms_px=result.rms_px_final,
+        iterations=result.iterations, termination=result.termination, K=result.scene.intrinsics.K,
+        std=result.intrinsics_std, seconds=result.seconds,
     )
+
+
+def _fit_pixel_model(scene: MetricScene, ba_options: MetricBAOptions, options: EuclideanOptions, stages: dict):
+    """Square pixels and zero skew, or the full K: fit the first, test, fit the second only if needed.
+
+    The test is Rao's score test at the square-pixel optimum (one undamped
+    Gauss–Newton solve of the 5-parameter BA; its predicted decrease in units
+    of the noise variance is chi-square with 2 dof under square pixels). When
+    it rejects, the full K is fitted from the square-pixel optimum and the
+    likelihood ratio of the two fits decides.
+    Returns the chosen BA result and the selection (``square``, ``K_full``,
+    ``std_full``, ``full_estimate``, ``figures``).
+    """
+    intr = scene.intrinsics
+    w, h = intr.width, intr.height
+    sq = run_metric_bundle_adjustment(replace(scene, intrinsics=intrinsics_from_K(intr.K, "SIMPLE_PINHOLE", w, h)),
+                                      ba_options)
+    f, cx, cy = np.asarray(sq.scene.intrinsics.params)[:3]
+    as_full_k = replace(sq.scene, intrinsics=Intrinsics("FULL_K", w, h, np.array([f, f, cx, cy, 0.0])))
+    t = time.perf_counter()
+    lin = linearized_refinement(as_full_k, ba_options)
+    score = lin.decrease / max(lin.sigma_px, 1e-12) ** 2
+    threshold = float(chi2.ppf(options.pixel_model_confidence, df=2))
+    figures = {"test": "score", "score": float(score), "threshold": threshold, "rms_px_square": sq.rms_px_final,
+               "seconds": time.perf_counter() - t}
+    if score < threshold:
+        K_lin = Intrinsics("FULL_K", w, h, lin.params).K
+        stages["metric_ba"] = _metric_ba_figures(sq)
+        figures.update(statistic=float(score), square_pixels_accepted=True)
+        return sq, {"square": True, "K_full": K_lin, "std_full": lin.intrinsics_std, "figures": figures,
+                    "full_estimate": "one Gauss-Newton step from the square-pixel optimum (score test accepted square pixels)"}
+    # The data ask for aspect or skew, so the square-pixel fit distorted the
+    # structure: start the full K from the upgrade, and from the square-pixel
+    # optimum only if that one still fits better (a local minimum in a valley).
+    full = run_metric_bundle_adjustment(scene, ba_options)
+    stages["square_pixel_ba"] = _metric_ba_figures(sq)
+    if sq.rms_px_final < full.rms_px_final:
+        restart = run_metric_bundle_adjustment(as_full_k, ba_options)
+        figures["restarted_from_square_pixels"] = bool(restart.rms_px_final < full.rms_px_final)
+        full = min(full, restart, key=lambda r: r.rms_px_final)
+    stages["metric_ba"] = _metric_ba_figures(full)
     n = 2 * full.num_observations
     sigma2 = max(full.sigma_px or full.rms_px_final, 1e-12) ** 2
     delta = n * (sq.rms_px_final**2 - full.rms_px_final**2) / sigma2
-    threshold = float(chi2.ppf(options.pixel_model_confidence, df=2))
-    return {
-        "square": bool(delta < threshold),
-        "scene": sq.scene,
-        "figures": {"delta_chi2": float(delta), "threshold": threshold, "square_pixels_accepted": bool(delta < threshold),
-                    "rms_px_square": sq.rms_px_final, "seconds": sq.seconds},
+    accepted = bool(delta < threshold)
+    figures.update(test="score, then likelihood ratio", delta_chi2=float(delta), statistic=float(delta),
+                   square_pixels_accepted=accepted)
+    return (sq if accepted else full), {
+        "square": accepted, "K_full": full.scene.intrinsics.K, "std_full": full.intrinsics_std, "figures": figures,
+        "full_estimate": "bundle adjustment with the full K",
     }
 
 
