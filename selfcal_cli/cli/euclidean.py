@@ -19,8 +19,12 @@ def summary_lines(report: dict) -> list[str]:
     ]
     for key in ("fx", "fy", "cx", "cy", "skew"):
         lines.append(f"  {key:>4} = {c[key]:10.3f}  ± {s.get(key, 0.0):.3f}")
-    K5 = np.asarray(report["full_K"]["K"])
-    lines.append(f"full 5-parameter K: fx {K5[0, 0]:.3f} fy {K5[1, 1]:.3f} cx {K5[0, 2]:.3f} cy {K5[1, 2]:.3f} skew {K5[0, 1]:.3f}")
+    if not report.get("square_pixels_assumed"):
+        K5, s5 = np.asarray(report["full_K"]["K"]), report["full_K"].get("std", {})
+        lines.append(
+            "full 5-parameter K: " + " ".join(f"{k} {v:.1f} ± {s5.get(k, 0.0):.1f}" for k, v in
+                                              zip(("fx", "fy", "cx", "cy", "skew"), (K5[0, 0], K5[1, 1], K5[0, 2], K5[1, 2], K5[0, 1])))
+        )
     rms = {k: v.get("rms_px") for k, v in report["stages"].items() if "rms_px" in v}
     lines.append("rms reprojection error (px): " + ", ".join(f"{k} {v:.3f}" for k, v in rms.items()))
     for w in report["warnings"]:

@@ -54,6 +54,8 @@ class EuclideanOptions:
     # (COLMAP's mapper drops points below 1.5 deg). Kept if most points are such.
     min_triangulation_angle_deg: float = 1.0
     max_principal_point_std: float = 0.05  # of max(w,h): above it the principal point counts as undetermined
+    early_check_iterations: int = 15  # square-pixel BA steps before a first look at the principal point ...
+    early_check_margin: float = 4.0  # ... which stops it when the std is this many times the limit
     pixel_model_confidence: float = 0.99  # chi-square test of square pixels and zero skew against the full K
 
 
@@ -233,6 +235,44 @@ def run_euclidean(
         seconds=up.seconds,
     )
 
+
+    def single_axis_pass(spread: float, K_seen: np.ndarray) -> EuclideanOutcome:
+        # Hartley §11.3: the scene may be stretched along the common axis, so
+        # aspect and skew are free, and so is the full-K upgrade this pass
+        # started from. Calibrate again from an upgrade with them fixed (§7 footnote 2).
+        message = (
+            f"all relative rotations share one axis (spread {spread:.2f} deg): the full K is not determined "
+            f"(Hartley §11.3; it gave fx/fy = {K_seen[0, 0] / K_seen[1, 1]:.3f}); re-calibrated assuming square "
+            "pixels and zero skew"
+        )
+        logger.info(message)
+        constrained = replace(options, search=replace(options.search, square_pixels=True))
+        outcome = run_euclidean(database_path, constrained, rng=rng, progress=progress, _prepared=prep)
+        outcome.report["warnings"].insert(0, message)
+        outcome.report["degeneracy"]["unconstrained_full_K"] = K_seen
+        return _after_earlier_pass(outcome, "full K", stages, t0, _prepared is None)
+
+    def centred_pass(result) -> EuclideanOutcome:
+        # Even with square pixels a short single-axis arc leaves the principal
+        # point free (Sturm's critical motions): fix it at the image centre.
+        K, std = result.scene.intrinsics.K, result.intrinsics_std
+        message = (
+            f"the principal point is not determined either (cx {K[0, 2]:.0f} ± {std.get('cx', 0):.0f} px, "
+            f"cy {K[1, 2]:.0f} ± {std.get('cy', 0):.0f} px); re-calibrated with it fixed at the image centre"
+        )
+        logger.info(message)
+        constrained = replace(options, search=replace(options.search, centred_principal_point=True))
+        outcome = run_euclidean(database_path, constrained, rng=rng, progress=progress, _prepared=prep)
+        outcome.report["warnings"].insert(0, message)
+        return _after_earlier_pass(outcome, "square pixels, free principal point", stages, t0, _prepared is None)
+
+    if not options.search.square_pixels:
+        # The upgrade's rotations already show a one-axis motion: no BA of a K
+        # that the views cannot determine (the check after the BA stays).
+        spread = rotation_axis_spread(up.R)
+        if spread is not None and spread < options.single_axis_threshold_deg:
+            return single_axis_pass(spread, K_upgrade)
+
     finite = ~np.isnan(up.X).any(axis=1)
     if (~finite).any():
         warnings.append(f"{int((~finite).sum())} points lay beyond the recovered plane at infinity and were dropped")
@@ -257,7 +297,21 @@ def run_euclidean(
     )
 
     if square:
+        if not centred:
+            # A principal point the views leave free shows as a valley the BA
+            # crawls along: look at its spread early, and stop if it is far
+            # beyond what the final check allows.
+            probe = run_metric_bundle_adjustment(scene, replace(ba_options, max_iterations=options.early_check_iterations))
+            limit = options.early_check_margin * options.max_principal_point_std * max(width, height)
+            if probe.termination == "max_iterations" and max(probe.intrinsics_std.get("cx", 0.0),
+                                                             probe.intrinsics_std.get("cy", 0.0)) > limit:
+                stages["metric_ba"] = _metric_ba_figures(probe)
+                return centred_pass(probe)
+            scene = probe.scene
         full = run_metric_bundle_adjustment(scene, ba_options)
+        if not centred:
+            full = replace(full, iterations=full.iterations + probe.iterations, seconds=full.seconds + probe.seconds,
+                           rms_px_initial=probe.rms_px_initial)
         stages["metric_ba"] = _metric_ba_figures(full)
         selection = None
     else:
@@ -299,33 +353,9 @@ def run_euclidean(
 
     spread = rotation_axis_spread(final.scene.R)
     if spread is not None and spread < options.single_axis_threshold_deg and not square:
-        # Hartley §11.3: the scene may be stretched along the common axis, so
-        # aspect and skew are free, and so is the full-K upgrade this pass
-        # started from. Calibrate again from an upgrade with them fixed (§7 footnote 2).
-        message = (
-            f"all relative rotations share one axis (spread {spread:.2f} deg): the full K is not determined "
-            f"(Hartley §11.3; it gave fx/fy = {K_full[0, 0] / K_full[1, 1]:.3f}); re-calibrated assuming square "
-            "pixels and zero skew"
-        )
-        logger.info(message)
-        constrained = replace(options, search=replace(options.search, square_pixels=True))
-        outcome = run_euclidean(database_path, constrained, rng=rng, progress=progress, _prepared=prep)
-        outcome.report["warnings"].insert(0, message)
-        outcome.report["degeneracy"]["unconstrained_full_K"] = K_full
-        return outcome
+        return single_axis_pass(spread, K_full)
     if square and not centred and _principal_point_undetermined(final, width, height, options):
-        # Even with square pixels a short single-axis arc leaves the principal
-        # point free (Sturm's critical motions): fix it at the image centre.
-        message = (
-            f"the principal point is not determined either (cx {final.scene.intrinsics.K[0, 2]:.0f} ± "
-            f"{final.intrinsics_std.get('cx', 0):.0f} px, cy {final.scene.intrinsics.K[1, 2]:.0f} ± "
-            f"{final.intrinsics_std.get('cy', 0):.0f} px); re-calibrated with it fixed at the image centre"
-        )
-        logger.info(message)
-        constrained = replace(options, search=replace(options.search, centred_principal_point=True))
-        outcome = run_euclidean(database_path, constrained, rng=rng, progress=progress, _prepared=prep)
-        outcome.report["warnings"].insert(0, message)
-        return outcome
+        return centred_pass(final)
 
     K_final = final.scene.intrinsics.K
     calib = params_from_K(K_final)
@@ -370,6 +400,20 @@ def _enough_parallax(up, sub: Observations, finite: np.ndarray, options: Euclide
         keep, dropped = np.ones(len(keep), bool), 0
     stages["metric_upgrade"]["num_low_parallax_points_dropped"] = dropped
     return keep
+
+
+def _after_earlier_pass(outcome: EuclideanOutcome, camera: str, stages: dict, t0: float, outermost: bool) -> EuclideanOutcome:
+    """Record the seconds of a pass that a more constrained one replaced; the total on the outermost pass."""
+    own = {name: figures["seconds"] for name, figures in stages.items()
+           if name not in PREPARE_STAGES and "seconds" in figures}
+    outcome.report.setdefault("earlier_passes", []).insert(0, {"camera": camera, "seconds": own})
+    if outermost:  # the projective work is shared by all passes and reported once, in "stages"
+        outcome.report["seconds"] = time.perf_counter() - t0
+    return outcome
+
+
+# Stages of _prepare, run once and shared by the re-calibration passes.
+PREPARE_STAGES = ("read_database", "tracks", "projective", "quasi_affine")
 
 
 def _plausibility_warnings(K: np.ndarray, K_full: np.ndarray, std: dict, options: EuclideanOptions) -> list[str]:

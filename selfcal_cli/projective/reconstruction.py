@@ -49,9 +49,15 @@ class ProjectiveOptions:
     planar_pair_fraction: float = 0.75  # this share of homography-like tested pairs means a degenerate scene
     ba_growth: float = 1.3  # global BA when the model grew by this factor
     intermediate_ba_iterations: int = 100
+    # While the model grows a BA only keeps it consistent for the next
+    # resections; Ceres' default tolerance (1e-6) is plenty for that.
+    intermediate_ba_function_tolerance: float = 1e-6
     # Steps that lower the cost by less than 1e-10 of itself change nothing the
     # noise resolves; the default 1e-12 lets LM crawl along the 4-dof gauge.
-    ba: ProjectiveBAOptions = field(default_factory=lambda: ProjectiveBAOptions(function_tolerance=1e-10))
+    # Every BA but the first starts from a model already near its optimum,
+    # hence the small initial damping.
+    ba: ProjectiveBAOptions = field(default_factory=lambda: ProjectiveBAOptions(function_tolerance=1e-10,
+                                                                                initial_lambda=1e-5))
 
 
 @dataclass(frozen=True)
@@ -207,7 +213,8 @@ def _bundle(
     result = run_projective_bundle_adjustment(
         state.P[views], state.X_h[tracks], sub,
         replace(options.ba, pixel_scale=1.0 / scale,
-                max_iterations=options.ba.max_iterations if final else options.intermediate_ba_iterations),
+                max_iterations=options.ba.max_iterations if final else options.intermediate_ba_iterations,
+                function_tolerance=options.ba.function_tolerance if final else options.intermediate_ba_function_tolerance),
         fixed_views=(int(vmap[fixed_view]),), gauge_view=int(vmap[state.order[1]]),
     )
     state.P[views] = result.P
