@@ -74,3 +74,51 @@ class MetricScene:
     image_ids: np.ndarray  # (V,) database image ids
     image_names: list[str] = field(default_factory=list)
     colors: np.ndarray | None = None  # (N,3) uint8
+
+
+def view_components(observations: Observations, num_views: int) -> np.ndarray:
+    """Label (V,) of the connected group of each view; views linked through shared points share a label.
+
+    Groups are numbered by decreasing number of views (0 = the largest);
+    separate groups are reconstructions in unrelated frames that share only
+    the camera.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    view = np.asarray(observations.view, dtype=np.int64)
+    point = np.asarray(observations.point, dtype=np.int64)
+    n_points = int(point.max()) + 1 if len(point) else 0
+    n = num_views + n_points
+    graph = coo_matrix((np.ones(len(view)), (view, num_views + point)), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    label = label[:num_views]
+    sizes = np.bincount(label)
+    rank = np.empty(len(sizes), dtype=np.int64)
+    rank[np.lexsort((np.arange(len(sizes)), -sizes))] = np.arange(len(sizes))
+    return rank[label]
+
+
+def split_scene(scene: MetricScene) -> list[MetricScene]:
+    """The scene's connected groups of views as separate scenes, the largest first."""
+    label = view_components(scene.observations, len(scene.R))
+    if label.max(initial=0) == 0:
+        return [scene]
+    obs = scene.observations
+    out = []
+    for group in range(int(label.max()) + 1):
+        views = np.flatnonzero(label == group)
+        keep = label[obs.view] == group
+        points = np.unique(obs.point[keep])
+        vmap = -np.ones(len(scene.R), dtype=np.int64)
+        vmap[views] = np.arange(len(views))
+        pmap = -np.ones(len(scene.X), dtype=np.int64)
+        pmap[points] = np.arange(len(points))
+        sub = Observations(vmap[obs.view[keep]], pmap[obs.point[keep]], obs.x[keep],
+                           None if obs.keypoint is None else obs.keypoint[keep])
+        out.append(MetricScene(
+            scene.intrinsics, scene.R[views], scene.t[views], scene.X[points], sub,
+            np.asarray(scene.image_ids)[views], [scene.image_names[v] for v in views] if scene.image_names else [],
+            None if scene.colors is None else scene.colors[points],
+        ))
+    return out

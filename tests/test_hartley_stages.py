@@ -13,7 +13,10 @@ from selfcal_cli.geometry.alignment import umeyama
 from selfcal_cli.geometry.camera import K_from_params, P_from_KRt
 from selfcal_cli.metric.from_affine import calibration_from_plane, upper_cholesky
 from selfcal_cli.metric.search import PlaneSearchOptions
+from selfcal_cli.geometry.rotation import rotation_from_axis_angle
 from selfcal_cli.metric.stage import run_metric_upgrade
+from selfcal_cli.metric.upgrade import pack, unpack, upgrade_jacobian, upgrade_residuals
+from selfcal_cli.optim.lm import numerical_jacobian
 from selfcal_cli.projective.reconstruction import ProjectiveOptions, run_projective_reconstruction
 from selfcal_cli.projective.signs import fix_signs
 from selfcal_cli.quasi_affine.cheiral import cheiral_inequalities, quasi_affine_transform
@@ -144,3 +147,31 @@ class TestPlausibility:
 
         K = K_from_params(900, 1000, 500, 400, -50)
         assert _plausibility_warnings(K, K, {"fx": 1.0, "fy": 1.0}, EuclideanOptions()) == []
+
+
+class TestUpgradeCost:
+    """The §7 residuals in batches and their batched forward differences."""
+
+    @staticmethod
+    def _cameras(rng):
+        K = K_from_params(1.1, 1.0, 0.05, -0.02, 0.01)
+        v = np.array([0.2, -0.1, 0.3])
+        H = np.eye(4)
+        H[3, :3] = v  # projective frame: P_E = P H^-1 with the plane at infinity (v, 1)
+        P = []
+        for k in range(5):
+            R = rotation_from_axis_angle(rng.normal(0, 0.3, 3))
+            P.append(P_from_KRt(K, R, rng.normal(0, 1, 3)) @ np.linalg.inv(H))
+        return np.array(P), K, v
+
+    @pytest.mark.parametrize("kind", ["full", "square", "centred"])
+    def test_batch_and_jacobian_match_the_one_by_one_forms(self, kind):
+        P, K, v = self._cameras(np.random.default_rng(3))
+        p = pack(K * 1.05, v + 0.01, square_pixels=kind == "square", centred=kind == "centred")
+        batch = np.vstack([p, 1.01 * p])
+        np.testing.assert_allclose(upgrade_residuals(batch, P)[1], upgrade_residuals(1.01 * p, P), rtol=0, atol=1e-14)
+        np.testing.assert_allclose(upgrade_jacobian(p, P), numerical_jacobian(lambda q: upgrade_residuals(q, P), p),
+                                   rtol=0, atol=1e-9)
+        K1, v1 = unpack(batch)
+        assert K1.shape == (2, 3, 3) and v1.shape == (2, 3)
+        np.testing.assert_allclose(unpack(p)[1], p[-3:])

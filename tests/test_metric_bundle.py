@@ -24,7 +24,7 @@ from selfcal_cli.metric.camera_models import (
     project_normalized,
     project_normalized_jacobians,
 )
-from selfcal_cli.scene import Intrinsics, MetricScene, Observations
+from selfcal_cli.scene import Intrinsics, MetricScene, Observations, split_scene, view_components
 
 PARAMS = {
     "SIMPLE_PINHOLE": [850.0, 500.0, 400.0],
@@ -238,3 +238,51 @@ class TestTriangulationAngle:
         rays /= np.linalg.norm(rays, axis=1, keepdims=True)
         pairwise = np.degrees(np.arccos(np.clip(rays @ rays.T, -1, 1))).max()
         assert pairwise <= angle[1] <= 2 * pairwise
+
+
+def _two_groups(rng, noise_px):
+    """Two reconstructions of the same camera in unrelated frames (no shared point), as one scene."""
+    a, b = make_scene(rng, 5, 80, noise_px), make_scene(rng, 4, 70, noise_px)
+    ob, oa = b.observations, a.observations
+    obs = Observations(np.concatenate([oa.view, ob.view + 5]), np.concatenate([oa.point, ob.point + 80]),
+                       np.concatenate([oa.x, ob.x]))
+    # group b lives in its own frame: rotate, scale and shift it
+    Q, s, c = rotation_from_axis_angle(np.array([0.3, -1.0, 0.5])), 3.0, np.array([5.0, -2.0, 1.0])
+    Xb = s * b.X @ Q.T + c
+    Rb = b.R @ Q.T
+    tb = s * b.t - np.einsum("vij,j->vi", Rb, c)
+    return MetricScene(a.intrinsics, np.concatenate([a.R, Rb]), np.concatenate([a.t, tb]),
+                       np.concatenate([a.X, Xb]), obs, np.arange(9)), (a, b)
+
+
+class TestGroupsOfViews:
+    def test_components_and_split(self):
+        scene, (a, b) = _two_groups(np.random.default_rng(30), 0.0)
+        label = view_components(scene.observations, 9)
+        np.testing.assert_array_equal(label, [0] * 5 + [1] * 4)
+        parts = split_scene(scene)
+        assert [len(p.R) for p in parts] == [5, 4] and [len(p.X) for p in parts] == [80, 70]
+        np.testing.assert_allclose(metric_residuals(parts[1].intrinsics, parts[1].R, parts[1].t, parts[1].X,
+                                                    parts[1].observations), 0.0, atol=1e-9)
+        assert list(parts[1].image_ids) == [5, 6, 7, 8]
+
+    def test_joint_ba_fixes_one_gauge_per_group_and_pools_information(self):
+        rng = np.random.default_rng(31)
+        truth, (a, _) = _two_groups(rng, 0.0)
+        res = run_metric_bundle_adjustment(perturb(rng, truth))
+        assert res.rms_px_final < 1e-9
+        np.testing.assert_allclose(res.scene.intrinsics.params, truth.intrinsics.params, rtol=1e-8)
+        noisy, (a, _) = _two_groups(np.random.default_rng(32), 1.0)
+        joint = run_metric_bundle_adjustment(noisy)
+        alone = run_metric_bundle_adjustment(split_scene(noisy)[0])
+        assert joint.sigma_px == pytest.approx(1.0, rel=0.15)
+        for n in params_names("FULL_K"):  # more views of the same camera: smaller std
+            assert 0 < joint.intrinsics_std[n] < alone.intrinsics_std[n], n
+
+    def test_gauge_is_seven_parameters_in_each_group(self):
+        from selfcal_cli.metric.bundle import _gauge_mask
+
+        scene, _ = _two_groups(np.random.default_rng(33), 0.0)
+        fixed = _gauge_mask(scene, MetricBAOptions())
+        assert fixed[:5].sum() == 7 and fixed[5:].sum() == 7
+        assert fixed[:5].all(axis=1).sum() == 1 and fixed[5:].all(axis=1).sum() == 1

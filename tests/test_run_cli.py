@@ -234,3 +234,34 @@ def test_cropped_temple_principal_point(tmp_path):
     recovered = abs(c["cx"] - cx) <= 3 * s["cx"] + 2 and abs(c["cy"] - cy) <= 3 * s["cy"] + 2 and s["cx"] < 50
     flagged = any("principal point" in w and "not determined" in w for w in report["warnings"])
     assert recovered or flagged, (c, s, report["warnings"][:3])
+
+
+@pytest.mark.slow
+@requires_temple
+def test_temple_first_16_views_every_group_calibrated(tmp_path, colmap_binary):
+    """templeR0001-0016: SIFT links only 1-5, 6-12 and 13-16 (5-6 share 16 matches, 12-13 none).
+
+    Each group is reconstructed on its own and all share one K in the joint
+    BA: every view is registered, each group is its own model (as COLMAP's
+    mapper writes disconnected reconstructions), and f is within 2 %.
+    """
+    images = tmp_path / "images"
+    images.mkdir()
+    for i in range(1, 17):
+        shutil.copy(TEMPLE / f"templeR{i:04d}.png", images)
+    result = _run("-q", "run", str(images), str(tmp_path / "p"), "--no-preview")
+    assert result.exit_code == 0, result.output
+    report = json.loads((tmp_path / "p" / "report.json").read_text())
+    assert report["num_registered_images"] == 16 and report["num_models"] == 3
+    groups = report["calibration_report"]["components"]
+    assert sorted(g["num_images"] for g in groups) == [4, 5, 7] and all(g["rms_px"] < 0.3 for g in groups)
+    c = report["calibration"]
+    assert abs(c["fx"] / TEMPLE_K[0, 0] - 1) < 0.02 and abs(c["fy"] / TEMPLE_K[1, 1] - 1) < 0.02, c
+    seen = set()
+    for k in range(3):
+        rec = pycolmap.Reconstruction(str(tmp_path / "p" / "sparse" / str(k)))
+        (camera,) = rec.cameras.values()
+        np.testing.assert_allclose(camera.params[0], c["fx"])
+        seen |= {image.name for image in rec.images.values()}
+        run_colmap(colmap_binary, "model_analyzer", "--path", str(tmp_path / "p" / "sparse" / str(k)))
+    assert seen == {f"templeR{i:04d}.png" for i in range(1, 17)}

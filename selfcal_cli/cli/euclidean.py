@@ -13,8 +13,11 @@ from .options import StageProgress, echo, overwrite_option, progress_enabled, se
 def summary_lines(report: dict) -> list[str]:
     c = report["calibration"]
     s = report.get("calibration_std", {})
+    groups = report.get("components", [])
     lines = [
-        f"registered {report['num_registered_images']} images, {report['num_points']} points",
+        f"registered {report['num_registered_images']} images, {report['num_points']} points"
+        + (f" in {len(groups)} separate groups of views ({', '.join(str(g['num_images']) for g in groups)} images;"
+           " sparse/0, sparse/1, ...)" if len(groups) > 1 else ""),
         "calibration (COLMAP pixels, " + report["camera_model"] + "):",
     ]
     for key in ("fx", "fy", "cx", "cy", "skew"):
@@ -68,18 +71,20 @@ def euclidean(ctx, database, output, image_path, camera_model, seed, overwrite, 
                   text=text, overwrite=overwrite)
     for line in summary_lines(report):
         echo(ctx, line)
-    echo(ctx, f"wrote {output / 'sparse' / '0'}, {output / 'points.ply'}, {output / 'report.json'}")
+    models = sorted((output / "sparse").iterdir(), key=lambda p: int(p.name))
+    echo(ctx, f"wrote {', '.join(str(m) for m in models)}, {output / 'points.ply'}, {output / 'report.json'}")
 
 
 def write_outputs(output: Path, scene, report: dict, *, database, image_path, text: bool, overwrite: bool) -> None:
     """sparse/0, points.ply and report.json, staged in a temporary folder then renamed."""
-    from ..io.model import write_model
+    from ..io.model import write_models
     from ..io.output import staged_output_dir
     from ..io.ply import sample_colors, write_ply
     from ..io.report import write_report
 
     with staged_output_dir(output, overwrite=overwrite) as tmp:
-        write_model(scene, tmp / "sparse" / "0", text=text, database=database)
+        # One model per group of views (sparse/0 the largest); the point cloud is sparse/0's.
+        scene = write_models(scene, tmp / "sparse", text=text, database=database)[0]
         colors = None
         if image_path is not None:
             colors, color_warnings = sample_colors(image_path, scene)

@@ -57,7 +57,8 @@ def summary_lines(report: dict) -> list[str]:
         f"({report['features']['matcher']} matching)",
         f"scene: {st['pipeline_used']} ({st['source']}: {st['reason']})",
         f"registered {report['num_registered_images']} images, {report['num_points']} points, "
-        f"rms {report['rms_px']:.3f} px",
+        f"rms {report['rms_px']:.3f} px"
+        + (f", in {report['num_models']} separate models (sparse/0 the largest)" if report.get("num_models", 1) > 1 else ""),
         f"calibration (COLMAP pixels, {report['camera_model']}):",
     ]
     for key in ("fx", "fy", "cx", "cy", "skew"):
@@ -104,6 +105,7 @@ def run(ctx, image_dir, project_dir, matcher, max_image_size, camera_model, scen
         progress.close()
     for line in summary_lines(outcome.report):
         echo(ctx, line)
-    written = [name for name in ("database.db", "sparse/0", "points.ply", "report.json", "preview.png")
-               if (project_dir / name).exists()]
+    models = sorted((project_dir / "sparse").iterdir(), key=lambda p: int(p.name)) if (project_dir / "sparse").is_dir() else []
+    written = [name for name in ("database.db", *(f"sparse/{m.name}" for m in models), "points.ply", "report.json",
+                                 "preview.png") if (project_dir / name).exists()]
     echo(ctx, f"wrote {project_dir}: " + ", ".join(written))

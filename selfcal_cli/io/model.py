@@ -21,7 +21,7 @@ import numpy as np
 import pycolmap
 
 from ..errors import InputError
-from ..scene import Intrinsics, MetricScene
+from ..scene import Intrinsics, MetricScene, split_scene
 from .database import DatabaseContents
 
 # The internal five-parameter pinhole (fx, fy, cx, cy, skew) of Hartley's
@@ -153,6 +153,20 @@ def write_model(
     else:
         rec.write_binary(str(sparse_dir))
     return rec
+
+
+def write_models(
+    scene: MetricScene, sparse_root: Path, *, text: bool = False, database: DatabaseContents | None = None
+) -> list[MetricScene]:
+    """Write each connected group of views of ``scene`` as its own model, ``sparse_root/0``, ``/1``, ...
+
+    As COLMAP's mapper does with disconnected reconstructions: 0 is the
+    largest; all share the calibrated camera. Returns the groups in that order.
+    """
+    groups = split_scene(scene)
+    for k, group in enumerate(groups):
+        write_model(group, Path(sparse_root) / str(k), text=text, database=database)
+    return groups
 
 
 def read_model(path: str | Path) -> pycolmap.Reconstruction:

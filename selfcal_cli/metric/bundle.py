@@ -9,7 +9,9 @@ instead of Euler angles), and the base is re-based after every step
 (``X_i ← X_i Δ(ω_i)``, ω_i ← 0), which the ``retract`` of the sparse LM does.
 
 Gauge (7-dof similarity): by default one pose is fixed and one translation
-coordinate of the view farthest from it fixes the scale; ``gauge="damping"``
+coordinate of the view farthest from it fixes the scale, in each connected
+group of views (groups that share no point are separate reconstructions
+that share only the camera); ``gauge="damping"``
 leaves all poses free and lets the LM damping absorb the gauge. K is
 invariant under similarities, so its covariance, the shared block of
 ``σ² S⁺`` with S the reduced camera system, is the same either way.
@@ -25,7 +27,7 @@ import numpy as np
 from ..errors import InputError
 from ..geometry.rotation import rotation_from_axis_angle
 from ..optim.schur import BundleProblem, Linearization, SchurOptions, gauss_newton_step, solve_bundle
-from ..scene import Intrinsics, MetricScene
+from ..scene import Intrinsics, MetricScene, view_components
 from .camera_models import params_names, project_normalized_jacobians
 
 __all__ = [
@@ -125,18 +127,23 @@ def _problem(scene: MetricScene, fixed_frame, fixed_shared) -> BundleProblem:
 
 
 def _gauge_mask(scene: MetricScene, options: MetricBAOptions) -> np.ndarray:
+    """Frame parameters held fixed: one pose and one scale coordinate in every connected group of views."""
     V = len(scene.R)
     fixed = np.zeros((V, 6), bool)
     if options.gauge == "damping":
         return fixed
     if options.gauge != "fix_pose_and_scale":
         raise InputError(f"gauge={options.gauge!r} but expected 'fix_pose_and_scale' or 'damping'.")
-    g = options.gauge_view
-    fixed[g] = True
     C = -np.einsum("vji,vj->vi", scene.R, scene.t)  # centres -Rᵀ t
-    far = int(np.argmax(np.linalg.norm(C - C[g], axis=1)))
-    if far != g:  # scale about C_g moves t_far along R_far (C_g − C_far)
-        fixed[far, 3 + int(np.argmax(np.abs(scene.R[far] @ (C[g] - C[far]))))] = True
+    label = view_components(scene.observations, V)
+    for group in range(int(label.max(initial=0)) + 1):
+        views = np.flatnonzero(label == group)
+        # options.gauge_view in the group that holds it, else the group's first view
+        g = options.gauge_view if options.gauge_view in views else int(views[0])
+        fixed[g] = True
+        far = int(views[np.argmax(np.linalg.norm(C[views] - C[g], axis=1))])
+        if far != g:  # scale about C_g moves t_far along R_far (C_g − C_far)
+            fixed[far, 3 + int(np.argmax(np.abs(scene.R[far] @ (C[g] - C[far]))))] = True
     return fixed
 
 

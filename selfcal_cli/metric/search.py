@@ -34,23 +34,31 @@ class PlaneSearchResult:
     num_candidates: int
     num_positive_definite: int
     refined_costs: tuple[float, ...]
+    candidates: "PlaneCandidates | None" = None
 
 
-def search_plane_at_infinity(
+@dataclass(frozen=True)
+class PlaneCandidates:
+    """Candidate planes scored by cost (5), best first: ``scored`` holds (cost, det_sign, K, v).
+
+    They do not depend on the constraints on K (only the §7 refinement
+    does), so re-calibrations under stronger constraints reuse them.
+    """
+
+    scored: tuple
+    num_candidates: int
+    num_positive_definite: int
+
+
+def score_plane_candidates(
     P: np.ndarray,
     regions: list[CentredRegion],
     *,
     reference_view: int,
     options: PlaneSearchOptions,
     rng: np.random.Generator,
-) -> PlaneSearchResult:
-    """Find (K, v) minimising cost (5) from candidates inside the cheiral regions.
-
-    Parameters
-    ----------
-    P : (V,3,4) projective cameras, ``P[reference_view] = [I | 0]``.
-    regions : the feasible cheiral regions, centred (one per sign case).
-    """
+) -> PlaneCandidates:
+    """Sample the cheiral regions and score the planes whose conic is positive definite (§8, §9)."""
     scored = []  # (cost, det_sign, K, v)
     num_candidates = num_pd = 0
     others = np.arange(len(P)) != reference_view
@@ -72,8 +80,31 @@ def search_plane_at_infinity(
             "determine the calibration (too few views, a critical motion, or outliers)"
         )
     scored.sort(key=lambda s: s[0])
+    return PlaneCandidates(tuple(scored), num_candidates, num_pd)
+
+
+def search_plane_at_infinity(
+    P: np.ndarray,
+    regions: list[CentredRegion],
+    *,
+    reference_view: int,
+    options: PlaneSearchOptions,
+    rng: np.random.Generator,
+    candidates: PlaneCandidates | None = None,
+) -> PlaneSearchResult:
+    """Find (K, v) minimising cost (5) from candidates inside the cheiral regions.
+
+    Parameters
+    ----------
+    P : (V,3,4) projective cameras, ``P[reference_view] = [I | 0]``.
+    regions : the feasible cheiral regions, centred (one per sign case).
+    candidates : scored candidates of an earlier search of the same frame
+        (then no sampling); otherwise they are drawn here.
+    """
+    if candidates is None:
+        candidates = score_plane_candidates(P, regions, reference_view=reference_view, options=options, rng=rng)
     refined = []
-    for cost, det_sign, K, v in scored[: options.num_refined]:
+    for cost, det_sign, K, v in candidates.scored[: options.num_refined]:
         try:
             res = refine_upgrade(
                 P, K, v, reference_view=reference_view, square_pixels=options.square_pixels,
@@ -88,6 +119,7 @@ def search_plane_at_infinity(
     refined.sort(key=lambda r: r[0].cost)
     best, det_sign = refined[0]
     return PlaneSearchResult(
-        best=best, det_sign=det_sign, num_candidates=num_candidates, num_positive_definite=num_pd,
-        refined_costs=tuple(r[0].cost for r in refined),
+        best=best, det_sign=det_sign, num_candidates=candidates.num_candidates,
+        num_positive_definite=candidates.num_positive_definite, refined_costs=tuple(r[0].cost for r in refined),
+        candidates=candidates,
     )

@@ -11,7 +11,7 @@ import numpy as np
 from ..errors import EstimationError
 from ..geometry.rotation import nearest_rotation
 from ..quasi_affine.stage import QuasiAffineResult
-from .search import PlaneSearchOptions, search_plane_at_infinity
+from .search import PlaneCandidates, PlaneSearchOptions, search_plane_at_infinity
 from .upgrade import upgrade_residuals, pack
 
 
@@ -32,6 +32,7 @@ class MetricUpgradeResult:
     iterations: int
     reflected: bool
     seconds: float
+    candidates: PlaneCandidates | None = None  # the scored planes, for a re-calibration of the same frame
 
 
 def euclidean_transform(K: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -82,12 +83,17 @@ def euclidean_reconstruction(P: np.ndarray, X_h: np.ndarray, K: np.ndarray, v: n
 
 
 def run_metric_upgrade(
-    qa: QuasiAffineResult, options: PlaneSearchOptions, *, rng: np.random.Generator
+    qa: QuasiAffineResult, options: PlaneSearchOptions, *, rng: np.random.Generator,
+    candidates: PlaneCandidates | None = None,
 ) -> MetricUpgradeResult:
-    """Hartley §10 steps 3-4 on the output of the quasi-affine stage."""
+    """Hartley §10 steps 3-4 on the output of the quasi-affine stage.
+
+    ``candidates``: the scored planes of an earlier upgrade of the same
+    frame (``result.candidates``); only the §7 refinement is run again.
+    """
     start = time.perf_counter()
     search = search_plane_at_infinity(
-        qa.P, list(qa.regions), reference_view=qa.reference_view, options=options, rng=rng
+        qa.P, list(qa.regions), reference_view=qa.reference_view, options=options, rng=rng, candidates=candidates,
     )
     K, v = search.best.K, search.best.v
     R, t, X, reflected = euclidean_reconstruction(qa.P, qa.X_h, K, v)
@@ -100,5 +106,5 @@ def run_metric_upgrade(
         rms_upgrade_residual=float(np.sqrt(np.mean(res**2))), det_sign=search.det_sign,
         num_candidates=search.num_candidates, num_positive_definite=search.num_positive_definite,
         num_refined=len(search.refined_costs), iterations=search.best.iterations, reflected=reflected,
-        seconds=time.perf_counter() - start,
+        seconds=time.perf_counter() - start, candidates=search.candidates,
     )

@@ -35,25 +35,47 @@ def pack(K: np.ndarray, v: np.ndarray, *, square_pixels: bool = False, centred: 
 
 
 def unpack(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Inverse of :func:`pack` (the length tells which parametrisation)."""
-    if len(p) == 4:
-        return np.diag([p[0], p[0], 1.0]), np.asarray(p[1:4])
-    if len(p) == 6:
-        K = np.array([[p[0], 0.0, p[1]], [0.0, p[0], p[2]], [0.0, 0.0, 1.0]])
-        return K, np.asarray(p[3:6])
-    K = np.array([[p[0], p[1], p[2]], [0.0, p[3], p[4]], [0.0, 0.0, 1.0]])
-    return K, np.asarray(p[5:8])
+    """Inverse of :func:`pack` (the length tells which parametrisation); p (n,) or a batch (k, n)."""
+    p = np.asarray(p, float)
+    q = np.atleast_2d(p)
+    K = np.zeros((len(q), 3, 3))
+    K[:, 2, 2] = 1.0
+    n = q.shape[1]
+    if n == 4:
+        K[:, 0, 0] = K[:, 1, 1] = q[:, 0]
+    elif n == 6:
+        K[:, 0, 0] = K[:, 1, 1] = q[:, 0]
+        K[:, 0, 2], K[:, 1, 2] = q[:, 1], q[:, 2]
+    else:
+        K[:, 0, 0], K[:, 0, 1], K[:, 0, 2], K[:, 1, 1], K[:, 1, 2] = q[:, :5].T
+    v = q[:, n - 3:]
+    return (K[0], v[0]) if p.ndim == 1 else (K, v)
 
 
 def upgrade_residuals(p: np.ndarray, P_others: np.ndarray) -> np.ndarray:
-    """Residual vector (6(V-1),) of cost (5): upper triangle of alpha_i X_i - I."""
-    K, v = unpack(p)
-    W = (P_others[:, :, :3] - P_others[:, :, 3:] * v[None, None, :]) @ K
-    K_i, _ = rq_batch(W)
-    X = np.linalg.inv(K) @ K_i
-    alpha = np.sqrt(3.0 / np.sum(np.diagonal(X, axis1=1, axis2=2) ** 2, axis=1))
-    res = alpha[:, None, None] * X - np.eye(3)
-    return res[:, _UPPER[0], _UPPER[1]].ravel()
+    """Residual vector (6(V-1),) of cost (5): upper triangle of alpha_i X_i - I.
+
+    ``p`` may be a batch (k, n) of parameter vectors; the result is then (k, 6(V-1)).
+    """
+    K, v = unpack(np.atleast_2d(p))
+    k, m = len(K), len(P_others)
+    A, e = P_others[None, :, :, :3], P_others[None, :, :, 3:]
+    W = (A - e * v[:, None, None, :]) @ K[:, None]  # (k, V-1, 3, 3)
+    K_i, _ = rq_batch(W.reshape(k * m, 3, 3))
+    X = np.linalg.inv(K)[:, None] @ K_i.reshape(k, m, 3, 3)
+    alpha = np.sqrt(3.0 / np.sum(np.diagonal(X, axis1=2, axis2=3) ** 2, axis=2))
+    res = alpha[:, :, None, None] * X - np.eye(3)
+    out = res[:, :, _UPPER[0], _UPPER[1]].reshape(k, -1)
+    return out[0] if np.ndim(p) == 1 else out
+
+
+def upgrade_jacobian(p: np.ndarray, P_others: np.ndarray, *, relative_step: float = 1e-4,
+                     absolute_step: float = 1e-6) -> np.ndarray:
+    """Forward differences of :func:`upgrade_residuals` with Hartley's §4.3 steps, in one batched call."""
+    p = np.asarray(p, float)
+    shifted = p + np.diag(np.maximum(np.abs(relative_step * p), absolute_step))
+    f = upgrade_residuals(np.vstack([p, shifted]), P_others)
+    return ((f[1:] - f[0]) / np.diag(shifted - p)[:, None]).T
 
 
 @dataclass(frozen=True)
@@ -76,6 +98,7 @@ def refine_upgrade(
     result = levenberg_marquardt(
         lambda p: upgrade_residuals(p, P_others),
         pack(K0, v0, square_pixels=square_pixels, centred=centred),
+        jac=lambda p: upgrade_jacobian(p, P_others),  # Hartley's forward differences, batched
         # A relative cost decrease of 1e-12 is far below what the noise resolves.
         options=options or LMOptions(max_iterations=200, min_increment=1e-14, function_tolerance=1e-12),
     )

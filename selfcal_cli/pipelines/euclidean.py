@@ -17,16 +17,16 @@ from typing import Callable
 import numpy as np
 from scipy.stats import chi2
 
-from ..errors import InputError, NotEnoughViewsError
+from ..errors import DegenerateConfigurationError, EstimationError, InputError, NotEnoughViewsError
 from ..geometry.camera import max_triangulation_angle_deg, params_from_K
 from ..io.database import DatabaseContents, read_database
 from ..metric.bundle import MetricBAOptions, linearized_refinement, run_metric_bundle_adjustment
 from ..metric.camera_models import intrinsics_from_K
 from ..metric.search import PlaneSearchOptions
-from ..metric.stage import run_metric_upgrade
+from ..metric.stage import euclidean_reconstruction, run_metric_upgrade
 from ..projective.reconstruction import ProjectiveOptions, run_projective_reconstruction
 from ..quasi_affine.stage import run_quasi_affine
-from ..scene import Intrinsics, MetricScene, Observations
+from ..scene import Intrinsics, MetricScene, Observations, view_components
 from ..tracks import build_tracks
 from .degeneracy import rotation_axis_spread
 
@@ -53,9 +53,13 @@ class EuclideanOptions:
     # fixes (a depth std above 1 % at 0.2 px and f = 1500); one such point can stall the metric BA
     # (COLMAP's mapper drops points below 1.5 deg). Kept if most points are such.
     min_triangulation_angle_deg: float = 1.0
+    max_other_components: int = 8  # groups of views besides the largest one, calibrated jointly with it
     max_principal_point_std: float = 0.05  # of max(w,h): above it the principal point counts as undetermined
-    early_check_iterations: int = 15  # square-pixel BA steps before a first look at the principal point ...
-    early_check_margin: float = 4.0  # ... which stops it when the std is this many times the limit
+    # The same limit applied at the BA's start (one linearisation). Along the
+    # valley of a free principal point the std grows as the BA moves (the
+    # temple's first 7 views: 52 px at the start, 775 px at the end), so the
+    # start rarely flags what the end would not.
+    early_check_margin: float = 1.0
     pixel_model_confidence: float = 0.99  # chi-square test of square pixels and zero skew against the full K
 
 
@@ -112,20 +116,75 @@ def _stage_figures(**figures) -> dict:
 
 
 @dataclass(frozen=True)
+class _Component:
+    """One projective reconstruction and its quasi-affine frame (a connected group of views)."""
+
+    proj: object
+    reg: np.ndarray  # track-table view indices of the registered views
+    pts: np.ndarray  # tracks triangulated in it
+    sub: Observations  # its observations, indexed by position in reg and pts
+    qa: object
+
+
+@dataclass(frozen=True)
 class _Prepared:
-    """Everything up to the quasi-affine frame; it does not depend on K's constraints."""
+    """Everything up to the quasi-affine frames; it does not depend on K's constraints.
+
+    ``main`` is the largest group of views; ``others`` are groups that share
+    no points with it (nor with each other) but were taken by the same camera.
+    """
 
     db: DatabaseContents
     tracks: object
-    proj: object
-    reg: np.ndarray
-    pts: np.ndarray
-    sub: Observations
-    qa: object
+    main: _Component
+    others: list
     width: int
     height: int
     stages: dict
     warnings: list
+    # Scored planes at infinity per group (0 = main): they do not depend on
+    # the constraints on K, so later passes only re-run the §7 refinement.
+    plane_candidates: dict = field(default_factory=dict)
+
+
+def _component(proj, obs: Observations, num_tracks: int) -> _Component:
+    """The registered views and triangulated tracks of ``proj``, and their quasi-affine frame (§9)."""
+    V = len(proj.registered)
+    reg = np.flatnonzero(proj.registered)
+    pts = np.flatnonzero(~np.isnan(proj.X_h[:, 0]) & (np.bincount(obs.point[proj.active], minlength=num_tracks) >= 2))
+    vmap = -np.ones(V, dtype=np.int64)
+    vmap[reg] = np.arange(len(reg))
+    pmap = -np.ones(num_tracks, dtype=np.int64)
+    pmap[pts] = np.arange(len(pts))
+    keep = proj.active & (pmap[obs.point] >= 0)
+    sub = Observations(vmap[obs.view[keep]], pmap[obs.point[keep]], obs.x[keep], obs.keypoint[keep])
+    qa = run_quasi_affine(
+        proj.P[reg], proj.X_h[pts], sub.view, sub.point, reference_view=int(vmap[proj.initial_pair.view1]),
+        view_order=vmap[proj.registration_order],
+    )
+    return _Component(proj, reg, pts, sub, qa)
+
+
+def _other_components(obs: Observations, taken: np.ndarray, num_tracks: int, width: int, height: int,
+                      options: EuclideanOptions, rng) -> tuple[list[_Component], np.ndarray]:
+    """Reconstruct the views the main group left out, group by group (the same camera: one K for all)."""
+    others = []
+    taken = taken.copy()
+    while len(others) < options.max_other_components and (~taken).sum() >= MIN_VIEWS:
+        rest = obs.subset(~taken[obs.view])
+        try:
+            proj = run_projective_reconstruction(rest, len(taken), num_tracks, width, height, options.projective, rng=rng)
+        except (NotEnoughViewsError, DegenerateConfigurationError, EstimationError) as exc:
+            logger.info("no further group of views: %s", exc)
+            break
+        taken |= proj.registered
+        if proj.registered.sum() < MIN_VIEWS:
+            continue
+        try:
+            others.append(_component(proj, rest, num_tracks))
+        except EstimationError as exc:  # no quasi-affine frame: leave this group out
+            logger.info("a group of %d views has no quasi-affine frame: %s", proj.registered.sum(), exc)
+    return others, taken
 
 
 def _prepare(database_path: Path, options: EuclideanOptions, *, rng, progress) -> _Prepared:
@@ -165,23 +224,15 @@ def _prepare(database_path: Path, options: EuclideanOptions, *, rng, progress) -
         obs, V, tracks.num_tracks, width, height, options.projective, rng=rng,
         progress=(lambda k, n: progress("registering views", k, n)) if progress else None,
     )
-    reg = np.flatnonzero(proj.registered)
-    if len(reg) < MIN_VIEWS:
+    if proj.registered.sum() < MIN_VIEWS:
         raise NotEnoughViewsError(
-            f"only {len(reg)} views could be registered in the projective reconstruction (need {MIN_VIEWS}); "
-            "the views overlap too little"
+            f"only {int(proj.registered.sum())} views could be registered in the projective reconstruction (need "
+            f"{MIN_VIEWS}); the views overlap too little"
         )
-    for v, reason in proj.unregistered_reasons.items():
-        warnings.append(f"image {db.images[int(tracks.image_ids[v])].name} was not registered: {reason}")
-    pts = np.flatnonzero(~np.isnan(proj.X_h[:, 0]) & (np.bincount(obs.point[proj.active], minlength=tracks.num_tracks) >= 2))
-    vmap = -np.ones(V, dtype=np.int64)
-    vmap[reg] = np.arange(len(reg))
-    pmap = -np.ones(tracks.num_tracks, dtype=np.int64)
-    pmap[pts] = np.arange(len(pts))
-    keep = proj.active & (pmap[obs.point] >= 0)
-    sub = Observations(vmap[obs.view[keep]], pmap[obs.point[keep]], obs.x[keep], obs.keypoint[keep])
+    main = _component(proj, obs, tracks.num_tracks)
     stages["projective"] = _stage_figures(
-        rms_px=proj.rms_px, num_registered_images=len(reg), num_points=len(pts), num_observations=len(sub),
+        rms_px=proj.rms_px, num_registered_images=len(main.reg), num_points=len(main.pts),
+        num_observations=len(main.sub),
         initial_pair=[db.images[int(tracks.image_ids[proj.initial_pair.view1])].name,
                       db.images[int(tracks.image_ids[proj.initial_pair.view2])].name],
         initial_pair_h_inlier_ratio=proj.initial_pair.H_inlier_ratio,
@@ -189,17 +240,27 @@ def _prepare(database_path: Path, options: EuclideanOptions, *, rng, progress) -
         ba_iterations=proj.ba_iterations, num_rejected_observations=proj.num_rejected_observations,
         seconds=proj.seconds,
     )
-
-    qa = run_quasi_affine(
-        proj.P[reg], proj.X_h[pts], sub.view, sub.point, reference_view=int(vmap[proj.initial_pair.view1]),
-        view_order=vmap[proj.registration_order],
-    )
+    qa = main.qa
     stages["quasi_affine"] = _stage_figures(
         num_feasible_sign_cases=len(qa.regions), det_sign=qa.regions[0].det_sign, margin=qa.regions[0].margin,
         v=qa.v, num_violating_observations=qa.num_violating_observations, seconds=qa.seconds,
     )
-
-    return _Prepared(db, tracks, proj, reg, pts, sub, qa, width, height, stages, warnings)
+    # Views that share no points with the main group may form groups of their
+    # own: each is reconstructed on its own, and all share the one K.
+    t = time.perf_counter()
+    others, taken = _other_components(obs, proj.registered, tracks.num_tracks, width, height, options, rng)
+    if others:
+        stages["other_components"] = _stage_figures(
+            num_components=len(others), num_images=[len(c.reg) for c in others],
+            num_points=[len(c.pts) for c in others], seconds=time.perf_counter() - t,
+        )
+    in_other = np.zeros(V, bool)
+    for c in others:
+        in_other[c.reg] = True
+    for v, reason in proj.unregistered_reasons.items():
+        if not in_other[v]:
+            warnings.append(f"image {db.images[int(tracks.image_ids[v])].name} was not registered: {reason}")
+    return _Prepared(db, tracks, main, others, width, height, stages, warnings)
 
 
 def run_euclidean(
@@ -221,10 +282,11 @@ def run_euclidean(
     prep = _prepared or _prepare(database_path, options, rng=rng, progress=progress)
     stages = {name: dict(figures) for name, figures in prep.stages.items()}
     warnings = list(prep.warnings)
-    db, tracks, proj, reg, pts, sub, qa = prep.db, prep.tracks, prep.proj, prep.reg, prep.pts, prep.sub, prep.qa
-    width, height = prep.width, prep.height
+    db, tracks, main = prep.db, prep.tracks, prep.main
+    proj, width, height = main.proj, prep.width, prep.height
 
-    up = run_metric_upgrade(qa, options.search, rng=rng)
+    up = run_metric_upgrade(main.qa, options.search, rng=rng, candidates=prep.plane_candidates.get(0))
+    prep.plane_candidates.setdefault(0, up.candidates)
     T_inv = np.linalg.inv(proj.T)
     K_upgrade = T_inv @ up.K
     K_upgrade /= K_upgrade[2, 2]
@@ -252,10 +314,9 @@ def run_euclidean(
         outcome.report["degeneracy"]["unconstrained_full_K"] = K_seen
         return _after_earlier_pass(outcome, "full K", stages, t0, _prepared is None)
 
-    def centred_pass(result) -> EuclideanOutcome:
+    def centred_pass(K: np.ndarray, std: dict) -> EuclideanOutcome:
         # Even with square pixels a short single-axis arc leaves the principal
         # point free (Sturm's critical motions): fix it at the image centre.
-        K, std = result.scene.intrinsics.K, result.intrinsics_std
         message = (
             f"the principal point is not determined either (cx {K[0, 2]:.0f} ± {std.get('cx', 0):.0f} px, "
             f"cy {K[1, 2]:.0f} ± {std.get('cy', 0):.0f} px); re-calibrated with it fixed at the image centre"
@@ -273,15 +334,6 @@ def run_euclidean(
         if spread is not None and spread < options.single_axis_threshold_deg:
             return single_axis_pass(spread, K_upgrade)
 
-    finite = ~np.isnan(up.X).any(axis=1)
-    if (~finite).any():
-        warnings.append(f"{int((~finite).sum())} points lay beyond the recovered plane at infinity and were dropped")
-    finite &= _enough_parallax(up, sub, finite, options, stages)
-    new_index = -np.ones(len(pts), dtype=np.int64)
-    new_index[finite] = np.arange(finite.sum())
-    keep = finite[sub.point]
-    sub = Observations(sub.view[keep], new_index[sub.point[keep]], sub.x[keep], sub.keypoint[keep])
-    t_norm, X_norm = _normalize_world(up.R, up.t, up.X[finite])
     square = options.search.square_pixels
     centred = options.search.centred_principal_point
     if centred:  # the principal point is the image centre, exactly
@@ -289,29 +341,46 @@ def run_euclidean(
     ba_options = replace(options.metric_ba, fixed_intrinsics=options.metric_ba.fixed_intrinsics + ("cx", "cy")) if centred \
         else options.metric_ba
     camera_model = SQUARE_PIXEL_MODELS.get(options.camera_model, options.camera_model) if square else options.camera_model
+
+    t_norm, X_norm, sub, dropped = _euclidean_points(up.R, up.t, up.X, main.sub, options)
+    stages["metric_upgrade"].update(dropped)
+    if dropped["num_beyond_plane_at_infinity"]:
+        warnings.append(f"{dropped['num_beyond_plane_at_infinity']} points lay beyond the recovered plane at infinity "
+                        "and were dropped")
+    parts = [(up.R, t_norm, X_norm, sub, tracks.image_ids[main.reg])]
+    K_norm = proj.T @ K_upgrade
+    K_norm /= K_norm[2, 2]
+    t = time.perf_counter()
+    for k, comp in enumerate(prep.others, start=1):
+        part = _other_component_part(comp, K_norm, options, rng, prep.plane_candidates, k)
+        if isinstance(part, str):
+            warnings.append(part)
+        else:
+            parts.append((*part, tracks.image_ids[comp.reg]))
+    if prep.others:
+        stages["other_components_upgrade"] = _stage_figures(num_joined=len(parts) - 1, seconds=time.perf_counter() - t)
+    R_all, t_all, X_all, obs_all, ids_all = _joint(parts)
     scene = MetricScene(
         intrinsics=intrinsics_from_K(K_upgrade, "SIMPLE_PINHOLE", width, height) if square else
         Intrinsics("FULL_K", width, height, np.array([params_from_K(K_upgrade)[k] for k in ("fx", "fy", "cx", "cy", "skew")])),
-        R=up.R, t=t_norm, X=X_norm, observations=sub, image_ids=tracks.image_ids[reg],
-        image_names=[db.images[int(i)].name for i in tracks.image_ids[reg]],
+        R=R_all, t=t_all, X=X_all, observations=obs_all, image_ids=ids_all,
+        image_names=[db.images[int(i)].name for i in ids_all],
     )
 
     if square:
         if not centred:
             # A principal point the views leave free shows as a valley the BA
-            # crawls along: look at its spread early, and stop if it is far
-            # beyond what the final check allows.
-            probe = run_metric_bundle_adjustment(scene, replace(ba_options, max_iterations=options.early_check_iterations))
+            # would crawl along (100 steps): linearise once at the start and
+            # stop when its spread already exceeds what the final check allows.
+            t_probe = time.perf_counter()
+            probe = linearized_refinement(scene, ba_options)
             limit = options.early_check_margin * options.max_principal_point_std * max(width, height)
-            if probe.termination == "max_iterations" and max(probe.intrinsics_std.get("cx", 0.0),
-                                                             probe.intrinsics_std.get("cy", 0.0)) > limit:
-                stages["metric_ba"] = _metric_ba_figures(probe)
-                return centred_pass(probe)
-            scene = probe.scene
+            pp_std = max(probe.intrinsics_std.get("cx", 0.0), probe.intrinsics_std.get("cy", 0.0))
+            stages["principal_point_probe"] = _stage_figures(
+                std=probe.intrinsics_std, limit=limit, seconds=time.perf_counter() - t_probe)
+            if pp_std > limit:
+                return centred_pass(scene.intrinsics.K, probe.intrinsics_std)
         full = run_metric_bundle_adjustment(scene, ba_options)
-        if not centred:
-            full = replace(full, iterations=full.iterations + probe.iterations, seconds=full.seconds + probe.seconds,
-                           rms_px_initial=probe.rms_px_initial)
         stages["metric_ba"] = _metric_ba_figures(full)
         selection = None
     else:
@@ -351,11 +420,11 @@ def run_euclidean(
         seconds=final.seconds,
     )
 
-    spread = rotation_axis_spread(final.scene.R)
+    spread = rotation_axis_spread(final.scene.R, view_components(final.scene.observations, len(final.scene.R)))
     if spread is not None and spread < options.single_axis_threshold_deg and not square:
         return single_axis_pass(spread, K_full)
     if square and not centred and _principal_point_undetermined(final, width, height, options):
-        return centred_pass(final)
+        return centred_pass(final.scene.intrinsics.K, final.intrinsics_std)
 
     K_final = final.scene.intrinsics.K
     calib = params_from_K(K_final)
@@ -375,7 +444,8 @@ def run_euclidean(
         "full_K": {"K": K_full, "std": full_std,
                    "estimate": selection["full_estimate"] if selection else "square pixels assumed"},
         "stages": stages,
-        "num_registered_images": len(reg),
+        "num_registered_images": len(final.scene.R),
+        "components": _component_figures(final),
         "num_points": int(len(final.scene.X)),
         "degeneracy": {"rotation_axis_spread_deg": spread},
         "warnings": warnings,
@@ -386,20 +456,83 @@ def run_euclidean(
     return EuclideanOutcome(scene=final.scene, full_k_scene=full_scene, database=db, report=report)
 
 
-def _enough_parallax(up, sub: Observations, finite: np.ndarray, options: EuclideanOptions, stages: dict) -> np.ndarray:
+def _enough_parallax(R: np.ndarray, t: np.ndarray, X: np.ndarray, sub: Observations, finite: np.ndarray,
+                     options: EuclideanOptions) -> np.ndarray:
     """Mask of the points whose rays meet at no less than the minimum triangulation angle.
 
     Unless that would drop more than half of the points (a short baseline
     throughout: then every point counts).
     """
-    X = np.where(finite[:, None], up.X, 0.0)
-    angle = max_triangulation_angle_deg(up.R, up.t, X, sub.view, sub.point)
+    angle = max_triangulation_angle_deg(R, t, np.where(finite[:, None], X, 0.0), sub.view, sub.point)
     keep = ~finite | (angle >= options.min_triangulation_angle_deg)
-    dropped = int((~keep).sum())
-    if dropped > 0.5 * finite.sum():
-        keep, dropped = np.ones(len(keep), bool), 0
-    stages["metric_upgrade"]["num_low_parallax_points_dropped"] = dropped
+    if (~keep).sum() > 0.5 * finite.sum():
+        return np.ones(len(keep), bool)
     return keep
+
+
+def _euclidean_points(R: np.ndarray, t: np.ndarray, X: np.ndarray, sub: Observations, options: EuclideanOptions):
+    """Drop points beyond the plane at infinity and points without parallax; centre and scale the world.
+
+    Returns the new t, X, observations and the numbers dropped.
+    """
+    finite = ~np.isnan(X).any(axis=1)
+    beyond = int((~finite).sum())
+    enough = _enough_parallax(R, t, X, sub, finite, options)
+    low = int((finite & ~enough).sum())
+    finite &= enough
+    new_index = -np.ones(len(X), dtype=np.int64)
+    new_index[finite] = np.arange(finite.sum())
+    keep = finite[sub.point]
+    sub = Observations(sub.view[keep], new_index[sub.point[keep]], sub.x[keep], sub.keypoint[keep])
+    t_norm, X_norm = _normalize_world(R, t, X[finite])
+    return t_norm, X_norm, sub, {"num_beyond_plane_at_infinity": beyond, "num_low_parallax_points_dropped": low}
+
+
+def _other_component_part(comp: _Component, K_norm: np.ndarray, options: EuclideanOptions, rng,
+                          plane_candidates: dict, key: int):
+    """A further group of views upgraded with its own plane at infinity and the main group's K.
+
+    Its own §7 upgrade finds the plane at infinity; its Euclidean frame is
+    then built with the shared K, so the joint BA starts from one camera.
+    Returns (R, t, X, observations), or a warning when the group is left out.
+    """
+    try:
+        up = run_metric_upgrade(comp.qa, options.search, rng=rng, candidates=plane_candidates.get(key))
+        plane_candidates.setdefault(key, up.candidates)
+    except EstimationError as exc:
+        return f"a group of {len(comp.reg)} views that shares no points with the main one was left out: {exc}"
+    R, t, X, _ = euclidean_reconstruction(comp.qa.P, comp.qa.X_h, K_norm, up.v)
+    if np.isnan(X).all():
+        return f"a group of {len(comp.reg)} views was left out: its plane at infinity passes through every point"
+    t_norm, X_norm, sub, _ = _euclidean_points(R, t, X, comp.sub, options)
+    return R, t_norm, X_norm, sub
+
+
+def _joint(parts: list) -> tuple:
+    """One scene of several groups of views (no point shared across groups): stacked, indices offset."""
+    R = np.concatenate([p[0] for p in parts])
+    t = np.concatenate([p[1] for p in parts])
+    X = np.concatenate([p[2] for p in parts])
+    ids = np.concatenate([p[4] for p in parts])
+    v_off = np.cumsum([0] + [len(p[0]) for p in parts])
+    p_off = np.cumsum([0] + [len(p[2]) for p in parts])
+    obs = [p[3] for p in parts]
+    joint = Observations(
+        np.concatenate([o.view + v_off[k] for k, o in enumerate(obs)]),
+        np.concatenate([o.point + p_off[k] for k, o in enumerate(obs)]),
+        np.concatenate([o.x for o in obs]), np.concatenate([o.keypoint for o in obs]),
+    )
+    return R, t, X, joint, ids
+
+
+def _component_figures(result) -> list[dict]:
+    """Images, points and RMS of each connected group of views in the final scene (largest first)."""
+    scene = result.scene
+    label = view_components(scene.observations, len(scene.R))
+    per_obs = label[scene.observations.view]
+    sq = np.sum(np.square(result.residuals_px), axis=1)
+    return [{"num_images": int((label == g).sum()), "num_points": int(len(np.unique(scene.observations.point[per_obs == g]))),
+             "rms_px": float(np.sqrt(np.mean(sq[per_obs == g]) / 2.0))} for g in range(int(label.max(initial=0)) + 1)]
 
 
 def _after_earlier_pass(outcome: EuclideanOutcome, camera: str, stages: dict, t0: float, outermost: bool) -> EuclideanOutcome:
@@ -413,7 +546,7 @@ def _after_earlier_pass(outcome: EuclideanOutcome, camera: str, stages: dict, t0
 
 
 # Stages of _prepare, run once and shared by the re-calibration passes.
-PREPARE_STAGES = ("read_database", "tracks", "projective", "quasi_affine")
+PREPARE_STAGES = ("read_database", "tracks", "projective", "quasi_affine", "other_components")
 
 
 def _plausibility_warnings(K: np.ndarray, K_full: np.ndarray, std: dict, options: EuclideanOptions) -> list[str]:

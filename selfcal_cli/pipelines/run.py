@@ -150,7 +150,7 @@ def run_project(image_dir: str | Path, project_dir: str | Path, options: RunOpti
     DegenerateConfigurationError
         The camera only rotated, or the chosen pipeline finds the scene degenerate.
     """
-    from ..io.model import write_model
+    from ..io.model import write_models
     from ..io.ply import sample_colors, write_ply
     from ..io.project_db import write_calibrated_cameras
     from ..io.report import write_report
@@ -195,15 +195,18 @@ def run_project(image_dir: str | Path, project_dir: str | Path, options: RunOpti
         warnings += color_warnings
         scene = MetricScene(scene.intrinsics, scene.R, scene.t, scene.X, scene.observations, scene.image_ids,
                             scene.image_names, colors)
-        write_model(scene, tmp / "sparse" / "0", text=options.text, database=contents)
-        write_ply(tmp / "points.ply", scene.X, colors)
         camera_ids = [contents.images[int(i)].camera_id for i in scene.image_ids]
         updated = write_calibrated_cameras(database_path, camera_ids, scene.intrinsics)
+        # One model per group of views (sparse/0 the largest); the point cloud and preview are sparse/0's.
+        num_points = int(len(scene.X))
+        models = write_models(scene, tmp / "sparse", text=options.text, database=contents)
+        scene = models[0]
+        write_ply(tmp / "points.ply", scene.X, scene.colors)
         outputs_seconds = time.perf_counter() - t_out
 
         preview = None
         if options.preview:
-            preview = render_preview(scene.X, colors, scene.R, scene.t, scene.intrinsics.K,
+            preview = render_preview(scene.X, scene.colors, scene.R, scene.t, scene.intrinsics.K,
                                      (scene.intrinsics.width, scene.intrinsics.height), tmp / "preview.png",
                                      size=options.preview_size, timeout=options.preview_timeout_s)
             if preview.warning:
@@ -222,7 +225,8 @@ def run_project(image_dir: str | Path, project_dir: str | Path, options: RunOpti
             "rms_px": inner["rms_px"],
             "num_images": features.num_images,
             "num_registered_images": inner["num_registered_images"],
-            "num_points": int(len(scene.X)),
+            "num_points": num_points,
+            "num_models": len(models),
             "database_cameras_calibrated": updated,
             "features": features.report(),
             "stages": {

@@ -188,9 +188,16 @@ def sample_cheiral_region(
                 return np.zeros((0, 3))
             store[k] = res.x[k]
     samples, count = [], 0
+    tight = None  # the rows that rejected most of the first round, checked first after it
     for _ in range(max_rounds):
         cand = lo + (hi - lo) * rng.random((max(4 * num_samples, 256), 3))
-        cand = cand[ineq.contains(cand)]
+        if tight is None:
+            violated = cand @ ineq.F.T - ineq.g <= 0
+            tight = np.argsort(-violated.sum(axis=0))[:64]
+            cand = cand[~violated.any(axis=1)]
+        else:
+            cand = cand[np.all(cand @ ineq.F[tight].T - ineq.g[tight] > 0, axis=1)]
+            cand = cand[ineq.contains(cand)]
         samples.append(cand)
         count += len(cand)
         if count >= num_samples:
