@@ -74,6 +74,7 @@ def run_colmap(database: Path, image_dir: Path, f: float, prior: bool, seed: int
     K = np.asarray(cam.calibration_matrix(), float)
     return {"ok": True, "fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "model": cam.model.name,
             "num_registered": rec.num_reg_images(), "num_models": len(recs), "seconds": seconds,
+            "num_registered_all_models": int(sum(r.num_reg_images() for r in recs.values())),
             "rms_px": float(rec.compute_mean_reprojection_error())}
 
 
@@ -96,6 +97,7 @@ def bench(num_views: int, seed: int, work: Path) -> dict:
         sc = {"ok": True, **{k: report["calibration"][k] for k in ("fx", "fy", "cx", "cy")},
               "std": report["calibration_std"], "model": report["camera_model"],
               "num_registered": report["num_registered_images"], "rms_px": report["rms_px"],
+              "num_models": report.get("num_models", 1), "num_registered_all_models": report["num_registered_images"],
               "stages": report["stages"], "warnings": report["warnings"], "scene": report["scene_type"]["scene"],
               "seconds": time.perf_counter() - t}
         sc.update(errors(sc))
@@ -116,7 +118,14 @@ def _row(name: str, r: dict, views: int) -> str:
         return f"| {views} | {name} | failed: {r.get('error', 'no model')} | | | | | |"
     return (f"| {views} | {name} | {r['fx']:.1f} ({r['fx_err_pct']:+.1f} %) | {r['fy']:.1f} ({r['fy_err_pct']:+.1f} %) | "
             f"{r['cx']:.1f} ({r['cx_err_px']:+.1f}) | {r['cy']:.1f} ({r['cy_err_px']:+.1f}) | "
-            f"{r['num_registered']}/{views} | {r['seconds']:.1f} |")
+            f"{_registered(r, views)} | {r['seconds']:.1f} |")
+
+
+def _registered(r: dict, views: int) -> str:
+    """Images in the calibration's model(s): selfcal calibrates all its models with one K; COLMAP's K is the largest model's."""
+    if r.get("num_models", 1) == 1:
+        return f"{r['num_registered']}/{views}"
+    return f"{r['num_registered']}/{views} ({r['num_registered_all_models']} in {r['num_models']} models)"
 
 
 def table(results: list[dict]) -> str:

@@ -102,6 +102,14 @@ class TestOutputs:
         assert (tmp_path / "t" / "sparse" / "0" / "cameras.txt").is_file()
         assert result.output == ""  # -q
 
+    def test_same_seed_same_model(self, euclidean_run, tmp_path):
+        """--seed fixes every random step (RANSAC included): a second run writes the same model."""
+        root, db, *_ = euclidean_run
+        result = _run("-q", "euclidean", "--database", str(db), "--output", str(tmp_path / "again"))
+        assert result.exit_code == 0, result.output
+        for name in ("cameras.bin", "images.bin", "points3D.bin"):
+            assert _sha(tmp_path / "again" / "sparse" / "0" / name) == _sha(root / "out" / "sparse" / "0" / name), name
+
 
 class TestColmap38Database:
     def test_colmap38_database_runs_and_stays_identical(self, tmp_path, colmap_binary):

@@ -35,6 +35,7 @@ import numpy as np
 
 from ..io.database import DatabaseContents
 from ..projective.initial_pair import is_rotation_like
+from ..projective.two_view import ransac_options
 
 SCENE_TYPES = ("planar", "general")
 COLMAP_PLANAR_CONFIGS = ("PLANAR", "PANORAMIC", "PLANAR_OR_PANORAMIC")
@@ -142,9 +143,7 @@ def pair_evidence(x1: np.ndarray, x2: np.ndarray, names: tuple[str, str], colmap
     if len(x1) > options.max_points_per_pair:
         idx = np.linspace(0, len(x1) - 1, options.max_points_per_pair).astype(int)
         x1, x2 = x1[idx], x2[idx]
-    ransac = pycolmap.RANSACOptions()
-    ransac.max_error = options.max_error_px
-    ransac.random_seed = int(rng.integers(0, 2**31 - 1))
+    ransac = ransac_options(options.max_error_px, int(rng.integers(0, 2**31 - 1)))
     f = pycolmap.estimate_fundamental_matrix(x1, x2, ransac)
     h = pycolmap.estimate_homography_matrix(x1, x2, ransac)
     if f is None or h is None:

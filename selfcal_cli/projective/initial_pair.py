@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import pycolmap
 
-from .two_view import sampson_distance_sq, transfer_error
+from .two_view import ransac_options, sampson_distance_sq, transfer_error
 
 # COLMAP's two-view geometry default: a pair is planar/panoramic when a
 # homography explains at least this fraction of the fundamental inliers.
@@ -62,7 +62,8 @@ def is_rotation_like(H: np.ndarray, *, tolerance: float = 0.02) -> bool:
 
 
 def pair_statistics(
-    x1: np.ndarray, x2: np.ndarray, view1: int, view2: int, *, max_error_px: float, max_points: int = 500
+    x1: np.ndarray, x2: np.ndarray, view1: int, view2: int, *, max_error_px: float, max_points: int = 500,
+    seed: int = 0,
 ) -> PairStatistics:
     """F and H RANSAC on one pair's common tracks (pixels), and their support ratio.
 
@@ -74,8 +75,7 @@ def pair_statistics(
         idx = np.linspace(0, len(x1) - 1, max_points).astype(int)
         x1, x2 = x1[idx], x2[idx]
     n = len(x1)
-    ransac = pycolmap.RANSACOptions()
-    ransac.max_error = max_error_px
+    ransac = ransac_options(max_error_px, seed)
     f = pycolmap.estimate_fundamental_matrix(x1, x2, ransac) if n >= 8 else None
     h = pycolmap.estimate_homography_matrix(x1, x2, ransac) if n >= 4 else None
     if f is None:

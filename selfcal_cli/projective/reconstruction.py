@@ -95,7 +95,8 @@ class _State:
         return self.active & self.registered[self.obs.view] & self.triangulated[self.obs.point]
 
 
-def _select_initial_pair(state: _State, width: int, height: int, options: ProjectiveOptions) -> PairStatistics:
+def _select_initial_pair(state: _State, width: int, height: int, options: ProjectiveOptions,
+                         rng: np.random.Generator) -> PairStatistics:
     obs = state.obs
     V = len(state.P)
     C = covisibility(obs.view, obs.point, V, len(state.X_h))
@@ -116,7 +117,7 @@ def _select_initial_pair(state: _State, width: int, height: int, options: Projec
         if C[a, b] < 2 * options.min_resection_points:
             break
         x1, x2 = _common(obs, a, b)
-        tested.append(pair_statistics(x1, x2, a, b, max_error_px=max_err))
+        tested.append(pair_statistics(x1, x2, a, b, max_error_px=max_err, seed=int(rng.integers(0, 2**31 - 1))))
     if not tested:
         raise NotEnoughViewsError(
             "no pair of images shares enough matched points to start a reconstruction; "
@@ -260,7 +261,7 @@ def run_projective_reconstruction(
     max_err_n = options.max_reprojection_error_px * scale
     state = _State(obs, num_views, num_tracks, T)
 
-    pair = _select_initial_pair(state, width, height, options)
+    pair = _select_initial_pair(state, width, height, options, rng)
     a, b = pair.view1, pair.view2
     F_n = np.linalg.inv(T).T @ pair.F @ np.linalg.inv(T)
     P0, P1 = canonical_cameras(F_n / np.linalg.norm(F_n))

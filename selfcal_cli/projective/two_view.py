@@ -6,8 +6,22 @@ All inputs are normalised image coordinates (see docs/conventions.md).
 from __future__ import annotations
 
 import numpy as np
+import pycolmap
 
 from ..geometry.homogeneous import hartley_normalization, null_space_vector, skew_matrix, to_homogeneous
+
+
+def ransac_options(max_error_px: float, seed: int) -> pycolmap.RANSACOptions:
+    """COLMAP's RANSAC options for F and H with a pixel threshold and a fixed seed (repeatable runs).
+
+    pycolmap's floor of 1000 trials stays: with 100, the first all-inlier
+    sample of a noisy pure rotation ended H's search with a rough H, and
+    GRIC then preferred F (tests/test_run_scene_type.py).
+    """
+    options = pycolmap.RANSACOptions()
+    options.max_error = max_error_px
+    options.random_seed = int(seed)
+    return options
 
 
 def fundamental_eight_point(x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
