@@ -20,7 +20,7 @@ from selfcal_cli.optim.lm import numerical_jacobian
 from selfcal_cli.projective.reconstruction import ProjectiveOptions, run_projective_reconstruction
 from selfcal_cli.projective.signs import fix_signs
 from selfcal_cli.quasi_affine.cheiral import cheiral_inequalities, quasi_affine_transform
-from selfcal_cli.quasi_affine.stage import run_quasi_affine
+from selfcal_cli.quasi_affine.stage import bounding_points, depth_conditioning, run_quasi_affine
 from selfcal_cli.simulate.general import GeneralSceneOptions, make_general_scene
 from selfcal_cli.tracks import union_find_components
 
@@ -175,3 +175,42 @@ class TestUpgradeCost:
         K1, v1 = unpack(batch)
         assert K1.shape == (2, 3, 3) and v1.shape == (2, 3)
         np.testing.assert_allclose(unpack(p)[1], p[-3:])
+
+
+class TestBoundingPoints:
+    """Points whose side of the plane at infinity the views do not fix stay out of the cheiral LP."""
+
+    def test_two_view_points_of_a_pair_without_baseline_are_left_out(self):
+        rng = np.random.default_rng(40)
+        K = K_from_params(800, 800, 0, 0)
+        centres = [np.array([0.0, 0.0, -5.0]), np.array([0.0, 0.0, -5.0]), np.array([2.0, 0.0, -5.0]),
+                   np.array([-2.0, 0.5, -5.0])]  # views 0 and 1: one spot, turned by 5 deg
+        R = [np.eye(3), rotation_from_axis_angle(np.radians([0.0, 5.0, 0.0])), np.eye(3), np.eye(3)]
+        P = np.array([P_from_KRt(K, Ri, -Ri @ C) for Ri, C in zip(R, centres)]) / 800.0
+        X = rng.uniform(-1, 1, (300, 3))
+        groups = {(0, 1): range(0, 100), (0, 2): range(100, 200), (1, 2, 3): range(200, 300)}
+        view, point = [], []
+        for views, pts in groups.items():
+            for j in pts:
+                view += list(views)
+                point += [j] * len(views)
+        view, point = np.array(view), np.array(point)
+        Xh = np.hstack([X, np.ones((300, 1))])
+        x = np.einsum("mij,mj->mi", P[view], Xh[point])
+        x = x[:, :2] / x[:, 2:] + rng.normal(0, 0.3 / 800, (len(view), 2))
+        keep = bounding_points(P, x, view, point, 300)
+        assert not keep[:100].any()  # no baseline: depth set by the noise
+        assert keep[100:].all()
+        cond = depth_conditioning(P, x, view, point, 300)
+        assert np.median(cond[:100]) < 0.02 * np.median(cond[100:])
+
+
+class TestFalseMinimum:
+    def test_implausible_written_camera_is_an_error(self):
+        from selfcal_cli.errors import EstimationError
+        from selfcal_cli.pipelines.euclidean import EuclideanOptions, _check_plausible
+
+        _check_plausible(K_from_params(1500, 1520, 160, 150), 480, 360, EuclideanOptions())  # the cropped temple
+        for bad in (K_from_params(30, 223, 175, 131), K_from_params(6.4, 5.0, 174, 134), K_from_params(-10, 900, 0, 0)):
+            with pytest.raises(EstimationError, match="false minimum"):
+                _check_plausible(bad, 480, 360, EuclideanOptions())

@@ -230,10 +230,14 @@ def test_cropped_temple_principal_point(tmp_path):
     assert report["scene_type"]["scene"] == "general"
     c, s = report["calibration"], report["calibration_std"]
     cx, cy = TEMPLE_K[0, 2] + 0.5 - x0, TEMPLE_K[1, 2] + 0.5 - y0
-    assert abs(c["fx"] / TEMPLE_K[0, 0] - 1) < 0.05, c
     recovered = abs(c["cx"] - cx) <= 3 * s["cx"] + 2 and abs(c["cy"] - cy) <= 3 * s["cy"] + 2 and s["cx"] < 50
     flagged = any("principal point" in w and "not determined" in w for w in report["warnings"])
     assert recovered or flagged, (c, s, report["warnings"][:3])
+    # With the principal point fixed at the centre (80, 50 px from the truth) f is biased: on these views it
+    # came out within 1.5 % or at 866 px (-43 %) depending on COLMAP's threaded matching. Either it is close,
+    # or the report says f may be biased by the assumed principal point.
+    f_flagged = any("may be biased by the assumed principal point" in w for w in report["warnings"])
+    assert abs(c["fx"] / TEMPLE_K[0, 0] - 1) < 0.05 or (flagged and f_flagged), (c, report["warnings"][:3])
 
 
 @pytest.mark.slow

@@ -47,12 +47,14 @@ class EuclideanOptions:
     metric_ba: MetricBAOptions = field(default_factory=lambda: MetricBAOptions(function_tolerance=1e-10, max_iterations=100))
     skew_significance: float = 3.0  # warn when |skew| exceeds this many standard deviations
     single_axis_threshold_deg: float = 2.0  # rotation axes spread below this: one-axis motion
-    max_plausible_aspect: float = 1.5  # fx/fy beyond [1/1.5, 1.5] is reported as implausible
+    max_plausible_aspect: float = 1.5  # fx/fy beyond [1/1.5, 1.5]: a false minimum, not a camera
+    min_plausible_focal: float = 0.2  # of max(w, h): a field of view beyond 136 deg is no pinhole camera
     max_relative_focal_std: float = 0.05  # a focal std above this share is reported
     # Points whose rays meet at less than this have a depth the noise barely
     # fixes (a depth std above 1 % at 0.2 px and f = 1500); one such point can stall the metric BA
     # (COLMAP's mapper drops points below 1.5 deg). Kept if most points are such.
     min_triangulation_angle_deg: float = 1.0
+    max_attempts: int = 3  # projective reconstructions tried when the plane search finds nothing
     max_other_components: int = 8  # groups of views besides the largest one, calibrated jointly with it
     max_principal_point_std: float = 0.05  # of max(w,h): above it the principal point counts as undetermined
     # The same limit applied at the BA's start (one linearisation). Along the
@@ -158,9 +160,10 @@ def _component(proj, obs: Observations, num_tracks: int) -> _Component:
     pmap[pts] = np.arange(len(pts))
     keep = proj.active & (pmap[obs.point] >= 0)
     sub = Observations(vmap[obs.view[keep]], pmap[obs.point[keep]], obs.x[keep], obs.keypoint[keep])
+    x_n = (np.hstack([sub.x, np.ones((len(sub), 1))]) @ proj.T.T)[:, :2]  # the image coordinates of proj.P
     qa = run_quasi_affine(
         proj.P[reg], proj.X_h[pts], sub.view, sub.point, reference_view=int(vmap[proj.initial_pair.view1]),
-        view_order=vmap[proj.registration_order],
+        view_order=vmap[proj.registration_order], x=x_n,
     )
     return _Component(proj, reg, pts, sub, qa)
 
@@ -269,17 +272,49 @@ def run_euclidean(
     *,
     rng: np.random.Generator,
     progress: Callable[[str, int, int], None] | None = None,
-    _prepared: "_Prepared | None" = None,
 ) -> EuclideanOutcome:
     """Self-calibrate and reconstruct from a COLMAP database (never written to).
 
-    ``_prepared`` is the projective and quasi-affine work of an earlier pass:
-    a re-calibration under stronger constraints starts from it.
+    When the plane search finds no usable plane at infinity from one
+    projective reconstruction (a cheiral region cut by a wrong constraint:
+    on the cropped temple, 2 of 4 seeds' reconstructions), the projective
+    stage is redone with other RANSAC draws, up to ``options.max_attempts``
+    times; the warnings say so. Runs stay repeatable for a given ``rng``.
     """
     if options.camera_model not in SUPPORTED_CAMERA_MODELS:
         raise InputError(f"camera model {options.camera_model!r} is not supported; use one of {', '.join(SUPPORTED_CAMERA_MODELS)}")
     t0 = time.perf_counter()
-    prep = _prepared or _prepare(database_path, options, rng=rng, progress=progress)
+    failures = []
+    for attempt in range(options.max_attempts):
+        try:
+            prep = _prepare(database_path, options, rng=rng, progress=progress)
+            outcome = _calibrate(database_path, options, prep, rng=rng, progress=progress)
+        except EstimationError as exc:
+            failures.append(str(exc))
+            if attempt == options.max_attempts - 1:
+                if len(set(failures)) == 1:
+                    raise EstimationError(f"{exc} (in all {len(failures)} attempts with different RANSAC draws)") from exc
+                raise EstimationError(f"{len(failures)} attempts with different RANSAC draws failed: "
+                                      + "; ".join(failures)) from exc
+            logger.info("attempt %d: %s; reconstructing again with other RANSAC draws", attempt + 1, exc)
+            continue
+        for k, reason in enumerate(failures):  # the attempts before this one
+            outcome.report["warnings"].insert(
+                k, f"attempt {k + 1} failed ({reason}); the projective reconstruction was redone with other RANSAC draws")
+        outcome.report["attempts"] = len(failures) + 1
+        outcome.report["seconds"] = time.perf_counter() - t0
+        return outcome
+    raise AssertionError("unreachable")
+
+
+def _calibrate(database_path: Path, options: EuclideanOptions, prep: _Prepared, *, rng: np.random.Generator,
+               progress) -> EuclideanOutcome:
+    """Everything after the quasi-affine frames, for one set of constraints on K.
+
+    A pass that finds the views do not determine part of K calls itself with
+    that part fixed, on the same projective work.
+    """
+    t0 = time.perf_counter()
     stages = {name: dict(figures) for name, figures in prep.stages.items()}
     warnings = list(prep.warnings)
     db, tracks, main = prep.db, prep.tracks, prep.main
@@ -309,10 +344,10 @@ def run_euclidean(
         )
         logger.info(message)
         constrained = replace(options, search=replace(options.search, square_pixels=True))
-        outcome = run_euclidean(database_path, constrained, rng=rng, progress=progress, _prepared=prep)
+        outcome = _calibrate(database_path, constrained, prep, rng=rng, progress=progress)
         outcome.report["warnings"].insert(0, message)
         outcome.report["degeneracy"]["unconstrained_full_K"] = K_seen
-        return _after_earlier_pass(outcome, "full K", stages, t0, _prepared is None)
+        return _after_earlier_pass(outcome, "full K", stages)
 
     def centred_pass(K: np.ndarray, std: dict) -> EuclideanOutcome:
         # Even with square pixels a short single-axis arc leaves the principal
@@ -323,9 +358,22 @@ def run_euclidean(
         )
         logger.info(message)
         constrained = replace(options, search=replace(options.search, centred_principal_point=True))
-        outcome = run_euclidean(database_path, constrained, rng=rng, progress=progress, _prepared=prep)
+        outcome = _calibrate(database_path, constrained, prep, rng=rng, progress=progress)
         outcome.report["warnings"].insert(0, message)
-        return _after_earlier_pass(outcome, "square pixels, free principal point", stages, t0, _prepared is None)
+        # A principal point fixed where it may not be hides how much f
+        # depends on it: report f's spread with the principal point free.
+        f = outcome.report["calibration"]["fx"]
+        f_std = std.get("f", 0.0)
+        outcome.report["calibration_std_free_principal_point"] = {"f": f_std, "cx": std.get("cx", 0.0),
+                                                                  "cy": std.get("cy", 0.0)}
+        outside = not (0 <= K[0, 2] <= width and 0 <= K[1, 2] <= height)
+        if f_std > options.max_relative_focal_std * f or outside:
+            why = (f"with it free the fit put it outside the image, at ({K[0, 2]:.0f}, {K[1, 2]:.0f})" if outside else
+                   f"with it free, f has a standard deviation of {f_std:.0f} px ({100 * f_std / f:.0f} %)")
+            outcome.report["warnings"].insert(1, (
+                f"f = {f:.0f} px may be biased by the assumed principal point ({why}); images cropped off centre "
+                "move it, so give COLMAP the focal length from another source if there is one"))
+        return _after_earlier_pass(outcome, "square pixels, free principal point", stages)
 
     if not options.search.square_pixels:
         # The upgrade's rotations already show a one-axis motion: no BA of a K
@@ -429,6 +477,7 @@ def run_euclidean(
     K_final = final.scene.intrinsics.K
     calib = params_from_K(K_final)
     std = final.intrinsics_std
+    _check_plausible(K_final, width, height, options)
     warnings += _plausibility_warnings(K_final, K_full, std, options)
     report = {
         "method": "hartley-euclidean",
@@ -535,18 +584,33 @@ def _component_figures(result) -> list[dict]:
              "rms_px": float(np.sqrt(np.mean(sq[per_obs == g]) / 2.0))} for g in range(int(label.max(initial=0)) + 1)]
 
 
-def _after_earlier_pass(outcome: EuclideanOutcome, camera: str, stages: dict, t0: float, outermost: bool) -> EuclideanOutcome:
-    """Record the seconds of a pass that a more constrained one replaced; the total on the outermost pass."""
+def _after_earlier_pass(outcome: EuclideanOutcome, camera: str, stages: dict) -> EuclideanOutcome:
+    """Record the seconds of a pass that a more constrained one replaced (the total is run_euclidean's)."""
     own = {name: figures["seconds"] for name, figures in stages.items()
            if name not in PREPARE_STAGES and "seconds" in figures}
     outcome.report.setdefault("earlier_passes", []).insert(0, {"camera": camera, "seconds": own})
-    if outermost:  # the projective work is shared by all passes and reported once, in "stages"
-        outcome.report["seconds"] = time.perf_counter() - t0
     return outcome
 
 
 # Stages of _prepare, run once and shared by the re-calibration passes.
 PREPARE_STAGES = ("read_database", "tracks", "projective", "quasi_affine", "other_components")
+
+
+def _check_plausible(K: np.ndarray, width: int, height: int, options: EuclideanOptions) -> None:
+    """Raise EstimationError for a written K that no camera has (a false minimum, not a calibration).
+
+    run_euclidean then redoes the projective reconstruction with other RANSAC draws.
+    """
+    fx, fy = K[0, 0], K[1, 1]
+    aspect = fx / fy if fy != 0 else np.inf
+    size = max(width, height)
+    if not (min(fx, fy) > options.min_plausible_focal * size
+            and 1.0 / options.max_plausible_aspect <= aspect <= options.max_plausible_aspect):
+        raise EstimationError(
+            f"the calibration ended in a false minimum (fx {fx:.1f}, fy {fy:.1f} px for a {width}x{height} image): the "
+            "views are close to a critical motion for self-calibration (narrow field of view, few rotation axes); "
+            "add views that rotate about other axes, or give the focal length to COLMAP instead"
+        )
 
 
 def _plausibility_warnings(K: np.ndarray, K_full: np.ndarray, std: dict, options: EuclideanOptions) -> list[str]:

@@ -23,6 +23,15 @@ from .cheiral import (
 )
 
 
+# Points conditioned this much worse than the median one, and the two-view
+# points of pairs this much worse in the median, do not bound the plane at
+# infinity (see bounding_points). On the temple the pair of views 1 and 30
+# (no baseline) has 0.007 times the median; the next pair 0.09-0.10, and its
+# two-view points are needed: without them the plane cut through the scene.
+MIN_RELATIVE_DEPTH_CONDITIONING = 0.1
+MIN_RELATIVE_PAIR_CONDITIONING = 0.02
+
+
 def reference_frame(P_ref: np.ndarray) -> np.ndarray:
     """G (4,4) with ``P_ref @ G = [I | 0]``; points transform by G^-1.
 
@@ -97,9 +106,51 @@ def _centred_region(P: np.ndarray, X_h: np.ndarray, v: np.ndarray) -> list[Centr
     return regions
 
 
+def depth_conditioning(P: np.ndarray, x: np.ndarray, view: np.ndarray, point: np.ndarray, num_points: int) -> np.ndarray:
+    """Per point (N,), σ3/σ1 of its DLT triangulation matrix (unit rows ``x P_3 - P_1``, ``y P_3 - P_2``).
+
+    Near 0 when its rays are nearly one line (no parallax: its depth is
+    not determined); it grows with the angle between the rays.
+    """
+    Pm = P[view] / np.linalg.norm(P[view], axis=(1, 2), keepdims=True)
+    rows = np.concatenate([x[:, :1, None] * Pm[:, 2:3] - Pm[:, 0:1], x[:, 1:2, None] * Pm[:, 2:3] - Pm[:, 1:2]], axis=1)
+    rows /= np.linalg.norm(rows, axis=2, keepdims=True)
+    normal = np.zeros((num_points, 4, 4))
+    np.add.at(normal, point, np.swapaxes(rows, 1, 2) @ rows)
+    evals = np.linalg.eigvalsh(normal)  # ascending
+    return np.sqrt(np.maximum(evals[:, 1], 0.0) / np.maximum(evals[:, 3], 1e-300))
+
+
+def bounding_points(P: np.ndarray, x: np.ndarray, view: np.ndarray, point: np.ndarray, num_points: int) -> np.ndarray:
+    """Mask (N,) of the points whose side of the plane at infinity the views fix.
+
+    A point without parallax has a depth, and so a side, set by the noise;
+    one such point on the wrong side is enough to cut the cheiral region
+    to a sliver without the true plane (the cropped temple: views 1 and 30
+    were taken from almost one spot, and 163 of their two-view points lay
+    beyond the true plane at infinity; the search found no positive-definite
+    K). Left out: points conditioned 10x worse than the median one, and
+    every two-view point of a pair of views whose two-view points are 50x
+    worse in the median (the baseline belongs to the pair, not to the point).
+    """
+    conditioning = depth_conditioning(P, x, view, point, num_points)
+    median = np.median(conditioning)
+    keep = conditioning >= MIN_RELATIVE_DEPTH_CONDITIONING * median
+    seen = np.bincount(point, minlength=num_points)
+    order = np.argsort(point, kind="stable")
+    first = np.searchsorted(point[order], np.arange(num_points))
+    two = np.flatnonzero(seen == 2)
+    a, b = view[order[first[two]]], view[order[first[two] + 1]]
+    pair = np.minimum(a, b) * len(P) + np.maximum(a, b)
+    pairs, inverse = np.unique(pair, return_inverse=True)
+    pair_median = np.array([np.median(conditioning[two[inverse == k]]) for k in range(len(pairs))])
+    keep[two[pair_median[inverse] < MIN_RELATIVE_PAIR_CONDITIONING * median]] = False
+    return keep
+
+
 def run_quasi_affine(
     P: np.ndarray, X_h: np.ndarray, view: np.ndarray, point: np.ndarray, *, reference_view: int,
-    view_order: np.ndarray | None = None,
+    view_order: np.ndarray | None = None, x: np.ndarray | None = None,
 ) -> QuasiAffineResult:
     """Fix signs, go to the reference camera's frame, solve the cheiral LP.
 
@@ -107,6 +158,9 @@ def run_quasi_affine(
     ----------
     P : (V,3,4), X_h : (N,4) a projective reconstruction; view, point : (M,)
         its observations.
+    x : (M,2) the observations in the image coordinates of P; with them,
+        points whose side of the plane at infinity is not determined are
+        left out of the inequalities (:func:`bounding_points`).
     """
     start = time.perf_counter()
     P, X_h, violating = fix_signs(P, X_h, view, point, view_order=view_order)
@@ -116,9 +170,10 @@ def run_quasi_affine(
     P = P / np.linalg.norm(P, axis=(1, 2), keepdims=True)
     P[reference_view] = np.hstack([np.eye(3), np.zeros((3, 1))])
     X_h = X_h / np.linalg.norm(X_h, axis=1, keepdims=True)
+    bounding = np.ones(len(X_h), bool) if x is None else bounding_points(P, x, view, point, len(X_h))
     regions = []
-    for sol in run_cheiral_lp(P, X_h):
-        regions += _centred_region(P, X_h, sol.v)
+    for sol in run_cheiral_lp(P, X_h[bounding]):
+        regions += _centred_region(P, X_h[bounding], sol.v)
     if not regions:
         raise EstimationError("the cheiral region is empty once centred on the points; the reconstruction violates cheirality")
     regions.sort(key=lambda r: -r.margin)
