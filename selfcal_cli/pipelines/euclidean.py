@@ -22,7 +22,7 @@ from ..geometry.camera import max_triangulation_angle_deg, params_from_K
 from ..io.database import DatabaseContents, read_database
 from ..metric.bundle import MetricBAOptions, linearized_refinement, run_metric_bundle_adjustment
 from ..metric.camera_models import intrinsics_from_K
-from ..metric.search import PlaneSearchOptions
+from ..metric.search import PlaneSearchOptions, score_plane_candidates
 from ..metric.stage import euclidean_reconstruction, run_metric_upgrade
 from ..projective.reconstruction import ProjectiveOptions, run_projective_reconstruction
 from ..quasi_affine.stage import run_quasi_affine
@@ -47,6 +47,7 @@ class EuclideanOptions:
     metric_ba: MetricBAOptions = field(default_factory=lambda: MetricBAOptions(function_tolerance=1e-10, max_iterations=100))
     skew_significance: float = 3.0  # warn when |skew| exceeds this many standard deviations
     single_axis_threshold_deg: float = 2.0  # rotation axes spread below this: one-axis motion
+    candidate_single_axis_threshold_deg: float = 0.5  # the same, before the §7 refinement (its cameras are rougher)
     max_plausible_aspect: float = 1.5  # fx/fy beyond [1/1.5, 1.5]: a false minimum, not a camera
     min_plausible_focal: float = 0.2  # of max(w, h): a field of view beyond 136 deg is no pinhole camera
     max_relative_focal_std: float = 0.05  # a focal std above this share is reported
@@ -55,7 +56,8 @@ class EuclideanOptions:
     # (COLMAP's mapper drops points below 1.5 deg). Kept if most points are such.
     min_triangulation_angle_deg: float = 1.0
     max_attempts: int = 3  # projective reconstructions tried when the plane search finds nothing
-    max_other_components: int = 8  # groups of views besides the largest one, calibrated jointly with it
+    max_other_components: int = 8
+    other_component_samples: int = 100  # plane candidates per cheiral region of a further group of views  # groups of views besides the largest one, calibrated jointly with it
     max_principal_point_std: float = 0.05  # of max(w,h): above it the principal point counts as undetermined
     # The same limit applied at the BA's start (one linearisation). Along the
     # valley of a free principal point the std grows as the BA moves (the
@@ -276,35 +278,32 @@ def run_euclidean(
     """Self-calibrate and reconstruct from a COLMAP database (never written to).
 
     When the plane search finds no usable plane at infinity from one
-    projective reconstruction (a cheiral region cut by a wrong constraint:
-    on the cropped temple, 2 of 4 seeds' reconstructions), the projective
-    stage is redone with other RANSAC draws, up to ``options.max_attempts``
-    times; the warnings say so. Runs stay repeatable for a given ``rng``.
+    projective reconstruction, or the calibration ends in a false minimum,
+    the projective stage is redone with other RANSAC draws, up to
+    ``options.max_attempts`` times; the warnings say so. Runs stay
+    repeatable for a given ``rng``.
     """
     if options.camera_model not in SUPPORTED_CAMERA_MODELS:
         raise InputError(f"camera model {options.camera_model!r} is not supported; use one of {', '.join(SUPPORTED_CAMERA_MODELS)}")
     t0 = time.perf_counter()
-    failures = []
-    for attempt in range(options.max_attempts):
+    failures: list[str] = []
+    while True:
         try:
             prep = _prepare(database_path, options, rng=rng, progress=progress)
             outcome = _calibrate(database_path, options, prep, rng=rng, progress=progress)
+            break
         except EstimationError as exc:
             failures.append(str(exc))
-            if attempt == options.max_attempts - 1:
-                if len(set(failures)) == 1:
-                    raise EstimationError(f"{exc} (in all {len(failures)} attempts with different RANSAC draws)") from exc
-                raise EstimationError(f"{len(failures)} attempts with different RANSAC draws failed: "
-                                      + "; ".join(failures)) from exc
-            logger.info("attempt %d: %s; reconstructing again with other RANSAC draws", attempt + 1, exc)
-            continue
-        for k, reason in enumerate(failures):  # the attempts before this one
-            outcome.report["warnings"].insert(
-                k, f"attempt {k + 1} failed ({reason}); the projective reconstruction was redone with other RANSAC draws")
-        outcome.report["attempts"] = len(failures) + 1
-        outcome.report["seconds"] = time.perf_counter() - t0
-        return outcome
-    raise AssertionError("unreachable")
+            if len(failures) == options.max_attempts:
+                raise EstimationError(f"{exc} (in each of {len(failures)} projective reconstructions with different "
+                                      "RANSAC draws)") from exc
+            logger.info("attempt %d: %s; reconstructing again with other RANSAC draws", len(failures), exc)
+    for k, reason in enumerate(failures):  # the attempts before the one that worked
+        outcome.report["warnings"].insert(
+            k, f"attempt {k + 1} failed ({reason}); the projective reconstruction was redone with other RANSAC draws")
+    outcome.report["attempts"] = len(failures) + 1
+    outcome.report["seconds"] = time.perf_counter() - t0
+    return outcome
 
 
 def _calibrate(database_path: Path, options: EuclideanOptions, prep: _Prepared, *, rng: np.random.Generator,
@@ -320,18 +319,7 @@ def _calibrate(database_path: Path, options: EuclideanOptions, prep: _Prepared, 
     db, tracks, main = prep.db, prep.tracks, prep.main
     proj, width, height = main.proj, prep.width, prep.height
 
-    up = run_metric_upgrade(main.qa, options.search, rng=rng, candidates=prep.plane_candidates.get(0))
-    prep.plane_candidates.setdefault(0, up.candidates)
     T_inv = np.linalg.inv(proj.T)
-    K_upgrade = T_inv @ up.K
-    K_upgrade /= K_upgrade[2, 2]
-    stages["metric_upgrade"] = _stage_figures(
-        cost=up.cost, initial_cost=up.initial_cost, rms_upgrade_residual=up.rms_upgrade_residual,
-        num_candidates=up.num_candidates, num_positive_definite=up.num_positive_definite,
-        num_refined=up.num_refined, lm_iterations=up.iterations, det_sign=up.det_sign, reflected=up.reflected,
-        seconds=up.seconds,
-    )
-
 
     def single_axis_pass(spread: float, K_seen: np.ndarray) -> EuclideanOutcome:
         # Hartley §11.3: the scene may be stretched along the common axis, so
@@ -367,13 +355,41 @@ def _calibrate(database_path: Path, options: EuclideanOptions, prep: _Prepared, 
         outcome.report["calibration_std_free_principal_point"] = {"f": f_std, "cx": std.get("cx", 0.0),
                                                                   "cy": std.get("cy", 0.0)}
         outside = not (0 <= K[0, 2] <= width and 0 <= K[1, 2] <= height)
-        if f_std > options.max_relative_focal_std * f or outside:
-            why = (f"with it free the fit put it outside the image, at ({K[0, 2]:.0f}, {K[1, 2]:.0f})" if outside else
-                   f"with it free, f has a standard deviation of {f_std:.0f} px ({100 * f_std / f:.0f} %)")
+        moved = abs(K[0, 0] - f) > options.max_relative_focal_std * f
+        if f_std > options.max_relative_focal_std * f or outside or moved:
+            why = (f"with it free the fit put it at ({K[0, 2]:.0f}, {K[1, 2]:.0f}) with f = {K[0, 0]:.0f} px"
+                   + (", outside the image" if outside else "")
+                   + (f"; f's standard deviation was then {f_std:.0f} px" if f_std > options.max_relative_focal_std * f else ""))
             outcome.report["warnings"].insert(1, (
                 f"f = {f:.0f} px may be biased by the assumed principal point ({why}); images cropped off centre "
                 "move it, so give COLMAP the focal length from another source if there is one"))
         return _after_earlier_pass(outcome, "square pixels, free principal point", stages)
+
+    t = time.perf_counter()
+    if 0 not in prep.plane_candidates:
+        prep.plane_candidates[0] = score_plane_candidates(
+            main.qa.P, list(main.qa.regions), reference_view=main.qa.reference_view, options=options.search, rng=rng)
+    candidates = prep.plane_candidates[0]
+    if not options.search.square_pixels:
+        # The best candidate plane's cameras already show an exact one-axis
+        # motion (a stricter test than the one below): no §7 refinement of a
+        # full K the views cannot determine.
+        _, _, K_c, v_c = candidates.scored[0]
+        spread = rotation_axis_spread(euclidean_reconstruction(main.qa.P, main.qa.X_h, K_c, v_c)[0])
+        if spread is not None and spread < options.candidate_single_axis_threshold_deg:
+            K_seen = T_inv @ K_c
+            stages["metric_upgrade"] = _stage_figures(num_candidates=candidates.num_candidates,
+                                                      one_axis_before_refinement=True, seconds=time.perf_counter() - t)
+            return single_axis_pass(spread, K_seen / K_seen[2, 2])
+    up = run_metric_upgrade(main.qa, options.search, rng=rng, candidates=candidates)
+    K_upgrade = T_inv @ up.K
+    K_upgrade /= K_upgrade[2, 2]
+    stages["metric_upgrade"] = _stage_figures(
+        cost=up.cost, initial_cost=up.initial_cost, rms_upgrade_residual=up.rms_upgrade_residual,
+        num_candidates=up.num_candidates, num_positive_definite=up.num_positive_definite,
+        num_refined=up.num_refined, lm_iterations=up.iterations, det_sign=up.det_sign, reflected=up.reflected,
+        seconds=time.perf_counter() - t,
+    )
 
     if not options.search.square_pixels:
         # The upgrade's rotations already show a one-axis motion: no BA of a K
@@ -427,7 +443,8 @@ def _calibrate(database_path: Path, options: EuclideanOptions, prep: _Prepared, 
             stages["principal_point_probe"] = _stage_figures(
                 std=probe.intrinsics_std, limit=limit, seconds=time.perf_counter() - t_probe)
             if pp_std > limit:
-                return centred_pass(scene.intrinsics.K, probe.intrinsics_std)
+                return centred_pass(Intrinsics(scene.intrinsics.model, width, height, probe.params).K,
+                                    probe.intrinsics_std)
         full = run_metric_bundle_adjustment(scene, ba_options)
         stages["metric_ba"] = _metric_ba_figures(full)
         selection = None
@@ -546,7 +563,9 @@ def _other_component_part(comp: _Component, K_norm: np.ndarray, options: Euclide
     Returns (R, t, X, observations), or a warning when the group is left out.
     """
     try:
-        up = run_metric_upgrade(comp.qa, options.search, rng=rng, candidates=plane_candidates.get(key))
+        # Only its plane at infinity is used (K is the main group's): a lighter search.
+        search = replace(options.search, num_samples=options.other_component_samples, num_refined=2)
+        up = run_metric_upgrade(comp.qa, search, rng=rng, candidates=plane_candidates.get(key))
         plane_candidates.setdefault(key, up.candidates)
     except EstimationError as exc:
         return f"a group of {len(comp.reg)} views that shares no points with the main one was left out: {exc}"
