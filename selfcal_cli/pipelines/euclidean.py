@@ -64,7 +64,8 @@ class EuclideanOptions:
     # temple's first 7 views: 52 px at the start, 775 px at the end), so the
     # start rarely flags what the end would not.
     early_check_margin: float = 1.0
-    pixel_model_confidence: float = 0.99  # chi-square test of square pixels and zero skew against the full K
+    pixel_model_confidence: float = 0.99  # square pixels and zero skew kept below this chi-square quantile (2 dof) ...
+    # ... or below BIC's penalty 2 ln(2M) of the 2 extra parameters, whichever is larger
 
 
 @dataclass
@@ -686,9 +687,15 @@ def _fit_pixel_model(scene: MetricScene, ba_options: MetricBAOptions, options: E
     t = time.perf_counter()
     lin = linearized_refinement(as_full_k, ba_options)
     score = lin.decrease / max(lin.sigma_px, 1e-12) ** 2
-    threshold = float(chi2.ppf(options.pixel_model_confidence, df=2))
-    figures = {"test": "score", "score": float(score), "threshold": threshold, "rms_px_square": sq.rms_px_final,
-               "seconds": time.perf_counter() - t}
+    # The 5-parameter K must also pay BIC's price of its 2 extra parameters,
+    # 2 ln(2M): with tens of thousands of points a 0.4 % aspect (the temple's
+    # true fx/fy) is "significant", yet the fx of the full fit was then 3σ
+    # and 5.7 % off while square pixels were 0.3 % off.
+    n = 2 * sq.num_observations
+    threshold = max(float(chi2.ppf(options.pixel_model_confidence, df=2)), 2.0 * np.log(n))
+    figures = {"test": "score", "score": float(score), "threshold": threshold,
+               "chi2_quantile": float(chi2.ppf(options.pixel_model_confidence, df=2)), "bic_penalty": 2.0 * np.log(n),
+               "rms_px_square": sq.rms_px_final, "seconds": time.perf_counter() - t}
     if score < threshold:
         K_lin = Intrinsics("FULL_K", w, h, lin.params).K
         stages["metric_ba"] = _metric_ba_figures(sq)
