@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
 import tempfile
 import time
@@ -51,24 +50,12 @@ def errors(K, K_true) -> dict:
 
 
 def run_colmap(database: Path, seed: int):
-    import pycolmap
+    from common import incremental_mapping_on_copy, largest_model
 
-    from common import silence_colmap
-
-    silence_colmap()
-    with tempfile.TemporaryDirectory(prefix="bench_planar_colmap_") as tmp:
-        tmp = Path(tmp)
-        shutil.copy2(database, tmp / "database.db")
-        (tmp / "sparse").mkdir()
-        options = pycolmap.IncrementalPipelineOptions()
-        options.random_seed = int(seed)
-        options.num_threads = 1
-        t = time.perf_counter()
-        recs = pycolmap.incremental_mapping(tmp / "database.db", tmp, tmp / "sparse", options)
-        seconds = time.perf_counter() - t
+    recs, seconds = incremental_mapping_on_copy(database, None, seed=seed, num_threads=1)
     if not recs:
         return None, 0, seconds
-    rec = max(recs.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+    rec = largest_model(recs)
     K = np.asarray(next(iter(rec.cameras.values())).calibration_matrix(), float)
     return K, rec.num_reg_images(), seconds
 

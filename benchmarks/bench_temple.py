@@ -25,8 +25,8 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import shutil
 import sqlite3
+import sys
 import tempfile
 import time
 from contextlib import closing
@@ -34,9 +34,12 @@ from pathlib import Path
 
 import numpy as np
 
-from selfcal_cli.features.extract_match import FeatureOptions
-from selfcal_cli.io.report import to_jsonable
-from selfcal_cli.pipelines.run import RunOptions, run_project
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import incremental_mapping_on_copy, largest_model  # noqa: E402
+
+from selfcal_cli.features.extract_match import FeatureOptions  # noqa: E402
+from selfcal_cli.io.report import to_jsonable  # noqa: E402
+from selfcal_cli.pipelines.run import RunOptions, run_project  # noqa: E402
 
 TEMPLE = Path("/work/shared/data/middlebury_templeRing")
 GT = {"fx": 1520.4, "fy": 1525.9, "cx": 302.32 + 0.5, "cy": 246.87 + 0.5}  # COLMAP pixels
@@ -54,22 +57,11 @@ def _reset_camera(database: Path, f: float, prior: bool) -> None:
 
 
 def run_colmap(database: Path, image_dir: Path, f: float, prior: bool, seed: int) -> dict:
-    import pycolmap
-
-    pycolmap.logging.minloglevel = 2
-    with tempfile.TemporaryDirectory(prefix="bench_temple_colmap_") as tmp:
-        tmp = Path(tmp)
-        shutil.copy2(database, tmp / "database.db")
-        _reset_camera(tmp / "database.db", f, prior)
-        (tmp / "sparse").mkdir()
-        options = pycolmap.IncrementalPipelineOptions()
-        options.random_seed = int(seed)
-        t = time.perf_counter()
-        recs = pycolmap.incremental_mapping(tmp / "database.db", image_dir, tmp / "sparse", options)
-        seconds = time.perf_counter() - t
+    recs, seconds = incremental_mapping_on_copy(database, image_dir, seed=seed,
+                                                prepare=lambda copy: _reset_camera(copy, f, prior))
     if not recs:
         return {"ok": False, "seconds": seconds}
-    rec = max(recs.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+    rec = largest_model(recs)
     cam = next(iter(rec.cameras.values()))
     K = np.asarray(cam.calibration_matrix(), float)
     return {"ok": True, "fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "model": cam.model.name,

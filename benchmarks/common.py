@@ -285,6 +285,37 @@ class ColmapRun:
     seconds: float
 
 
+def incremental_mapping_on_copy(database: Path, image_dir: Path | None, *, seed: int, prepare=None,
+                                num_threads: int | None = None) -> tuple[dict, float]:
+    """``pycolmap.incremental_mapping`` (default options but the seed) on a temporary copy of ``database``.
+
+    ``prepare(copy_path)`` may edit the copy first (e.g. reset its camera);
+    ``image_dir`` None is fine for databases of simulated scenes (no
+    colours). Returns the reconstructions and the seconds of the mapping.
+    """
+    import pycolmap
+
+    silence_colmap()
+    with tempfile.TemporaryDirectory(prefix="bench_colmap_") as tmp:
+        tmp = Path(tmp)
+        shutil.copy2(database, tmp / "database.db")
+        if prepare is not None:
+            prepare(tmp / "database.db")
+        (tmp / "sparse").mkdir()
+        options = pycolmap.IncrementalPipelineOptions()
+        options.random_seed = int(seed)
+        if num_threads is not None:
+            options.num_threads = num_threads
+        t = time.perf_counter()
+        recs = pycolmap.incremental_mapping(tmp / "database.db", image_dir or tmp, tmp / "sparse", options)
+        return recs, time.perf_counter() - t
+
+
+def largest_model(recs: dict):
+    """COLMAP's largest reconstruction: most registered images, then most points."""
+    return max(recs.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+
+
 def run_colmap(sim_or_db: Simulated | Path, *, seed: int = 0) -> ColmapRun:
     """``pycolmap.incremental_mapping`` with default options on a temporary copy of the database.
 
@@ -293,23 +324,12 @@ def run_colmap(sim_or_db: Simulated | Path, *, seed: int = 0) -> ColmapRun:
     ``random_seed`` is set, for repeatability. Δ1 is computed when a
     :class:`Simulated` is given (points matched through their track keypoints).
     """
-    import pycolmap
-
-    silence_colmap()
     sim = sim_or_db if isinstance(sim_or_db, Simulated) else None
     database = sim.database if sim else Path(sim_or_db)
-    with tempfile.TemporaryDirectory(prefix="bench_colmap_") as tmp:
-        tmp = Path(tmp)
-        shutil.copy2(database, tmp / "database.db")
-        (tmp / "sparse").mkdir()
-        options = pycolmap.IncrementalPipelineOptions()
-        options.random_seed = int(seed)
-        t = time.perf_counter()
-        recs = pycolmap.incremental_mapping(tmp / "database.db", tmp, tmp / "sparse", options)
-        seconds = time.perf_counter() - t
+    recs, seconds = incremental_mapping_on_copy(database, None, seed=seed)
     if not recs:
         return ColmapRun(False, None, "", [], 0, 0, 0, None, None, seconds)
-    rec = max(recs.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+    rec = largest_model(recs)
     cam = next(iter(rec.cameras.values()))
     K = np.asarray(cam.calibration_matrix(), float)
     d1 = None

@@ -147,6 +147,15 @@ def _gauge_mask(scene: MetricScene, options: MetricBAOptions) -> np.ndarray:
     return fixed
 
 
+def _fixed_intrinsics(scene: MetricScene, options: MetricBAOptions) -> tuple[tuple[str, ...], np.ndarray]:
+    """The camera model's parameter names and the mask of those held fixed (InputError for unknown names)."""
+    names = params_names(scene.intrinsics.model)
+    unknown = set(options.fixed_intrinsics) - set(names)
+    if unknown:
+        raise InputError(f"cannot fix {sorted(unknown)}: {scene.intrinsics.model} has parameters {', '.join(names)}.")
+    return names, np.array([n in options.fixed_intrinsics for n in names])
+
+
 def run_metric_bundle_adjustment(
     scene: MetricScene, options: MetricBAOptions = MetricBAOptions(), *, callback=None
 ) -> MetricBAResult:
@@ -170,11 +179,7 @@ def run_metric_bundle_adjustment(
     if len(obs) and (obs.view.max() >= V or obs.point.max() >= N):
         raise ValueError(f"observations index views < {obs.view.max() + 1} and points < {obs.point.max() + 1}, "
                          f"but {V=} and {N=}.")
-    names = params_names(scene.intrinsics.model)
-    unknown = set(options.fixed_intrinsics) - set(names)
-    if unknown:
-        raise InputError(f"cannot fix {sorted(unknown)}: {scene.intrinsics.model} has parameters {', '.join(names)}.")
-    fixed_shared = np.array([n in options.fixed_intrinsics for n in names])
+    names, fixed_shared = _fixed_intrinsics(scene, options)
     sopt = SchurOptions(
         max_iterations=options.max_iterations,
         function_tolerance=options.function_tolerance,
@@ -236,8 +241,7 @@ def linearized_refinement(scene: MetricScene, options: MetricBAOptions = MetricB
     statistic for the released parameters: asymptotically the likelihood
     ratio, without iterating the richer model (slow along flat valleys).
     """
-    names = params_names(scene.intrinsics.model)
-    fixed_shared = np.array([n in options.fixed_intrinsics for n in names])
+    names, fixed_shared = _fixed_intrinsics(scene, options)
     gauge = _gauge_mask(scene, options)
     problem = _problem(scene, gauge, fixed_shared)
     state = (np.asarray(scene.intrinsics.params, float), np.asarray(scene.R, float), np.asarray(scene.t, float),

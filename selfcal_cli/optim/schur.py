@@ -22,6 +22,7 @@ error decreases (one iteration), then /10.
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -337,10 +338,8 @@ def gauss_newton_step(problem: BundleProblem, state, options: SchurOptions = Sch
 
     The gauge must be fixed through ``fixed_frame``: N is inverted as it is.
     """
-    if threadpool_limits is not None and options.blas_threads is not None:
-        with threadpool_limits(limits=options.blas_threads):
-            return _gauss_newton_step(problem, state, options)
-    return _gauss_newton_step(problem, state, options)
+    with _blas_threads(options):
+        return _gauss_newton_step(problem, state, options)
 
 
 def _gauss_newton_step(problem: BundleProblem, state, options: SchurOptions) -> GaussNewtonStep:
@@ -360,6 +359,13 @@ def _gauss_newton_step(problem: BundleProblem, state, options: SchurOptions) -> 
         cost=eng.cost(np.asarray(lin.residuals, float)[eng.order]), decrease=decrease,
         d_shared=dc[s0:], covariance_shared=Sinv[s0:, s0:],
     )
+
+
+def _blas_threads(options: SchurOptions):
+    """Context limiting BLAS threads to ``options.blas_threads`` (a no-op without threadpoolctl or a limit)."""
+    if threadpool_limits is None or options.blas_threads is None:
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=options.blas_threads)
 
 
 def _inverse_sqrt(Vb: np.ndarray) -> np.ndarray:
@@ -388,10 +394,8 @@ def solve_bundle(problem: BundleProblem, state0, options: SchurOptions = SchurOp
     -------
     SchurResult
     """
-    if threadpool_limits is not None and options.blas_threads is not None:
-        with threadpool_limits(limits=options.blas_threads):
-            return _solve_bundle(problem, state0, options, callback)
-    return _solve_bundle(problem, state0, options, callback)
+    with _blas_threads(options):
+        return _solve_bundle(problem, state0, options, callback)
 
 
 def _solve_bundle(problem: BundleProblem, state0, options: SchurOptions, callback) -> SchurResult:

@@ -355,7 +355,7 @@ def _calibrate(database_path: Path, options: EuclideanOptions, prep: _Prepared, 
         f_std = std.get("f", 0.0)
         outcome.report["calibration_std_free_principal_point"] = {"f": f_std, "cx": std.get("cx", 0.0),
                                                                   "cy": std.get("cy", 0.0)}
-        outside = not (0 <= K[0, 2] <= width and 0 <= K[1, 2] <= height)
+        outside = _outside_image(K, width, height)
         moved = abs(K[0, 0] - f) > options.max_relative_focal_std * f
         if f_std > options.max_relative_focal_std * f or outside or moved:
             why = (f"with it free the fit put it at ({K[0, 2]:.0f}, {K[1, 2]:.0f}) with f = {K[0, 0]:.0f} px"
@@ -650,13 +650,17 @@ def _plausibility_warnings(K: np.ndarray, K_full: np.ndarray, std: dict, options
     return out
 
 
+def _outside_image(K: np.ndarray, width: int, height: int) -> bool:
+    """Whether K's principal point lies outside the image."""
+    return not (0 <= K[0, 2] <= width and 0 <= K[1, 2] <= height)
+
+
 def _principal_point_undetermined(final, width: int, height: int, options: EuclideanOptions) -> bool:
     """Principal point outside the image or with a std above a share of its size."""
     K = final.scene.intrinsics.K
     std = final.intrinsics_std
     limit = options.max_principal_point_std * max(width, height)
-    outside = not (0 <= K[0, 2] <= width and 0 <= K[1, 2] <= height)
-    return outside or std.get("cx", 0.0) > limit or std.get("cy", 0.0) > limit
+    return _outside_image(K, width, height) or std.get("cx", 0.0) > limit or std.get("cy", 0.0) > limit
 
 
 def _metric_ba_figures(result) -> dict:

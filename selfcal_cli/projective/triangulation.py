@@ -19,8 +19,13 @@ def triangulate_dlt(P: np.ndarray, x: np.ndarray, view: np.ndarray, point: np.nd
     P : (V,3,4) cameras.
     x : (M,2) observations; view (M,) and point (M,) index P and the output.
     """
-    P = np.asarray(P, float)
-    Pv = P[view]  # (M,3,4)
+    _, vecs = np.linalg.eigh(dlt_normal_matrices(P, x, view, point, num_points))
+    return vecs[:, :, 0]
+
+
+def dlt_normal_matrices(P: np.ndarray, x: np.ndarray, view: np.ndarray, point: np.ndarray, num_points: int) -> np.ndarray:
+    """A^T A (num_points,4,4) of each point's DLT system, rows ``x P[2] - P[0]``, ``y P[2] - P[1]`` at unit norm."""
+    Pv = np.asarray(P, float)[view]  # (M,3,4)
     r1 = x[:, 0:1] * Pv[:, 2] - Pv[:, 0]
     r2 = x[:, 1:2] * Pv[:, 2] - Pv[:, 1]
     # Row scaling by 1/||row|| keeps each observation's weight comparable.
@@ -28,8 +33,7 @@ def triangulate_dlt(P: np.ndarray, x: np.ndarray, view: np.ndarray, point: np.nd
     r2 /= np.linalg.norm(r2, axis=1, keepdims=True)
     AtA = np.zeros((num_points, 4, 4))
     np.add.at(AtA, point, r1[:, :, None] * r1[:, None, :] + r2[:, :, None] * r2[:, None, :])
-    _, vecs = np.linalg.eigh(AtA)
-    return vecs[:, :, 0]
+    return AtA
 
 
 def reprojection_errors(P: np.ndarray, X_h: np.ndarray, x: np.ndarray, view: np.ndarray, point: np.ndarray) -> np.ndarray:

@@ -17,6 +17,7 @@ import numpy as np
 
 from ..errors import EstimationError
 from ..projective.signs import fix_signs
+from ..projective.triangulation import dlt_normal_matrices
 from .cheiral import (
     CheiralInequalities, cheiral_inequalities, plane_before_transform, quasi_affine_transform, run_cheiral_lp,
     solve_cheiral_lp,
@@ -112,12 +113,7 @@ def depth_conditioning(P: np.ndarray, x: np.ndarray, view: np.ndarray, point: np
     Near 0 when its rays are nearly one line (no parallax: its depth is
     not determined); it grows with the angle between the rays.
     """
-    Pm = P[view] / np.linalg.norm(P[view], axis=(1, 2), keepdims=True)
-    rows = np.concatenate([x[:, :1, None] * Pm[:, 2:3] - Pm[:, 0:1], x[:, 1:2, None] * Pm[:, 2:3] - Pm[:, 1:2]], axis=1)
-    rows /= np.linalg.norm(rows, axis=2, keepdims=True)
-    normal = np.zeros((num_points, 4, 4))
-    np.add.at(normal, point, np.swapaxes(rows, 1, 2) @ rows)
-    evals = np.linalg.eigvalsh(normal)  # ascending
+    evals = np.linalg.eigvalsh(dlt_normal_matrices(P, x, view, point, num_points))  # ascending
     return np.sqrt(np.maximum(evals[:, 1], 0.0) / np.maximum(evals[:, 3], 1e-300))
 
 

@@ -28,9 +28,7 @@ ignores, so the same file runs through both ``colmap mapper`` 3.8 and
 
 from __future__ import annotations
 
-import sqlite3
 import time
-from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
 
