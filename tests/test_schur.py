@@ -85,8 +85,9 @@ def make(rng, V, N, noise, coverage=0.85):
 
 
 class TestSchurEqualsDenseLM:
-    @pytest.mark.parametrize("weighted", [False, True])
-    def test_step_for_step(self, weighted):
+    @pytest.mark.parametrize("weighted,dense_limit", [(False, 2500), (True, 2500), (True, 0)])
+    def test_step_for_step(self, weighted, dense_limit):
+        """Dense and sparse (dense_limit=0) reduced systems, pairs in chunks that split view pairs."""
         rng = np.random.default_rng(3)
         model, _, x0, fixed, _ = make(rng, 4, 12, 0.5)
         M = len(model.view)
@@ -104,7 +105,8 @@ class TestSchurEqualsDenseLM:
                                     weights=None if w is None else np.repeat(w, 2),
                                     options=LMOptions(max_iterations=n_it, min_increment=0.0))
         sparse = solve_bundle(model.problem(w, fixed), x0, SchurOptions(
-            max_iterations=n_it, min_increment=0.0, function_tolerance=0.0, chunk_points=5, compute_covariance=True))
+            max_iterations=n_it, min_increment=0.0, function_tolerance=0.0, max_pairs_per_chunk=7,
+            dense_limit=dense_limit, compute_covariance=True))
         assert sparse.iterations == dense.iterations == n_it
         np.testing.assert_allclose(sparse.cost_history, dense.cost_history, rtol=1e-10)
         np.testing.assert_allclose(sparse.state[free], dense.x, rtol=1e-9, atol=1e-10)
@@ -118,10 +120,47 @@ class TestSchurEqualsDenseLM:
         cov = sigma2 * np.linalg.inv(J.T @ (Om[:, None] * J))
         k = int((~fixed).sum()) + S
         cam_free = np.flatnonzero(np.concatenate([~fixed.ravel(), np.ones(S, bool)]))
-        np.testing.assert_allclose(sparse.covariance[np.ix_(cam_free, cam_free)], cov[:k, :k], rtol=1e-6,
+        np.testing.assert_allclose(sparse.covariance_shared, cov[k - S:k, k - S:k], rtol=1e-6,
                                    atol=1e-9 * np.abs(cov[:k, :k]).max())
+        if dense_limit:
+            np.testing.assert_allclose(sparse.covariance[np.ix_(cam_free, cam_free)], cov[:k, :k], rtol=1e-6,
+                                       atol=1e-9 * np.abs(cov[:k, :k]).max())
+        else:
+            assert sparse.covariance is None  # sparse systems give the shared block only
         assert sparse.rank_deficiency == 0 and sparse.dof == dof
         assert sparse.sigma2 == pytest.approx(sigma2)
+
+    @pytest.mark.parametrize("dense_limit", [2500, 0])
+    def test_reduced_system_is_the_schur_complement(self, dense_limit):
+        """S and b against U' − W V'⁻¹ Wᵀ of the full damped normal matrix, with one view seeing no point
+        and one point seen twice by one view."""
+        from selfcal_cli.optim.schur import _Engine
+
+        rng = np.random.default_rng(11)
+        model, _, x0, fixed, _ = make(rng, 5, 20, 0.5)
+        keep = model.view != 4  # view 4 sees nothing
+        view = np.r_[model.view[keep], model.view[keep][:1]]
+        point = np.r_[model.point[keep], model.point[keep][:1]]
+        obs = np.r_[model.obs[keep], model.obs[keep][:1] + 0.3]
+        m2 = Model(model.V, model.N, view, point, obs)
+        lam = 0.05
+        eng = _Engine(m2.problem(fixed=fixed), SchurOptions(max_pairs_per_chunk=5, dense_limit=dense_limit))
+        blk = eng.normal_blocks(m2.linearize(x0))
+        S_eng, b_eng, _ = eng.reduced_system(blk, lam)
+        S_eng = S_eng if dense_limit else S_eng.toarray()
+        J = m2.dense_jacobian(x0)
+        free = np.concatenate([~fixed.ravel(), np.ones(S + m2.N * P, bool)])
+        J = J * free  # fixed columns are zero, as in the engine
+        N = J.T @ J
+        g = J.T @ (m2.predict(x0) - m2.obs).ravel()
+        d = np.diag(N).copy()
+        Nd = N + np.diag(lam * np.maximum(d, 1e-12) * free)
+        k = m2.V * C + S
+        Sref = Nd[:k, :k] - Nd[:k, k:] @ np.linalg.solve(Nd[k:, k:], Nd[k:, :k])
+        bref = -(g[:k] - Nd[:k, k:] @ np.linalg.solve(Nd[k:, k:], g[k:]))
+        f = eng.free
+        np.testing.assert_allclose(S_eng[np.ix_(f, f)], Sref[np.ix_(f, f)], rtol=1e-9, atol=1e-9 * np.abs(Sref).max())
+        np.testing.assert_allclose(b_eng[f], bref[f], rtol=1e-9, atol=1e-9 * np.abs(bref).max())
 
     def test_noise_free_converges_to_truth(self):
         model, x_true, x0, fixed, _ = make(np.random.default_rng(6), 5, 40, 0.0)

@@ -57,7 +57,6 @@ class MetricBAOptions:
     loss: str = "squared"
     loss_scale_px: float = 2.0
     compute_covariance: bool = True
-    chunk_points: int = 400
 
 
 @dataclass(frozen=True)
@@ -187,7 +186,6 @@ def run_metric_bundle_adjustment(
         initial_lambda=options.initial_lambda,
         loss=options.loss,
         loss_scale=options.loss_scale_px,
-        chunk_points=options.chunk_points,
         compute_covariance=options.compute_covariance,
     )
     state0 = (np.asarray(scene.intrinsics.params, float).copy(), R, t, X)
@@ -200,8 +198,8 @@ def run_metric_bundle_adjustment(
     r1 = metric_residuals(intr, R1, t1, X1, obs)
     rms = lambda e: float(np.sqrt(np.mean(e**2))) if e.size else 0.0
     std: dict[str, float] = {}
-    if res.covariance is not None:
-        d = np.sqrt(np.maximum(np.diag(res.covariance)[6 * V:], 0.0))
+    if res.covariance_shared is not None:
+        d = np.sqrt(np.maximum(np.diag(res.covariance_shared), 0.0))
         std = {n: float(s) for n, s in zip(names, d)}
     return MetricBAResult(
         scene=refined,
@@ -246,7 +244,7 @@ def linearized_refinement(scene: MetricScene, options: MetricBAOptions = MetricB
     problem = _problem(scene, gauge, fixed_shared)
     state = (np.asarray(scene.intrinsics.params, float), np.asarray(scene.R, float), np.asarray(scene.t, float),
              np.asarray(scene.X, float))
-    step = gauss_newton_step(problem, state, SchurOptions(chunk_points=options.chunk_points))
+    step = gauss_newton_step(problem, state, SchurOptions())
     M = len(scene.observations)
     dof = int((~gauge).sum() + (~fixed_shared).sum() + 3 * len(scene.X))
     sigma2 = max(step.cost - step.decrease, 0.0) / max(2 * M - dof, 1)

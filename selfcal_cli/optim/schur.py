@@ -11,13 +11,18 @@ homogeneous vectors and other manifolds are handled in their tangent spaces.
 
 With ``N = Jᵀ Ω J`` (Ω the per-observation weights), the LM step solves
 Hartley's augmented normal equations ``N′ δ = −Jᵀ Ω r`` with
-``N′_ii = (1 + λ) N_ii`` (§4.2). The point blocks of N′ are 3x3 and
+``N′_ii = (1 + λ) N_ii`` (§4.2). The point blocks of N′ are p×p and
 block-diagonal, so they are eliminated first (§4.4): the reduced camera
-system ``S = U′ − Σ_j G_j V′_j⁻¹ G_jᵀ`` (views and shared block, dense) is
-built in chunks of points with one dense GEMM per chunk, solved by
-Cholesky, and the point increments follow by back-substitution, so the
-cost is linear in the number of points. λ follows Hartley: ×10 until the
-error decreases (one iteration), then /10.
+system ``S = U′ − Σ_j W_j V′_j⁻¹ W_jᵀ`` is solved for the frame (and
+shared) increments and the point increments follow by back-substitution.
+
+Point j seen by k_j views adds k_j² blocks of c×c to S, one per pair of
+its observations (Ceres' and COLMAP's cost, Σ_j k_j² blocks, not views² ×
+points): the pairs are enumerated once per problem, grouped by the pair of
+views they couple, and each group's sum is one GEMM. S is dense for up to
+``dense_limit`` unknowns (Cholesky), block-sparse beyond (sparse LU), so a
+long sequence of views costs what its view graph costs. λ follows Hartley:
+×10 until the error decreases (one iteration), then /10.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from typing import Any, Callable
 
 import numpy as np
 import scipy.sparse
+import scipy.sparse.linalg
 
 try:  # small dense LAPACK calls are far slower with BLAS threads on a shared 2-core machine
     from threadpoolctl import threadpool_limits
@@ -93,13 +99,17 @@ class SchurOptions:
     accepted step lowers the cost by less than that fraction;
     ``min_increment`` stops when the full increment norm falls below it.
     ``min_diagonal`` floors N_ii in the damping term (see ``optim.lm``).
-    ``chunk_points`` sets the number of points per GEMM when the reduced
-    system is built. ``covariance_rcond`` is the relative eigenvalue
-    threshold (after Jacobi scaling) below which directions of the reduced
-    system count as gauge freedom in the covariance. ``blas_threads`` limits
-    BLAS/LAPACK threads during the solve when threadpoolctl is installed
-    (None leaves them alone): the reduced systems are a few hundred wide,
-    where threaded LAPACK loses badly to contention on a busy machine.
+    ``max_pairs_per_chunk`` bounds the observation pairs whose c×c products
+    are formed at once (memory: ~530 bytes a pair for c = 11, p = 3).
+    ``dense_limit``: reduced systems with at most this many unknowns are
+    dense (Cholesky); larger ones are sparse (SuperLU), and their
+    covariance is computed for the shared block only.
+    ``covariance_rcond`` is the relative eigenvalue threshold (after Jacobi
+    scaling) below which directions of a dense reduced system count as gauge
+    freedom in the covariance. ``blas_threads`` limits BLAS/LAPACK threads
+    during the solve when threadpoolctl is installed (None leaves them
+    alone): the reduced systems are a few hundred wide, where threaded
+    LAPACK loses badly to contention on a busy machine.
     """
 
     max_iterations: int = 50
@@ -111,7 +121,8 @@ class SchurOptions:
     min_diagonal: float = 1e-12
     loss: str = "squared"
     loss_scale: float = 1.0
-    chunk_points: int = 400
+    max_pairs_per_chunk: int = 200_000
+    dense_limit: int = 2500
     blas_threads: int | None = 1
     compute_covariance: bool = False
     covariance_rcond: float = 1e-10
@@ -132,11 +143,12 @@ class SchurIteration:
 class SchurResult:
     """Result of :func:`solve_bundle`.
 
-    ``covariance`` (V*c+s, V*c+s) covers the frame parameters (row-major by
-    view) followed by the shared block, zeros on fixed parameters; it is
-    ``σ² S⁺`` with S the undamped reduced system at the solution and
-    ``σ² = cost / (2M − dof)``; ``dof`` is the number of free parameters
-    less the detected gauge rank deficiency.
+    ``covariance_shared`` (s,s) is the shared block of ``σ² S⁺`` with S the
+    undamped reduced system at the solution and ``σ² = cost / (2M − dof)``
+    (zeros on fixed parameters); ``covariance`` (V*c+s, V*c+s) covers the
+    frame parameters (row-major by view) and the shared block, for dense
+    reduced systems only (None otherwise). ``dof`` is the number of free
+    parameters less the detected gauge rank deficiency.
     """
 
     state: Any
@@ -149,6 +161,7 @@ class SchurResult:
     seconds: float
     num_observations: int
     covariance: np.ndarray | None = None
+    covariance_shared: np.ndarray | None = None
     sigma2: float | None = None
     dof: int | None = None
     rank_deficiency: int | None = None
@@ -169,8 +182,69 @@ def _loss(s: np.ndarray, kind: str, scale: float) -> tuple[np.ndarray, np.ndarra
     raise ValueError(f"loss={kind!r} but expected 'squared', 'huber' or 'cauchy'.")
 
 
+def _ragged_arange(counts: np.ndarray) -> np.ndarray:
+    """Concatenation of arange(n) for every n in ``counts``."""
+    total = int(counts.sum())
+    starts = np.repeat(np.cumsum(counts) - counts, counts)
+    return np.arange(total) - starts
+
+
+@dataclass(frozen=True)
+class _PairStructure:
+    """The observation pairs of every point, grouped by the pair of views they couple.
+
+    Pair q couples observations ``first[q]`` and ``second[q]`` (indices into
+    the point-sorted observations) of one point, with view(first) <=
+    view(second); q runs over the groups ``bounds[g]:bounds[g+1]`` of the
+    view pairs ``(rows[g], cols[g])``. Both orders of two distinct
+    observations in one view are listed, so that every group sums to its
+    block of ``Σ_j W_j V_j⁻¹ W_jᵀ`` as is.
+    """
+
+    first: np.ndarray
+    second: np.ndarray
+    rows: np.ndarray
+    cols: np.ndarray
+    bounds: np.ndarray
+
+    @classmethod
+    def build(cls, view: np.ndarray, point_bounds: np.ndarray, num_views: int) -> "_PairStructure":
+        M = len(view)
+        ends = np.repeat(point_bounds[1:], np.diff(point_bounds))  # end of each observation's point
+        first = np.repeat(np.arange(M), ends - np.arange(M))
+        second = first + _ragged_arange(ends - np.arange(M))
+        swap = view[first] > view[second]
+        first[swap], second[swap] = second[swap], first[swap].copy()
+        both = (view[first] == view[second]) & (first != second)
+        first, second = np.concatenate([first, second[both]]), np.concatenate([second, first[both]])
+        key = view[first].astype(np.int64) * num_views + view[second]
+        order = np.argsort(key, kind="stable")
+        first, second, key = first[order], second[order], key[order]
+        starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+        return cls(first, second, key[starts] // num_views, key[starts] % num_views, np.r_[starts, len(key)])
+
+    def blocks(self, HW: np.ndarray, max_pairs: int) -> np.ndarray:
+        """(G,c,c) group sums of ``HW_first HW_secondᵀ``: one GEMM per group and chunk of pairs."""
+        c, p = HW.shape[1], HW.shape[2]
+        out = np.zeros((len(self.rows), c, c))
+        n = len(self.first)
+        for q0 in range(0, n, max_pairs):
+            q1 = min(q0 + max_pairs, n)
+            # rows (pair, k) of the transposed blocks: Σ_q Σ_k a_qk b_qkᵀ = A_gᵀ B_g
+            A = np.swapaxes(HW[self.first[q0:q1]], 1, 2).reshape(-1, c)
+            B = np.swapaxes(HW[self.second[q0:q1]], 1, 2).reshape(-1, c)
+            g0 = int(np.searchsorted(self.bounds, q0, side="right")) - 1
+            g1 = int(np.searchsorted(self.bounds, q1, side="left"))
+            for g in range(g0, g1):
+                a = (max(self.bounds[g], q0) - q0) * p
+                b = (min(self.bounds[g + 1], q1) - q0) * p
+                if b > a:
+                    out[g] += A[a:b].T @ B[a:b]
+        return out
+
+
 class _Engine:
-    """Per-problem index structures (observations sorted by point)."""
+    """Per-problem index structures (observations sorted by point, their pairs)."""
 
     def __init__(self, pr: BundleProblem, options: SchurOptions):
         self.pr, self.opt = pr, options
@@ -188,32 +262,8 @@ class _Engine:
         fs = np.zeros(self.s, bool) if pr.fixed_shared is None else np.asarray(pr.fixed_shared, bool)
         self.free_frame, self.free_shared = ~ff, ~fs
         self.free = np.concatenate([self.free_frame.ravel(), self.free_shared])
-        self.bounds = np.searchsorted(self.point, np.arange(0, N + 1))
-        self.unique_pairs = len(np.unique(self.point * V + self.view)) == M
-        self.chunks = self._point_chunks()
-
-    def _point_chunks(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
-        """Chunks of points ordered by the first view that sees them.
-
-        A chunk's points then share few views (a ring, a sequence), and the
-        chunk's part of the reduced system is a GEMM over those views only.
-        Each chunk: (observation indices, point slot in chunk, its views, its points).
-        """
-        V, N = self.V, self.N
-        first_view = np.full(N, V)
-        np.minimum.at(first_view, self.point, self.view)
-        perm = np.argsort(first_view, kind="stable")
-        rank = np.empty(N, dtype=np.int64)
-        rank[perm] = np.arange(N)
-        obs_rank = rank[self.point]
-        by_rank = np.argsort(obs_rank, kind="stable")
-        edges = np.searchsorted(obs_rank[by_rank], np.arange(0, N + 1))
-        chunks = []
-        for j0 in range(0, N, self.opt.chunk_points):
-            j1 = min(j0 + self.opt.chunk_points, N)
-            idx = by_rank[edges[j0]:edges[j1]]
-            chunks.append((idx, obs_rank[idx] - j0, np.unique(self.view[idx]), perm[j0:j1]))
-        return chunks
+        self.pairs = _PairStructure.build(self.view, np.searchsorted(self.point, np.arange(0, N + 1)), V)
+        self.dense = int(self.free.sum()) <= options.dense_limit
 
     def cost(self, r: np.ndarray) -> float:
         rho, _ = _loss(self.w * np.einsum("mk,mk->m", r, r), self.opt.loss, self.opt.loss_scale)
@@ -248,17 +298,8 @@ class _Engine:
         return blk
 
     def reduced_system(self, blk: dict, lam: float):
-        """Damped reduced camera system S, right-hand side b, and V′⁻¹ (§4.4)."""
-        V, c, s, p, D, md = self.V, self.c, self.s, self.p, self.D, self.opt.min_diagonal
-        U = np.zeros((D, D))
-        for i in range(V):
-            U[i * c:(i + 1) * c, i * c:(i + 1) * c] = blk["U"][i]
-        if s:
-            U[V * c:, V * c:] = blk["Uss"]
-            Ucs = blk["Ucs"].reshape(V * c, s)
-            U[: V * c, V * c:], U[V * c:, : V * c] = Ucs, Ucs.T
-        d = np.diag(U).copy()
-        U[np.diag_indices(D)] += lam * np.maximum(d, md) * self.free
+        """Damped reduced camera system S (dense array or sparse CSC), right-hand side b, and V′⁻¹ (§4.4)."""
+        V, c, s, p, md = self.V, self.c, self.s, self.p, self.opt.min_diagonal
         Vb = blk["Vb"].copy()
         k = np.arange(p)
         Vb[:, k, k] += lam * np.maximum(Vb[:, k, k], md)
@@ -267,32 +308,73 @@ class _Engine:
         y = np.einsum("nij,nj->ni", Vinv, blk["gp"])  # V′⁻¹ g_p
         b = -np.concatenate([blk["gc"].ravel(), blk["gs"] if s else np.zeros(0)])
         b[: V * c] += (self.Pv @ (blk["W"] @ y[self.point][:, :, None])[:, :, 0]).ravel()
-        if s:
-            b[V * c:] += np.einsum("nij,nj->i", blk["Sj"], y)
         HW = blk["W"] @ F[self.point]  # (M,c,p): W_m F_j
-        HS = blk["Sj"] @ F if s else None
-        cols = np.arange(c)
-        for idx, slot, views, points in self.chunks:
-            nv = len(views)
-            H = np.zeros((nv * c + s, len(points), p))
-            rows = np.searchsorted(views, self.view[idx])[:, None] * c + cols
-            if self.unique_pairs:
-                H[rows, slot[:, None]] = HW[idx]
-            else:
-                np.add.at(H, (rows, slot[:, None]), HW[idx])
+        # Frame-frame blocks: U on the diagonal, minus Σ_j W_ij V′_j⁻¹ W_kjᵀ per view pair.
+        blocks = -self.pairs.blocks(HW, self.opt.max_pairs_per_chunk)
+        rows, cols = self.pairs.rows, self.pairs.cols
+        diagonal = rows == cols
+        blocks[diagonal] += blk["U"][rows[diagonal]]
+        off = ~diagonal
+        r_idx = rows[:, None] * c + np.arange(c)  # (G,c) global rows of each block
+        c_idx = cols[:, None] * c + np.arange(c)
+        if s:
+            HS = blk["Sj"] @ F  # (N,s,p)
+            Scs = blk["Ucs"] - (self.Pv @ (HW @ np.swapaxes(HS[self.point], 1, 2)).reshape(-1, c * s)).reshape(-1, c, s)
+            Sss = blk["Uss"] - np.einsum("nip,njp->ij", HS, HS)
+            b[V * c:] += np.einsum("nij,nj->i", blk["Sj"], y)
+        # Hartley's N′_ii = (1 + λ) N_ii: the damping scales the diagonal of U, not of S.
+        d = np.concatenate([np.diagonal(blk["U"], axis1=1, axis2=2).ravel(), np.diag(blk["Uss"]) if s else np.zeros(0)])
+        damping = lam * np.maximum(d, md) * self.free
+        seen = np.zeros(V, bool)
+        seen[rows[diagonal]] = True
+        lonely = np.flatnonzero(~seen)  # views without points: their U block alone
+        if self.dense:
+            S = np.zeros((self.D, self.D))
+            S[r_idx[:, :, None], c_idx[:, None, :]] = blocks
+            S[c_idx[off][:, :, None], r_idx[off][:, None, :]] = np.swapaxes(blocks[off], 1, 2)
+            for v in lonely:
+                S[v * c:(v + 1) * c, v * c:(v + 1) * c] = blk["U"][v]
             if s:
-                H[nv * c:] = np.swapaxes(HS[points], 0, 1)
-            H2 = H.reshape(nv * c + s, -1)
-            at = np.concatenate([(views[:, None] * c + cols).ravel(), V * c + np.arange(s)])
-            U[np.ix_(at, at)] -= H2 @ H2.T
-        return U, b, Vinv
+                S[: V * c, V * c:] = Scs.reshape(V * c, s)
+                S[V * c:, : V * c] = S[: V * c, V * c:].T
+                S[V * c:, V * c:] = Sss
+            S[np.diag_indices(self.D)] += damping
+            return S, b, Vinv
+        parts_r = [np.broadcast_to(r_idx[:, :, None], blocks.shape).ravel(),
+                   np.broadcast_to(c_idx[off][:, :, None], blocks[off].shape).ravel()]
+        parts_c = [np.broadcast_to(c_idx[:, None, :], blocks.shape).ravel(),
+                   np.broadcast_to(r_idx[off][:, None, :], blocks[off].shape).ravel()]
+        parts_v = [blocks.ravel(), np.swapaxes(blocks[off], 1, 2).ravel()]
+        for v in lonely:
+            ii = v * c + np.arange(c)
+            parts_r.append(np.repeat(ii, c))
+            parts_c.append(np.tile(ii, c))
+            parts_v.append(blk["U"][v].ravel())
+        if s:
+            frame_rows = np.repeat(np.arange(V * c), s)
+            shared_cols = np.tile(V * c + np.arange(s), V * c)
+            parts_r += [frame_rows, shared_cols, np.repeat(V * c + np.arange(s), s)]
+            parts_c += [shared_cols, frame_rows, np.tile(V * c + np.arange(s), s)]
+            parts_v += [Scs.ravel(), Scs.ravel(), Sss.ravel()]
+        S = scipy.sparse.coo_matrix((np.concatenate(parts_v), (np.concatenate(parts_r), np.concatenate(parts_c))),
+                                    shape=(self.D, self.D)).tocsc()
+        S = S + scipy.sparse.diags(damping)
+        return S, b, Vinv
+
+    def _solve_frames(self, S, b: np.ndarray) -> np.ndarray:
+        f = self.free
+        dc = np.zeros(self.D)
+        if self.dense:
+            dc[f] = solve_augmented(S[np.ix_(f, f)], b[f], 0.0, 0.0)
+        else:
+            idx = np.flatnonzero(f)
+            dc[f] = scipy.sparse.linalg.splu(S[idx][:, idx].tocsc(), permc_spec="MMD_AT_PLUS_A").solve(b[f])
+        return dc
 
     def solve(self, blk: dict, lam: float):
         """Increments (d_frame (V,c), d_shared (s,), d_point (N,p)) for one λ."""
         S, b, Vinv = self.reduced_system(blk, lam)
-        f = self.free
-        dc = np.zeros(self.D)
-        dc[f] = solve_augmented(S[np.ix_(f, f)], b[f], 0.0, 0.0)
+        dc = self._solve_frames(S, b)
         d_frame, d_shared = dc[: self.V * self.c].reshape(self.V, self.c), dc[self.V * self.c:]
         rhs = -blk["gp"] - self.Pp @ (d_frame[self.view][:, None, :] @ blk["W"])[:, 0, :]
         if self.s:
@@ -300,20 +382,40 @@ class _Engine:
         d_point = np.einsum("nij,nj->ni", Vinv, rhs)
         return d_frame, d_shared, d_point
 
+    def inverse(self, S) -> tuple[np.ndarray | None, np.ndarray, int]:
+        """S⁺ restricted to the free parameters: (full (D,D) or None, shared block (s,s), rank deficiency).
+
+        Dense: Jacobi-scaled eigendecomposition, directions below
+        ``covariance_rcond`` are gauge. Sparse: the gauge must be fixed by
+        the masks; the shared block comes from s solves with the factor.
+        """
+        f = self.free
+        s0 = self.V * self.c
+        if self.dense:
+            Sf = S[np.ix_(f, f)]
+            scale = np.sqrt(np.maximum(np.diag(Sf), 1e-300))
+            evals, Q = np.linalg.eigh(Sf / np.outer(scale, scale))
+            keep = evals > self.opt.covariance_rcond * evals.max()
+            full = np.zeros((self.D, self.D))
+            full[np.ix_(f, f)] = (Q[:, keep] / evals[keep]) @ Q[:, keep].T / np.outer(scale, scale)
+            return full, full[s0:, s0:], int((~keep).sum())
+        idx = np.flatnonzero(f)
+        lu = scipy.sparse.linalg.splu(S[idx][:, idx].tocsc(), permc_spec="MMD_AT_PLUS_A")
+        shared = np.zeros((self.s, self.s))
+        free_shared = np.flatnonzero(self.free_shared)
+        if len(free_shared):
+            E = np.zeros((len(idx), len(free_shared)))
+            pos = np.searchsorted(idx, s0 + free_shared)
+            E[pos, np.arange(len(free_shared))] = 1.0
+            shared[np.ix_(free_shared, free_shared)] = lu.solve(E)[pos]
+        return None, shared, 0
+
     def covariance(self, blk: dict, cost: float, M: int):
         S, _, _ = self.reduced_system(blk, 0.0)
-        f = self.free
-        Sf = S[np.ix_(f, f)]
-        scale = np.sqrt(np.maximum(np.diag(Sf), 1e-300))
-        evals, Q = np.linalg.eigh(Sf / np.outer(scale, scale))
-        keep = evals > self.opt.covariance_rcond * evals.max()
-        pinv = (Q[:, keep] / evals[keep]) @ Q[:, keep].T / np.outer(scale, scale)
-        deficiency = int((~keep).sum())
-        dof = int(f.sum()) + self.N * self.p - deficiency
+        full, shared, deficiency = self.inverse(S)
+        dof = int(self.free.sum()) + self.N * self.p - deficiency
         sigma2 = cost / max(2 * M - dof, 1)
-        cov = np.zeros((self.D, self.D))
-        cov[np.ix_(f, f)] = sigma2 * pinv
-        return cov, sigma2, dof, deficiency
+        return (None if full is None else sigma2 * full), sigma2 * shared, sigma2, dof, deficiency
 
 
 @dataclass(frozen=True)
@@ -347,17 +449,18 @@ def _gauss_newton_step(problem: BundleProblem, state, options: SchurOptions) -> 
     lin = problem.linearize(state)
     blk = eng.normal_blocks(lin)
     S, b, Vinv = eng.reduced_system(blk, 0.0)
-    f = eng.free
-    Sf = S[np.ix_(f, f)]
-    Sinv = np.zeros_like(S)
-    Sinv[np.ix_(f, f)] = np.linalg.pinv(Sf, hermitian=True)
-    dc = Sinv @ b
+    s0 = eng.V * eng.c
+    if eng.dense:
+        full, shared, _ = eng.inverse(S)
+        dc = full @ b
+    else:
+        dc = eng._solve_frames(S, b)
+        shared = eng.inverse(S)[1]
     # gᵀ N⁻¹ g after eliminating the points: the reduced part plus gpᵀ V⁻¹ gp
     decrease = float(b @ dc + np.einsum("ni,nij,nj->", blk["gp"], Vinv, blk["gp"]))
-    s0 = eng.V * eng.c
     return GaussNewtonStep(
         cost=eng.cost(np.asarray(lin.residuals, float)[eng.order]), decrease=decrease,
-        d_shared=dc[s0:], covariance_shared=Sinv[s0:, s0:],
+        d_shared=dc[s0:], covariance_shared=shared,
     )
 
 
@@ -440,9 +543,9 @@ def _solve_bundle(problem: BundleProblem, state0, options: SchurOptions, callbac
         if decrease <= options.function_tolerance * (cost + decrease):
             termination = "small_cost_decrease"
             break
-    cov = sigma2 = dof = deficiency = None
+    cov = cov_shared = sigma2 = dof = deficiency = None
     if options.compute_covariance:
-        cov, sigma2, dof, deficiency = eng.covariance(eng.normal_blocks(problem.linearize(state)), cost, M)
+        cov, cov_shared, sigma2, dof, deficiency = eng.covariance(eng.normal_blocks(problem.linearize(state)), cost, M)
     return SchurResult(
         state=state,
         cost=cost,
@@ -454,6 +557,7 @@ def _solve_bundle(problem: BundleProblem, state0, options: SchurOptions, callbac
         seconds=time.perf_counter() - t0,
         num_observations=M,
         covariance=cov,
+        covariance_shared=cov_shared,
         sigma2=sigma2,
         dof=dof,
         rank_deficiency=deficiency,

@@ -172,7 +172,7 @@ def bundle_adjust_plane(
     )
     result = solve_bundle(problem, state0, schur)
     V = len(state0.R)
-    cov = result.covariance[V * 6:, V * 6:]
+    cov = result.covariance_shared
     return PlaneBundleResult(
         state=result.state, residuals=residuals(result.state), theta_covariance=cov,
         theta_std=np.sqrt(np.maximum(np.diag(cov), 0.0)),

@@ -51,7 +51,6 @@ class ProjectiveBAOptions:
     loss: str = "squared"
     loss_scale_px: float = 2.0
     pixel_scale: float = 1.0
-    chunk_points: int = 400
 
 
 @dataclass(frozen=True)
@@ -211,7 +210,6 @@ def run_projective_bundle_adjustment(
         initial_lambda=options.initial_lambda,
         loss=options.loss,
         loss_scale=options.loss_scale_px / s,
-        chunk_points=options.chunk_points,
     )
     res = solve_bundle(_problem(obs, V, N, fixed_views, gauge_view), state0, sopt, callback=callback)
     P_out = res.state[0].reshape(V, 3, 4) * p_norm[:, None, None]
