@@ -14,8 +14,9 @@ import click
 import numpy as np
 
 from ..simulate.database_writer import ground_truth_dict, write_simulated_database
-from ..simulate.general import GeneralSceneOptions, make_general_scene
+from ..simulate.general import GeneralSceneOptions
 from .options import echo, overwrite_option, seed_option
+from .simulate_layout import check_layout_options, layout_options, make_scene
 
 DATABASE_NAME = "database.db"
 GROUND_TRUTH_NAME = "ground_truth.json"
@@ -57,40 +58,55 @@ def _intrinsics_options(func):
 @click.option("--height", type=click.IntRange(min=1), default=800, show_default=True, help="Image height, pixels.")
 @click.option("--planar-points", is_flag=True, help="Put the points on the plane z=0 (a degenerate scene).")
 @click.option("--pure-rotation", is_flag=True, help="Put every camera at the same centre (a degenerate scene).")
+@layout_options
 @overwrite_option
 @click.pass_context
 def general(ctx: click.Context, output_dir: Path, views: int, points: int, noise: float, outliers: float, seed: int,
             fx: float, fy: float, cx: float, cy: float, skew: float, width: int, height: int,
-            planar_points: bool, pure_rotation: bool, overwrite: bool) -> None:
+            planar_points: bool, pure_rotation: bool, layout: str, verification: str, overwrite: bool,
+            **layout_kw) -> None:
     """Write OUTPUT_DIR/database.db and OUTPUT_DIR/ground_truth.json for a general 3-D scene.
 
     The database holds one SIMPLE_RADIAL camera with COLMAP's default guess
     (f = 1.2 max(w, h), centred principal point, no prior), keypoints, raw
     matches and two-view geometries verified like COLMAP's matcher (RANSAC F,
     4 px). Points that fall outside an image are not seen by that view.
+
+    --layout path or orbit writes large scenes with sparse visibility
+    (e.g. --views 1000 --points 50000 in well under a minute), optional
+    radial distortion (--k1, --k2) and, with --outliers, a fraction of the
+    observations as wrong detections, listed in ground_truth.json.
     """
     from ..io.output import check_output_available, staged_output_dir
     from ..io.report import write_report
 
     check_output_available(output_dir, overwrite=overwrite)
+    verifier = check_layout_options(ctx, layout, planar_points, pure_rotation, verification)
 
     options = GeneralSceneOptions(
         num_views=views, num_points=points, noise_px=noise, fx=fx, fy=fy, cx=cx, cy=cy, skew=skew,
         width=width, height=height, planar_points=planar_points, pure_rotation=pure_rotation,
     )
     rng = np.random.default_rng(seed)
-    scene = make_general_scene(options, rng=rng)
+    scene, options, pair_outliers = make_scene(layout, options, outliers=outliers, rng=rng, **layout_kw)
     with staged_output_dir(output_dir, overwrite=overwrite) as staged:
-        summary = write_simulated_database(staged / DATABASE_NAME, scene, outlier_fraction=outliers, rng=rng)
+        summary = write_simulated_database(staged / DATABASE_NAME, scene, outlier_fraction=pair_outliers, rng=rng,
+                                           verifier=verifier)
         truth = ground_truth_dict(scene, summary.image_ids, options=options, outlier_fraction=outliers, seed=seed)
         # Without the timing, so that a seed always gives the same file.
         truth["database"] = {k: v for k, v in asdict(summary).items() if k != "seconds"}
+        if verifier != "ransac":
+            truth["database"]["verification"] = verifier
         write_report(staged / GROUND_TRUTH_NAME, truth)
     num_obs = len(scene.observations)
     echo(ctx, f"wrote {output_dir / DATABASE_NAME} and {output_dir / GROUND_TRUTH_NAME}")
-    echo(ctx, f"  {views} views, {points} points, {num_obs} observations "
-              f"({scene.num_dropped_outside} projections outside the images dropped)")
+    if layout == "sphere":
+        echo(ctx, f"  {views} views, {points} points, {num_obs} observations "
+                  f"({scene.num_dropped_outside} projections outside the images dropped)")
+    else:
+        echo(ctx, f"  {layout}: {views} views, {points} points, {num_obs} observations "
+                  f"({num_obs / points:.1f} per point), {int(scene.outlier.sum())} outlier detections")
     echo(ctx, f"  {summary.num_pairs_matched} matched pairs: {summary.num_pairs_uncalibrated} verified, "
               f"{summary.num_pairs_planar_or_panoramic} planar/panoramic, {summary.num_pairs_degenerate} degenerate; "
               f"{summary.num_inlier_matches}/{summary.num_matches} inlier matches, "
-              f"{summary.num_outlier_matches} wrong matches injected, {summary.num_outliers_kept} kept by RANSAC")
+              f"{summary.num_outlier_matches} wrong matches injected, {summary.num_outliers_kept} kept by {verifier}")

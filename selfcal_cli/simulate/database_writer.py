@@ -38,6 +38,7 @@ import pycolmap
 from ..io.project_db import add_colmap38_image_columns
 from .general import GeneralScene, GeneralSceneOptions
 
+VERIFIERS = ("ransac", "exact")
 # COLMAP's ImageReaderOptions::default_focal_length_factor.
 DEFAULT_FOCAL_LENGTH_FACTOR = 1.2
 
@@ -272,27 +273,46 @@ def write_simulated_database(
     verification: VerificationOptions = VerificationOptions(),
     min_num_matches: int = 15,
     camera: CameraSpec | None = None,
+    verifier: str = "ransac",
 ) -> SimulatedDatabaseSummary:
     """Write the database of ``scene`` as COLMAP's extractor + exhaustive matcher would.
 
-    Keypoints are the noisy observations; matches come from the true
-    correspondences with ``outlier_fraction`` of them made wrong, then
-    verified by :func:`verify_pair` (RANSAC seeds drawn from ``rng``).
+    Keypoints are the noisy observations. Matches come from the true
+    correspondences: for the sphere scenes of :mod:`.general`, with
+    ``outlier_fraction`` of each pair's matches made wrong
+    (:func:`simulated_pairs`); for the sparse scenes of :mod:`.sparse`, from
+    their tracks, wrong where a keypoint is an outlier detection
+    (:func:`.exact_pairs.track_pairs`; ``outlier_fraction`` must then be 0,
+    the outliers are in the scene). ``verifier`` is ``"ransac"``
+    (:func:`verify_pair` per pair, RANSAC seeds drawn from ``rng``, COLMAP's
+    decision rule) or ``"exact"`` (:func:`.exact_pairs.verify_exact`: the true
+    F, vectorised, no homography; draws nothing from ``rng``).
     ``camera`` defaults to :func:`default_camera` (SIMPLE_RADIAL, f = 1.2 max(w, h)).
     """
+    from .exact_pairs import track_pairs, verify_exact
+
+    if verifier not in VERIFIERS:
+        raise ValueError(f"{verifier=} but expected one of {VERIFIERS}.")
     start = time.perf_counter()
     camera = camera or default_camera(scene.width, scene.height)
-    pairs, wrong = simulated_pairs(scene, outlier_fraction=outlier_fraction, rng=rng, min_num_matches=min_num_matches)
-    keypoints = [scene.keypoints(v, noisy=True) for v in range(scene.num_views)]
-    verified_pairs, kept = [], []
-    offset = 0
-    for pair in pairs:
-        x1 = keypoints[pair.view1][pair.matches[:, 0]]
-        x2 = keypoints[pair.view2][pair.matches[:, 1]]
-        verified = verify_pair(x1, x2, verification, seed=int(rng.integers(0, 2**31 - 1)))
-        verified_pairs.append(PairMatches(pair.view1, pair.view2, pair.matches, verified))
-        kept.append(verified.inlier_mask & wrong[offset : offset + len(pair.matches)])
-        offset += len(pair.matches)
+    if scene.outlier is not None:
+        if outlier_fraction:
+            raise ValueError(f"{outlier_fraction=} but a sparse scene carries its outliers (expected 0).")
+        pairs, wrong = track_pairs(scene, min_num_matches=min_num_matches)
+    else:
+        pairs, wrong = simulated_pairs(scene, outlier_fraction=outlier_fraction, rng=rng,
+                                       min_num_matches=min_num_matches)
+    keypoints = scene.keypoints_per_view(noisy=True)
+    if verifier == "exact":
+        verified_pairs = verify_exact(scene, pairs, keypoints, verification)
+    else:
+        verified_pairs = []
+        for pair in pairs:
+            x1 = keypoints[pair.view1][pair.matches[:, 0]]
+            x2 = keypoints[pair.view2][pair.matches[:, 1]]
+            verified = verify_pair(x1, x2, verification, seed=int(rng.integers(0, 2**31 - 1)))
+            verified_pairs.append(PairMatches(pair.view1, pair.view2, pair.matches, verified))
+    inlier = np.concatenate([p.verified.inlier_mask for p in verified_pairs]) if pairs else np.zeros(0, bool)
     image_ids = write_new_database(path, camera, scene.image_names, keypoints, verified_pairs)
     configs = [p.verified.config for p in verified_pairs]
     return SimulatedDatabaseSummary(
@@ -305,7 +325,7 @@ def write_simulated_database(
         num_matches=int(sum(len(p.matches) for p in pairs)),
         num_outlier_matches=int(wrong.sum()),
         num_inlier_matches=int(sum(p.verified.num_inliers for p in verified_pairs)),
-        num_outliers_kept=int(sum(k.sum() for k in kept)),
+        num_outliers_kept=int((inlier & wrong).sum()),
         seconds=time.perf_counter() - start,
     )
 
@@ -319,20 +339,34 @@ def ground_truth_dict(
     ``K`` and every pixel are in COLMAP's convention. ``images[v]`` has the
     name, database id and cam_from_world (R, t); ``points[j]`` has X and
     its ``track`` of [image name, keypoint index] pairs with the noise-free
-    pixels ``track_xy`` in the same order.
+    pixels ``track_xy`` in the same order. Sparse scenes (:mod:`.sparse`) add
+    ``layout``, ``distortion`` (COLMAP model name and k1, k2; pixels are
+    ``K @ distort(X_c / Z_c)``) and per point ``track_outlier``: true where
+    the database keypoint is a wrong detection, not the projection
+    ``track_xy``.
     """
     obs = scene.observations
     order = np.lexsort((obs.view, obs.point))
     starts = np.searchsorted(obs.point[order], np.arange(len(scene.X) + 1))
+    names = np.asarray(scene.image_names, dtype=object)[obs.view[order]].tolist()
+    keypoints = obs.keypoint[order].tolist()
+    xy = obs.x[order].tolist()
+    X = scene.X.tolist()
+    outlier = None if scene.outlier is None else scene.outlier[order].tolist()
     points = []
     for j in range(len(scene.X)):
-        rows = order[starts[j] : starts[j + 1]]
-        points.append({
-            "X": scene.X[j],
-            "track": [[scene.image_names[obs.view[r]], int(obs.keypoint[r])] for r in rows],
-            "track_xy": obs.x[rows],
-        })
-    K = scene.K
+        lo, hi = int(starts[j]), int(starts[j + 1])
+        point = {"X": X[j], "track": [[names[r], keypoints[r]] for r in range(lo, hi)], "track_xy": xy[lo:hi]}
+        if outlier is not None:
+            point["track_outlier"] = outlier[lo:hi]
+        points.append(point)
+    K, centers = scene.K, scene.centers
+    extra = {}
+    if scene.layout != "sphere":
+        k = tuple(scene.radial) + (0.0,) * (2 - len(scene.radial))
+        model = {0: None, 1: "SIMPLE_RADIAL", 2: "RADIAL"}[len(scene.radial)]
+        extra = {"layout": scene.layout, "distortion": {"model": model, "k1": k[0], "k2": k[1]},
+                 "num_outlier_observations": int(np.sum(scene.outlier)) if scene.outlier is not None else 0}
     return {
         "format": "selfcal-ground-truth/1",
         "pixel_convention": "COLMAP: the centre of the top-left pixel is (0.5, 0.5)",
@@ -343,8 +377,9 @@ def ground_truth_dict(
         "seed": seed,
         "outlier_fraction": outlier_fraction,
         "scene_options": options,
+        **extra,
         "images": [
-            {"name": name, "image_id": int(image_id), "R": scene.R[v], "t": scene.t[v], "center": scene.centers[v]}
+            {"name": name, "image_id": int(image_id), "R": scene.R[v], "t": scene.t[v], "center": centers[v]}
             for v, (name, image_id) in enumerate(zip(scene.image_names, image_ids))
         ],
         "points": points,

@@ -93,6 +93,10 @@ class GeneralScene:
     observations_noisy: Observations
     image_names: list[str] = field(default_factory=list)
     num_dropped_outside: int = 0  # (view, point) projections outside the image or behind
+    # Sparse layouts only (simulate/sparse.py); the sphere layout leaves the defaults.
+    layout: str = "sphere"
+    radial: tuple[float, ...] = ()  # (k1,) SIMPLE_RADIAL or (k1, k2) RADIAL, in normalised coordinates
+    outlier: np.ndarray | None = None  # (M,) bool: the noisy keypoint of this row is a wrong detection
 
     @property
     def num_views(self) -> int:
@@ -123,6 +127,14 @@ class GeneralScene:
         out = np.empty((len(rows), 2))
         out[obs.keypoint[rows]] = obs.x[rows]
         return out
+
+    def keypoints_per_view(self, *, noisy: bool = True) -> list[np.ndarray]:
+        """``[self.keypoints(v) for v in range(V)]`` in one sort (O(M log M), not O(V M))."""
+        obs = self.observations_noisy if noisy else self.observations
+        order = np.lexsort((obs.keypoint, obs.view))
+        starts = np.searchsorted(obs.view[order], np.arange(self.num_views + 1))
+        x = obs.x[order]
+        return [x[starts[v]:starts[v + 1]].copy() for v in range(self.num_views)]
 
 
 def _unit_vectors(n: int, rng: np.random.Generator) -> np.ndarray:
