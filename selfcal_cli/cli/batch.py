@@ -1,5 +1,9 @@
 """`selfcal batch ROOT --jobs N`: `selfcal run` on every image folder under ROOT, in parallel.
 
+With ``--scheduler ADDRESS`` the datasets are tasks on a Dask distributed
+cluster instead of a local pool (:mod:`.batch_dask`); everything else below
+holds for both.
+
 Every folder under ROOT that directly holds image files is a dataset; its
 project is ``PROJECTS/<relative path, '/' -> '__'>`` (PROJECTS defaults to
 ``ROOT/selfcal_projects``). Each dataset runs as its own ``selfcal run``
@@ -64,8 +68,14 @@ def find_datasets(root: Path, projects: Path) -> list[Dataset]:
     return found
 
 
-def _run_command(dataset: Dataset, run_args: list[str]) -> list[str]:
+# Linux: the run gets SIGKILL when the thread that started it dies (a Dask worker killed mid-task).
+_DIE_WITH_PARENT = "import ctypes, signal; ctypes.CDLL(None).prctl(1, signal.SIGKILL); "  # PR_SET_PDEATHSIG
+
+
+def _run_command(dataset: Dataset, run_args: list[str], *, die_with_parent: bool = False) -> list[str]:
     program = "import sys; from selfcal_cli.cli.main import cli; sys.exit(cli(prog_name='selfcal'))"
+    if die_with_parent and sys.platform.startswith("linux"):
+        program = _DIE_WITH_PARENT + program
     return [sys.executable, "-c", program, "run", str(dataset.image_dir), str(dataset.project_dir), *run_args]
 
 
@@ -75,13 +85,14 @@ def _error_line(text: str) -> str:
     return (errors[-1] if errors else lines[-1] if lines else "no output")[:500]
 
 
-def run_dataset(dataset: Dataset, run_args: list[str], *, timeout: float | None) -> dict:
+def run_dataset(dataset: Dataset, run_args: list[str], *, timeout: float | None, die_with_parent: bool = False) -> dict:
     """One `selfcal run` subprocess; its status, error line and wall time (never raises)."""
     t0 = time.perf_counter()
     log = dataset.project_dir.parent / f"{dataset.name}.log"
     log.parent.mkdir(parents=True, exist_ok=True)
+    command = _run_command(dataset, run_args, die_with_parent=die_with_parent)
     try:
-        proc = subprocess.run(_run_command(dataset, run_args), capture_output=True, text=True, timeout=timeout)
+        proc = subprocess.run(command, capture_output=True, text=True, timeout=timeout)
         log.write_text(proc.stdout + proc.stderr, encoding="utf-8")
         status = "ok" if proc.returncode == 0 else "failed"
         error = "" if proc.returncode == 0 else _error_line(proc.stderr or proc.stdout)
@@ -139,6 +150,14 @@ def _run_args(matcher, max_image_size, camera_model, scene, num_threads, no_prev
     return args
 
 
+def _run_local(todo: list[Dataset], run_args: list[str], *, jobs: int, timeout: float | None):
+    """Yield ``(dataset, outcome)`` as a pool of ``jobs`` threads, each waiting on one `selfcal run`, finishes them."""
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        futures = {pool.submit(run_dataset, d, run_args, timeout=timeout): d for d in todo}
+        for future in as_completed(futures):
+            yield futures[future], future.result()
+
+
 @click.command()
 @click.argument("root", type=click.Path(path_type=Path))
 @click.option("--jobs", "-j", type=click.IntRange(min=1), default=1, show_default=True,
@@ -146,13 +165,19 @@ def _run_args(matcher, max_image_size, camera_model, scene, num_threads, no_prev
 @click.option("--projects", type=click.Path(path_type=Path, file_okay=False), default=None,
               help=f"Folder of the projects (default ROOT/{DEFAULT_PROJECTS}).")
 @click.option("--timeout", type=click.FloatRange(min=1), default=None, help="Seconds allowed per dataset.")
+@click.option("--scheduler", default=None, metavar="ADDRESS",
+              help="Run every dataset as a task on the Dask distributed cluster whose scheduler is at ADDRESS "
+                   "(e.g. tcp://10.0.0.5:8786, or a scheduler file); workers must see ROOT on the same path. "
+                   "Needs pip install 'selfcal[distributed]'. --jobs is then the cluster's business.")
+@click.option("--connect-timeout", type=click.FloatRange(min=0.1), default=10.0, show_default=True,
+              help="Seconds to wait for the --scheduler to answer.")
 @run_options
 @seed_option
 @overwrite_option
 @text_option
 @click.pass_context
-def batch(ctx, root, jobs, projects, timeout, matcher, max_image_size, camera_model, scene, num_threads, no_preview,
-          seed, overwrite, text):
+def batch(ctx, root, jobs, projects, timeout, scheduler, connect_timeout, matcher, max_image_size, camera_model, scene,
+          num_threads, no_preview, seed, overwrite, text):
     """Run `selfcal run` on every image folder under ROOT, JOBS at a time.
 
     Carries on after a failure; datasets whose project has a report.json
@@ -168,25 +193,29 @@ def batch(ctx, root, jobs, projects, timeout, matcher, max_image_size, camera_mo
     datasets = find_datasets(root, projects)
     if not datasets:
         raise InputError(f"no image folders under {root}")
-    if num_threads == -1:  # share the cores between the parallel runs
+    if num_threads == -1 and scheduler is None:  # share the cores between the parallel runs (on a cluster: per worker)
         num_threads = max(1, (os.cpu_count() or 1) // jobs)
     run_args = _run_args(matcher, max_image_size, camera_model, scene, num_threads, no_preview, seed, overwrite, text)
     todo = [d for d in datasets if overwrite or not (d.project_dir / "report.json").is_file()]
     outcomes = {d.name: {"dataset": d.name, "status": "resumed", "error": ""} for d in datasets if d not in todo}
-    echo(ctx, f"{len(datasets)} datasets under {root}: {len(todo)} to run, {len(outcomes)} already done; "
-              f"{jobs} at a time")
+    if scheduler is None:
+        where, results = f"{jobs} at a time", _run_local(todo, run_args, jobs=jobs, timeout=timeout)
+    else:
+        from .batch_dask import connect, run_on_cluster
+
+        client = connect(scheduler, timeout=connect_timeout)  # one-line error when unreachable or not installed
+        ctx.call_on_close(client.close)
+        workers = len(client.scheduler_info().get("workers", {}))
+        where = f"on the Dask cluster at {scheduler} ({workers} workers now)"
+        results = run_on_cluster(client, todo, run_args, timeout=timeout)
+    echo(ctx, f"{len(datasets)} datasets under {root}: {len(todo)} to run, {len(outcomes)} already done; {where}")
     show_bar = progress_enabled(ctx) and click.get_text_stream("stderr").isatty()
-    with ThreadPoolExecutor(max_workers=jobs) as pool:
-        futures = {pool.submit(run_dataset, d, run_args, timeout=timeout): d for d in todo}
-        with click.progressbar(length=len(futures), label="datasets", file=click.get_text_stream("stderr"),
-                               hidden=not show_bar) as bar:
-            for future in as_completed(futures):
-                d = futures[future]
-                outcomes[d.name] = future.result()
-                o = outcomes[d.name]
-                echo(ctx, f"{o['status']:>6}  {d.name}  ({o['wall_seconds']:.1f} s)"
-                          + (f"  {o['error']}" if o["error"] else ""))
-                bar.update(1)
+    with click.progressbar(length=len(todo), label="datasets", file=click.get_text_stream("stderr"),
+                           hidden=not show_bar) as bar:
+        for d, o in results:
+            outcomes[d.name] = o
+            echo(ctx, f"{o['status']:>6}  {d.name}  ({o['wall_seconds']:.1f} s)" + (f"  {o['error']}" if o["error"] else ""))
+            bar.update(1)
     rows = [summary_row(d, outcomes[d.name]) for d in datasets]
     csv_path, json_path = write_summary(root, rows)
     failed = [r["dataset"] for r in rows if r["status"] == "failed"]
