@@ -32,10 +32,8 @@ def test_no_image_folders(tmp_path):
     assert result.exit_code != 0 and "no image folders" in result.output
 
 
-@pytest.mark.slow
-@requires_temple
-def test_batch_finishes_the_good_folders_and_reports_the_broken_one(tmp_path):
-    root = tmp_path / "root"
+def three_folders(root: Path) -> dict:
+    """ROOT/plane_a, ROOT/plane_b (6 planar views each, f = 600) and ROOT/broken (1 readable image); the truths."""
     truths = {name: planar_views(root / name, size=(480, 360), num_views=6, seed=seed,
                                  K=np.array([[600.0, 0, 240], [0, 600, 180], [0, 0, 1]]))
               for seed, name in enumerate(("plane_a", "plane_b"))}
@@ -44,6 +42,14 @@ def test_batch_finishes_the_good_folders_and_reports_the_broken_one(tmp_path):
     cv2.imwrite(str(broken / "only.png"), np.full((100, 100), 90, np.uint8))
     (broken / "corrupt.png").write_bytes(b"\x89PNG not really")
     (broken / "corrupt2.jpg").write_bytes(b"nope")
+    return truths
+
+
+@pytest.mark.slow
+@requires_temple
+def test_batch_finishes_the_good_folders_and_reports_the_broken_one(tmp_path):
+    root = tmp_path / "root"
+    truths = three_folders(root)
     args = ["batch", str(root), "--jobs", "2", "--no-preview", "--max-image-size", "480"]
     result = CliRunner().invoke(cli, args)
     assert result.exit_code == 1, result.output
