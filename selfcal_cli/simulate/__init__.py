@@ -4,6 +4,10 @@ Public names:
 
 - ``general`` (pure numpy): ``GeneralSceneOptions``, ``GeneralScene``,
   ``make_general_scene`` — Hartley §11.2 scenes;
+- ``sparse`` (pure numpy): ``SparseSceneOptions``, ``make_sparse_scene`` —
+  path and orbit scenes with sparse visibility, distortion, outlier detections;
+- ``exact_pairs``: ``track_pairs``, ``verify_exact`` — pairs from tracks and
+  vectorised verification by the true F;
 - ``database_writer`` (pycolmap, imported lazily): ``write_simulated_database``,
   ``ground_truth_dict``, ``write_new_database``, ``verify_pair``,
   ``VerificationOptions``, ``CameraSpec``, ``default_camera``, ``PairMatches``.
@@ -14,13 +18,16 @@ from __future__ import annotations
 import importlib
 
 from .general import GeneralScene, GeneralSceneOptions, make_general_scene
+from .sparse import SparseSceneOptions, make_sparse_scene
 
 _LAZY = {
     name: "database_writer"
     for name in ("write_simulated_database", "ground_truth_dict", "write_new_database", "verify_pair",
                  "VerificationOptions", "CameraSpec", "default_camera", "PairMatches")
 }
-__all__ = ["GeneralScene", "GeneralSceneOptions", "make_general_scene", *_LAZY]
+_LAZY.update(track_pairs="exact_pairs", verify_exact="exact_pairs")
+__all__ = ["GeneralScene", "GeneralSceneOptions", "make_general_scene", "SparseSceneOptions", "make_sparse_scene",
+           *_LAZY]
 
 
 def __getattr__(name: str):
