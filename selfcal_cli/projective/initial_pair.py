@@ -1,17 +1,17 @@
-"""Choice of the initial pair and the scene-degeneracy tests that go with it.
+"""The initial pair of the projective reconstruction and the scene-degeneracy tests (Hartley §6, §10 step 1(a)).
 
-A good initial pair has many common tracks and real parallax: its matches
-must not all fit one homography. Parallax is measured without a pixel
-threshold, as the ratio of the median homography transfer error to the
-median Sampson error of F on the F inliers. When a homography explains the
-pair (plane or pure rotation) that ratio is the noise's own, about 2-4;
-real parallax makes it large (small-baseline real pairs of the Middlebury
-temple give 14-31 at 0.05-0.08 px Sampson error, while an inlier-count
-ratio at COLMAP's 4 px calls the same pairs planar). When every well-matched pair fits a
-homography the scene is planar or the camera only rotated; the two are told
-apart by the homography itself: for a pure rotation H ~ K R K^-1 is
-conjugate to a rotation, so its eigenvalues (det-normalised) all have
-modulus 1.
+The best-matched pairs (inside the largest group of well-matched views)
+are fitted with F and H, and Torr's GRIC says which explains each pair
+(:func:`.two_view.pair_geometry`): the same evidence as the scene-type
+stage, so the two cannot disagree. A median over a pair's matches cannot
+see parallax when most of them lie on one plane (a facade: the H error of
+the wall's points is the noise's), GRIC sums over all of them. When no
+tested pair has parallax the camera only rotated; when most pairs with
+parallax are explained by a homography the scene is a plane. The initial
+pair is the pair with parallax that has most F inliers, each counted in
+full once the rays meet, under the nominal calibration K₀, at a usable
+angle and in proportion below it (COLMAP asks 16° of calibrated pairs; K₀
+is only nominal, so the angle asked is lower).
 """
 
 from __future__ import annotations
@@ -19,74 +19,108 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import pycolmap
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components
 
-from .two_view import ransac_options, sampson_distance_sq, transfer_error
+from ..errors import DegenerateConfigurationError, NotEnoughViewsError
+from ..scene import Observations
+from .two_view import PairGeometry, is_rotation_like, pair_geometry, quasi_euclidean_pair
 
-# COLMAP's two-view geometry default: a pair is planar/panoramic when a
-# homography explains at least this fraction of the fundamental inliers.
-DEFAULT_MAX_H_INLIER_RATIO = 0.8
-# Median H error / median F error above this: the pair has parallax.
-DEFAULT_MIN_PARALLAX_RATIO = 6.0
+__all__ = ["InitialPair", "covisibility", "tested_pairs", "check_degenerate", "choose_initial_pair", "is_rotation_like"]
 
 
 @dataclass(frozen=True)
-class PairStatistics:
+class InitialPair:
+    """The initial pair and the evidence of the pairs tested with it."""
+
     view1: int
     view2: int
+    geometry: PairGeometry
+    median_angle_deg: float  # median ray angle under K₀
     num_common: int
-    num_F_inliers: int
-    H_inlier_ratio: float  # COLMAP's statistic, reported for reference
-    parallax_ratio: float  # median H transfer error / median Sampson error (0 if unknown)
-    rotation_like: bool  # H is conjugate to a rotation (pure rotation)
-    F: np.ndarray | None  # pixel F, x2^T F x1 = 0
-    F_inliers: np.ndarray | None  # bool, over the (sub)sampled correspondences
+    tested: tuple  # (view1, view2, kind, gric excess per point) of every tested pair
+
+    @property
+    def H_inlier_ratio(self) -> float:
+        return self.geometry.H_F_inlier_ratio
+
+    @property
+    def parallax_ratio(self) -> float:  # kept for the report: GRIC_H − GRIC_F per point
+        return self.geometry.gric_excess_per_point
 
 
-def covisibility(view: np.ndarray, point: np.ndarray, num_views: int, num_points: int) -> np.ndarray:
-    """Number of common tracks (V,V) of every pair of views."""
-    A = np.zeros((num_views, num_points), dtype=np.float32)
-    A[view, point] = 1.0
-    C = A @ A.T
+def covisibility(obs: Observations, num_views: int, num_tracks: int) -> np.ndarray:
+    A = csr_matrix((np.ones(len(obs)), (obs.view, obs.point)), shape=(num_views, num_tracks))
+    C = (A @ A.T).toarray()
     np.fill_diagonal(C, 0)
     return C.astype(np.int64)
 
 
-def is_rotation_like(H: np.ndarray, *, tolerance: float = 0.02) -> bool:
-    """Whether H (3,3) has eigenvalues of equal modulus (a conjugate of a rotation)."""
-    det = np.linalg.det(H)
-    if not np.isfinite(det) or det == 0:
-        return False
-    moduli = np.abs(np.linalg.eigvals(H / np.cbrt(det)))
-    return bool(np.max(np.abs(moduli - 1.0)) < tolerance)
+def _common(obs: Observations, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates of the tracks seen by both views, in track order."""
+    ia, ib = np.flatnonzero(obs.view == a), np.flatnonzero(obs.view == b)
+    _, ka, kb = np.intersect1d(obs.point[ia], obs.point[ib], return_indices=True)
+    return obs.x[ia[ka]], obs.x[ib[kb]]
 
 
-def pair_statistics(
-    x1: np.ndarray, x2: np.ndarray, view1: int, view2: int, *, max_error_px: float, max_points: int = 500,
-    seed: int = 0,
-) -> PairStatistics:
-    """F and H RANSAC on one pair's common tracks (pixels), and their support ratio.
+def tested_pairs(obs: Observations, C: np.ndarray, options, rng) -> list[tuple]:
+    """F and H of the best-matched pairs inside the largest group of well-matched views."""
+    V = len(C)
+    strong = C >= 2 * options.min_resection_points
+    _, label = connected_components(csr_matrix(strong), directed=False)
+    links = np.bincount(label, weights=C.sum(axis=1))  # ties in size go to the better-matched group
+    main = int(np.lexsort((links, np.bincount(label)))[-1])
+    inside = np.outer(label == main, label == main)
+    iu = np.triu_indices(V, 1)
+    counts = np.where(inside, C, 0)[iu]
+    tested = []
+    for k in np.argsort(-counts, kind="stable")[: options.num_pairs_tested]:
+        if counts[k] < 2 * options.min_resection_points:
+            break
+        a, b = int(iu[0][k]), int(iu[1][k])
+        x1, x2 = _common(obs, a, b)
+        geometry = pair_geometry(x1, x2, max_error_px=options.max_reprojection_error_px,
+                                 seed=int(rng.integers(0, 2**31 - 1)))
+        if geometry is not None:
+            tested.append((a, b, geometry, x1, x2))
+    if not tested:
+        raise NotEnoughViewsError(
+            "no pair of images shares enough matched points to start a reconstruction; "
+            "match more features (e.g. COLMAP exhaustive_matcher) or add overlapping views")
+    return tested
 
-    At most ``max_points`` evenly spaced correspondences are used: the ratio
-    is a statistic, and RANSAC time grows with the number of points.
-    """
-    num_common = len(x1)
-    if len(x1) > max_points:
-        idx = np.linspace(0, len(x1) - 1, max_points).astype(int)
-        x1, x2 = x1[idx], x2[idx]
-    n = len(x1)
-    ransac = ransac_options(max_error_px, seed)
-    f = pycolmap.estimate_fundamental_matrix(x1, x2, ransac) if n >= 8 else None
-    h = pycolmap.estimate_homography_matrix(x1, x2, ransac) if n >= 4 else None
-    if f is None:
-        return PairStatistics(view1, view2, num_common, 0, 1.0, 0.0, False, None, None)
-    F = np.asarray(f["F"])
-    f_inl = np.asarray(f["inlier_mask"], bool)
-    if h is None:
-        return PairStatistics(view1, view2, num_common, int(f_inl.sum()), 0.0, np.inf, False, F, f_inl)
-    H = np.asarray(h["H"])
-    h_err = transfer_error(H, x1, x2)
-    ratio = float((h_err[f_inl] < max_error_px).sum() / max(f_inl.sum(), 1))
-    f_med = np.median(np.sqrt(sampson_distance_sq(F, x1[f_inl], x2[f_inl])))
-    parallax = float(np.median(h_err[f_inl]) / max(f_med, 1e-12))
-    return PairStatistics(view1, view2, num_common, int(f_inl.sum()), ratio, parallax, is_rotation_like(H), F, f_inl)
+
+def check_degenerate(tested: list[tuple], options) -> None:
+    """A planar scene or a pure rotation, decided on the tested pairs' GRIC kinds (as the scene-type stage does)."""
+    kinds = [g.kind for _, _, g, _, _ in tested]
+    parallax = [k for k in kinds if k != "no_parallax"]
+    summary = f"{kinds.count('general')} general, {kinds.count('planar')} planar, " \
+              f"{kinds.count('no_parallax')} without parallax of {len(kinds)} tested pairs (GRIC)"
+    if not parallax:
+        raise DegenerateConfigurationError(
+            f"pure camera rotation: {summary}; a rotating camera gives no 3-D structure, so Hartley's method cannot "
+            "calibrate it")
+    if parallax.count("planar") >= options.planar_pair_fraction * len(parallax):
+        raise DegenerateConfigurationError(
+            f"planar scene: {summary}; use `selfcal planar` for views of a plane")
+
+
+def choose_initial_pair(tested: list[tuple], T: np.ndarray, options) -> tuple[InitialPair, np.ndarray]:
+    """The best-matched general pair whose rays meet at the preferred angle under K₀ (else the widest)."""
+    T_inv = np.linalg.inv(T)
+    scored = []
+    for a, b, g, x1, x2 in tested:
+        if g.kind != "general":
+            continue
+        F_n = T_inv.T @ g.F @ T_inv
+        inl = g.sample[g.F_inliers]
+        y1 = (np.hstack([x1[inl], np.ones((len(inl), 1))]) @ T.T)[:, :2]
+        y2 = (np.hstack([x2[inl], np.ones((len(inl), 1))]) @ T.T)[:, :2]
+        P0, P1, angle = quasi_euclidean_pair(F_n / np.linalg.norm(F_n), y1, y2)
+        # Matches count fully once their rays meet at the preferred angle; a
+        # narrower pair is worth its share (equal matches: the wider pair).
+        score = g.F_inliers.sum() * min(1.0, angle / options.min_initial_angle_deg)
+        scored.append((score, a, b, g, angle, len(x1), P1))
+    _, a, b, g, angle, n, P1 = max(scored, key=lambda s: s[0])
+    summary = tuple((ta, tb, tg.kind, tg.gric_excess_per_point) for ta, tb, tg, _, _ in tested)
+    return InitialPair(a, b, g, angle, n, summary), P1

@@ -1,15 +1,22 @@
 """Incremental projective reconstruction (Hartley §6, §10 step 1).
 
-Canonical cameras from F of the initial pair, DLT triangulation, DLT
-resection (RANSAC) of the other views in order of how many reconstructed
-points they see, new tracks triangulated as soon as two registered views
-see them, and projective bundle adjustment with the Schur complement
-(§4.4) as the model grows and at the end. Observations that contradict
-cheirality or reproject badly after BA are rejected.
+1. The best-matched pairs are fitted with F and H (GRIC decides whether a
+   pair has parallax); their F give a nominal focal length (Mendonça &
+   Cipolla's essential-ness, :mod:`.focal_search`), and ``T = K₀⁻¹``
+   normalises the images.
+2. The initial pair is the best-matched pair with parallax; its canonical
+   cameras (§6) are taken in the quasi-Euclidean frame of Beardsley et al.
+   (:func:`.two_view.quasi_euclidean_pair`).
+3. Views are registered one by one, the one seeing most reconstructed
+   points first (§6), by DLT resection or calibrated P4Pf under K₀,
+   whichever explains more of its points (:mod:`.registration`); new tracks
+   are triangulated as soon as two registered views see them.
+4. As COLMAP's mapper does: a local bundle adjustment of each new view and
+   its best-connected neighbours, a global one whenever the model has grown
+   by a factor, and a final global one with outlier rejection.
 
-Everything runs in normalised image coordinates ``x_n = s (x - c)``
-(a similarity, see :func:`image_normalization`); thresholds are given in
-pixels and converted.
+Only a grid-selected subset of the tracks is used (:mod:`.track_selection`).
+Thresholds are in pixels and converted.
 """
 
 from __future__ import annotations
@@ -19,43 +26,51 @@ from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import connected_components
 
-from ..errors import DegenerateConfigurationError, NotEnoughViewsError
+from ..errors import DegenerateConfigurationError
 from ..scene import Observations
 from .bundle import ProjectiveBAOptions, reject_outliers, run_projective_bundle_adjustment
-from .initial_pair import DEFAULT_MIN_PARALLAX_RATIO, PairStatistics, covisibility, pair_statistics
-from .resection import MIN_SAMPLE_SIZE, resection_ransac
+from .focal_search import FocalSearch, focal_from_fundamentals
+from .registration import RegistrationOptions, register_view
+from .resection import MIN_SAMPLE_SIZE
 from .signs import fix_signs
+from .track_selection import select_tracks
 from .triangulation import reprojection_errors, triangulate_dlt
-from .two_view import canonical_cameras
+from .initial_pair import InitialPair, check_degenerate, choose_initial_pair, covisibility, tested_pairs
 
 
-def image_normalization(width: int, height: int) -> np.ndarray:
-    """T (3,3): pixels -> normalised coordinates, centre at 0, half-size ~1."""
-    s = 2.0 / (width + height)
+def image_normalization(width: int, height: int, focal: float | None = None) -> np.ndarray:
+    """T (3,3): pixels -> normalised coordinates ``K₀⁻¹ x`` of a nominal camera (focal, image centre).
+
+    Without a focal, f = (w + h) / 2 (half-size ~1, Hartley normalisation).
+    """
+    f = (width + height) / 2.0 if focal is None else float(focal)
+    s = 1.0 / f
     return np.array([[s, 0.0, -s * width / 2.0], [0.0, s, -s * height / 2.0], [0.0, 0.0, 1.0]])
 
 
 @dataclass(frozen=True)
 class ProjectiveOptions:
-    max_reprojection_error_px: float = 4.0  # inlier threshold of resection and triangulation
+    max_reprojection_error_px: float = 4.0  # inlier threshold of registration and triangulation
     outlier_sigma_factor: float = 4.0  # after BA, reject errors above this many sigma ...
     min_outlier_threshold_px: float = 1.0  # ... but never below this many pixels
     min_resection_points: int = 12  # >= MIN_SAMPLE_SIZE, margin for RANSAC
-    min_parallax_ratio: float = DEFAULT_MIN_PARALLAX_RATIO
-    num_pairs_tested: int = 12  # best-connected pairs tested for the initial pair and for planarity
-    planar_pair_fraction: float = 0.75  # this share of homography-like tested pairs means a degenerate scene
+    num_pairs_tested: int = 40  # best-connected pairs fitted with F and H (initial pair, focal search, degeneracy)
+    planar_pair_fraction: float = 0.75  # this share of planar pairs among those with parallax: a planar scene
+    min_initial_angle_deg: float = 8.0  # median ray angle under K₀ at which an initial pair's matches count in full
+    nominal_focal: float | None = None  # K₀'s focal (e.g. a trusted EXIF prior); None: search the pairs' F
+    registration: RegistrationOptions = field(default_factory=RegistrationOptions)
+    max_points_per_image: int | None = 2500  # grid cap on the tracks used (None: all)
+    local_ba_views: int = 6  # a new view and its best-connected registered neighbours
+    local_ba_iterations: int = 25
     ba_growth: float = 1.3  # global BA when the model grew by this factor
-    intermediate_ba_iterations: int = 100
+    intermediate_ba_iterations: int = 50
     # While the model grows a BA only keeps it consistent for the next
-    # resections; Ceres' default tolerance (1e-6) is plenty for that.
+    # registrations: Ceres' default tolerance (1e-6) and Huber's loss.
     intermediate_ba_function_tolerance: float = 1e-6
+    robust_loss_scale_px: float = 2.0
     # Steps that lower the cost by less than 1e-10 of itself change nothing the
-    # noise resolves; the default 1e-12 lets LM crawl along the 4-dof gauge.
-    # Every BA but the first starts from a model already near its optimum,
-    # hence the small initial damping.
+    # noise resolves; the default 1e-12 lets LM crawl along weak directions.
     ba: ProjectiveBAOptions = field(default_factory=lambda: ProjectiveBAOptions(function_tolerance=1e-10,
                                                                                 initial_lambda=1e-5))
 
@@ -67,174 +82,219 @@ class ProjectiveResult:
     registered: np.ndarray  # (V,) bool
     registration_order: np.ndarray  # views in order of registration
     active: np.ndarray  # (M,) bool, observations kept in the final model
-    T: np.ndarray  # (3,3) pixel -> normalised
-    initial_pair: PairStatistics
+    T: np.ndarray  # (3,3) pixel -> normalised, K₀⁻¹
+    initial_pair: InitialPair
     rms_px: float
     num_ba_runs: int
+    num_local_ba_runs: int
     num_rejected_observations: int
     ba_iterations: int
     seconds: float
     unregistered_reasons: dict[int, str]
+    focal_search: FocalSearch
+    num_tracks_selected: int
+    registration_methods: dict[str, int]
 
 
 class _State:
     """The growing reconstruction. Arrays are indexed by view and by track."""
 
-    def __init__(self, obs: Observations, num_views: int, num_tracks: int, T: np.ndarray):
+    def __init__(self, obs: Observations, num_views: int, num_tracks: int, T: np.ndarray, used: np.ndarray):
         self.obs = obs
         self.xn = (np.hstack([obs.x, np.ones((len(obs), 1))]) @ T.T)[:, :2]
         self.P = np.full((num_views, 3, 4), np.nan)
         self.X_h = np.full((num_tracks, 4), np.nan)
         self.registered = np.zeros(num_views, bool)
         self.triangulated = np.zeros(num_tracks, bool)
-        self.active = np.ones(len(obs), bool)
+        self.active = used[obs.point].copy()  # tracks left out by the grid are not used at all
+        # Rejected observations stay available: a point triangulated from two
+        # views may reproject badly in a third until the BA improves it, and
+        # COLMAP's track completion then takes such observations back.
+        self.rejected = np.zeros(len(obs), bool)
+        self.threshold_n = np.inf  # the last rejection threshold (normalised units), reused to re-admit
         self.order: list[int] = []
 
     def usable(self) -> np.ndarray:
         """Observations of registered views on triangulated points, not rejected."""
-        return self.active & self.registered[self.obs.view] & self.triangulated[self.obs.point]
+        return self.active & ~self.rejected & self.registered[self.obs.view] & self.triangulated[self.obs.point]
 
 
-def _select_initial_pair(state: _State, width: int, height: int, options: ProjectiveOptions,
-                         rng: np.random.Generator) -> PairStatistics:
+def _complete_tracks(state: _State) -> int:
+    """Re-triangulate tracks with rejected observations and re-admit what the model explains.
+
+    COLMAP's track completion and re-triangulation: a point placed early
+    from two views can reproject badly in every later one, and then only
+    its first two observations hold it. Each track with rejected
+    observations in registered views is triangulated again from all of
+    them; the new point replaces the old one when it explains more
+    observations (consistent depths). Rejected observations within the last
+    rejection's threshold (so they do not go in and out from one BA to the
+    next) then come back. Returns how many came back.
+    """
     obs = state.obs
-    V = len(state.P)
-    C = covisibility(obs.view, obs.point, V, len(state.X_h))
-    # Start inside the largest group of views linked by well-matched pairs;
-    # views outside it cannot be reached by resection anyway.
-    strong = C >= 2 * options.min_resection_points
-    _, label = connected_components(csr_matrix(strong), directed=False)
-    links = np.bincount(label, weights=C.sum(axis=1))  # ties in size go to the better-matched group
-    main = int(np.lexsort((links, np.bincount(label)))[-1])
-    in_main = label == main
-    C = np.where(np.outer(in_main, in_main), C, 0)
-    iu = np.triu_indices(V, 1)
-    order = np.argsort(-C[iu])[: options.num_pairs_tested]
-    tested: list[PairStatistics] = []
-    max_err = options.max_reprojection_error_px
-    for k in order:
-        a, b = int(iu[0][k]), int(iu[1][k])
-        if C[a, b] < 2 * options.min_resection_points:
-            break
-        x1, x2 = _common(obs, a, b)
-        tested.append(pair_statistics(x1, x2, a, b, max_error_px=max_err, seed=int(rng.integers(0, 2**31 - 1))))
-    if not tested:
-        raise NotEnoughViewsError(
-            "no pair of images shares enough matched points to start a reconstruction; "
-            "match more features (e.g. COLMAP exhaustive_matcher) or add overlapping views"
-        )
-    homography_like = [s for s in tested if s.F is None or s.parallax_ratio < options.min_parallax_ratio]
-    ratios = ", ".join(f"{s.parallax_ratio:.1f}" for s in tested[:6])
-    # One pair with parallax is not enough evidence against a plane: RANSAC on
-    # a noisy planar pair can miss the homography. Decide on the tested pairs.
-    if len(homography_like) >= options.planar_pair_fraction * len(tested):
-        if np.mean([s.rotation_like for s in homography_like]) > 0.5:
-            raise DegenerateConfigurationError(
-                f"pure camera rotation: a homography conjugate to a rotation explains the matches of "
-                f"{len(homography_like)}/{len(tested)} tested pairs (parallax ratios {ratios}, below {options.min_parallax_ratio:g}); a rotating camera "
-                "gives no 3-D structure, so Hartley's method cannot calibrate it"
-            )
-        raise DegenerateConfigurationError(
-            f"planar scene: one homography explains the matches of {len(homography_like)}/{len(tested)} tested "
-            f"pairs (parallax ratios {ratios}, below {options.min_parallax_ratio:g}); use `selfcal planar` for views of a plane"
-        )
-    # The best-connected pair with parallax wins.
-    return next(s for s in tested if s.F is not None and s.parallax_ratio >= options.min_parallax_ratio)
+    if not np.isfinite(state.threshold_n):
+        return 0
+    inside = state.active & state.registered[obs.view] & state.triangulated[obs.point]
+    tracks = np.unique(obs.point[inside & state.rejected])
+    if len(tracks) == 0:
+        return 0
+    sel = np.flatnonzero(inside & np.isin(obs.point, tracks))
+    remap = -np.ones(len(state.X_h), dtype=np.int64)
+    remap[tracks] = np.arange(len(tracks))
+    local = remap[obs.point[sel]]
 
+    def explained(X):
+        err = reprojection_errors(state.P, X, state.xn[sel], obs.view[sel], local)
+        depth = np.einsum("mj,mj->m", state.P[obs.view[sel], 2], X[local])
+        return (err < state.threshold_n) & (depth > 0)
 
-def _common(obs: Observations, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel coordinates of the tracks seen by both views, in track order."""
-    ia = np.flatnonzero(obs.view == a)
-    ib = np.flatnonzero(obs.view == b)
-    common, ka, kb = np.intersect1d(obs.point[ia], obs.point[ib], return_indices=True)
-    return obs.x[ia[ka]], obs.x[ib[kb]]
+    X_new = triangulate_dlt(state.P, state.xn[sel], obs.view[sel], local, len(tracks))
+    w = np.einsum("mj,mj->m", state.P[obs.view[sel], 2], X_new[local])
+    X_new *= np.where(np.bincount(local, weights=np.sign(w), minlength=len(tracks)) < 0, -1.0, 1.0)[:, None]
+    old_ok, new_ok = explained(state.X_h[tracks]), explained(X_new)
+    better = np.bincount(local, weights=new_ok, minlength=len(tracks)) > np.bincount(local, weights=old_ok,
+                                                                                      minlength=len(tracks))
+    state.X_h[tracks[better]] = X_new[better]
+    ok = np.where(better[local], new_ok, old_ok)
+    back = int((ok & state.rejected[sel]).sum())
+    state.rejected[sel] = ~ok
+    return back
+
 
 
 def _triangulate_new(state: _State, max_err_n: float) -> int:
-    """Triangulate every track seen by >= 2 registered views; keep consistent ones."""
+    """Triangulate every track seen by >= 2 registered views; keep those consistent in error and cheirality."""
     obs = state.obs
     candidate = state.active & state.registered[obs.view] & ~state.triangulated[obs.point]
     counts = np.bincount(obs.point[candidate], minlength=len(state.X_h))
     tracks = np.flatnonzero(counts >= 2)
     if len(tracks) == 0:
         return 0
-    sel = candidate & np.isin(obs.point, tracks)
+    sel = candidate & (counts[obs.point] >= 2)
     remap = -np.ones(len(state.X_h), dtype=np.int64)
     remap[tracks] = np.arange(len(tracks))
     X_new = triangulate_dlt(state.P, state.xn[sel], obs.view[sel], remap[obs.point[sel]], len(tracks))
     err = reprojection_errors(state.P, X_new, state.xn[sel], obs.view[sel], remap[obs.point[sel]])
-    # Cheirality: depths (after the cameras' signs are fixed) must agree.
+    # Cheirality: the depths (after the cameras' signs are fixed) must agree.
     w = np.einsum("mj,mj->m", state.P[obs.view[sel], 2], X_new[remap[obs.point[sel]]])
     worst = np.zeros(len(tracks))
     np.maximum.at(worst, remap[obs.point[sel]], err)
-    pos = np.zeros(len(tracks))
-    np.add.at(pos, remap[obs.point[sel]], np.sign(w))
-    consistent = np.abs(pos) == counts[tracks]
-    good = (worst < max_err_n) & consistent
-    X_new = X_new * np.sign(pos)[:, None]
-    state.X_h[tracks[good]] = X_new[good]
+    pos = np.bincount(remap[obs.point[sel]], weights=np.sign(w), minlength=len(tracks))
+    good = (worst < max_err_n) & (np.abs(pos) == counts[tracks])
+    state.X_h[tracks[good]] = X_new[good] * np.sign(pos[good])[:, None]
     state.triangulated[tracks[good]] = True
+    state.rejected[np.flatnonzero(sel)[good[remap[obs.point[sel]]]]] = False
     return int(good.sum())
 
 
 def _orient_second_camera(state: _State, a: int, b: int) -> None:
     """Choose the sign of P_b so that the depths of the common points agree (§9)."""
     obs = state.obs
-    sel = state.registered[obs.view] & np.isin(obs.view, [a, b])
+    sel = state.active & np.isin(obs.view, [a, b])
     counts = np.bincount(obs.point[sel], minlength=len(state.X_h))
+    sel &= counts[obs.point] == 2
     tracks = np.flatnonzero(counts == 2)
-    sel &= np.isin(obs.point, tracks)
     remap = -np.ones(len(state.X_h), dtype=np.int64)
     remap[tracks] = np.arange(len(tracks))
     X = triangulate_dlt(state.P, state.xn[sel], obs.view[sel], remap[obs.point[sel]], len(tracks))
-    w = np.einsum("mj,mj->m", state.P[obs.view[sel], 2], X[remap[obs.point[sel]]])
+    w = np.sign(np.einsum("mj,mj->m", state.P[obs.view[sel], 2], X[remap[obs.point[sel]]]))
     product = np.ones(len(tracks))
-    np.multiply.at(product, remap[obs.point[sel]], np.sign(w))
+    np.multiply.at(product, remap[obs.point[sel]], w)
     if np.sum(product) < 0:
         state.P[b] = -state.P[b]
 
 
-def _bundle(
-    state: _State, options: ProjectiveOptions, fixed_view: int, scale: float, *, final: bool = True
-) -> tuple[float, int, int]:
-    """Global projective BA on the usable observations, then outlier rejection.
+@dataclass
+class _Counters:
+    global_runs: int = 0
+    local_runs: int = 0
+    rejected: int = 0
+    iterations: int = 0
+    rms: float = float("nan")
+    methods: dict = field(default_factory=dict)
 
-    While the model grows, a BA only has to keep it consistent for the next
-    resections, so it runs at most ``intermediate_ba_iterations``.
+
+def _bundle(state: _State, options: ProjectiveOptions, scale: float, counters: _Counters, *,
+            local_views: np.ndarray | None = None, final: bool = False) -> None:
+    """Projective BA, then outlier rejection (robust σ) and cheirality.
+
+    ``local_views``: only these views move, with the points they see; the
+    other views that see those points are held fixed (COLMAP's local BA).
+    Without it every registered view moves but the gauge ones: the first
+    view of the initial pair and 4 parameters of the second (§6).
     """
     use = state.usable()
-    views = np.flatnonzero(state.registered)
-    tracks = np.flatnonzero(state.triangulated)
+    obs = state.obs
+    fixed_global = state.order[0]
+    if local_views is not None:
+        points = np.unique(obs.point[use & np.isin(obs.view, local_views)])
+        use &= np.isin(obs.point, points)
+    views = np.flatnonzero(np.bincount(obs.view[use], minlength=len(state.P)) > 0)
+    tracks = np.flatnonzero(np.bincount(obs.point[use], minlength=len(state.X_h)) > 0)
     vmap = -np.ones(len(state.P), dtype=np.int64)
     vmap[views] = np.arange(len(views))
     tmap = -np.ones(len(state.X_h), dtype=np.int64)
     tmap[tracks] = np.arange(len(tracks))
     idx = np.flatnonzero(use)
-    sub = Observations(vmap[state.obs.view[idx]], tmap[state.obs.point[idx]], state.xn[idx])
-    result = run_projective_bundle_adjustment(
-        state.P[views], state.X_h[tracks], sub,
-        replace(options.ba, pixel_scale=1.0 / scale,
-                max_iterations=options.ba.max_iterations if final else options.intermediate_ba_iterations,
-                function_tolerance=options.ba.function_tolerance if final else options.intermediate_ba_function_tolerance),
-        fixed_views=(int(vmap[fixed_view]),), gauge_view=int(vmap[state.order[1]]),
-    )
-    state.P[views] = result.P
-    state.X_h[tracks] = result.X_h
-    # Reject reprojection outliers (sigma estimated robustly) and cheirality violations.
-    outlier = reject_outliers(
-        result.residuals_px, sigma_factor=options.outlier_sigma_factor,
-        min_threshold_px=options.min_outlier_threshold_px,
-    )
-    P_fixed, X_fixed, violating = fix_signs(
-        state.P[views], state.X_h[tracks], sub.view, sub.point, view_order=vmap[np.array(state.order)]
-    )
-    state.P[views], state.X_h[tracks] = P_fixed, X_fixed
+    sub = Observations(vmap[obs.view[idx]], tmap[obs.point[idx]], state.xn[idx])
+    fixed = [int(vmap[fixed_global])] if vmap[fixed_global] >= 0 else []
+    if local_views is not None:
+        fixed = sorted(set(fixed) | {int(vmap[v]) for v in views if v not in set(local_views.tolist())})
+    # Two fixed cameras remove the projective gauge; with fewer, fix it as the global BA does.
+    gauge = int(vmap[state.order[1]]) if len(fixed) < 2 and vmap[state.order[1]] >= 0 else None
+    if not fixed:
+        fixed = [int(np.flatnonzero(np.isin(views, local_views))[0])] if local_views is not None else [0]
+        gauge = None
+    if local_views is not None:
+        ba = replace(options.ba, max_iterations=options.local_ba_iterations,
+                     function_tolerance=options.intermediate_ba_function_tolerance, loss="huber",
+                     loss_scale_px=options.robust_loss_scale_px)
+    elif final:
+        ba = options.ba
+    else:
+        ba = replace(options.ba, max_iterations=options.intermediate_ba_iterations,
+                     function_tolerance=options.intermediate_ba_function_tolerance, loss="huber",
+                     loss_scale_px=options.robust_loss_scale_px)
+    result = run_projective_bundle_adjustment(state.P[views], state.X_h[tracks], sub, replace(ba, pixel_scale=1.0 / scale),
+                                              fixed_views=tuple(fixed), gauge_view=gauge)
+    state.P[views], state.X_h[tracks] = result.P, result.X_h
+    outlier = reject_outliers(result.residuals_px, sigma_factor=options.outlier_sigma_factor,
+                              min_threshold_px=options.min_outlier_threshold_px)
+    order = vmap[np.array([v for v in state.order if vmap[v] >= 0])]
+    P_fixed, X_fixed, violating = fix_signs(state.P[views], state.X_h[tracks], sub.view, sub.point, view_order=order)
+    if local_views is None:  # a local BA must not flip the fixed cameras' signs
+        state.P[views], state.X_h[tracks] = P_fixed, X_fixed
+    else:
+        violating = np.einsum("mj,mj->m", state.P[views][sub.view, 2], state.X_h[tracks][sub.point]) <= 0
     bad = outlier | violating
-    state.active[idx[bad]] = False
-    # Tracks left with fewer than two observations are no longer points.
-    counts = np.bincount(state.obs.point[state.usable()], minlength=len(state.X_h))
-    state.triangulated &= counts >= 2
-    return float(result.rms_px_final), int(bad.sum()), int(result.iterations)
+    state.rejected[idx[bad]] = True
+    if local_views is None:
+        sigma = float(np.median(np.linalg.norm(result.residuals_px, axis=1))) / np.sqrt(2.0 * np.log(2.0))
+        state.threshold_n = max(options.outlier_sigma_factor * sigma, options.min_outlier_threshold_px) * scale
+    counts = np.bincount(obs.point[state.usable()], minlength=len(state.X_h))
+    state.triangulated &= counts >= 2  # tracks left with fewer than two observations are no longer points
+    counters.rejected += int(bad.sum())
+    counters.iterations += int(result.iterations)
+    if local_views is None:
+        counters.global_runs += 1
+        counters.rms = float(result.rms_px_final)
+    else:
+        counters.local_runs += 1
+
+
+def _local_views(state: _State, view: int, C: np.ndarray, k: int) -> np.ndarray:
+    """The new view and its ``k - 1`` registered neighbours sharing most tracks with it."""
+    others = np.flatnonzero(state.registered & (np.arange(len(C)) != view))
+    best = others[np.argsort(-C[view, others], kind="stable")[: max(k - 1, 0)]]
+    return np.concatenate([[view], best]).astype(np.int64)
+
+
+def _focal(tested: list, width: int, height: int, options: ProjectiveOptions) -> FocalSearch:
+    general = [g for _, _, g, _, _ in tested if g.kind == "general"]
+    if options.nominal_focal is not None:
+        return FocalSearch(float(options.nominal_focal), True, float("nan"), float("nan"), 0, ())
+    return focal_from_fundamentals(np.array([g.F for g in general]).reshape(-1, 3, 3), width, height,
+                                   weights=np.array([g.F_inliers.sum() for g in general], float))
 
 
 def run_projective_reconstruction(
@@ -254,81 +314,89 @@ def run_projective_reconstruction(
     ----------
     obs : observations of the tracks, pixels (COLMAP convention).
     progress : called as ``progress(num_registered, num_views)``.
+
+    Raises
+    ------
+    NotEnoughViewsError
+        No pair shares enough points.
+    DegenerateConfigurationError
+        A planar scene, a pure rotation, or an initial pair that triangulates too little.
     """
     start = time.perf_counter()
-    T = image_normalization(width, height)
+    C = covisibility(obs, num_views, num_tracks)
+    tested = tested_pairs(obs, C, options, rng)
+    check_degenerate(tested, options)
+    focal = _focal(tested, width, height, options)
+    T = image_normalization(width, height, focal.focal)
     scale = T[0, 0]  # pixels -> normalised units
     max_err_n = options.max_reprojection_error_px * scale
-    state = _State(obs, num_views, num_tracks, T)
-
-    pair = _select_initial_pair(state, width, height, options, rng)
+    used = np.ones(num_tracks, bool) if options.max_points_per_image is None else select_tracks(
+        obs.view, obs.point, obs.x, num_tracks, width, height, max_points_per_image=options.max_points_per_image,
+        rng=rng)
+    used &= np.bincount(obs.point, minlength=num_tracks) >= 2
+    state = _State(obs, num_views, num_tracks, T, used)
+    pair, P1 = choose_initial_pair(tested, T, options)
     a, b = pair.view1, pair.view2
-    F_n = np.linalg.inv(T).T @ pair.F @ np.linalg.inv(T)
-    P0, P1 = canonical_cameras(F_n / np.linalg.norm(F_n))
-    state.P[a], state.P[b] = P0, P1
+    state.P[a], state.P[b] = np.hstack([np.eye(3), np.zeros((3, 1))]), P1
     state.registered[[a, b]] = True
     state.order = [a, b]
     _orient_second_camera(state, a, b)
-    _triangulate_new(state, max_err_n)
-    if state.triangulated.sum() < options.min_resection_points:
+    if _triangulate_new(state, max_err_n) < options.min_resection_points:
         raise DegenerateConfigurationError(
             f"the initial pair (images {a} and {b}) triangulates only {int(state.triangulated.sum())} points; "
-            "the matches are too few or too noisy"
-        )
-    num_ba, rejected, iterations = 0, 0, 0
-    rms, r, it = _bundle(state, options, a, scale)
-    num_ba, rejected, iterations = 1, r, it
-    last_ba_size = 2
+            "the matches are too few or too noisy")
+    counters = _Counters(methods={"initial pair": 2})
+    _bundle(state, options, scale, counters, final=True)
+    last_global = 2
     failed: dict[int, str] = {}
     if progress:
         progress(2, num_views)
-
     while True:
-        usable_pts = state.active & state.triangulated[obs.point] & ~state.registered[obs.view]
-        counts = np.bincount(obs.view[usable_pts], minlength=num_views)
+        seen = state.active & state.triangulated[obs.point] & ~state.registered[obs.view]
+        counts = np.bincount(obs.view[seen], minlength=num_views)
         counts[list(failed)] = 0
         view = int(np.argmax(counts))
         if counts[view] < max(options.min_resection_points, MIN_SAMPLE_SIZE):
             break
-        sel = np.flatnonzero(usable_pts & (obs.view == view))
-        res = resection_ransac(state.X_h[obs.point[sel]], state.xn[sel], max_error=max_err_n, rng=rng)
-        if res.P is None or res.inliers.sum() < options.min_resection_points:
-            failed[view] = f"resection found {int(res.inliers.sum())} inliers among {len(sel)} points"
+        sel = np.flatnonzero(seen & (obs.view == view))
+        reg = register_view(state.X_h[obs.point[sel]], state.xn[sel], obs.x[sel], T, width, height,
+                            replace(options.registration, max_error_px=options.max_reprojection_error_px,
+                                    min_inliers=options.min_resection_points), rng=rng)
+        if reg is None:
+            failed[view] = f"registration found too few inliers among {len(sel)} points"
             continue
-        P = res.P
-        w = np.einsum("j,mj->m", P[2], state.X_h[obs.point[sel]])
-        if np.sum(np.sign(w[res.inliers])) < 0:
-            P = -P
-        state.P[view] = P
+        state.P[view] = reg.P
         state.registered[view] = True
         state.order.append(view)
-        state.active[sel[~res.inliers]] = False
+        state.rejected[sel[~reg.inliers]] = True
+        counters.methods[reg.method] = counters.methods.get(reg.method, 0) + 1
         _triangulate_new(state, max_err_n)
         failed = {}  # new points may rescue views that failed before
-        if state.registered.sum() >= options.ba_growth * last_ba_size:
-            rms, r, it = _bundle(state, options, a, scale, final=False)
-            num_ba, rejected, iterations = num_ba + 1, rejected + r, iterations + it
-            last_ba_size = int(state.registered.sum())
+        if state.registered.sum() >= options.ba_growth * last_global:
+            _bundle(state, options, scale, counters)
+            _complete_tracks(state)
+            last_global = int(state.registered.sum())
+        else:
+            _bundle(state, options, scale, counters, local_views=_local_views(state, view, C, options.local_ba_views))
         if progress:
             progress(int(state.registered.sum()), num_views)
 
-    # Final refinement: BA, re-triangulate what the rejections freed, BA again.
+    # Final refinement: BA, take back what the model now explains, re-triangulate, BA again.
     for _ in range(2):
-        rms, r, it = _bundle(state, options, a, scale)
-        num_ba, rejected, iterations = num_ba + 1, rejected + r, iterations + it
-        if _triangulate_new(state, max_err_n) == 0 and r == 0:
+        before = counters.rejected
+        _bundle(state, options, scale, counters, final=True)
+        if _complete_tracks(state) + _triangulate_new(state, max_err_n) == 0 and counters.rejected == before:
             break
-    rms, r, it = _bundle(state, options, a, scale)
-    num_ba, rejected, iterations = num_ba + 1, rejected + r, iterations + it
+    _bundle(state, options, scale, counters, final=True)
 
     reasons = {}
     for v in np.flatnonzero(~state.registered):
         seen = int(np.sum(state.triangulated[obs.point[obs.view == v]]))
         reasons[int(v)] = failed.get(int(v), f"sees {seen} reconstructed points (needs {options.min_resection_points})")
-    usable = state.usable()
     return ProjectiveResult(
         P=state.P, X_h=state.X_h, registered=state.registered.copy(), registration_order=np.array(state.order),
-        active=usable, T=T, initial_pair=pair, rms_px=rms, num_ba_runs=num_ba,
-        num_rejected_observations=rejected, ba_iterations=iterations, seconds=time.perf_counter() - start,
-        unregistered_reasons=reasons,
+        active=state.usable(), T=T, initial_pair=pair, rms_px=counters.rms, num_ba_runs=counters.global_runs,
+        num_local_ba_runs=counters.local_runs, num_rejected_observations=counters.rejected,
+        ba_iterations=counters.iterations, seconds=time.perf_counter() - start, unregistered_reasons=reasons,
+        focal_search=focal, num_tracks_selected=int(used.sum()), registration_methods=dict(counters.methods),
     )
