@@ -36,7 +36,7 @@ import numpy as np
 
 from selfcal_cli.geometry.alignment import umeyama
 from selfcal_cli.metric.bundle import MetricBAOptions, run_metric_bundle_adjustment
-from selfcal_cli.metric.camera_models import intrinsics_from_K
+from selfcal_cli.geometry.camera_models import intrinsics_from_K
 from selfcal_cli.pipelines.euclidean import EuclideanOptions, run_euclidean
 from selfcal_cli.scene import MetricScene, Observations
 from selfcal_cli.projective.reconstruction import ProjectiveOptions

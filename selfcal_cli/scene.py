@@ -4,6 +4,8 @@ Views are indexed 0..V-1 inside a stage; ``image_ids`` maps them back to
 the database. Points are indexed 0..N-1. One observation is one
 (view, point, pixel) triple; ``keypoint`` remembers which database keypoint
 it came from so that the written COLMAP model links back to the database.
+``Intrinsics`` (one shared camera) is defined with the camera models in
+:mod:`selfcal_cli.geometry.camera_models` and re-exported here.
 """
 
 from __future__ import annotations
@@ -11,6 +13,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from .geometry.camera_models import Intrinsics
+
+__all__ = ["Intrinsics", "MetricScene", "Observations", "split_scene", "view_components"]
 
 
 @dataclass(frozen=True)
@@ -36,27 +42,6 @@ class Observations:
         return Observations(
             self.view[mask], self.point[mask], self.x[mask], None if self.keypoint is None else self.keypoint[mask]
         )
-
-
-@dataclass(frozen=True)
-class Intrinsics:
-    """One shared camera in a COLMAP model (``params`` in COLMAP's order).
-
-    ``K`` (3,3) is the linear part, skew included; COLMAP models cannot hold
-    skew, so ``K[0,1]`` may be non-zero only for ``model == "FULL_K"``, the
-    internal five-parameter pinhole of Hartley's paper.
-    """
-
-    model: str
-    width: int
-    height: int
-    params: np.ndarray
-
-    @property
-    def K(self) -> np.ndarray:
-        from .metric.camera_models import K_from_intrinsics
-
-        return K_from_intrinsics(self)
 
 
 @dataclass(frozen=True)

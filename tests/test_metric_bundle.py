@@ -16,7 +16,7 @@ from selfcal_cli.metric.bundle import (
     metric_residuals,
     run_metric_bundle_adjustment,
 )
-from selfcal_cli.metric.camera_models import (
+from selfcal_cli.geometry.camera_models import (
     MODELS,
     K_from_intrinsics,
     intrinsics_from_K,

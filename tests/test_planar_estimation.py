@@ -11,8 +11,9 @@ from selfcal_cli.planar.bundle import (PlaneBundleOptions, PlaneBundleState, _li
 from selfcal_cli.planar.cost import CALIBRATION_NAMES, q_from_K
 from selfcal_cli.planar.distortion import (colmap_distortion_from_undistortion, fit_homographies_with_distortion,
                                            undistort)
+from selfcal_cli.geometry.sampson import sampson_residuals_H as sampson_residuals
 from selfcal_cli.planar.homographies import (HomographyOptions, Standardisation, choose_key_view, fit_homography,
-                                             homography_noise_variance, refine_homography_sampson, sampson_residuals)
+                                             homography_noise_variance, refine_homography_sampson)
 from selfcal_cli.simulate.planar import PlanarSceneOptions, make_planar_scene
 
 STD = Standardisation(1024.0, 256.0, 256.0)

@@ -9,7 +9,8 @@ import pytest
 
 from selfcal_cli.geometry.rotation import rotation_from_axis_angle
 from selfcal_cli.io.database import CameraRecord, DatabaseContents, ImageRecord, TwoViewGeometryRecord
-from selfcal_cli.pipelines.scene_type import (SceneTypeOptions, gric, run_scene_type, sampson_sq_F, sampson_sq_H)
+from selfcal_cli.geometry.sampson import sampson_distance_sq_F as sampson_sq_F, sampson_distance_sq_H as sampson_sq_H
+from selfcal_cli.pipelines.scene_type import SceneTypeOptions, gric, run_scene_type
 
 K = np.array([[800.0, 0.0, 320.0], [0.0, 800.0, 240.0], [0.0, 0.0, 1.0]])
 

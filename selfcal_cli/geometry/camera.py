@@ -87,11 +87,6 @@ def KRt_from_P(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return K / scale, R, t / scale
 
 
-def camera_center(P: np.ndarray) -> np.ndarray:
-    """Homogeneous centre C_h (4,), the right null vector of P."""
-    return np.linalg.svd(np.asarray(P, float))[2][-1]
-
-
 def project(P: np.ndarray, X: np.ndarray) -> np.ndarray:
     """Pixels ``x (N,2)`` of points ``X (N,3)`` or ``X_h (N,4)`` through P (3,4)."""
     X = np.asarray(X, dtype=float)
@@ -99,11 +94,6 @@ def project(P: np.ndarray, X: np.ndarray) -> np.ndarray:
         X = np.concatenate([X, np.ones((*X.shape[:-1], 1))], axis=-1)
     x_h = X @ np.asarray(P, float).T
     return x_h[..., :2] / x_h[..., 2:]
-
-
-def depths(P: np.ndarray, X_h: np.ndarray) -> np.ndarray:
-    """The third coordinate w of ``P @ X_h`` for each row of X_h (Hartley §9)."""
-    return np.asarray(X_h, float) @ np.asarray(P, float)[2]
 
 
 def max_triangulation_angle_deg(R: np.ndarray, t: np.ndarray, X: np.ndarray, view: np.ndarray, point: np.ndarray) -> np.ndarray:

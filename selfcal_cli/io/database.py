@@ -48,12 +48,6 @@ def pair_id_to_image_ids(pair_id: int) -> tuple[int, int]:
     return int(pair_id // MAX_NUM_IMAGES), int(pair_id % MAX_NUM_IMAGES)
 
 
-def image_ids_to_pair_id(image_id1: int, image_id2: int) -> int:
-    """COLMAP's ``ImagePairToPairId`` (the smaller id goes first)."""
-    a, b = sorted((int(image_id1), int(image_id2)))
-    return a * MAX_NUM_IMAGES + b
-
-
 @dataclass(frozen=True)
 class CameraRecord:
     camera_id: int

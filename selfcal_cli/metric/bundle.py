@@ -1,7 +1,7 @@
 """Final metric bundle adjustment with one shared camera (Hartley §5, §10 step 5).
 
 Minimises the image-coordinate error ``Σ_ij d(û_ij, u_ij)²`` over the
-shared intrinsics (any model of :mod:`.camera_models`, each parameter free
+shared intrinsics (any model of :mod:`selfcal_cli.geometry.camera_models`, each parameter free
 or fixed), the poses and the points X (N,3). Poses are cam_from_world,
 ``x_cam = R X + t``. As in §5, each rotation is an incremental rotation
 about the present base rotation, ``R_i = X_i Δ(ω_i)`` (axis-angle ω_i
@@ -28,7 +28,7 @@ from ..errors import InputError
 from ..geometry.rotation import rotation_from_axis_angle
 from ..optim.schur import BundleProblem, Linearization, SchurOptions, gauss_newton_step, solve_bundle
 from ..scene import Intrinsics, MetricScene, view_components
-from .camera_models import params_names, project_normalized_jacobians
+from ..geometry.camera_models import params_names, project_normalized_jacobians
 
 __all__ = [
     "MetricBAOptions", "MetricBAResult", "LinearizedRefinement", "run_metric_bundle_adjustment",

@@ -21,7 +21,7 @@ from ..errors import DegenerateConfigurationError, EstimationError, InputError, 
 from ..geometry.camera import max_triangulation_angle_deg, params_from_K
 from ..io.database import DatabaseContents, read_database
 from ..metric.bundle import MetricBAOptions, linearized_refinement, run_metric_bundle_adjustment
-from ..metric.camera_models import intrinsics_from_K
+from ..geometry.camera_models import intrinsics_from_K
 from ..metric.search import PlaneSearchOptions, score_plane_candidates
 from ..metric.stage import euclidean_reconstruction, run_metric_upgrade
 from ..projective.reconstruction import ProjectiveOptions, run_projective_reconstruction
@@ -729,7 +729,7 @@ def _fit_pixel_model(scene: MetricScene, ba_options: MetricBAOptions, options: E
 
 
 def _param_names(model: str) -> list[str]:
-    from ..metric.camera_models import params_names
+    from ..geometry.camera_models import params_names
 
     return list(params_names(model))
 

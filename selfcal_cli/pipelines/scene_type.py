@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..geometry.sampson import sampson_distance_sq_F, sampson_distance_sq_H
 from ..io.database import DatabaseContents
 from ..projective.initial_pair import is_rotation_like
 from ..projective.two_view import ransac_options
@@ -99,31 +100,6 @@ class SceneTypeDecision:
         }
 
 
-def sampson_sq_F(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """Squared Sampson distances (N,) of correspondences x1, x2 (N,2) to x2^T F x1 = 0 (Hartley-Zisserman 11.9)."""
-    h1 = np.column_stack([x1, np.ones(len(x1))])
-    h2 = np.column_stack([x2, np.ones(len(x2))])
-    Fx1 = h1 @ F.T
-    Ftx2 = h2 @ F
-    num = np.sum(h2 * Fx1, axis=1) ** 2
-    den = Fx1[:, 0] ** 2 + Fx1[:, 1] ** 2 + Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2
-    return num / np.maximum(den, 1e-300)
-
-
-def sampson_sq_H(H: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """Squared Sampson distances (N,) to x2 ~ H x1: e^2 = r^T (J J^T)^-1 r, r the 2 algebraic residuals (H-Z 4.2.6)."""
-    h1 = np.column_stack([x1, np.ones(len(x1))])
-    a, b, c = (h1 @ H.T).T
-    u2, v2 = x2[:, 0], x2[:, 1]
-    r = np.column_stack([u2 * c - a, v2 * c - b])
-    # Jacobian rows w.r.t. (u1, v1, u2, v2)
-    J1 = np.column_stack([u2 * H[2, 0] - H[0, 0], u2 * H[2, 1] - H[0, 1], c, np.zeros_like(c)])
-    J2 = np.column_stack([v2 * H[2, 0] - H[1, 0], v2 * H[2, 1] - H[1, 1], np.zeros_like(c), c])
-    s11, s12, s22 = np.sum(J1 * J1, 1), np.sum(J1 * J2, 1), np.sum(J2 * J2, 1)
-    det = np.maximum(s11 * s22 - s12 ** 2, 1e-300)
-    return (s22 * r[:, 0] ** 2 - 2 * s12 * r[:, 0] * r[:, 1] + s11 * r[:, 1] ** 2) / det
-
-
 def gric(e_sq: np.ndarray, sigma: float, *, d: int, k: int, r: int = 4, lambda3: float = 2.0) -> float:
     """Torr's GRIC of a model of dimension ``d`` with ``k`` parameters on ``n = len(e_sq)`` data of dimension r."""
     n = len(e_sq)
@@ -149,7 +125,7 @@ def pair_evidence(x1: np.ndarray, x2: np.ndarray, names: tuple[str, str], colmap
     if f is None or h is None:
         return None
     F, H = np.asarray(f["F"]), np.asarray(h["H"])
-    eF, eH = sampson_sq_F(F, x1, x2), sampson_sq_H(H, x1, x2)
+    eF, eH = sampson_distance_sq_F(F, x1, x2), sampson_distance_sq_H(H, x1, x2)
     f_inl = eF < options.max_error_px ** 2
     sigma = max(options.min_sigma_px, float(np.sqrt(np.median(eF[f_inl]) / CHI2_1_MEDIAN)) if f_inl.any() else 1.0)
     gF = gric(eF, sigma, d=3, k=7, lambda3=options.gric_lambda3)

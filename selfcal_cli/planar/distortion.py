@@ -24,7 +24,7 @@ import numpy as np
 import scipy.sparse
 from scipy.optimize import least_squares
 
-from .homographies import sampson_residuals
+from ..geometry.sampson import sampson_residuals_H
 
 
 @dataclass(frozen=True)
@@ -76,7 +76,7 @@ def fit_homographies_with_distortion(
         out = np.empty(offsets[-1])
         for i, (a, b) in enumerate(pairs):
             h = np.append(p[2 + 8 * i: 10 + 8 * i], 1.0)
-            out[offsets[i]:offsets[i + 1]] = sampson_residuals(h, undistort(a, c), undistort(b, c))
+            out[offsets[i]:offsets[i + 1]] = sampson_residuals_H(h, undistort(a, c), undistort(b, c))
         return out
 
     sparsity = scipy.sparse.lil_matrix((offsets[-1], 2 + 8 * n), dtype=int)

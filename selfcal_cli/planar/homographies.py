@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from ..geometry.homogeneous import orthonormal_complement
+from ..geometry.sampson import sampson_residuals_H
 from .relative_orientation import normalise_calibrated_homography
 
 
@@ -93,38 +94,6 @@ def _transfer(H: np.ndarray, x: np.ndarray) -> np.ndarray:
     return y[:, :2] / y[:, 2:]
 
 
-def sampson_residuals(h: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """Sampson residuals of ``x2 ~ H x1``: (2N,) for h (9,), or (b,2N) for a batch h (b,9).
-
-    The algebraic error ``e_i`` (2 rows of ``x2 ^ H x1``) whitened by its
-    first-order covariance ``J_i J_i^T`` over the four point coordinates, so
-    that ``|r_i|^2`` is the Sampson distance (H&Z 2nd ed. §4.2.6).
-    """
-    h = np.asarray(h, float)
-    single = h.ndim == 1
-    H = h.reshape(-1, 3, 3)
-    p = np.column_stack([x1, np.ones(len(x1))])
-    a = np.einsum("bij,nj->bni", H, p)  # (b,N,3): rows H_k . p
-    a1, a2, a3 = a[..., 0], a[..., 1], a[..., 2]
-    xp, yp = x2[:, 0], x2[:, 1]
-    e1, e2 = yp * a3 - a2, a1 - xp * a3
-    # J = d e / d(x, y, x', y'); S = J J^T (2x2, per point) in closed form.
-    j11 = yp * H[:, 2, 0, None] - H[:, 1, 0, None]
-    j12 = yp * H[:, 2, 1, None] - H[:, 1, 1, None]
-    j21 = H[:, 0, 0, None] - xp * H[:, 2, 0, None]
-    j22 = H[:, 0, 1, None] - xp * H[:, 2, 1, None]
-    s11 = j11 * j11 + j12 * j12 + a3 * a3
-    s12 = j11 * j21 + j12 * j22
-    s22 = j21 * j21 + j22 * j22 + a3 * a3
-    tiny = np.finfo(float).tiny
-    l11 = np.sqrt(np.maximum(s11, tiny))
-    l21 = s12 / l11
-    l22 = np.sqrt(np.maximum(s22 - l21 * l21, tiny))
-    r1 = e1 / l11
-    r = np.stack([r1, (e2 - l21 * r1) / l22], axis=-1).reshape(len(H), -1)
-    return r[0] if single else r
-
-
 def refine_homography_sampson(H: np.ndarray, x1: np.ndarray, x2: np.ndarray, *, max_iterations: int = 30,
                               step_tolerance: float = 1e-12, fd_step: float = 1e-6) -> np.ndarray:
     """Minimise the Sampson error of H (3,3) over correspondences x1, x2 (N,2).
@@ -135,12 +104,12 @@ def refine_homography_sampson(H: np.ndarray, x1: np.ndarray, x2: np.ndarray, *, 
     """
     h = np.asarray(H, float).ravel()
     h = h / np.linalg.norm(h)
-    r = sampson_residuals(h, x1, x2)
+    r = sampson_residuals_H(h, x1, x2)
     cost, lam = float(r @ r), 1e-3
     for _ in range(max_iterations):
         B = orthonormal_complement(h)  # (9,8)
         batch = np.concatenate([h + fd_step * B.T, h - fd_step * B.T])
-        rb = sampson_residuals(batch, x1, x2)
+        rb = sampson_residuals_H(batch, x1, x2)
         J = ((rb[:8] - rb[8:]) / (2.0 * fd_step)).T  # (2N,8)
         g, N = J.T @ r, J.T @ J
         d = np.maximum(np.diag(N), 1e-12 * max(np.max(np.diag(N)), 1e-300))
@@ -148,7 +117,7 @@ def refine_homography_sampson(H: np.ndarray, x1: np.ndarray, x2: np.ndarray, *, 
             delta = -np.linalg.solve(N + lam * np.diag(d), g)
             h_new = h + B @ delta
             h_new /= np.linalg.norm(h_new)
-            r_new = sampson_residuals(h_new, x1, x2)
+            r_new = sampson_residuals_H(h_new, x1, x2)
             cost_new = float(r_new @ r_new)
             if cost_new <= cost or lam > 1e10:
                 break
@@ -197,7 +166,7 @@ def fit_homography(x1: np.ndarray, x2: np.ndarray, options: HomographyOptions, *
         H_std = refine_homography_sampson(H_std, s1[inliers], s2[inliers])
         # MAGSAC marginalises over the noise scale; once refined, keep every
         # point within a few sigma (Rayleigh median = 1.1774 sigma) of H.
-        d = np.linalg.norm(sampson_residuals(H_std.ravel(), s1, s2).reshape(-1, 2), axis=1) * standardisation.focal
+        d = np.linalg.norm(sampson_residuals_H(H_std.ravel(), s1, s2).reshape(-1, 2), axis=1) * standardisation.focal
         sigma = np.median(d[inliers]) / 1.1774
         new = d < max(options.threshold_px, options.inlier_sigmas * sigma)
         if np.array_equal(new, inliers):
@@ -242,9 +211,9 @@ def homography_covariance(H: np.ndarray, x1: np.ndarray, x2: np.ndarray, *, fd_s
     scale = np.linalg.norm(H)
     h = np.asarray(H, float).ravel() / scale
     B = orthonormal_complement(h)
-    rb = sampson_residuals(np.concatenate([h + fd_step * B.T, h - fd_step * B.T]), x1, x2)
+    rb = sampson_residuals_H(np.concatenate([h + fd_step * B.T, h - fd_step * B.T]), x1, x2)
     J = ((rb[:8] - rb[8:]) / (2.0 * fd_step)).T
-    r = sampson_residuals(h, x1, x2)
+    r = sampson_residuals_H(h, x1, x2)
     sigma2 = float(r @ r) / max(len(r) - 8, 1)
     cov = sigma2 * B @ np.linalg.pinv(J.T @ J, rcond=1e-12, hermitian=True) @ B.T
     return cov * scale**2

@@ -21,7 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 import pycolmap
 
-from .two_view import ransac_options, sampson_distance_sq, transfer_error
+from ..geometry.sampson import sampson_distance_sq_F as sampson_distance_sq
+from .two_view import ransac_options, transfer_error
 
 # COLMAP's two-view geometry default: a pair is planar/panoramic when a
 # homography explains at least this fraction of the fundamental inliers.

@@ -1,6 +1,7 @@
-"""Two-view projective geometry: F, its canonical camera pair, parallax tests.
+"""Two-view projective geometry: COLMAP's RANSAC options, F's canonical camera pair (§6), transfer errors.
 
-All inputs are normalised image coordinates (see docs/conventions.md).
+All inputs are normalised image coordinates (see docs/conventions.md). The
+Sampson errors of F and H are in :mod:`selfcal_cli.geometry.sampson`.
 """
 
 from __future__ import annotations
@@ -8,49 +9,28 @@ from __future__ import annotations
 import numpy as np
 import pycolmap
 
-from ..geometry.homogeneous import hartley_normalization, null_space_vector, skew_matrix, to_homogeneous
+from ..geometry.homogeneous import null_space_vector, skew_matrix, to_homogeneous
 
 
-def ransac_options(max_error_px: float, seed: int) -> pycolmap.RANSACOptions:
+def ransac_options(max_error_px: float, seed: int, *, confidence: float | None = None,
+                   min_num_trials: int | None = None, max_num_trials: int | None = None,
+                   min_inlier_ratio: float | None = None) -> pycolmap.RANSACOptions:
     """COLMAP's RANSAC options for F and H with a pixel threshold and a fixed seed (repeatable runs).
 
-    pycolmap's floor of 1000 trials stays: with 100, the first all-inlier
+    The one builder of ``pycolmap.RANSACOptions`` in selfcal: the options
+    left at None keep pycolmap's defaults. pycolmap's floor of 1000 trials
+    stays unless ``min_num_trials`` is given: with 100, the first all-inlier
     sample of a noisy pure rotation ended H's search with a rough H, and
     GRIC then preferred F (tests/test_run_scene_type.py).
     """
     options = pycolmap.RANSACOptions()
     options.max_error = max_error_px
+    for name, value in (("confidence", confidence), ("min_num_trials", min_num_trials),
+                        ("max_num_trials", max_num_trials), ("min_inlier_ratio", min_inlier_ratio)):
+        if value is not None:
+            setattr(options, name, value)
     options.random_seed = int(seed)
     return options
-
-
-def fundamental_eight_point(x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """F (3,3), ||F|| = 1, rank 2, with ``x2_h^T F x1_h = 0``.
-
-    Normalised 8-point algorithm (Hartley & Zisserman, algorithm 11.1);
-    minimal sample 8, any N >= 8 in least squares.
-    """
-    x1, x2 = np.asarray(x1, float), np.asarray(x2, float)
-    if x1.shape != x2.shape or x1.ndim != 2 or x1.shape[1] != 2 or len(x1) < 8:
-        raise ValueError(f"{x1.shape=} and {x2.shape=} but expected two (N,2), N >= 8.")
-    T1, T2 = hartley_normalization(x1), hartley_normalization(x2)
-    a = to_homogeneous(x1) @ T1.T
-    b = to_homogeneous(x2) @ T2.T
-    A = (b[:, :, None] * a[:, None, :]).reshape(-1, 9)
-    F = null_space_vector(A).reshape(3, 3)
-    U, S, Vt = np.linalg.svd(F)
-    F = U @ np.diag([S[0], S[1], 0.0]) @ Vt
-    F = T2.T @ F @ T1
-    return F / np.linalg.norm(F)
-
-
-def sampson_distance_sq(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """Squared Sampson distance (N,) of correspondences to F (H&Z eq. 11.9)."""
-    a, b = to_homogeneous(x1), to_homogeneous(x2)
-    Fa, Ftb = a @ F.T, b @ F
-    num = np.einsum("ij,ij->i", b, Fa) ** 2
-    den = Fa[:, 0] ** 2 + Fa[:, 1] ** 2 + Ftb[:, 0] ** 2 + Ftb[:, 1] ** 2
-    return num / np.maximum(den, np.finfo(float).tiny)
 
 
 def canonical_cameras(F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -66,18 +46,6 @@ def canonical_cameras(F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     P0 = np.hstack([np.eye(3), np.zeros((3, 1))])
     P1 = np.hstack([M, e2[:, None]])
     return P0, P1 / np.linalg.norm(P1)
-
-
-def homography_dlt(x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """H (3,3) with ``x2 ~ H x1`` by the normalised DLT (H&Z algorithm 4.2)."""
-    T1, T2 = hartley_normalization(x1), hartley_normalization(x2)
-    a = to_homogeneous(x1) @ T1.T
-    b = to_homogeneous(x2) @ T2.T
-    zeros = np.zeros_like(a)
-    rows1 = np.hstack([zeros, -b[:, 2:3] * a, b[:, 1:2] * a])
-    rows2 = np.hstack([b[:, 2:3] * a, zeros, -b[:, 0:1] * a])
-    H = null_space_vector(np.vstack([rows1, rows2])).reshape(3, 3)
-    return np.linalg.solve(T2, H @ T1)
 
 
 def transfer_error(H: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:

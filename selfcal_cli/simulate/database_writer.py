@@ -36,6 +36,7 @@ import numpy as np
 import pycolmap
 
 from ..io.project_db import add_colmap38_image_columns
+from ..projective.two_view import ransac_options
 from .general import GeneralScene, GeneralSceneOptions
 
 # COLMAP's ImageReaderOptions::default_focal_length_factor.
@@ -107,14 +108,9 @@ class PairMatches:
 
 
 def _ransac_options(options: VerificationOptions, seed: int) -> pycolmap.RANSACOptions:
-    ransac = pycolmap.RANSACOptions()
-    ransac.max_error = options.max_error_px
-    ransac.confidence = options.confidence
-    ransac.min_num_trials = options.min_num_trials
-    ransac.max_num_trials = options.max_num_trials
-    ransac.min_inlier_ratio = options.min_inlier_ratio
-    ransac.random_seed = int(seed)
-    return ransac
+    return ransac_options(options.max_error_px, seed, confidence=options.confidence,
+                          min_num_trials=options.min_num_trials, max_num_trials=options.max_num_trials,
+                          min_inlier_ratio=options.min_inlier_ratio)
 
 
 def verify_pair(x1: np.ndarray, x2: np.ndarray, options: VerificationOptions, *, seed: int) -> VerifiedPair:

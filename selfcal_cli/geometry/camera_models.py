@@ -25,10 +25,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from dataclasses import dataclass
+
 from ..errors import InputError
-from ..scene import Intrinsics
 
 __all__ = [
+    "Intrinsics",
     "MODELS",
     "params_names",
     "K_from_intrinsics",
@@ -45,6 +47,25 @@ MODELS: dict[str, tuple[str, ...]] = {
     "RADIAL": ("f", "cx", "cy", "k1", "k2"),
     "OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"),
 }
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """One shared camera in a COLMAP model (``params`` in COLMAP's order, see :data:`MODELS`).
+
+    ``K`` (3,3) is the linear part, skew included; COLMAP models cannot hold
+    skew, so ``K[0,1]`` may be non-zero only for ``model == "FULL_K"``, the
+    internal five-parameter pinhole of Hartley's paper.
+    """
+
+    model: str
+    width: int
+    height: int
+    params: np.ndarray
+
+    @property
+    def K(self) -> np.ndarray:
+        return K_from_intrinsics(self)
 
 
 def params_names(model: str) -> tuple[str, ...]:
