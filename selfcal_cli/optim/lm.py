@@ -27,7 +27,8 @@ from typing import Callable
 import numpy as np
 import scipy.linalg
 
-__all__ = ["LMOptions", "LMResult", "levenberg_marquardt", "numerical_jacobian", "solve_augmented"]
+__all__ = ["LMOptions", "LMResult", "DampingOptions", "DampedTrial", "damped_iteration", "levenberg_marquardt",
+           "numerical_jacobian", "solve_augmented"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -151,20 +152,37 @@ class DampedTrial:
     termination: str | None  # None: the cost decreased and the step is accepted
 
 
-def damped_iteration(try_step, cost: float, lam: float, options) -> DampedTrial:
+@dataclass(frozen=True, kw_only=True)
+class DampingOptions:
+    """The λ schedule of :func:`damped_iteration` for callers without an :class:`LMOptions`.
+
+    ``min_increment = 0`` disables the small-step exit (the caller tests its
+    own step); :class:`LMOptions` and ``optim.schur.SchurOptions`` carry the
+    same three fields.
+    """
+
+    min_increment: float = 0.0
+    lambda_factor: float = 10.0
+    max_lambda: float = 1e16
+
+
+def damped_iteration(try_step, cost: float, lam: float, options, *, accept_equal: bool = False) -> DampedTrial:
     """One iteration of Hartley §4.2: solve the augmented equations, raising λ
     by ``lambda_factor`` until the cost decreases.
 
-    ``try_step(lam) -> (cost_new, step_norm, payload)``. Gives up with
-    "small_increment" when the step is below ``min_increment`` or with
-    "lambda_overflow" when λ passes ``max_lambda``. Shared by the dense LM
-    and the Schur bundle solver, so they take the same steps.
+    ``try_step(lam) -> (cost_new, step_norm, payload)``; a step that cannot
+    be solved returns ``cost_new = inf``. Gives up with "small_increment"
+    when the step is below ``min_increment`` or with "lambda_overflow" when
+    λ passes ``max_lambda``. ``accept_equal`` also accepts a step that leaves
+    the cost unchanged. The one damped loop of selfcal: the dense LM, the
+    Schur bundle solver, the planar autocalibration and the Sampson
+    refinement of homographies all take their steps here.
     """
     trials = 0
     while True:
         trials += 1
         cost_new, step, payload = try_step(lam)
-        if cost_new < cost:
+        if cost_new < cost or (accept_equal and cost_new <= cost):
             return DampedTrial(cost_new, step, payload, lam, trials, None)
         if step < options.min_increment:
             return DampedTrial(cost_new, step, payload, lam, trials, "small_increment")

@@ -12,7 +12,8 @@ freedom) and any subset of ``q = (log f, log a, s, u0, v0)``. Each iteration
    regulariser and a minimum-diagonal floor (the role of Gill & Murray's
    modified Cholesky in §4), shortens the step to per-variable limits
    (relative for f and a, absolute for the others) and accepts it only if the
-   cost decreases, raising the regulariser otherwise;
+   cost does not increase, raising the regulariser otherwise (the shared
+   damped loop :func:`selfcal_cli.optim.lm.damped_iteration`);
 4. restores the gauge ``x . y = 0`` with one Jacobi rotation and rescales z.
 
 The weak priors ``((p/p0 - p0/p)/sigma)^2`` on f and a (§4 "Prior over
@@ -28,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..optim.lm import DampingOptions, damped_iteration
 from .cost import CALIBRATION_NAMES, K_from_q, inverse_calibration, residuals_and_jacobian
 
 
@@ -225,21 +227,20 @@ def autocalibrate(
         J[len(r):, 4:] = Jp
         return B, W, np.concatenate([r, rp]), J
 
+    damping = DampingOptions(lambda_factor=10.0, max_lambda=options.lambda_max)
     for it in range(1, options.max_iterations + 1):
         B, W, r, J = linearise(x, y, q)
         cost = float(r @ r)
         g, N = J.T @ r, J.T @ J
         diag = np.maximum(np.diag(N), options.min_diagonal * max(np.max(np.diag(N)), np.finfo(float).tiny))
         N_floor = N + np.diag(diag - np.diag(N))
-        while True:
+
+        def try_step(lam, B=B, W=W, g=g, N_floor=N_floor, diag=diag, x=x, y=y, q=q):
             try:
                 L = np.linalg.cholesky(N_floor + lam * np.diag(diag))
-                delta = -np.linalg.solve(L.T, np.linalg.solve(L, g))
-            except np.linalg.LinAlgError:
-                lam *= 10.0
-                if lam > options.lambda_max:
-                    break
-                continue
+            except np.linalg.LinAlgError:  # not positive definite yet: more damping
+                return np.inf, np.inf, None
+            delta = -np.linalg.solve(L.T, np.linalg.solve(L, g))
             ratio = np.max(np.abs(delta) / limits)
             if ratio > 1.0:
                 delta = delta / ratio
@@ -248,15 +249,14 @@ def autocalibrate(
             q_t = q.copy()
             q_t[free_idx] += delta[4:]
             cost_t = _fixed_weight_cost(H, x_t, y_t, q_t, W, free_idx, q_prior, eps, options)
-            if cost_t <= cost:
-                break
-            lam *= 10.0
-            if lam > options.lambda_max:
-                break
-        if lam > options.lambda_max:
+            return cost_t, float(np.max(np.abs(delta))), (x_t, y_t, q_t, delta)
+
+        trial = damped_iteration(try_step, cost, lam, damping, accept_equal=True)
+        lam = trial.lam
+        if trial.termination is not None:
             converged, reason = True, "no further decrease (regulariser at its limit)"
             break
-        x, y, q = x_t, y_t, q_t
+        (x, y, q, delta), cost_t = trial.payload, trial.cost
         lam = max(lam / 10.0, options.lambda_min)
         if np.max(np.abs(delta)) < options.step_tolerance:
             converged, reason = True, "step below tolerance"

@@ -21,17 +21,17 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse
-from scipy.optimize import least_squares
 
 from ..geometry.sampson import sampson_residuals_H
+from ..optim.lm import LMOptions, levenberg_marquardt
 
 
 @dataclass(frozen=True)
 class DistortedHomographies:
     """H (m-1,3,3) from the undistorted key view to each undistorted view, in
-    standardised coordinates; ``c`` (2,) the undistortion; the rms Sampson
-    distance (standardised units) before and after; ``statistic`` the
+    standardised coordinates; ``c`` (2,) the undistortion; the RMS Sampson
+    distance (standardised units, sqrt of the mean over correspondences of
+    the squared Sampson distance) before and after; ``statistic`` the
     likelihood-ratio test of c = 0, ``(RSS_0 - RSS_1) / sigma^2`` (about
     chi-square with 2 dof when the lens does not distort)."""
 
@@ -57,40 +57,63 @@ def colmap_distortion_from_undistortion(c: np.ndarray, f: float) -> tuple[float,
 
 
 def fit_homographies_with_distortion(
-    pairs: list[tuple[np.ndarray, np.ndarray]], H0: np.ndarray, *, tolerance: float = 1e-12, max_evaluations: int = 200
+    pairs: list[tuple[np.ndarray, np.ndarray]], H0: np.ndarray, *, tolerance: float = 1e-12, max_iterations: int = 100,
+    fd_step: float = 1e-7,
 ) -> DistortedHomographies:
     """Joint Sampson fit of (c1, c2) and the homographies.
+
+    Hartley's Levenberg-Marquardt (:func:`selfcal_cli.optim.lm.levenberg_marquardt`,
+    the shared damped loop) over ``p = (c1, c2, h_1[:8], ..., h_n[:8])`` with
+    ``H_i[2,2] = 1``; the Jacobian is block sparse (c is shared, h_i moves
+    only view i's residuals) and is found by central differences, one batch
+    per view.
 
     Parameters
     ----------
     pairs : for each non-key view, (x_key (N_i,2), x_view (N_i,2)) standardised inlier correspondences.
     H0 : (m-1,3,3) initial homographies (standardised), e.g. :func:`fit_homography`'s.
+    tolerance : the LM stops when a step lowers the cost by less than this share of it, or is shorter.
     """
     n = len(pairs)
     H0 = np.asarray(H0, float) / np.asarray(H0, float)[:, 2:3, 2:3]
     sizes = [len(a) for a, _ in pairs]
     offsets = np.concatenate([[0], np.cumsum(sizes)]) * 2
 
+    def view_residuals(i, h, c):
+        """(2 N_i,) for one h (8,), or (b, 2 N_i) for a batch h (b,8)."""
+        a, b = pairs[i]
+        h9 = np.concatenate([h, np.ones((*np.shape(h)[:-1], 1))], axis=-1)
+        return sampson_residuals_H(h9, undistort(a, c), undistort(b, c))
+
     def residuals(p):
-        c = p[:2]
         out = np.empty(offsets[-1])
-        for i, (a, b) in enumerate(pairs):
-            h = np.append(p[2 + 8 * i: 10 + 8 * i], 1.0)
-            out[offsets[i]:offsets[i + 1]] = sampson_residuals_H(h, undistort(a, c), undistort(b, c))
+        for i in range(n):
+            out[offsets[i]:offsets[i + 1]] = view_residuals(i, p[2 + 8 * i: 10 + 8 * i], p[:2])
         return out
 
-    sparsity = scipy.sparse.lil_matrix((offsets[-1], 2 + 8 * n), dtype=int)
-    sparsity[:, :2] = 1
-    for i in range(n):
-        sparsity[offsets[i]:offsets[i + 1], 2 + 8 * i: 10 + 8 * i] = 1
+    def jacobian(p):
+        J = np.zeros((offsets[-1], len(p)))
+        for k in range(2):
+            d = np.zeros_like(p)
+            d[k] = fd_step
+            J[:, k] = (residuals(p + d) - residuals(p - d)) / (2.0 * fd_step)
+        steps = fd_step * np.eye(8)
+        for i in range(n):
+            h = p[2 + 8 * i: 10 + 8 * i]
+            rb = view_residuals(i, np.concatenate([h + steps, h - steps]), p[:2])
+            J[offsets[i]:offsets[i + 1], 2 + 8 * i: 10 + 8 * i] = ((rb[:8] - rb[8:]) / (2.0 * fd_step)).T
+        return J
+
     p0 = np.concatenate([[0.0, 0.0]] + [H.ravel()[:8] for H in H0])
     # Start from the per-view Sampson optima so that RSS_0 is the c = 0 minimum.
     r0 = residuals(p0)
-    res = least_squares(residuals, p0, jac_sparsity=sparsity, method="trf", x_scale="jac", xtol=tolerance,
-                        ftol=tolerance, gtol=tolerance, max_nfev=max_evaluations)
+    res = levenberg_marquardt(residuals, p0, jac=jacobian, options=LMOptions(
+        max_iterations=max_iterations, function_tolerance=tolerance, min_increment=tolerance))
+    r1 = residuals(res.x)
     H = np.stack([np.append(res.x[2 + 8 * i: 10 + 8 * i], 1.0).reshape(3, 3) for i in range(n)])
-    rss0, rss1 = float(r0 @ r0), float(res.fun @ res.fun)
+    rss0, rss1 = float(r0 @ r0), float(r1 @ r1)
     sigma2 = rss1 / max(len(r0) - len(p0), 1)
-    return DistortedHomographies(H=H, c=res.x[:2].copy(), rms_before=float(np.sqrt(np.mean(r0**2))),
-                                 rms_after=float(np.sqrt(np.mean(res.fun**2))),
+    num_points = max(len(r0) // 2, 1)
+    return DistortedHomographies(H=H, c=res.x[:2].copy(), rms_before=float(np.sqrt(rss0 / num_points)),
+                                 rms_after=float(np.sqrt(rss1 / num_points)),
                                  statistic=(rss0 - rss1) / max(sigma2, np.finfo(float).tiny))

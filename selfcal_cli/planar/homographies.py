@@ -26,6 +26,7 @@ import numpy as np
 
 from ..geometry.homogeneous import orthonormal_complement
 from ..geometry.sampson import sampson_residuals_H
+from ..optim.lm import DampingOptions, damped_iteration
 from .relative_orientation import normalise_calibrated_homography
 
 
@@ -98,14 +99,17 @@ def refine_homography_sampson(H: np.ndarray, x1: np.ndarray, x2: np.ndarray, *, 
                               step_tolerance: float = 1e-12, fd_step: float = 1e-6) -> np.ndarray:
     """Minimise the Sampson error of H (3,3) over correspondences x1, x2 (N,2).
 
-    Levenberg-Marquardt on the unit sphere of h (8 tangent directions from a
-    Householder basis), Jacobian by central differences evaluated as one
-    batch. Returns H with unit Frobenius norm.
+    Levenberg-Marquardt (the shared damped loop
+    :func:`selfcal_cli.optim.lm.damped_iteration`) on the unit sphere of h
+    (8 tangent directions from a Householder basis), Jacobian by central
+    differences evaluated as one batch. Returns H with unit Frobenius norm.
     """
     h = np.asarray(H, float).ravel()
     h = h / np.linalg.norm(h)
     r = sampson_residuals_H(h, x1, x2)
     cost, lam = float(r @ r), 1e-3
+    # A trial is still made at the first λ above 1e10, the last one tried.
+    damping = DampingOptions(lambda_factor=10.0, max_lambda=1e11)
     for _ in range(max_iterations):
         B = orthonormal_complement(h)  # (9,8)
         batch = np.concatenate([h + fd_step * B.T, h - fd_step * B.T])
@@ -113,19 +117,19 @@ def refine_homography_sampson(H: np.ndarray, x1: np.ndarray, x2: np.ndarray, *, 
         J = ((rb[:8] - rb[8:]) / (2.0 * fd_step)).T  # (2N,8)
         g, N = J.T @ r, J.T @ J
         d = np.maximum(np.diag(N), 1e-12 * max(np.max(np.diag(N)), 1e-300))
-        while True:
+
+        def try_step(lam, B=B, g=g, N=N, d=d, h=h):
             delta = -np.linalg.solve(N + lam * np.diag(d), g)
             h_new = h + B @ delta
             h_new /= np.linalg.norm(h_new)
             r_new = sampson_residuals_H(h_new, x1, x2)
-            cost_new = float(r_new @ r_new)
-            if cost_new <= cost or lam > 1e10:
-                break
-            lam *= 10.0
-        if cost_new > cost:
+            return float(r_new @ r_new), float(np.max(np.abs(delta))), (h_new, r_new)
+
+        trial = damped_iteration(try_step, cost, lam, damping, accept_equal=True)
+        if trial.termination is not None:
             break
-        h, r, cost, lam = h_new, r_new, cost_new, max(lam / 10.0, 1e-12)
-        if np.max(np.abs(delta)) < step_tolerance:
+        (h, r), cost, lam = trial.payload, trial.cost, max(trial.lam / 10.0, 1e-12)
+        if trial.step < step_tolerance:
             break
     return h.reshape(3, 3)
 
