@@ -83,7 +83,7 @@ def main() -> None:
     pr = run_projective_bundle_adjustment(P0, X0, obs_n, ProjectiveBAOptions(pixel_scale=px, max_iterations=args.iterations))
     wall = time.perf_counter() - t0
     print(f"projective BA: {pr.iterations} iterations in {pr.seconds:.2f} s = {pr.seconds / pr.iterations:.3f} s/iteration "
-          f"(wall {wall:.2f} s); rms {pr.rms_px_initial:.3f} -> {pr.rms_px_final:.3f} px ({pr.termination})")
+          f"(wall {wall:.2f} s); rms {pr.rms_px_initial:.3f} -> {pr.rms_px_final:.3f} px per coordinate ({pr.termination})")
 
     V = args.views
     start = dataclasses.replace(
@@ -97,7 +97,7 @@ def main() -> None:
     mr = run_metric_bundle_adjustment(start, MetricBAOptions(max_iterations=args.iterations))
     wall = time.perf_counter() - t0
     print(f"metric BA:     {mr.iterations} iterations in {mr.seconds:.2f} s = {mr.seconds / mr.iterations:.3f} s/iteration "
-          f"(wall {wall:.2f} s incl. covariance); rms {mr.rms_px_initial:.3f} -> {mr.rms_px_final:.3f} px ({mr.termination})")
+          f"(wall {wall:.2f} s incl. covariance); rms {mr.rms_reprojection_error_px_initial:.3f} -> {mr.rms_reprojection_error_px:.3f} px per image point ({mr.termination})")
     std = ", ".join(f"{k} {v:.3f}" for k, v in mr.intrinsics_std.items())
     err = ", ".join(f"{k} {v:+.3f}" for k, v in zip(mr.intrinsics_std, mr.scene.intrinsics.params - scene.intrinsics.params))
     print(f"K error: {err}\nK std:   {std}")

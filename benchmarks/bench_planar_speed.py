@@ -23,8 +23,7 @@ from selfcal_cli.planar.autocalibration import autocalibrate
 from selfcal_cli.planar.cost import CALIBRATION_NAMES
 from selfcal_cli.planar.homographies import HomographyOptions, Standardisation, fit_homography, standardised_key_homographies
 from selfcal_cli.planar.initialisation import calibrate_with_search
-from selfcal_cli.planar.inputs import input_from_correspondences
-from selfcal_cli.planar.pipeline import PlanarOptions, run_planar
+from selfcal_cli.pipelines.planar import PlanarOptions, input_from_correspondences, run_planar
 from selfcal_cli.simulate.planar import PlanarSceneOptions, make_planar_scene
 
 STD = Standardisation(1024.0, 256.0, 256.0)

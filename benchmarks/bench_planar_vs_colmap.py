@@ -32,8 +32,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from selfcal_cli.planar.inputs import input_from_database  # noqa: E402
-from selfcal_cli.planar.pipeline import PlanarOptions, run_planar  # noqa: E402
+from selfcal_cli.pipelines.planar import PlanarOptions, input_from_database, run_planar  # noqa: E402
 from selfcal_cli.simulate.database_writer import CameraSpec, write_simulated_database  # noqa: E402
 from selfcal_cli.simulate.planar import PlanarSceneOptions, make_planar_scene  # noqa: E402
 

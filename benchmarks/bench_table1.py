@@ -69,9 +69,10 @@ def run_one(noise: float, seed: int, workdir: Path) -> dict:
     row.update(
         ok=True, K=run.K_full, values=k_row(run.K_full), errors=err, floor_values=k_row(floor.K),
         floor_errors=floor.errors, delta1=scene_delta1(sim, run.outcome.full_k_scene), floor_delta1=floor.delta1,
-        delta_px=np.sqrt(2.0) * run.report["stages"]["metric_ba"]["rms_px"],
+        delta_px=run.report["stages"]["metric_ba"]["rms_reprojection_error_px"],
         ratio=err["K_rel"] / floor.errors["K_rel"] if floor.errors["K_rel"] > 0 else None,
-        rms_px=run.report["stages"]["metric_ba"]["rms_px"], floor_rms_px=floor.rms_px,
+        rms_reprojection_error_px=run.report["stages"]["metric_ba"]["rms_reprojection_error_px"],
+        floor_rms_reprojection_error_px=floor.rms_reprojection_error_px,
         num_observations=len(run.outcome.full_k_scene.observations), num_true_observations=len(sim.scene.observations),
         num_points=run.report["num_points"], seconds=run.seconds,
     )
@@ -96,7 +97,8 @@ def summarise(rows: list[dict]) -> list[dict]:
             # Seeds where selfcal and the floor ended in different minima (K differs by > 1.5x):
             # a higher final cost than the floor's means the pipeline stopped in a worse local minimum.
             off = [r for r in rs if r["ratio"] is not None and not (1 / 1.5 < r["ratio"] < 1.5)]
-            s["off_floor_higher_cost"] = sum(r["rms_px"] > r["floor_rms_px"] * (1 + 1e-6) for r in off)
+            s["off_floor_higher_cost"] = sum(
+                r["rms_reprojection_error_px"] > r["floor_rms_reprojection_error_px"] * (1 + 1e-6) for r in off)
             s["off_floor_lower_cost"] = len(off) - s["off_floor_higher_cost"]
         out.append(s)
     return out
@@ -174,7 +176,7 @@ def main(argv=None) -> None:
                 rows.append(r)
                 print(f"noise {noise:4.1f} seed {seed:2d}: " + (
                     f"K {r['errors']['K_rel']:.2e} floor {r['floor_errors']['K_rel']:.2e} fy {r['errors']['fy_rel']:.2e} "
-                    f"pp {r['errors']['pp_px']:.2f} px; rms {r['rms_px']:.4f} floor rms {r['floor_rms_px']:.4f}; "
+                    f"pp {r['errors']['pp_px']:.2f} px; rms {r['rms_reprojection_error_px']:.4f} floor rms {r['floor_rms_reprojection_error_px']:.4f}; "
                     f"obs {r['num_observations']}/{r['num_true_observations']}" if r["ok"] else f"FAILED {r['error']}"), flush=True)
     summary = summarise(rows)
     table = markdown(summary, args.seeds)

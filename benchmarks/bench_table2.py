@@ -14,8 +14,8 @@ Columns:
   (``report["full_K"]["K"]``; COLMAP models cannot hold skew);
 - Δ1: RMS 3-D point error after a similarity alignment (units of the unit sphere);
 - Δ2: RMS reprojection error of the Euclidean reconstruction after §7/§10
-  step 4 (K_upgrade, R_i, t_i, X_j), i.e. ``stages.metric_ba.rms_px_initial``;
-- Δ3: after the final full-K BA (§10 step 5), ``stages.metric_ba.rms_px``.
+  step 4 (K_upgrade, R_i, t_i, X_j), i.e. ``stages.metric_ba.rms_reprojection_error_px_initial``;
+- Δ3: after the final full-K BA (§10 step 5), ``stages.metric_ba.rms_reprojection_error_px``.
   Δ2 and Δ3 are given per image point, √(mean(dx² + dy²)) = √2 × the
   per-coordinate RMS the report stores.
 - floor: the K error ‖K − K_true‖_F / k_v of the ML floor (a FULL_K metric BA
@@ -78,8 +78,8 @@ def run_one(noise: float, seed: int, workdir: Path) -> dict:
         ok=True, K=run.K_full, K_upgrade=np.asarray(run.report["upgrade"]["K"]), values=k_row(run.K_full),
         errors=err, upgrade_errors=k_errors(np.asarray(run.report["upgrade"]["K"]), sim.scene.K),
         delta1=scene_delta1(sim, run.outcome.full_k_scene),
-        delta2_px=np.sqrt(2.0) * st["rms_px_initial"], delta3_px=np.sqrt(2.0) * st["rms_px"],
-        floor_errors=floor.errors, floor_delta1=floor.delta1, floor_delta3_px=np.sqrt(2.0) * floor.rms_px,
+        delta2_px=st["rms_reprojection_error_px_initial"], delta3_px=st["rms_reprojection_error_px"],
+        floor_errors=floor.errors, floor_delta1=floor.delta1, floor_delta3_px=floor.rms_reprojection_error_px,
         ratio=err["K_rel"] / floor.errors["K_rel"] if floor.errors["K_rel"] > 0 else None,
         num_registered=run.report["num_registered_images"], num_points=run.report["num_points"],
         seconds=run.seconds,

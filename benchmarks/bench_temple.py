@@ -67,7 +67,7 @@ def run_colmap(database: Path, image_dir: Path, f: float, prior: bool, seed: int
     return {"ok": True, "fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "model": cam.model.name,
             "num_registered": rec.num_reg_images(), "num_models": len(recs), "seconds": seconds,
             "num_registered_all_models": int(sum(r.num_reg_images() for r in recs.values())),
-            "rms_px": float(rec.compute_mean_reprojection_error())}
+            "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error())}
 
 
 def errors(c: dict) -> dict:
@@ -88,7 +88,8 @@ def bench(num_views: int, seed: int, work: Path) -> dict:
         report = outcome.report
         sc = {"ok": True, **{k: report["calibration"][k] for k in ("fx", "fy", "cx", "cy")},
               "std": report["calibration_std"], "model": report["camera_model"],
-              "num_registered": report["num_registered_images"], "rms_px": report["rms_px"],
+              "num_registered": report["num_registered_images"], "rms_reprojection_error_px": report["rms_reprojection_error_px"],
+              "mean_reprojection_error_px": report["mean_reprojection_error_px"],
               "num_models": report.get("num_models", 1), "num_registered_all_models": report["num_registered_images"],
               "stages": report["stages"], "warnings": report["warnings"], "scene": report["scene_type"]["scene"],
               "seconds": time.perf_counter() - t}

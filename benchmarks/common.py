@@ -198,7 +198,7 @@ class Floor:
     K: np.ndarray  # (3,3)
     errors: dict  # k_errors against the truth
     delta1: float
-    rms_px: float
+    rms_reprojection_error_px: float  # per image point
     num_observations: int
     iterations: int
 
@@ -228,7 +228,7 @@ def ml_floor(sim: Simulated, scene: MetricScene, *, model: str = "FULL_K",
                         np.asarray(scene.image_ids), list(scene.image_names))
     res = run_metric_bundle_adjustment(start, options)
     K = res.scene.intrinsics.K
-    return Floor(K, k_errors(K, truth.K), delta1(res.scene.X, truth.X[used]), res.rms_px_final, len(sub), res.iterations)
+    return Floor(K, k_errors(K, truth.K), delta1(res.scene.X, truth.X[used]), res.rms_reprojection_error_px, len(sub), res.iterations)
 
 
 # ---------------------------------------------------------------- the two tools
@@ -281,7 +281,7 @@ class ColmapRun:
     num_points: int
     num_models: int
     delta1: float | None
-    rms_px: float | None  # COLMAP's mean reprojection error (px, per observation distance)
+    mean_reprojection_error_px: float | None  # COLMAP's mean reprojection error (px, per observation distance)
     seconds: float
 
 

@@ -73,7 +73,7 @@ def test_noise_free_table2_is_exact(tmp_path):
     assert err["K_rel"] < NOISE_FREE_K_REL, err
     assert scene_delta1(sim, run.outcome.full_k_scene) < NOISE_FREE_DELTA1
     assert run.report["num_registered_images"] == 15
-    assert run.report["stages"]["metric_ba"]["rms_px"] < 1e-3
+    assert run.report["stages"]["metric_ba"]["rms_reprojection_error_px"] < np.sqrt(2.0) * 1e-3  # 1e-3 px per coordinate
 
 
 def test_table2_one_pixel_matches_targets_and_floor(tmp_path):
@@ -105,7 +105,7 @@ def test_three_views_work(tmp_path, noise):
             assert abs(got[name] - true[name]) < THREE_VIEW_SIGMAS * std[name], (seed, name, got[name], std[name])
         floor = ml_floor(sim, run.outcome.full_k_scene)
         assert k_errors(K, T)["K_rel"] < FLOOR_RATIO * floor.errors["K_rel"]
-        rms = run.report["stages"]["metric_ba"]["rms_px"]
+        rms = run.report["stages"]["metric_ba"]["rms_reprojection_error_px"] / np.sqrt(2.0)  # per coordinate
         assert 0.5 * noise < rms < 1.2 * noise, rms
 
 

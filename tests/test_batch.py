@@ -56,7 +56,7 @@ def test_batch_finishes_the_good_folders_and_reports_the_broken_one(tmp_path):
         row = rows[name]
         assert row["status"] == "ok" and row["scene"] == "planar", row
         assert abs(float(row["fx"]) / 600 - 1) < 0.02 and abs(float(row["fy"]) / 600 - 1) < 0.02, row
-        assert float(row["fx_std"]) > 0 and float(row["rms_px"]) < 1.0 and float(row["seconds"]) > 0
+        assert float(row["fx_std"]) > 0 and float(row["rms_reprojection_error_px"]) < 1.0 and float(row["seconds"]) > 0
         assert (root / "selfcal_projects" / name / "sparse" / "0").is_dir()
     summary = json.loads((root / "selfcal_summary.json").read_text())["datasets"]
     assert {d["dataset"]: d["status"] for d in summary} == {"broken": "failed", "plane_a": "ok", "plane_b": "ok"}

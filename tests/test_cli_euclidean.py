@@ -71,7 +71,7 @@ class TestOutputs:
         assert np.shape(report["upgrade"]["K"]) == (3, 3)
         for stage in ("projective", "quasi_affine", "metric_upgrade", "metric_ba", "final_ba"):
             assert "seconds" in report["stages"][stage]
-        assert 0.7 < report["stages"]["metric_ba"]["rms_px"] < 1.1
+        assert 0.7 < report["stages"]["metric_ba"]["rms_reprojection_error_px"] / np.sqrt(2.0) < 1.1  # per coordinate
         assert all(v >= 0 for v in report["calibration_std"].values())
         gt = json.loads((root / "sim" / "ground_truth.json").read_text())
         K = np.asarray(report["full_K"]["K"])

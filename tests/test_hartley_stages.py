@@ -135,7 +135,8 @@ class TestNoisy:
 
 class TestPlausibility:
     def test_false_minimum_is_flagged(self):
-        from selfcal_cli.pipelines.euclidean import EuclideanOptions, _plausibility_warnings
+        from selfcal_cli.pipelines.euclidean import EuclideanOptions
+        from selfcal_cli.pipelines.euclidean.checks import plausibility_warnings as _plausibility_warnings
 
         bad = K_from_params(230, 1150, 170, 140)
         out = _plausibility_warnings(bad, bad, {"fx": 40.0, "fy": 90.0}, EuclideanOptions())
@@ -143,7 +144,8 @@ class TestPlausibility:
         assert any("fx is poorly determined" in w for w in out)
 
     def test_table2_camera_is_not_flagged(self):
-        from selfcal_cli.pipelines.euclidean import EuclideanOptions, _plausibility_warnings
+        from selfcal_cli.pipelines.euclidean import EuclideanOptions
+        from selfcal_cli.pipelines.euclidean.checks import plausibility_warnings as _plausibility_warnings
 
         K = K_from_params(900, 1000, 500, 400, -50)
         assert _plausibility_warnings(K, K, {"fx": 1.0, "fy": 1.0}, EuclideanOptions()) == []
@@ -208,7 +210,8 @@ class TestBoundingPoints:
 class TestFalseMinimum:
     def test_implausible_written_camera_is_an_error(self):
         from selfcal_cli.errors import EstimationError
-        from selfcal_cli.pipelines.euclidean import EuclideanOptions, _check_plausible
+        from selfcal_cli.pipelines.euclidean import EuclideanOptions
+        from selfcal_cli.pipelines.euclidean.checks import check_plausible as _check_plausible
 
         _check_plausible(K_from_params(1500, 1520, 160, 150), 480, 360, EuclideanOptions())  # the cropped temple
         for bad in (K_from_params(30, 223, 175, 131), K_from_params(6.4, 5.0, 174, 134), K_from_params(-10, 900, 0, 0)):

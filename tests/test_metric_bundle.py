@@ -118,7 +118,7 @@ class TestMetricBA:
         rng = np.random.default_rng(10)
         truth = make_scene(rng, 8, 120, 0.0)
         res = run_metric_bundle_adjustment(perturb(rng, truth))
-        assert res.rms_px_initial > 5.0 and res.rms_px_final < 1e-9
+        assert res.rms_reprojection_error_px_initial > np.sqrt(2.0) * 5.0 and res.rms_reprojection_error_px < 1e-9
         np.testing.assert_allclose(res.scene.intrinsics.params, truth.intrinsics.params, rtol=1e-8)
         np.testing.assert_allclose(res.scene.intrinsics.K, truth.intrinsics.K, rtol=1e-8, atol=1e-8 * 900)
         sim = umeyama(res.scene.X, truth.X)
@@ -137,7 +137,7 @@ class TestMetricBA:
         p0[3 if model != "OPENCV" else 4:] = 0.0  # distortion starts at zero
         res = run_metric_bundle_adjustment(perturb(rng, truth, params0=p0), MetricBAOptions(max_iterations=200))
         np.testing.assert_allclose(res.scene.intrinsics.params, truth.intrinsics.params, rtol=1e-8, atol=1e-10)
-        assert res.rms_px_final < 1e-9
+        assert res.rms_reprojection_error_px < 1e-9
 
     def test_fixed_skew(self):
         rng = np.random.default_rng(12)
@@ -163,7 +163,7 @@ class TestMetricBA:
         # the two gauges reach the same K with the same (gauge-invariant) standard deviations
         np.testing.assert_allclose(damped.scene.intrinsics.params, fixed.scene.intrinsics.params, rtol=1e-7)
         np.testing.assert_allclose([damped.intrinsics_std[n] for n in names], std, rtol=1e-4)
-        assert damped.rms_px_final == pytest.approx(fixed.rms_px_final, rel=1e-9)
+        assert damped.rms_reprojection_error_px == pytest.approx(fixed.rms_reprojection_error_px, rel=1e-9)
 
     def test_std_matches_spread_over_trials(self):
         """z = (K − K_true)/std over independent noise draws has mean square ≈ 1."""
@@ -202,7 +202,7 @@ class TestLinearizedRefinement:
             truth, sq, as_full = self._square_then_full([850.0, 850.0, 500.0, 400.0, 0.0], seed)
             lin = linearized_refinement(as_full)
             full = run_metric_bundle_adjustment(as_full)
-            lr = (sq.rms_px_final**2 - full.rms_px_final**2) * 2 * full.num_observations / full.sigma_px**2
+            lr = (sq.rms_reprojection_error_px**2 - full.rms_reprojection_error_px**2) * full.num_observations / full.sigma_px**2
             score = lin.decrease / lin.sigma_px**2
             # asymptotically equal; at 1 px on 8 views the two differ by a few percent of one χ² unit
             assert score == pytest.approx(lr, abs=0.05 * max(lr, 1.0)), (score, lr)
@@ -270,7 +270,7 @@ class TestGroupsOfViews:
         rng = np.random.default_rng(31)
         truth, (a, _) = _two_groups(rng, 0.0)
         res = run_metric_bundle_adjustment(perturb(rng, truth))
-        assert res.rms_px_final < 1e-9
+        assert res.rms_reprojection_error_px < 1e-9
         np.testing.assert_allclose(res.scene.intrinsics.params, truth.intrinsics.params, rtol=1e-8)
         noisy, (a, _) = _two_groups(np.random.default_rng(32), 1.0)
         joint = run_metric_bundle_adjustment(noisy)

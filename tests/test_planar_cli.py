@@ -120,7 +120,7 @@ class TestDatabaseRun:
                 "calibration_std"][key] + 1.0
         for key in ("residuals", "iterations", "seconds", "warnings", "K_after_bundle", "stages"):
             assert key in report
-        assert report["residuals"]["rms_px"] == pytest.approx(0.5 * np.sqrt(2), rel=0.25)
+        assert report["rms_reprojection_error_px"] == pytest.approx(0.5 * np.sqrt(2), rel=0.25)
 
     def test_summary_and_quiet(self, database_run, tmp_path):
         root, db, *_ = database_run

@@ -294,8 +294,7 @@ class TestNoisy:
     def test_single_scene_within_predicted_band(self):
         """1 px noise on 20 views: |df/f| within 5 predicted standard deviations, the prediction
         from the chi-square scaled covariance of (12)."""
-        from selfcal_cli.planar.inputs import input_from_correspondences
-        from selfcal_cli.planar.pipeline import PlanarOptions, run_planar
+        from selfcal_cli.pipelines.planar import PlanarOptions, input_from_correspondences, run_planar
 
         ps = make_planar_scene(PlanarSceneOptions(num_views=20, noise_px=1.0, point_radius=3.0),
                                rng=np.random.default_rng(21))

@@ -61,7 +61,7 @@ class TestHomographies:
         err = np.linalg.norm(_transfer(fit.H, ps.x[0]) - ps.x[1], axis=1)
         assert np.sqrt(np.mean(err**2)) < 0.6
         # 2-D transfer error: the noise of x2 (sqrt(2) sigma) and of x1 mapped by H (about as much).
-        assert fit.rms_px == pytest.approx(2.0, rel=0.3)
+        assert fit.rms_transfer_error_px == pytest.approx(2.0, rel=0.3)
 
     def test_noise_variance_scales_with_the_noise(self):
         base = make_planar_scene(PlanarSceneOptions(num_views=2, num_points=200, noise_px=0.0),

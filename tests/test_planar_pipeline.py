@@ -9,8 +9,8 @@ from conftest import SHARED_DATA
 from selfcal_cli.errors import DegenerateConfigurationError, InputError, NotEnoughViewsError
 from selfcal_cli.planar.bundle import PlaneBundleOptions, PlaneBundleState, bundle_adjust_plane
 from selfcal_cli.planar.cost import q_from_K
-from selfcal_cli.planar.inputs import input_from_correspondences, read_zhang_views
-from selfcal_cli.planar.pipeline import PlanarOptions, run_planar
+from selfcal_cli.io.zhang import read_zhang_views
+from selfcal_cli.pipelines.planar import PlanarOptions, input_from_correspondences, run_planar
 from selfcal_cli.simulate.planar import PlanarSceneOptions, make_planar_scene
 
 ZHANG = SHARED_DATA / "zhang_planar"
@@ -43,7 +43,7 @@ class TestNoiseFree:
         for key in ("fx", "fy", "cx", "cy"):
             assert r.report["K_before_bundle"][key] == pytest.approx(truth[key], rel=1e-8, abs=1e-6)
             assert r.report["calibration"][key] == pytest.approx(truth[key], rel=1e-8, abs=1e-6)
-        assert r.report["residuals"]["rms_px"] < 1e-6
+        assert r.report["rms_reprojection_error_px"] < 1e-6
         assert np.abs(r.scene.X[:, 2]).max() == 0.0
 
     def test_poses_and_plane_match_the_truth_up_to_a_plane_similarity(self):
@@ -113,7 +113,7 @@ class TestZhang:
             assert abs(before[key] / ZHANG_K[key] - 1) < 0.02
             assert abs(after[key] / ZHANG_K[key] - 1) < 0.01
         assert r.report["distortion"]["k1"] == pytest.approx(-0.2286, abs=0.02)
-        assert r.report["residuals"]["rms_px"] < 0.25
+        assert r.report["rms_reprojection_error_px"] < 0.25
         # The principal point is within 3 of its predicted standard deviations of Zhang's.
         for key in ("cx", "cy"):
             assert abs(after[key] - ZHANG_K[key]) < 3 * r.report["calibration_std"][key]

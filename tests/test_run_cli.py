@@ -258,7 +258,7 @@ def test_temple_first_16_views_every_group_calibrated(tmp_path, colmap_binary):
     report = json.loads((tmp_path / "p" / "report.json").read_text())
     assert report["num_registered_images"] == 16 and report["num_models"] == 3
     groups = report["calibration_report"]["components"]
-    assert sorted(g["num_images"] for g in groups) == [4, 5, 7] and all(g["rms_px"] < 0.3 for g in groups)
+    assert sorted(g["num_images"] for g in groups) == [4, 5, 7] and all(g["rms_reprojection_error_px"] < np.sqrt(2.0) * 0.3 for g in groups)
     c = report["calibration"]
     assert abs(c["fx"] / TEMPLE_K[0, 0] - 1) < 0.02 and abs(c["fy"] / TEMPLE_K[1, 1] - 1) < 0.02, c
     seen = set()

@@ -35,7 +35,7 @@ def test_house_end_to_end(vgg_house_dir, tmp_path):
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert report["num_registered_images"] == 10
     assert report["num_points"] > 600
-    assert report["stages"]["final_ba"]["rms_px"] < 1.0  # corners are integer-ish Harris positions
+    assert report["stages"]["final_ba"]["rms_reprojection_error_px"] < np.sqrt(2.0)  # 1 px per coordinate: integer-ish Harris corners
     assert report["square_pixels_assumed"] is True
     assert any("share one axis" in w for w in report["warnings"])
     rec = pycolmap.Reconstruction(str(tmp_path / "out" / "sparse" / "0"))

@@ -31,7 +31,8 @@ from .run import run_options
 SUMMARY_NAME = "selfcal_summary"
 DEFAULT_PROJECTS = "selfcal_projects"
 CSV_COLUMNS = ("dataset", "status", "error", "scene", "decision_source", "camera_model", "fx", "fy", "cx", "cy",
-               "skew", "fx_std", "fy_std", "cx_std", "cy_std", "skew_std", "rms_px", "num_images",
+               "skew", "fx_std", "fy_std", "cx_std", "cy_std", "skew_std", "rms_reprojection_error_px",
+               "mean_reprojection_error_px", "num_images",
                "num_registered_images", "num_points", "num_warnings", "warnings", "seconds", "image_dir",
                "project_dir")
 
@@ -101,7 +102,8 @@ def summary_row(dataset: Dataset, outcome: dict) -> dict:
         c, s = report["calibration"], report.get("calibration_std", {})
         row.update(scene=report["scene_type"]["pipeline_used"], decision_source=report["scene_type"]["source"],
                    decision_reason=report["scene_type"]["reason"], camera_model=report["camera_model"],
-                   rms_px=report["rms_px"], num_images=report["num_images"],
+                   rms_reprojection_error_px=report["rms_reprojection_error_px"],
+                   mean_reprojection_error_px=report["mean_reprojection_error_px"], num_images=report["num_images"],
                    num_registered_images=report["num_registered_images"], num_points=report["num_points"],
                    warnings=report["warnings"], num_warnings=len(report["warnings"]),
                    K=[[c["fx"], c["skew"], c["cx"]], [0.0, c["fy"], c["cy"]], [0.0, 0.0, 1.0]])
@@ -157,7 +159,7 @@ def batch(ctx, root, jobs, projects, timeout, matcher, max_image_size, camera_mo
 
     Carries on after a failure; datasets whose project has a report.json
     are skipped unless --overwrite. Writes ROOT/selfcal_summary.csv and
-    .json: each dataset's K, standard deviations, RMS, scene decision,
+    .json: each dataset's K, standard deviations, reprojection errors, scene decision,
     warnings, seconds and status or error. Exits 1 when a dataset failed.
     """
     from ..errors import InputError

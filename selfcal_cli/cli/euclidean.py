@@ -28,8 +28,10 @@ def summary_lines(report: dict) -> list[str]:
             "full 5-parameter K: " + " ".join(f"{k} {v:.1f} ± {s5.get(k, 0.0):.1f}" for k, v in
                                               zip(("fx", "fy", "cx", "cy", "skew"), (K5[0, 0], K5[1, 1], K5[0, 2], K5[1, 2], K5[0, 1])))
         )
-    rms = {k: v.get("rms_px") for k, v in report["stages"].items() if "rms_px" in v}
-    lines.append("rms reprojection error (px): " + ", ".join(f"{k} {v:.3f}" for k, v in rms.items()))
+    rms = {k: v["rms_reprojection_error_px"] for k, v in report["stages"].items() if "rms_reprojection_error_px" in v}
+    lines.append("rms reprojection error (px per image point): " + ", ".join(f"{k} {v:.3f}" for k, v in rms.items()))
+    if report.get("mean_reprojection_error_px") is not None:
+        lines.append(f"mean reprojection error of sparse/0 (COLMAP's figure): {report['mean_reprojection_error_px']:.3f} px")
     for w in report["warnings"]:
         lines.append(f"warning: {w}")
     return lines
@@ -55,39 +57,16 @@ def euclidean(ctx, database, output, image_path, camera_model, seed, overwrite, 
     final bundle adjustment with one shared camera. The database is never
     modified.
     """
-    from ..io.output import check_output_available
-    from ..pipelines.euclidean import EuclideanOptions, run_euclidean
+    from ..pipelines.euclidean import EuclideanOptions, run_euclidean_project
 
-    check_output_available(output, overwrite=overwrite)  # fail before the work, not after it
-    rng = np.random.default_rng(seed)
     progress = StageProgress(progress_enabled(ctx))
     try:
-        outcome = run_euclidean(database, EuclideanOptions(camera_model=camera_model), rng=rng, progress=progress)
+        outcome = run_euclidean_project(database, output, EuclideanOptions(camera_model=camera_model),
+                                        rng=np.random.default_rng(seed), seed=seed, image_path=image_path, text=text,
+                                        overwrite=overwrite, progress=progress)
     finally:
         progress.close()
-    report = outcome.report
-    report["seed"] = seed
-    write_outputs(output, outcome.scene, report, database=outcome.database, image_path=image_path,
-                  text=text, overwrite=overwrite)
-    for line in summary_lines(report):
+    for line in summary_lines(outcome.report):
         echo(ctx, line)
-    models = sorted((output / "sparse").iterdir(), key=lambda p: int(p.name))
-    echo(ctx, f"wrote {', '.join(str(m) for m in models)}, {output / 'points.ply'}, {output / 'report.json'}")
-
-
-def write_outputs(output: Path, scene, report: dict, *, database, image_path, text: bool, overwrite: bool) -> None:
-    """sparse/0, points.ply and report.json, staged in a temporary folder then renamed."""
-    from ..io.model import write_models
-    from ..io.output import staged_output_dir
-    from ..io.ply import sample_colors, write_ply
-    from ..io.report import write_report
-
-    with staged_output_dir(output, overwrite=overwrite) as tmp:
-        # One model per group of views (sparse/0 the largest); the point cloud is sparse/0's.
-        scene = write_models(scene, tmp / "sparse", text=text, database=database)[0]
-        colors = None
-        if image_path is not None:
-            colors, color_warnings = sample_colors(image_path, scene)
-            report["warnings"] += color_warnings
-        write_ply(tmp / "points.ply", scene.X, colors)
-        write_report(tmp / "report.json", report)
+    models = ", ".join(str(output / folder) for folder in outcome.written.folders)
+    echo(ctx, f"wrote {models}, {output / 'points.ply'}, {output / 'report.json'}")

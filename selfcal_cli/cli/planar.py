@@ -37,7 +37,7 @@ def _parse_pattern(ctx, param, value):
 def summary_lines(report: dict) -> list[str]:
     c, s = report["calibration"], report["calibration_std"]
     before = report["K_before_bundle"]
-    lines = [f"{report['num_views']} views of the plane, {report['num_points']} points, free: "
+    lines = [f"{report['num_registered_images']} views of the plane, {report['num_points']} points, free: "
              f"{','.join(report['free_parameters'])}" + (" (default for this many views)"
                                                         if report["free_parameters_default"] else ""),
              f"calibration (COLMAP pixels, {report['camera_model']}):"]
@@ -46,7 +46,9 @@ def summary_lines(report: dict) -> list[str]:
                      f"{before[key]:.3f})")
     if report["distortion"]:
         lines.append("  distortion: " + ", ".join(f"{k} {v:.5f}" for k, v in report["distortion"].items()))
-    lines.append(f"rms reprojection error {report['residuals']['rms_px']:.3f} px")
+    lines.append(f"rms reprojection error {report['rms_reprojection_error_px']:.3f} px per image point"
+                 + (f"; mean (COLMAP's figure) {report['mean_reprojection_error_px']:.3f} px"
+                    if report.get("mean_reprojection_error_px") is not None else ""))
     lines += [f"warning: {w}" for w in report["warnings"]]
     return lines
 
@@ -87,7 +89,7 @@ def planar(ctx, database, images, output, free, corners, pattern, camera_model, 
     never modified.
     """
     from ..io.output import check_output_available
-    from ..planar.pipeline import PlanarOptions, run_planar
+    from ..pipelines.planar import PlanarOptions, input_from_database, input_from_images, run_planar_project
 
     if (database is None) == (images is None):
         raise click.UsageError("give exactly one of --database DB or --images DIR")
@@ -95,41 +97,20 @@ def planar(ctx, database, images, output, free, corners, pattern, camera_model, 
         raise click.UsageError("--corners needs --images")
     if corners == "chessboard" and pattern is None:
         raise click.UsageError("--corners chessboard needs --pattern COLSxROWS (inner corners, e.g. 9x6)")
-    check_output_available(output, overwrite=overwrite)
+    check_output_available(output, overwrite=overwrite)  # fail before reading the images
     rng = np.random.default_rng(seed)
     options = PlanarOptions(free=free, camera_model=camera_model, bundle=not no_bundle, weighting=weighting,
                             homography_distortion=lens_distortion)
     progress = StageProgress(progress_enabled(ctx))
     try:
         if database is not None:
-            from ..planar.inputs import input_from_database
-
             inp = input_from_database(database, nominal_focal=nominal_focal)
         else:
-            from ..planar.features import input_from_images
-
             inp = input_from_images(images, corners=corners, pattern=pattern, nominal_focal=nominal_focal, rng=rng,
                                     progress=progress)
     finally:
         progress.close()
-    result = run_planar(inp, options, rng=rng)
-    report = result.report
-    report["seed"] = seed
-    _write_outputs(output, result, inp, text=text, overwrite=overwrite)
-    for line in summary_lines(report):
+    result = run_planar_project(inp, output, options, rng=rng, seed=seed, text=text, overwrite=overwrite)
+    for line in summary_lines(result.report):
         echo(ctx, line)
     echo(ctx, f"wrote {output / 'sparse' / '0'}, {output / 'points.ply'}, {output / 'report.json'}")
-
-
-def _write_outputs(output: Path, result, inp, *, text: bool, overwrite: bool) -> None:
-    """sparse/0, points.ply and report.json, staged in a temporary folder then renamed."""
-    from ..io.model import write_model
-    from ..io.output import staged_output_dir
-    from ..io.ply import write_ply
-    from ..io.report import write_report
-
-    with staged_output_dir(output, overwrite=overwrite) as tmp:
-        write_model(result.scene, tmp / "sparse" / "0", text=text,
-                    database=inp.contents if inp.linked_database else None)
-        write_ply(tmp / "points.ply", result.scene.X, result.scene.colors)
-        write_report(tmp / "report.json", result.report)

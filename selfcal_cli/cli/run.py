@@ -57,7 +57,8 @@ def summary_lines(report: dict) -> list[str]:
         f"({report['features']['matcher']} matching)",
         f"scene: {st['pipeline_used']} ({st['source']}: {st['reason']})",
         f"registered {report['num_registered_images']} images, {report['num_points']} points, "
-        f"rms {report['rms_px']:.3f} px"
+        f"rms reprojection error {report['rms_reprojection_error_px']:.3f} px per image point, mean (COLMAP's figure, "
+        f"sparse/0) {report['mean_reprojection_error_px']:.3f} px"
         + (f", in {report['num_models']} separate models (sparse/0 the largest)" if report.get("num_models", 1) > 1 else ""),
         f"calibration (COLMAP pixels, {report['camera_model']}):",
     ]
@@ -105,7 +106,6 @@ def run(ctx, image_dir, project_dir, matcher, max_image_size, camera_model, scen
         progress.close()
     for line in summary_lines(outcome.report):
         echo(ctx, line)
-    models = sorted((project_dir / "sparse").iterdir(), key=lambda p: int(p.name)) if (project_dir / "sparse").is_dir() else []
-    written = [name for name in ("database.db", *(f"sparse/{m.name}" for m in models), "points.ply", "report.json",
-                                 "preview.png") if (project_dir / name).exists()]
+    written = [name for name in ("database.db", *outcome.written.folders, "points.ply", "report.json", "preview.png")
+               if (project_dir / name).exists()]
     echo(ctx, f"wrote {project_dir}: " + ", ".join(written))

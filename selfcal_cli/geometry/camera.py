@@ -114,3 +114,17 @@ def max_triangulation_angle_deg(R: np.ndarray, t: np.ndarray, X: np.ndarray, vie
     largest = np.zeros(len(X))
     np.maximum.at(largest, point, deviation)
     return np.degrees(np.minimum(2.0 * largest, np.pi))
+
+
+def rms_reprojection_error_px(residuals: np.ndarray) -> float:
+    """selfcal's one RMS reprojection error: sqrt of the mean over observations of the squared 2-D error norm.
+
+    ``residuals`` (M,2) are predicted minus observed pixels; NaN when M = 0.
+    This is the RMS *per image point* (a per-coordinate RMS would be this
+    over sqrt(2)); every ``rms_reprojection_error_px`` in selfcal's reports is this figure.
+
+    >>> rms_reprojection_error_px(np.array([[3.0, 4.0], [0.0, 0.0]]))
+    3.5355339059327378
+    """
+    r = np.asarray(residuals, dtype=float).reshape(-1, 2)
+    return float(np.sqrt(np.mean(np.sum(r * r, axis=1)))) if len(r) else float("nan")

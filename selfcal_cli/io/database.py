@@ -41,6 +41,8 @@ TWO_VIEW_CONFIGS = {
 }
 
 REQUIRED_TABLES = ("cameras", "images", "keypoints", "two_view_geometries")
+# COLMAP's feature extractor guesses f = 1.2 max(w, h) without EXIF.
+DEFAULT_FOCAL_FACTOR = 1.2
 
 
 def pair_id_to_image_ids(pair_id: int) -> tuple[int, int]:
@@ -194,3 +196,36 @@ def _read_tables(conn: sqlite3.Connection, path: Path) -> DatabaseContents:
             )
         )
     return DatabaseContents(path=path, cameras=cameras, images=images, keypoints=keypoints, two_view_geometries=geometries)
+
+
+def contents_from_correspondences(
+    keypoints: list[np.ndarray], names: list[str], width: int, height: int, *,
+    pairs: list[tuple[int, int, np.ndarray]] | None = None, focal: float | None = None,
+) -> DatabaseContents:
+    """An in-memory database of views with keypoints (K_v,2) in COLMAP pixels (nothing is written).
+
+    One SIMPLE_PINHOLE camera (``focal``, default COLMAP's guess, centred).
+    ``pairs`` are (view1, view2, matches (M,2) keypoint indices); by default
+    every view is matched to every other by keypoint index (the same row is
+    the same point, as in Zhang's ``dataN.txt`` or chessboard corners).
+    """
+    if len(keypoints) != len(names):
+        raise ValueError(f"{len(keypoints)=} but expected {len(names)} (one array per name).")
+    f = focal or DEFAULT_FOCAL_FACTOR * max(width, height)
+    camera = CameraRecord(1, "SIMPLE_PINHOLE", int(width), int(height), np.array([f, width / 2.0, height / 2.0]), False)
+    images = {v + 1: ImageRecord(v + 1, name, 1) for v, name in enumerate(names)}
+    kps = {v + 1: np.asarray(k, float).reshape(-1, 2) for v, k in enumerate(keypoints)}
+    if pairs is None:
+        pairs = []
+        for i in range(len(keypoints)):
+            for j in range(i + 1, len(keypoints)):
+                n = min(len(kps[i + 1]), len(kps[j + 1]))
+                idx = np.arange(n)
+                pairs.append((i, j, np.column_stack([idx, idx])))
+    geometries = [
+        TwoViewGeometryRecord(image_id1=i + 1, image_id2=j + 1, matches=np.asarray(m, np.int64).reshape(-1, 2),
+                              config="PLANAR", F=None, H=None)
+        for i, j, m in pairs
+    ]
+    return DatabaseContents(path=Path("<memory>"), cameras={1: camera}, images=images, keypoints=kps,
+                            two_view_geometries=geometries)

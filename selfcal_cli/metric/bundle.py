@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import InputError
+from ..geometry.camera import rms_reprojection_error_px
 from ..geometry.rotation import rotation_from_axis_angle
 from ..optim.schur import BundleProblem, Linearization, SchurOptions, gauss_newton_step, solve_bundle
 from ..scene import Intrinsics, MetricScene, view_components
@@ -64,15 +65,16 @@ class MetricBAOptions:
 class MetricBAResult:
     """The refined scene and the stage's figures.
 
-    ``rms_px_*`` are RMS over the 2M image coordinates. ``intrinsics_std``
+    ``rms_reprojection_error_px*`` are RMS over the M image points (the
+    2-D error norm, :func:`selfcal_cli.geometry.camera.rms_reprojection_error_px`). ``intrinsics_std``
     maps each parameter name to its standard deviation from the covariance
     (0.0 for fixed parameters); ``sigma_px`` is the noise level the
     covariance is scaled by, √(cost / (2M − dof)).
     """
 
     scene: MetricScene
-    rms_px_initial: float
-    rms_px_final: float
+    rms_reprojection_error_px_initial: float
+    rms_reprojection_error_px: float
     iterations: int
     seconds: float
     termination: str
@@ -198,15 +200,14 @@ def run_metric_bundle_adjustment(
     refined = dataclasses.replace(scene, intrinsics=intr, R=R1, t=t1, X=X1)
     r0 = metric_residuals(scene.intrinsics, R, t, X, obs)
     r1 = metric_residuals(intr, R1, t1, X1, obs)
-    rms = lambda e: float(np.sqrt(np.mean(e**2))) if e.size else 0.0
     std: dict[str, float] = {}
     if res.covariance is not None:
         d = np.sqrt(np.maximum(np.diag(res.covariance)[6 * V:], 0.0))
         std = {n: float(s) for n, s in zip(names, d)}
     return MetricBAResult(
         scene=refined,
-        rms_px_initial=rms(r0),
-        rms_px_final=rms(r1),
+        rms_reprojection_error_px_initial=rms_reprojection_error_px(r0),
+        rms_reprojection_error_px=rms_reprojection_error_px(r1),
         iterations=res.iterations,
         seconds=res.seconds,
         termination=res.termination,

@@ -3,7 +3,7 @@
 Stages: features and matches (pycolmap, CPU) into ``PROJECT_DIR/database.db``
 -> scene type (planar or general, from the pairs' evidence) -> Hartley's
 pipeline (:func:`selfcal_cli.pipelines.euclidean.run_euclidean`) or Triggs'
-(:func:`selfcal_cli.planar.pipeline.run_planar`) on that database -> the
+(:func:`selfcal_cli.pipelines.planar.run_planar`) on that database -> the
 project: ``sparse/0``, ``points.ply`` coloured from the images, the
 database's camera set to the calibration (prior-focal flag on),
 ``report.json`` and ``preview.png``.
@@ -29,6 +29,9 @@ from ..features.extract_match import FeatureOptions, FeatureResult, list_image_f
 from ..io.database import DatabaseContents, read_database
 from ..io.output import check_output_available, staged_output_dir
 from ..scene import MetricScene
+from .camera_group import CameraGroup, choose_camera_group
+from .outputs import REPORT_NAME, WrittenModels, finish_report, write_model_outputs
+from .report import CONTRACT_KEYS
 from .scene_type import SceneTypeDecision, SceneTypeOptions, run_scene_type
 
 logger = logging.getLogger("selfcal")
@@ -55,6 +58,7 @@ class ProjectOutcome:
     project_dir: Path
     scene: MetricScene
     report: dict
+    written: WrittenModels | None = None
 
 
 def _check_paths(image_dir: Path, project_dir: Path, overwrite: bool) -> None:
@@ -65,61 +69,32 @@ def _check_paths(image_dir: Path, project_dir: Path, overwrite: bool) -> None:
     check_output_available(project_dir, overwrite=overwrite)
 
 
-def _largest_group(contents: DatabaseContents) -> tuple[int, int, list[int]]:
-    """(w, h, image ids) of the most common image size: the camera that is calibrated."""
-    sizes: dict[tuple[int, int], list[int]] = {}
-    for image in contents.images.values():
-        cam = contents.cameras[image.camera_id]
-        sizes.setdefault((cam.width, cam.height), []).append(image.image_id)
-    (w, h), ids = max(sizes.items(), key=lambda kv: (len(kv[1]), kv[0]))
-    return w, h, sorted(ids)
+def _calibrate(scene_type: str, database_path: Path, contents: DatabaseContents, options: RunOptions, *,
+               rng: np.random.Generator, progress: Progress | None) -> tuple[MetricScene, dict]:
+    """One of the two pipelines on the project database: (scene, its report).
 
-
-def _planar_input(contents: DatabaseContents, image_ids: list[int]):
-    """The planar pipeline's input for one size group of the project database (as ``input_from_database``)."""
-    from ..planar.homographies import Standardisation
-    from ..planar.inputs import PlanarInput, nominal_focal_of
-
-    keep = set(image_ids)
-    sub = DatabaseContents(
-        path=contents.path, cameras=contents.cameras, images={i: contents.images[i] for i in image_ids},
-        keypoints={i: k for i, k in contents.keypoints.items() if i in keep},
-        two_view_geometries=[g for g in contents.two_view_geometries if g.image_id1 in keep and g.image_id2 in keep],
-    )
-    camera = contents.cameras[contents.images[image_ids[0]].camera_id]
-    std = Standardisation(nominal_focal_of(camera), camera.width / 2.0, camera.height / 2.0)
-    return PlanarInput(contents=sub, standardisation=std, width=camera.width, height=camera.height,
-                       source="database", linked_database=True)
-
-
-def _calibrate(scene_type: str, database_path: Path, contents: DatabaseContents, image_ids: list[int],
-               options: RunOptions, *, rng: np.random.Generator, progress: Progress | None) -> tuple[MetricScene, dict]:
-    """One of the two pipelines on the project database: (scene, its report)."""
+    Both calibrate the camera group of :func:`~.camera_group.choose_camera_group`, as the scene-type decision did.
+    """
     if scene_type == "planar":
-        from ..planar.pipeline import PlanarOptions, run_planar
+        from .planar import PlanarOptions, input_from_contents, run_planar
 
-        result = run_planar(_planar_input(contents, image_ids), PlanarOptions(camera_model=options.camera_model), rng=rng)
-        report = result.report
-        report["rms_px"] = report["residuals"]["rms_px"]
-        report["num_registered_images"] = report["num_views"]
-        return result.scene, report
+        result = run_planar(input_from_contents(contents), PlanarOptions(camera_model=options.camera_model), rng=rng)
+        return result.scene, result.report
     from .euclidean import EuclideanOptions, run_euclidean
 
     model = EUCLIDEAN_AUTO_MODEL if options.camera_model == "auto" else options.camera_model
     outcome = run_euclidean(database_path, EuclideanOptions(camera_model=model), rng=rng, progress=progress)
-    report = outcome.report
-    report["rms_px"] = report["stages"]["final_ba"]["rms_px"]
-    return outcome.scene, report
+    return outcome.scene, outcome.report
 
 
 def _calibrate_with_fallback(decision: SceneTypeDecision, database_path: Path, contents: DatabaseContents,
-                             image_ids: list[int], options: RunOptions, warnings: list[str], *,
-                             rng: np.random.Generator, progress: Progress | None) -> tuple[str, MetricScene, dict]:
+                             options: RunOptions, warnings: list[str], *, rng: np.random.Generator,
+                             progress: Progress | None) -> tuple[str, MetricScene, dict]:
     """Run the decided pipeline; when the decision came from the evidence and the pipeline finds the
     scene degenerate for it (a plane for Hartley, no plane for Triggs), run the other one."""
     first = decision.scene
     try:
-        return (first, *_calibrate(first, database_path, contents, image_ids, options, rng=rng, progress=progress))
+        return (first, *_calibrate(first, database_path, contents, options, rng=rng, progress=progress))
     except DegenerateConfigurationError as exc:
         if decision.source == "override":
             raise
@@ -129,11 +104,42 @@ def _calibrate_with_fallback(decision: SceneTypeDecision, database_path: Path, c
         message = f"the {first} pipeline found the scene degenerate ({exc}); used the {other} pipeline instead"
         logger.info(message)
         warnings.append(message)
-        return (other, *_calibrate(other, database_path, contents, image_ids, options, rng=rng, progress=progress))
+        return (other, *_calibrate(other, database_path, contents, options, rng=rng, progress=progress))
 
 
 def _stage_seconds(report: dict) -> dict:
     return {name: stage.get("seconds") for name, stage in report.get("stages", {}).items() if isinstance(stage, dict)}
+
+
+def _features(image_dir: Path, database_path: Path, options: RunOptions, *, rng: np.random.Generator,
+              progress: Progress | None) -> tuple[FeatureResult, DatabaseContents, CameraGroup]:
+    """SIFT features and verified matches into ``database_path``; the database read back and its camera group."""
+    features = run_features(image_dir, database_path, options.features, rng=rng, progress=progress)
+    contents = read_database(database_path)
+    if contents.num_verified_pairs == 0:
+        raise NotEnoughViewsError(
+            f"no two images of {image_dir} matched ({features.num_images} images, {features.num_keypoints} SIFT "
+            f"features, {features.num_pairs_matched} pairs with raw matches, none verified); the images must "
+            "overlap")
+    return features, contents, choose_camera_group(contents)
+
+
+def _run_report(inner: dict, *, image_dir: Path, project_dir: Path, decision: SceneTypeDecision, used: str,
+                features: FeatureResult, updated: list[int], stages: dict, warnings: list[str],
+                options: RunOptions) -> dict:
+    """``report.json`` of the project: the contract keys (of the pipeline that ran), then run's own."""
+    report = {key: inner.get(key) for key in CONTRACT_KEYS}
+    report.update(command="run", stages=stages, warnings=list(dict.fromkeys(warnings)), seed=options.seed)
+    report.update({
+        "image_dir": str(image_dir.resolve()),
+        "project_dir": str(project_dir.resolve()),
+        "scene_type": {**decision.report(), "pipeline_used": used},
+        "num_images": features.num_images,
+        "database_cameras_calibrated": updated,
+        "features": features.report(),
+        "calibration_report": inner,
+    })
+    return report
 
 
 def run_project(image_dir: str | Path, project_dir: str | Path, options: RunOptions = RunOptions(), *,
@@ -150,8 +156,6 @@ def run_project(image_dir: str | Path, project_dir: str | Path, options: RunOpti
     DegenerateConfigurationError
         The camera only rotated, or the chosen pipeline finds the scene degenerate.
     """
-    from ..io.model import write_models
-    from ..io.ply import sample_colors, write_ply
     from ..io.project_db import write_calibrated_cameras
     from ..io.report import write_report
     from ..render.preview import render_preview
@@ -164,86 +168,50 @@ def run_project(image_dir: str | Path, project_dir: str | Path, options: RunOpti
     if len(files) < 3:
         raise NotEnoughViewsError(f"{image_dir} has {len(files)} image(s); self-calibration needs at least 3 views")
     _check_paths(image_dir, project_dir, options.overwrite)
-    warnings: list[str] = []
     with staged_output_dir(project_dir, overwrite=options.overwrite) as tmp:
         database_path = tmp / "database.db"
-        features: FeatureResult = run_features(image_dir, database_path, options.features, rng=rng, progress=progress)
-        warnings += features.warnings
-        contents = read_database(database_path)
-        if contents.num_verified_pairs == 0:
-            raise NotEnoughViewsError(
-                f"no two images of {image_dir} matched ({features.num_images} images, {features.num_keypoints} SIFT "
-                f"features, {features.num_pairs_matched} pairs with raw matches, none verified); the images must "
-                "overlap")
-        width, height, image_ids = _largest_group(contents)
-        if len(features.groups) > 1:
-            others = sum(len(g.names) for g in features.groups[1:])
-            warnings.append(f"{others} images of other sizes have their own cameras in database.db but were not "
-                            f"calibrated; selfcal calibrates the {width}x{height} camera")
-        decision = run_scene_type(contents, options.scene, rng=rng, image_ids=image_ids)
+        features, contents, group = _features(image_dir, database_path, options, rng=rng, progress=progress)
+        warnings = list(features.warnings) + group.warnings
+        decision = run_scene_type(contents, options.scene, rng=rng, image_ids=list(group.image_ids))
         logger.info("scene type: %s (%s)", decision.scene, decision.reason)
         if decision.scene == "rotation":
             raise DegenerateConfigurationError(f"pure rotation: {decision.reason}")
         t_cal = time.perf_counter()
-        used, scene, inner = _calibrate_with_fallback(decision, database_path, contents, image_ids, options, warnings,
+        used, scene, inner = _calibrate_with_fallback(decision, database_path, contents, options, warnings,
                                                       rng=rng, progress=progress)
         calibration_seconds = time.perf_counter() - t_cal
         warnings += inner.get("warnings", [])
+        inner["seed"] = options.seed
 
         t_out = time.perf_counter()
-        colors, color_warnings = sample_colors(image_dir, scene)
-        warnings += color_warnings
-        scene = MetricScene(scene.intrinsics, scene.R, scene.t, scene.X, scene.observations, scene.image_ids,
-                            scene.image_names, colors)
-        camera_ids = [contents.images[int(i)].camera_id for i in scene.image_ids]
-        updated = write_calibrated_cameras(database_path, camera_ids, scene.intrinsics)
+        updated = write_calibrated_cameras(database_path, [contents.images[int(i)].camera_id for i in scene.image_ids],
+                                           scene.intrinsics)
         # One model per group of views (sparse/0 the largest); the point cloud and preview are sparse/0's.
-        num_points = int(len(scene.X))
-        models = write_models(scene, tmp / "sparse", text=options.text, database=contents)
-        scene = models[0]
-        write_ply(tmp / "points.ply", scene.X, scene.colors)
+        written = write_model_outputs(tmp, scene, database=contents, text=options.text, image_path=image_dir)
+        inner["num_models"], inner["mean_reprojection_error_px"] = len(written.scenes), written.mean_reprojection_error_px
         outputs_seconds = time.perf_counter() - t_out
 
-        preview = None
+        scene0, preview = written.scenes[0], None
         if options.preview:
-            preview = render_preview(scene.X, scene.colors, scene.R, scene.t, scene.intrinsics.K,
-                                     (scene.intrinsics.width, scene.intrinsics.height), tmp / "preview.png",
+            preview = render_preview(scene0.X, scene0.colors, scene0.R, scene0.t, scene0.intrinsics.K,
+                                     (scene0.intrinsics.width, scene0.intrinsics.height), tmp / "preview.png",
                                      size=options.preview_size, timeout=options.preview_timeout_s)
             if preview.warning:
                 warnings.append(preview.warning)
 
-        report = {
-            "command": "run",
-            "image_dir": str(image_dir.resolve()),
-            "project_dir": str(project_dir.resolve()),
-            "scene_type": {**decision.report(), "pipeline_used": used},
-            "method": inner.get("method"),
-            "image_size": [width, height],
-            "camera_model": inner["camera_model"],
-            "calibration": inner["calibration"],
-            "calibration_std": inner["calibration_std"],
-            "rms_px": inner["rms_px"],
-            "num_images": features.num_images,
-            "num_registered_images": inner["num_registered_images"],
-            "num_points": num_points,
-            "num_models": len(models),
-            "database_cameras_calibrated": updated,
-            "features": features.report(),
-            "stages": {
-                "scan": {"seconds": features.scan_seconds},
-                "feature_extraction": {"seconds": features.extraction_seconds,
-                                       "num_keypoints": features.num_keypoints},
-                "matching": {"seconds": features.matching_seconds, "matcher": features.matcher,
-                             "num_verified_pairs": features.num_verified_pairs},
-                "scene_type": {"seconds": decision.seconds},
-                "calibration": {"seconds": calibration_seconds, "pipeline": used, "stages": _stage_seconds(inner)},
-                "outputs": {"seconds": outputs_seconds},
-                "preview": {"seconds": preview.seconds if preview else 0.0, "written": bool(preview and preview.path)},
-            },
-            "calibration_report": inner,
-            "warnings": list(dict.fromkeys(warnings)),
-            "seed": options.seed,
+        stages = {
+            "scan": {"seconds": features.scan_seconds},
+            "feature_extraction": {"seconds": features.extraction_seconds, "num_keypoints": features.num_keypoints},
+            "matching": {"seconds": features.matching_seconds, "matcher": features.matcher,
+                         "num_verified_pairs": features.num_verified_pairs},
+            "scene_type": {"seconds": decision.seconds},
+            "calibration": {"seconds": calibration_seconds, "pipeline": used, "stages": _stage_seconds(inner)},
+            "outputs": {"seconds": outputs_seconds},
+            "preview": {"seconds": preview.seconds if preview else 0.0, "written": bool(preview and preview.path)},
         }
+        report = _run_report(inner, image_dir=image_dir, project_dir=project_dir, decision=decision, used=used,
+                             features=features, updated=updated, stages=stages, warnings=warnings, options=options)
+        finish_report(report, written)
         report["seconds"] = time.perf_counter() - t0
-        write_report(tmp / "report.json", report)
-    return ProjectOutcome(project_dir=project_dir, scene=scene, report=report)
+        write_report(tmp / REPORT_NAME, report)
+    return ProjectOutcome(project_dir=project_dir, scene=scene0, report=report, written=written)

@@ -1,4 +1,7 @@
-"""Triggs' autocalibration from planar scenes (ECCV 1998) and its final bundle adjustment.
+"""Triggs' autocalibration from planar scenes (ECCV 1998) and its final bundle adjustment: the algorithms.
+
+Pure numpy/scipy/OpenCV estimation, no I/O: the pipeline that reads the
+views and runs these stages is :mod:`selfcal_cli.pipelines.planar`.
 
 Notation: Triggs' calibration ``K = [[f, f s, u0], [0, f a, v0], [0, 0, 1]]``
 in standardised units (pixels centred on the image and divided by a nominal
@@ -14,13 +17,11 @@ Public names:
   ``plane_normals_from_homography``, ``PlanarRelativeOrientation``
 - ``initialisation``: ``focal_search``, ``calibrate_with_search``, ``InitialisationOptions``
 - ``homographies``: ``Standardisation``, ``fit_homography``, ``HomographyOptions``,
-  ``refine_homography_sampson``, ``standardised_key_homographies``
+  ``refine_homography_sampson``, ``standardised_key_homographies``, ``choose_key_view``
+- ``distortion``: ``fit_homographies_with_distortion``, ``undistort``, ``colmap_distortion_from_undistortion``
+- ``camera_model``: ``resolve_camera_model``, ``pixel_calibration``, ``pixel_calibration_std``, ``colmap_intrinsics``
 - ``structure``: ``plane_to_key``, ``poses_from_homographies``, ``plane_points_from_observations``
 - ``bundle``: ``bundle_adjust_plane``, ``PlaneBundleState``, ``PlaneBundleOptions``
-- ``inputs`` / ``features``: ``PlanarInput``, ``input_from_database``,
-  ``input_from_correspondences``, ``read_zhang_views``, ``input_from_images``
-- ``pipeline``: ``run_planar``, ``PlanarOptions``, ``PlanarResult`` and the stages
-  ``run_homographies``, ``run_autocalibration``, ``run_plane_bundle``
 """
 
 from .autocalibration import (AutocalibrationFit, AutocalibrationOptions, autocalibrate, default_free_parameters,

@@ -79,11 +79,11 @@ class HomographyOptions:
 
 @dataclass(frozen=True)
 class HomographyFit:
-    """H (3,3) from x1 to x2 in pixels, inliers (N,) bool, rms transfer error (px) of the inliers."""
+    """H (3,3) from x1 to x2 in pixels, inliers (N,) bool, RMS transfer error |H x1 - x2| (px) of the inliers."""
 
     H: np.ndarray
     inliers: np.ndarray
-    rms_px: float
+    rms_transfer_error_px: float
 
     @property
     def support(self) -> float:
@@ -180,7 +180,7 @@ def fit_homography(x1: np.ndarray, x2: np.ndarray, options: HomographyOptions, *
     H = H / np.linalg.norm(H)
     err = np.linalg.norm(_transfer(H, x1[inliers]) - x2[inliers], axis=1)
     rms = float(np.sqrt(np.mean(err**2))) if len(err) else float("inf")
-    return HomographyFit(H=H, inliers=inliers, rms_px=rms)
+    return HomographyFit(H=H, inliers=inliers, rms_transfer_error_px=rms)
 
 
 def homography_noise_variance(H: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> float:

@@ -1,4 +1,4 @@
-"""Correspondences from an image folder: SIFT matches or chessboard corners.
+"""Correspondences between images of a plane: OpenCV SIFT matches or chessboard corners.
 
 SIFT (OpenCV) keypoints are matched between every pair (ratio test, mutual
 nearest neighbours) and verified like COLMAP's matcher: a MAGSAC homography,
@@ -7,7 +7,9 @@ that a non-planar scene is detected later by its poor homography support).
 Chessboard corners (``--corners chessboard``) are used only as
 correspondences between views: the known square layout is not used (that
 would be ordinary calibration). OpenCV returns pixel centres at (0, 0);
-keypoints here are in COLMAP's convention, ``x + 0.5``.
+keypoints here are in COLMAP's convention, ``x + 0.5``. The planar
+pipeline (:mod:`selfcal_cli.pipelines.planar.inputs`) chooses the images
+and turns these correspondences into its input.
 """
 
 from __future__ import annotations
@@ -21,38 +23,22 @@ import numpy as np
 
 from ..errors import InputError, NotEnoughViewsError
 from ..io.database import TwoViewGeometryRecord
-from .homographies import HomographyOptions, Standardisation, fit_homography
-from .inputs import DEFAULT_FOCAL_FACTOR, PlanarInput, contents_from_correspondences
+from ..planar.homographies import HomographyOptions, Standardisation, fit_homography
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".webp")
+__all__ = ["SiftMatchOptions", "ImageCorrespondences", "read_images", "sift_correspondences",
+           "chessboard_correspondences"]
+
 Progress = Callable[[str, int, int], None]
 
 
 @dataclass(frozen=True, kw_only=True)
-class FeatureOptions:
-    """SIFT extraction and matching."""
+class SiftMatchOptions:
+    """SIFT extraction and matching between the images of a plane."""
 
     max_features: int = 2000
     ratio: float = 0.8  # Lowe's ratio test
     min_matches: int = 15  # verified matches a pair needs to be kept
     min_plane_ratio: float = 0.6  # H inliers / matches above which a pair counts as planar
-
-
-def list_images(folder: str | Path) -> list[Path]:
-    """Image files of ``folder`` (sorted by name).
-
-    Raises
-    ------
-    InputError
-        The folder does not exist or holds no image files.
-    """
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise InputError(f"image folder not found: {folder}")
-    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
-    if not files:
-        raise InputError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {folder}")
-    return files
 
 
 def read_images(files: list[Path]) -> tuple[list[tuple[str, np.ndarray]], list[str]]:
@@ -65,14 +51,6 @@ def read_images(files: list[Path]) -> tuple[list[tuple[str, np.ndarray]], list[s
             continue
         images.append((f.name, bgr))
     return images, warnings
-
-
-def _sizes_agree(images: list[tuple[str, np.ndarray]], folder: Path) -> tuple[int, int]:
-    sizes = {(img.shape[1], img.shape[0]) for _, img in images}
-    if len(sizes) != 1:
-        raise InputError(f"the images in {folder} have {len(sizes)} sizes {sorted(sizes)}; planar autocalibration "
-                         "assumes one camera with constant intrinsics")
-    return sizes.pop()
 
 
 def _colors(bgr: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -95,7 +73,7 @@ def _match(d1: np.ndarray, d2: np.ndarray, ratio: float) -> np.ndarray:
     return np.array(pairs, np.int64).reshape(-1, 2)
 
 
-def _verify(x1, x2, matches, options: FeatureOptions, homography: HomographyOptions, std, rng):
+def _verify(x1, x2, matches, options: SiftMatchOptions, homography: HomographyOptions, std, rng):
     """Inlier matches of a pair: H's if one plane explains them, else F's."""
     if len(matches) < options.min_matches:
         return None
@@ -109,34 +87,36 @@ def _verify(x1, x2, matches, options: FeatureOptions, homography: HomographyOpti
     return matches[mask.ravel().astype(bool)], "UNCALIBRATED", None
 
 
-def input_from_images(
-    folder: str | Path, *, corners: str | None = None, pattern: tuple[int, int] | None = None,
-    nominal_focal: float | None = None, options: FeatureOptions = FeatureOptions(),
-    homography: HomographyOptions = HomographyOptions(), rng: np.random.Generator,
-    progress: Progress | None = None,
-) -> PlanarInput:
-    """Views and correspondences of the images in ``folder`` (never modified).
+@dataclass(frozen=True)
+class ImageCorrespondences:
+    """Keypoints (K_v,2, COLMAP pixels) of each image, their verified pairs and colours.
+
+    ``geometries`` None: row k of every view is the same plane point (chessboard
+    corners); ``colors`` maps image number v + 1 to the RGB (K_v,3) of its keypoints.
+    """
+
+    names: list[str]
+    keypoints: list[np.ndarray]
+    geometries: list[TwoViewGeometryRecord] | None
+    colors: dict[int, np.ndarray]
+    warnings: tuple[str, ...] = ()
+
+
+def sift_correspondences(images: list[tuple[str, np.ndarray]], std: Standardisation, *, where: str | Path,
+                         options: SiftMatchOptions = SiftMatchOptions(),
+                         homography: HomographyOptions = HomographyOptions(), rng: np.random.Generator,
+                         progress: Progress | None = None) -> ImageCorrespondences:
+    """SIFT keypoints of every image and the verified matches of every pair.
+
+    ``std`` is the nominal calibration; ``where`` names the images' folder in the errors.
 
     Raises
     ------
-    InputError
-        No readable images, images of several sizes, chessboard not found.
     NotEnoughViewsError
-        Fewer than 3 usable images.
+        Fewer than 3 images, or no pair with ``options.min_matches`` verified matches.
     """
-    folder = Path(folder)
-    images, warnings = read_images(list_images(folder))
-    if not images:
-        raise InputError(f"none of the images in {folder} could be read")
-    width, height = _sizes_agree(images, folder)
-    f = nominal_focal or DEFAULT_FOCAL_FACTOR * max(width, height)
-    std = Standardisation(float(f), width / 2.0, height / 2.0)
-    if corners == "chessboard":
-        return _chessboard_input(images, pattern, width, height, f, warnings, folder, progress)
-    if corners is not None:
-        raise InputError(f"unknown --corners {corners!r}; the only choice is 'chessboard'")
     if len(images) < 3:
-        raise NotEnoughViewsError(f"{len(images)} readable images in {folder}; planar autocalibration needs 3 or more")
+        raise NotEnoughViewsError(f"{len(images)} readable images in {where}; planar autocalibration needs 3 or more")
     sift = cv2.SIFT_create(nfeatures=options.max_features)
     keypoints, descriptors, colors = [], [], {}
     for k, (name, bgr) in enumerate(images):
@@ -155,14 +135,9 @@ def input_from_images(
             geometries.append(TwoViewGeometryRecord(i + 1, j + 1, verified[0], verified[1], None, verified[2]))
         if progress:
             progress("matching image pairs", k + 1, len(pairs))
-    names = [name for name, _ in images]
-    contents = contents_from_correspondences(keypoints, names, width, height, pairs=[], focal=f)
-    contents.two_view_geometries.extend(geometries)
-    contents.path = folder
     if not geometries:
-        raise NotEnoughViewsError(f"no image pair in {folder} has {options.min_matches} verified SIFT matches")
-    return PlanarInput(contents=contents, standardisation=std, width=width, height=height, source="images",
-                       linked_database=False, colors=colors, warnings=tuple(warnings))
+        raise NotEnoughViewsError(f"no image pair in {where} has {options.min_matches} verified SIFT matches")
+    return ImageCorrespondences([name for name, _ in images], keypoints, geometries, colors)
 
 
 def _grid_orders(cols: int, rows: int) -> list[np.ndarray]:
@@ -203,12 +178,20 @@ def _align_orders(views: list[np.ndarray], cols: int, rows: int, std: Standardis
     return out
 
 
-def _chessboard_input(images, pattern, width, height, f, warnings, folder, progress) -> PlanarInput:
-    if pattern is None:
-        raise InputError("--corners chessboard needs --pattern COLSxROWS (inner corners, e.g. 9x6)")
+def chessboard_correspondences(images: list[tuple[str, np.ndarray]], pattern: tuple[int, int], std: Standardisation,
+                               *, where: str | Path, progress: Progress | None = None) -> ImageCorrespondences:
+    """Inner chessboard corners (``pattern`` = cols, rows) of every image where OpenCV finds them, in one order.
+
+    Raises
+    ------
+    InputError
+        The chessboard is found in no image.
+    NotEnoughViewsError
+        It is found in fewer than 3.
+    """
     cols, rows = pattern
     criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4)
-    found, names, colors, warnings = [], [], {}, list(warnings)
+    found, names, colors, warnings = [], [], {}, []
     for k, (name, bgr) in enumerate(images):
         gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
         ok, c = cv2.findChessboardCorners(gray, (cols, rows), cv2.CALIB_CB_ADAPTIVE_THRESH + cv2.CALIB_CB_NORMALIZE_IMAGE)
@@ -224,13 +207,8 @@ def _chessboard_input(images, pattern, width, height, f, warnings, folder, progr
             progress("finding chessboard corners", k + 1, len(images))
     if not found:
         raise InputError(f"chessboard {cols}x{rows} (inner corners) not found in any of the {len(images)} images "
-                         f"in {folder}; check --pattern")
+                         f"in {where}; check --pattern")
     if len(found) < 3:
         raise NotEnoughViewsError(f"chessboard {cols}x{rows} found in only {len(found)} of {len(images)} images; "
                                   "planar autocalibration needs 3 or more")
-    std = Standardisation(float(f), width / 2.0, height / 2.0)
-    found = _align_orders(found, cols, rows, std)
-    contents = contents_from_correspondences(found, names, width, height, focal=f)
-    contents.path = folder
-    return PlanarInput(contents=contents, standardisation=std, width=width, height=height, source="chessboard",
-                       linked_database=False, colors=colors, warnings=tuple(warnings))
+    return ImageCorrespondences(names, _align_orders(found, cols, rows, std), None, colors, tuple(warnings))

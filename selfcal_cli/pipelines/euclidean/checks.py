@@ -1,0 +1,58 @@
+"""Is the calibration one a camera can have, and does it pin K down? (false minima, near-critical motions)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ...errors import EstimationError
+from ...metric.bundle import MetricBAResult
+from .options import EuclideanOptions
+
+__all__ = ["check_plausible", "plausibility_warnings", "outside_image", "principal_point_undetermined"]
+
+
+def check_plausible(K: np.ndarray, width: int, height: int, options: EuclideanOptions) -> None:
+    """Raise EstimationError for a written K that no camera has (a false minimum, not a calibration).
+
+    run_euclidean then redoes the projective reconstruction with other RANSAC draws.
+    """
+    fx, fy = K[0, 0], K[1, 1]
+    aspect = fx / fy if fy != 0 else np.inf
+    size = max(width, height)
+    if not (min(fx, fy) > options.min_plausible_focal * size
+            and 1.0 / options.max_plausible_aspect <= aspect <= options.max_plausible_aspect):
+        raise EstimationError(
+            f"the calibration ended in a false minimum (fx {fx:.1f}, fy {fy:.1f} px for a {width}x{height} image): the "
+            "views are close to a critical motion for self-calibration (narrow field of view, few rotation axes); "
+            "add views that rotate about other axes, or give the focal length to COLMAP instead"
+        )
+
+
+def plausibility_warnings(K: np.ndarray, K_full: np.ndarray, std: dict, options: EuclideanOptions) -> list[str]:
+    """Flag a calibration that the views do not pin down or that looks like a false minimum."""
+    out = []
+    for name, K_ in (("written", K), ("full 5-parameter", K_full)):
+        aspect = K_[0, 0] / K_[1, 1]
+        if not (1.0 / options.max_plausible_aspect <= aspect <= options.max_plausible_aspect):
+            out.append(
+                f"the {name} K has an implausible aspect ratio fx/fy = {aspect:.3f}: probably a false minimum of a "
+                "near-critical sequence (narrow field of view, few rotation axes); do not trust this calibration"
+            )
+    for key in ("fx", "fy", "f"):
+        value = K[0, 0] if key in ("fx", "f") else K[1, 1]
+        if key in std and std[key] > options.max_relative_focal_std * value:
+            out.append(f"{key} is poorly determined ({value:.1f} ± {std[key]:.1f} px)")
+    return out
+
+
+def outside_image(K: np.ndarray, width: int, height: int) -> bool:
+    """Whether K's principal point lies outside the image."""
+    return not (0 <= K[0, 2] <= width and 0 <= K[1, 2] <= height)
+
+
+def principal_point_undetermined(final: MetricBAResult, width: int, height: int, options: EuclideanOptions) -> bool:
+    """Principal point outside the image or with a std above a share of its size."""
+    K = final.scene.intrinsics.K
+    std = final.intrinsics_std
+    limit = options.max_principal_point_std * max(width, height)
+    return outside_image(K, width, height) or std.get("cx", 0.0) > limit or std.get("cy", 0.0) > limit

@@ -1,0 +1,123 @@
+"""Hartley §5 in the pipeline: the metric bundle adjustments with one shared camera (§10 step 5).
+
+Square pixels and zero skew are fitted first; the full 5-parameter K only
+when a score test says the data ask for it (:func:`fit_pixel_model`). The
+written COLMAP model is then fitted by one more BA (:func:`run_final_ba`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy.stats import chi2
+
+from ...geometry.camera_models import intrinsics_from_K
+from ...metric.bundle import MetricBAOptions, MetricBAResult, linearized_refinement, run_metric_bundle_adjustment
+from ...scene import Intrinsics, MetricScene
+from ..stages import stage_figures
+from .options import EuclideanOptions
+
+__all__ = ["PixelModel", "metric_ba_figures", "principal_point_probe", "fit_pixel_model", "run_final_ba"]
+
+
+def metric_ba_figures(result: MetricBAResult) -> dict:
+    """``report["stages"][...]`` of one metric BA."""
+    return stage_figures(
+        camera_model=result.scene.intrinsics.model,
+        rms_reprojection_error_px_initial=result.rms_reprojection_error_px_initial,
+        rms_reprojection_error_px=result.rms_reprojection_error_px, iterations=result.iterations,
+        termination=result.termination, K=result.scene.intrinsics.K, std=result.intrinsics_std, seconds=result.seconds,
+    )
+
+
+def principal_point_probe(scene: MetricScene, ba_options: MetricBAOptions, options: EuclideanOptions):
+    """One linearisation of the square-pixel BA at its start: the principal point's spread, before the BA runs.
+
+    A principal point the views leave free shows as a valley the BA would
+    crawl along (100 steps); when its spread at the start already exceeds
+    what the final check allows, the pass stops here. Returns the figures
+    and, when the principal point is undetermined, (K, std) at the probe.
+    """
+    t0 = time.perf_counter()
+    intr = scene.intrinsics
+    probe = linearized_refinement(scene, ba_options)
+    limit = options.early_check_margin * options.max_principal_point_std * max(intr.width, intr.height)
+    pp_std = max(probe.intrinsics_std.get("cx", 0.0), probe.intrinsics_std.get("cy", 0.0))
+    figures = stage_figures(std=probe.intrinsics_std, limit=limit, seconds=time.perf_counter() - t0)
+    if pp_std > limit:
+        return figures, (Intrinsics(intr.model, intr.width, intr.height, probe.params).K, probe.intrinsics_std)
+    return figures, None
+
+
+@dataclass(frozen=True)
+class PixelModel:
+    """The pixel model the data support: square pixels (``square``) or the full K, and the full K's estimate."""
+
+    square: bool
+    K_full: np.ndarray  # (3,3), COLMAP pixels
+    std_full: dict
+    full_estimate: str  # how K_full was found
+    figures: dict  # report["stages"]["pixel_model_test"]
+
+
+def fit_pixel_model(scene: MetricScene, ba_options: MetricBAOptions, options: EuclideanOptions,
+                    stages: dict) -> tuple[MetricBAResult, PixelModel]:
+    """Square pixels and zero skew, or the full K: fit the first, test, fit the second only if needed.
+
+    The test is Rao's score test at the square-pixel optimum (one undamped
+    Gauss–Newton solve of the 5-parameter BA; its predicted decrease in units
+    of the noise variance is chi-square with 2 dof under square pixels). When
+    it rejects, the full K is fitted from the square-pixel optimum and the
+    likelihood ratio of the two fits decides. Adds the BAs' figures to
+    ``stages``; returns the chosen BA result and the :class:`PixelModel`.
+    """
+    intr = scene.intrinsics
+    w, h = intr.width, intr.height
+    sq = run_metric_bundle_adjustment(replace(scene, intrinsics=intrinsics_from_K(intr.K, "SIMPLE_PINHOLE", w, h)),
+                                      ba_options)
+    f, cx, cy = np.asarray(sq.scene.intrinsics.params)[:3]
+    as_full_k = replace(sq.scene, intrinsics=Intrinsics("FULL_K", w, h, np.array([f, f, cx, cy, 0.0])))
+    t = time.perf_counter()
+    lin = linearized_refinement(as_full_k, ba_options)
+    score = lin.decrease / max(lin.sigma_px, 1e-12) ** 2
+    # The 5-parameter K must also pay BIC's price of its 2 extra parameters,
+    # 2 ln(2M): with tens of thousands of points a 0.4 % aspect (the temple's
+    # true fx/fy) is "significant", yet the fx of the full fit was then 3σ
+    # and 5.7 % off while square pixels were 0.3 % off.
+    n = 2 * sq.num_observations
+    threshold = max(float(chi2.ppf(options.pixel_model_confidence, df=2)), 2.0 * np.log(n))
+    figures = {"test": "score", "score": float(score), "threshold": threshold,
+               "chi2_quantile": float(chi2.ppf(options.pixel_model_confidence, df=2)), "bic_penalty": 2.0 * np.log(n),
+               "rms_reprojection_error_px_square": sq.rms_reprojection_error_px, "seconds": time.perf_counter() - t}
+    if score < threshold:
+        K_lin = Intrinsics("FULL_K", w, h, lin.params).K
+        stages["metric_ba"] = metric_ba_figures(sq)
+        figures.update(statistic=float(score), square_pixels_accepted=True)
+        return sq, PixelModel(True, K_lin, lin.intrinsics_std, "one Gauss-Newton step from the square-pixel optimum "
+                              "(score test accepted square pixels)", figures)
+    # The data ask for aspect or skew, so the square-pixel fit distorted the
+    # structure: start the full K from the upgrade, and from the square-pixel
+    # optimum only if that one still fits better (a local minimum in a valley).
+    full = run_metric_bundle_adjustment(scene, ba_options)
+    stages["square_pixel_ba"] = metric_ba_figures(sq)
+    if sq.rms_reprojection_error_px < full.rms_reprojection_error_px:
+        restart = run_metric_bundle_adjustment(as_full_k, ba_options)
+        figures["restarted_from_square_pixels"] = bool(restart.rms_reprojection_error_px < full.rms_reprojection_error_px)
+        full = min(full, restart, key=lambda r: r.rms_reprojection_error_px)
+    stages["metric_ba"] = metric_ba_figures(full)
+    sigma2 = max(full.sigma_px or full.rms_reprojection_error_px / np.sqrt(2.0), 1e-12) ** 2  # per coordinate
+    delta = (np.sum(sq.residuals_px**2) - np.sum(full.residuals_px**2)) / sigma2
+    accepted = bool(delta < threshold)
+    figures.update(test="score, then likelihood ratio", delta_chi2=float(delta), statistic=float(delta),
+                   square_pixels_accepted=accepted)
+    return (sq if accepted else full), PixelModel(accepted, full.scene.intrinsics.K, full.intrinsics_std,
+                                                  "bundle adjustment with the full K", figures)
+
+
+def run_final_ba(full_scene: MetricScene, camera_model: str, ba_options: MetricBAOptions) -> MetricBAResult:
+    """The BA in the written COLMAP camera model, started from the chosen pixel model's scene."""
+    intr = full_scene.intrinsics
+    model_intr = intrinsics_from_K(intr.K, camera_model, intr.width, intr.height)
+    return run_metric_bundle_adjustment(replace(full_scene, intrinsics=model_intr), ba_options)

@@ -1,0 +1,88 @@
+"""Options of Hartley's pipeline and the constraint sets of its calibration passes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+from ...metric.bundle import MetricBAOptions
+from ...metric.search import PlaneSearchOptions
+from ...projective.reconstruction import ProjectiveOptions
+
+__all__ = ["EuclideanOptions", "Constraints", "SUPPORTED_CAMERA_MODELS", "SQUARE_PIXEL_MODELS", "MIN_VIEWS"]
+
+SUPPORTED_CAMERA_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
+MIN_VIEWS = 3  # Hartley §8: two infinite homographies are needed for C = K K^T
+# With square pixels assumed, the written model must not free the aspect again.
+SQUARE_PIXEL_MODELS = {"PINHOLE": "SIMPLE_PINHOLE", "OPENCV": "RADIAL"}
+
+
+@dataclass(frozen=True)
+class EuclideanOptions:
+    camera_model: str = "PINHOLE"
+    projective: ProjectiveOptions = field(default_factory=ProjectiveOptions)
+    search: PlaneSearchOptions = field(default_factory=PlaneSearchOptions)
+    # A relative cost decrease of 1e-10 per step is far below what the noise
+    # resolves; the BA's default (1e-12) crawls along flat valleys of K. (A cap
+    # of 40 iterations saved 15 s on the temple but cost accuracy with 3 views.)
+    metric_ba: MetricBAOptions = field(default_factory=lambda: MetricBAOptions(function_tolerance=1e-10, max_iterations=100))
+    skew_significance: float = 3.0  # warn when |skew| exceeds this many standard deviations
+    single_axis_threshold_deg: float = 2.0  # rotation axes spread below this: one-axis motion
+    candidate_single_axis_threshold_deg: float = 0.5  # the same, before the §7 refinement (its cameras are rougher)
+    max_plausible_aspect: float = 1.5  # fx/fy beyond [1/1.5, 1.5]: a false minimum, not a camera
+    min_plausible_focal: float = 0.2  # of max(w, h): a field of view beyond 136 deg is no pinhole camera
+    max_relative_focal_std: float = 0.05  # a focal std above this share is reported
+    # Points whose rays meet at less than this have a depth the noise barely
+    # fixes (a depth std above 1 % at 0.2 px and f = 1500); one such point can stall the metric BA
+    # (COLMAP's mapper drops points below 1.5 deg). Kept if most points are such.
+    min_triangulation_angle_deg: float = 1.0
+    max_attempts: int = 3  # projective reconstructions tried when the plane search finds nothing
+    max_other_components: int = 8  # groups of views besides the largest one, calibrated jointly with it
+    other_component_samples: int = 100  # plane candidates per cheiral region of a further group of views
+    max_principal_point_std: float = 0.05  # of max(w,h): above it the principal point counts as undetermined
+    # The same limit applied at the BA's start (one linearisation). Along the
+    # valley of a free principal point the std grows as the BA moves (the
+    # temple's first 7 views: 52 px at the start, 775 px at the end), so the
+    # start rarely flags what the end would not.
+    early_check_margin: float = 1.0
+    pixel_model_confidence: float = 0.99  # square pixels and zero skew kept below this chi-square quantile (2 dof) ...
+    # ... or below BIC's penalty 2 ln(2M) of the 2 extra parameters, whichever is larger
+
+
+@dataclass(frozen=True)
+class Constraints:
+    """One constraint set on K: what a calibration pass holds fixed.
+
+    Passes run from the options' own set (by default none: the full K of
+    Hartley §2) to stronger ones when the views do not determine part of K:
+    square pixels and zero skew after a one-axis motion (§11.3, §7 footnote
+    2), then also the principal point at the image centre.
+    """
+
+    square_pixels: bool = False
+    centred_principal_point: bool = False
+
+    @classmethod
+    def of(cls, options: EuclideanOptions) -> "Constraints":
+        return cls(options.search.square_pixels, options.search.centred_principal_point)
+
+    @property
+    def label(self) -> str:
+        """The camera of the pass, as ``report["earlier_passes"][k]["camera"]`` names it."""
+        if not self.square_pixels:
+            return "full K"
+        return "square pixels, " + ("centred" if self.centred_principal_point else "free") + " principal point"
+
+    def search(self, options: EuclideanOptions) -> PlaneSearchOptions:
+        """The plane search of the §7 refinement under these constraints."""
+        return replace(options.search, square_pixels=self.square_pixels,
+                       centred_principal_point=self.centred_principal_point)
+
+    def camera_model(self, options: EuclideanOptions) -> str:
+        """The COLMAP model written under these constraints (one focal length with square pixels)."""
+        return SQUARE_PIXEL_MODELS.get(options.camera_model, options.camera_model) if self.square_pixels \
+            else options.camera_model
+
+    def metric_ba(self, options: EuclideanOptions) -> MetricBAOptions:
+        """The metric BA options: a centred principal point is held fixed."""
+        ba = options.metric_ba
+        return replace(ba, fixed_intrinsics=ba.fixed_intrinsics + ("cx", "cy")) if self.centred_principal_point else ba

@@ -1,0 +1,224 @@
+"""The calibration passes: one pass per constraint set on K, in an explicit loop.
+
+A pass runs §7-§8 and §5 on the projective work that :func:`prepare`-d
+groups of views share (:class:`Prepared`). When the views do not
+determine part of K, the pass ends with an :class:`Escalation` to a
+stronger :class:`~.options.Constraints` set and the loop runs the next
+pass on the same projective work:
+
+1. the options' constraints (by default the full K);
+2. square pixels and zero skew, when every relative rotation shares one
+   axis (Hartley §11.3; §7 footnote 2);
+3. also the principal point at the image centre, when with square pixels
+   it is still undetermined (a short one-axis arc, Sturm's critical motions).
+
+The last pass's result is the calibration; the earlier ones are recorded
+in the report (``earlier_passes``) with the warnings that say why.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ...io.database import DatabaseContents
+from ...metric.bundle import MetricBAResult, run_metric_bundle_adjustment
+from ...scene import MetricScene, view_components
+from ...tracks import Tracks
+from ..degeneracy import rotation_axis_spread
+from ..stages import stage_figures
+from .checks import check_plausible, plausibility_warnings, principal_point_undetermined
+from .metric import PixelModel, fit_pixel_model, metric_ba_figures, principal_point_probe, run_final_ba
+from .options import SQUARE_PIXEL_MODELS, Constraints, EuclideanOptions
+from .quasi_affine import Component
+from .upgrade import initial_scene, main_candidates, one_axis_before_refinement, run_upgrade, upgrade_K
+
+__all__ = ["Prepared", "Escalation", "Calibrated", "PassResult", "run_pass", "run_passes"]
+
+logger = logging.getLogger("selfcal")
+
+
+@dataclass(frozen=True)
+class Prepared:
+    """Everything up to the quasi-affine frames (§6, §9); it does not depend on the constraints on K.
+
+    ``main`` is the largest group of views; ``others`` are groups that share
+    no points with it (nor with each other) but were taken by the same camera.
+    """
+
+    db: DatabaseContents
+    tracks: Tracks
+    main: Component
+    others: tuple[Component, ...]
+    width: int
+    height: int
+    stages: dict  # figures of the shared stages (read_database ... other_components)
+    warnings: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class Escalation:
+    """Why a pass stopped and what the next one fixes: ``kind`` "single_axis" or "principal_point"."""
+
+    kind: str
+    message: str
+    next: Constraints
+    K: np.ndarray  # the K the pass saw (COLMAP pixels)
+    std: dict  # its standard deviations (principal_point only)
+
+
+@dataclass(frozen=True)
+class Calibrated:
+    """A pass that ran to the end: the written camera's BA and what led to it."""
+
+    final: MetricBAResult
+    full_scene: MetricScene  # the scene of the chosen pixel model (square pixels or the full K)
+    K_upgrade: np.ndarray
+    K_full: np.ndarray
+    std_full: dict
+    pixel_model: PixelModel | None  # None when square pixels were a constraint, not a test
+    camera_model: str
+    spread_deg: float | None
+
+
+@dataclass(frozen=True)
+class PassResult:
+    constraints: Constraints
+    stages: dict  # this pass's own stage figures
+    warnings: tuple[str, ...]  # this pass's own warnings
+    escalation: Escalation | None = None
+    calibrated: Calibrated | None = None
+
+
+def _single_axis(spread: float, K_seen: np.ndarray, constraints: Constraints) -> Escalation:
+    # Hartley §11.3: the scene may be stretched along the common axis, so
+    # aspect and skew are free, and so is the full-K upgrade this pass
+    # started from. Calibrate again from an upgrade with them fixed (§7 footnote 2).
+    message = (
+        f"all relative rotations share one axis (spread {spread:.2f} deg): the full K is not determined "
+        f"(Hartley §11.3; it gave fx/fy = {K_seen[0, 0] / K_seen[1, 1]:.3f}); re-calibrated assuming square "
+        "pixels and zero skew"
+    )
+    return Escalation("single_axis", message, replace(constraints, square_pixels=True), K_seen, {})
+
+
+def _principal_point(K: np.ndarray, std: dict, constraints: Constraints) -> Escalation:
+    # Even with square pixels a short single-axis arc leaves the principal
+    # point free (Sturm's critical motions): fix it at the image centre.
+    message = (
+        f"the principal point is not determined either (cx {K[0, 2]:.0f} ± {std.get('cx', 0):.0f} px, "
+        f"cy {K[1, 2]:.0f} ± {std.get('cy', 0):.0f} px); re-calibrated with it fixed at the image centre"
+    )
+    return Escalation("principal_point", message, replace(constraints, centred_principal_point=True), K, std)
+
+
+def _pixel_model(scene: MetricScene, constraints: Constraints, options: EuclideanOptions, stages: dict):
+    """The metric BA (§5) of the pass: (result, pixel model or None, None), or (None, None, Escalation)."""
+    ba_options = constraints.metric_ba(options)
+    if not constraints.square_pixels:
+        # Square pixels first: that BA converges in a few tens of steps, while
+        # the 5-parameter one crawls along flat valleys of fx or skew when the
+        # views barely determine them. The full K is then fitted only when a
+        # score test says the data ask for it.
+        full, model = fit_pixel_model(scene, ba_options, options, stages)
+        stages["pixel_model_test"] = model.figures
+        return full, model, None
+    if not constraints.centred_principal_point:
+        stages["principal_point_probe"], undetermined = principal_point_probe(scene, ba_options, options)
+        if undetermined is not None:
+            return None, None, _principal_point(*undetermined, constraints)
+    full = run_metric_bundle_adjustment(scene, ba_options)
+    stages["metric_ba"] = metric_ba_figures(full)
+    return full, None, None
+
+
+def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions, candidates: dict, *,
+             rng: np.random.Generator) -> PassResult:
+    """§7-§8 and §5 under one constraint set; ``candidates`` caches the scored planes across passes.
+
+    Raises
+    ------
+    EstimationError
+        No plane at infinity, or the calibration ends in a false minimum.
+    """
+    stages, warnings = {}, []
+    main, width, height = prep.main, prep.width, prep.height
+    square, centred = constraints.square_pixels, constraints.centred_principal_point
+
+    def escalate(escalation: Escalation) -> PassResult:
+        return PassResult(constraints, stages, tuple(warnings), escalation=escalation)
+
+    t = time.perf_counter()
+    candidates_main = main_candidates(main, constraints, options, candidates, rng=rng)
+    if not square:
+        spread, K_seen = one_axis_before_refinement(main, candidates_main)
+        if spread is not None and spread < options.candidate_single_axis_threshold_deg:
+            stages["metric_upgrade"] = stage_figures(num_candidates=candidates_main.num_candidates,
+                                                     one_axis_before_refinement=True, seconds=time.perf_counter() - t)
+            return escalate(_single_axis(spread, K_seen, constraints))
+    up = run_upgrade(main, candidates_main, constraints, options, rng=rng, t0=t)
+    stages["metric_upgrade"] = up.figures()
+    if not square:
+        # The upgrade's rotations already show a one-axis motion: no BA of a K
+        # that the views cannot determine (the check after the BA stays).
+        spread = rotation_axis_spread(up.result.R)
+        if spread is not None and spread < options.single_axis_threshold_deg:
+            return escalate(_single_axis(spread, up.K, constraints))
+    K_upgrade = upgrade_K(up, constraints, width, height)
+    names = {i: image.name for i, image in prep.db.images.items()}
+    scene = initial_scene(up, K_upgrade, main, prep.others, names, prep.tracks.image_ids, width, height, constraints,
+                          options, candidates, stages, warnings, rng=rng)
+
+    full, model, escalation = _pixel_model(scene, constraints, options, stages)
+    if escalation is not None:
+        return escalate(escalation)
+    camera_model = constraints.camera_model(options)
+    K_full = model.K_full if model else full.scene.intrinsics.K
+    if model and model.square:
+        # The data do not ask for aspect or skew (a score or likelihood-ratio
+        # test): the written camera keeps square pixels rather than drift in a valley.
+        camera_model = SQUARE_PIXEL_MODELS.get(camera_model, camera_model)
+        warnings.append(
+            f"these views do not determine aspect ratio and skew (square pixels cost {model.figures['statistic']:.2f}"
+            f" in chi-square, below {model.figures['threshold']:.2f}); the camera is written as {camera_model}"
+        )
+    std_full = model.std_full if model else full.intrinsics_std
+    skew_std = std_full.get("skew", 0.0)
+    if model and not model.square and abs(K_full[0, 1]) > options.skew_significance * max(skew_std, 1e-12):
+        warnings.append(
+            f"the camera has a significant skew ({K_full[0, 1]:.3g} px, std {skew_std:.2g}); COLMAP models cannot "
+            f"hold skew, so the {options.camera_model} model is fitted without it"
+        )
+
+    final = run_final_ba(full.scene, camera_model, constraints.metric_ba(options))
+    stages["final_ba"] = stage_figures(
+        camera_model=camera_model, rms_reprojection_error_px_initial=final.rms_reprojection_error_px_initial,
+        rms_reprojection_error_px=final.rms_reprojection_error_px, iterations=final.iterations,
+        params=final.scene.intrinsics.params, std=final.intrinsics_std, seconds=final.seconds,
+    )
+    spread = rotation_axis_spread(final.scene.R, view_components(final.scene.observations, len(final.scene.R)))
+    if spread is not None and spread < options.single_axis_threshold_deg and not square:
+        return escalate(_single_axis(spread, K_full, constraints))
+    if square and not centred and principal_point_undetermined(final, width, height, options):
+        return escalate(_principal_point(final.scene.intrinsics.K, final.intrinsics_std, constraints))
+    K_final = final.scene.intrinsics.K
+    check_plausible(K_final, width, height, options)
+    warnings += plausibility_warnings(K_final, K_full, final.intrinsics_std, options)
+    calibrated = Calibrated(final, full.scene, K_upgrade, K_full, std_full, model, camera_model, spread)
+    return PassResult(constraints, stages, tuple(warnings), calibrated=calibrated)
+
+
+def run_passes(prep: Prepared, options: EuclideanOptions, *, rng: np.random.Generator) -> list[PassResult]:
+    """The passes from the options' constraints until one runs to the end (the last of the list)."""
+    candidates: dict = {}  # scored planes at infinity per group of views (0 = the main one)
+    passes = [run_pass(prep, Constraints.of(options), options, candidates, rng=rng)]
+    while passes[-1].escalation is not None:  # each escalation fixes more of K, so this ends
+        escalation = passes[-1].escalation
+        if escalation.next == passes[-1].constraints:
+            raise RuntimeError(f"pass {escalation.next.label!r} escalated to itself")
+        logger.info(escalation.message)
+        passes.append(run_pass(prep, escalation.next, options, candidates, rng=rng))
+    return passes

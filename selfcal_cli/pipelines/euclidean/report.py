@@ -1,0 +1,105 @@
+"""The report of Hartley's pipeline: the contract keys, then its own (upgrade, full K, passes, groups of views)."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from ...geometry.camera import rms_reprojection_error_px
+from ...metric.bundle import MetricBAResult
+from ...scene import view_components
+from ..report import calibration_of, contract_fields
+from .checks import outside_image
+from .options import EuclideanOptions
+from .passes import PassResult, Prepared
+
+__all__ = ["METHOD", "euclidean_report", "component_figures", "calibration_std"]
+
+logger = logging.getLogger("selfcal")
+METHOD = "hartley-euclidean"
+
+
+def calibration_std(std: dict) -> dict:
+    """Standard deviations under the calibration keys (f shared by fx and fy; 0 for what the model fixes)."""
+    out = {}
+    for key in ("fx", "fy", "cx", "cy", "skew"):
+        if key in std:
+            out[key] = std[key]
+        elif key in ("fx", "fy") and "f" in std:
+            out[key] = std["f"]
+        else:
+            out[key] = 0.0
+    return out
+
+
+def component_figures(result: MetricBAResult) -> list[dict]:
+    """Images, points and RMS of each connected group of views in the final scene (largest first)."""
+    scene = result.scene
+    label = view_components(scene.observations, len(scene.R))
+    per_obs = label[scene.observations.view]
+    return [{"num_images": int((label == g).sum()),
+             "num_points": int(len(np.unique(scene.observations.point[per_obs == g]))),
+             "rms_reprojection_error_px": rms_reprojection_error_px(result.residuals_px[per_obs == g])}
+            for g in range(int(label.max(initial=0)) + 1)]
+
+
+def _record_escalation(report: dict, earlier: PassResult, options: EuclideanOptions) -> None:
+    """Say in the report why ``earlier`` was redone under stronger constraints (the newest first)."""
+    e = earlier.escalation
+    report["warnings"].insert(0, e.message)
+    if e.kind == "single_axis":
+        report["degeneracy"]["unconstrained_full_K"] = e.K
+    else:
+        # A principal point fixed where it may not be hides how much f
+        # depends on it: report f's spread with the principal point free.
+        width, height = report["image_size"]
+        f = report["calibration"]["fx"]
+        f_std = e.std.get("f", 0.0)
+        report["calibration_std_free_principal_point"] = {"f": f_std, "cx": e.std.get("cx", 0.0),
+                                                          "cy": e.std.get("cy", 0.0)}
+        outside = outside_image(e.K, width, height)
+        moved = abs(e.K[0, 0] - f) > options.max_relative_focal_std * f
+        if f_std > options.max_relative_focal_std * f or outside or moved:
+            why = (f"with it free the fit put it at ({e.K[0, 2]:.0f}, {e.K[1, 2]:.0f}) with f = {e.K[0, 0]:.0f} px"
+                   + (", outside the image" if outside else "")
+                   + (f"; f's standard deviation was then {f_std:.0f} px" if f_std > options.max_relative_focal_std * f
+                      else ""))
+            report["warnings"].insert(1, (
+                f"f = {f:.0f} px may be biased by the assumed principal point ({why}); images cropped off centre "
+                "move it, so give COLMAP the focal length from another source if there is one"))
+    # The seconds of the pass that a more constrained one replaced (the total is run_euclidean's).
+    own = {name: figures["seconds"] for name, figures in earlier.stages.items() if "seconds" in figures}
+    report.setdefault("earlier_passes", []).insert(0, {"camera": earlier.constraints.label, "seconds": own})
+
+
+def euclidean_report(database_path: Path, prep: Prepared, passes: list[PassResult], options: EuclideanOptions,
+                     seconds: float) -> dict:
+    """report.json of the last pass, with the earlier passes' warnings and seconds."""
+    last = passes[-1]
+    c = last.calibrated
+    final = c.final
+    stages = {name: dict(figures) for name, figures in prep.stages.items()}
+    stages.update(last.stages)
+    warnings = list(prep.warnings) + list(last.warnings)
+    for message in warnings:
+        logger.warning("warning: %s", message)
+    report = contract_fields(
+        command="euclidean", method=METHOD, scene=final.scene, residuals_px=final.residuals_px,
+        calibration=calibration_of(final.scene.intrinsics.K), calibration_std=calibration_std(final.intrinsics_std),
+        stages=stages, warnings=warnings, seconds=seconds,
+    )
+    report.update({
+        "database": str(database_path),
+        "square_pixels_assumed": last.constraints.square_pixels,
+        "principal_point_fixed_at_centre": last.constraints.centred_principal_point,
+        "upgrade": {"K": c.K_upgrade},
+        "full_K": {"K": c.K_full, "std": c.std_full,
+                   "estimate": c.pixel_model.full_estimate if c.pixel_model else "square pixels assumed"},
+        "components": component_figures(final),
+        "degeneracy": {"rotation_axis_spread_deg": c.spread_deg},
+    })
+    for earlier in reversed(passes[:-1]):
+        _record_escalation(report, earlier, options)
+    return report

@@ -1,0 +1,85 @@
+"""Output writing of every pipeline, in one place: the COLMAP models, the point cloud and ``report.json``.
+
+``selfcal euclidean``, ``selfcal planar`` and ``selfcal run`` write through
+:func:`write_model_outputs` (``sparse/0``, ``sparse/1``, ... and
+``points.ply``) and :func:`finish_report`; the first two through
+:func:`write_outputs`, which stages the whole folder and renames it into
+place at the end (:func:`selfcal_cli.io.output.staged_output_dir`). ``run``
+stages its project itself, because its database is written first.
+
+``report["mean_reprojection_error_px"]`` is COLMAP's own figure, read back
+from the written ``sparse/0``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from ..io.database import DatabaseContents
+from ..io.model import write_models
+from ..io.output import staged_output_dir
+from ..io.ply import sample_colors, write_ply
+from ..io.report import write_report
+from ..scene import MetricScene
+
+__all__ = ["WrittenModels", "colmap_mean_reprojection_error_px", "write_model_outputs", "finish_report",
+           "write_outputs", "REPORT_NAME"]
+
+REPORT_NAME = "report.json"
+
+
+@dataclass(frozen=True)
+class WrittenModels:
+    """What :func:`write_model_outputs` wrote: the scene of each model folder (``sparse/0`` the largest)."""
+
+    scenes: tuple[MetricScene, ...]
+    mean_reprojection_error_px: float  # COLMAP's, of sparse/0
+    warnings: tuple[str, ...]  # e.g. images that could not be read for the colours
+
+    @property
+    def folders(self) -> list[str]:
+        return [f"sparse/{k}" for k in range(len(self.scenes))]
+
+
+def colmap_mean_reprojection_error_px(model_dir: Path) -> float:
+    """``pycolmap.Reconstruction(model_dir).compute_mean_reprojection_error()``: COLMAP's mean 2-D error (px)."""
+    import pycolmap
+
+    return float(pycolmap.Reconstruction(str(model_dir)).compute_mean_reprojection_error())
+
+
+def write_model_outputs(folder: Path, scene: MetricScene, *, database: DatabaseContents | None, text: bool,
+                        image_path: Path | None = None) -> WrittenModels:
+    """``folder/sparse/<k>`` (one model per connected group of views) and ``folder/points.ply`` (sparse/0's points).
+
+    With ``image_path`` the points take the mean colour of the pixels they
+    are seen at; otherwise they keep ``scene.colors`` (grey in the PLY if None).
+    ``database``: the database the scene's image ids and keypoint indices refer to.
+    """
+    folder = Path(folder)
+    warnings: list[str] = []
+    if image_path is not None:
+        colors, warnings = sample_colors(image_path, scene)
+        scene = replace(scene, colors=colors)
+    scenes = write_models(scene, folder / "sparse", text=text, database=database)
+    write_ply(folder / "points.ply", scenes[0].X, scenes[0].colors)
+    mean = colmap_mean_reprojection_error_px(folder / "sparse" / "0")
+    return WrittenModels(tuple(scenes), mean, tuple(warnings))
+
+
+def finish_report(report: dict, written: WrittenModels) -> dict:
+    """Fill the contract keys that depend on the written models (``num_models``, ``mean_reprojection_error_px``)."""
+    report["num_models"] = len(written.scenes)
+    report["mean_reprojection_error_px"] = written.mean_reprojection_error_px
+    report["warnings"] = list(report.get("warnings", [])) + list(written.warnings)
+    return report
+
+
+def write_outputs(output: Path, scene: MetricScene, report: dict, *, database: DatabaseContents | None,
+                  text: bool, overwrite: bool, image_path: Path | None = None) -> WrittenModels:
+    """``output/{sparse/*, points.ply, report.json}``, staged in a temporary folder and renamed at the end."""
+    with staged_output_dir(Path(output), overwrite=overwrite) as tmp:
+        written = write_model_outputs(tmp, scene, database=database, text=text, image_path=image_path)
+        write_report(tmp / REPORT_NAME, finish_report(report, written))
+    return written
