@@ -179,7 +179,8 @@ class TestCli:
         result = CliRunner().invoke(cli, ["evaluate", "--model", str(model), "--ground-truth", str(gt_path)])
         assert result.exit_code == 0, result.output
         assert "Delta1" in result.output
-        saved = read_json(model.parent / "evaluation.json")
+        saved = read_json(tmp_path / "out" / "evaluation.json")  # beside report.json, not in sparse/
+        assert sorted(p.name for p in model.parent.iterdir()) == ["0"]
         assert saved["skew_from"].endswith("report.json")
         assert abs(saved["K"]["abs_error"]["skew"]) < TIGHT and saved["delta1"] < TIGHT
         upgrade = saved["report_K"]["upgrade"]

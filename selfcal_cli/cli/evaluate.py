@@ -12,8 +12,20 @@ from .options import echo, overwrite_option
 EVALUATION_NAME = "evaluation.json"
 
 
+def project_folder(model_dir: Path) -> Path:
+    """The folder a model belongs to: ``OUTPUT`` for ``OUTPUT/sparse/N`` (where report.json is), else the model's parent.
+
+    >>> project_folder(Path("/out/sparse/0")).as_posix()
+    '/out'
+    >>> project_folder(Path("/models/mine")).as_posix()
+    '/models'
+    """
+    model_dir = Path(model_dir).absolute()
+    return model_dir.parent.parent if model_dir.parent.name == "sparse" else model_dir.parent
+
+
 def read_report_beside(model_dir: Path) -> tuple[dict | None, Path | None]:
-    """selfcal's ``MODEL/../../report.json`` (its output layout), if there is a readable one."""
+    """selfcal's ``report.json`` in the model's project folder (``MODEL/../../report.json``), if readable."""
     from ..errors import InputError
     from ..io.report import read_json
 
@@ -81,7 +93,8 @@ def summary_lines(result: dict) -> list[str]:
 @click.option("--ground-truth", "ground_truth", required=True, type=click.Path(path_type=Path),
               help="ground_truth.json written by `selfcal simulate`.")
 @click.option("--output", type=click.Path(path_type=Path, dir_okay=False), default=None,
-              help=f"Where to save the errors [default: MODEL/../{EVALUATION_NAME}].")
+              help=f"Where to save the errors [default: {EVALUATION_NAME} in the model's project folder, beside "
+                   "report.json: OUTPUT/ for OUTPUT/sparse/N, else the model's parent folder].")
 @overwrite_option
 @click.pass_context
 def evaluate(ctx: click.Context, model_dir: Path, ground_truth: Path, output: Path | None, overwrite: bool) -> None:
@@ -91,13 +104,16 @@ def evaluate(ctx: click.Context, model_dir: Path, ground_truth: Path, output: Pa
     (image name, keypoint index); a similarity (Umeyama) aligns them. The
     skew is read from MODEL/../../report.json when selfcal wrote one, and the
     other K's of that report (e.g. the 5-parameter upgrade K) are compared too.
+    The errors are saved beside that report.json (OUTPUT/evaluation.json for
+    OUTPUT/sparse/0) unless --output says otherwise.
     """
     from ..errors import OutputExistsError
     from ..evaluation.metrics import evaluate_reconstruction
     from ..io.model import read_model
     from ..io.report import read_json, write_report
 
-    output = output or model_dir.parent / EVALUATION_NAME
+    # Beside report.json, never inside sparse/ (COLMAP and selfcal expect only model folders there).
+    output = output or project_folder(model_dir) / EVALUATION_NAME
     if output.exists() and not overwrite:
         raise OutputExistsError(f"{output} already exists; pass --overwrite to replace it")
     gt = read_json(ground_truth, what="ground truth")

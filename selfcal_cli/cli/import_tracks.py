@@ -36,7 +36,8 @@ def import_tracks(ctx: click.Context, corners_glob: str, tracks_path: Path, outp
     matches and as verified inliers (UNCALIBRATED, with a RANSAC F).
     """
     from ..io.output import staged_output_file
-    from ..io.vgg import corner_files_from_glob, import_vgg_tracks, read_vgg_tracks
+    from ..io.vgg import corner_files_from_glob, read_vgg_tracks
+    from ..pipelines.import_tracks import import_vgg_tracks
 
     data = read_vgg_tracks(corner_files_from_glob(corners_glob), tracks_path)
     with staged_output_file(output, overwrite=overwrite) as staged:

@@ -1,4 +1,4 @@
-"""I/O at the edges: COLMAP database and model, PLY, JSON reports, VGG tracks.
+"""I/O at the edges: COLMAP database and model, PLY, JSON reports, VGG tracks, Zhang's corners.
 
 Public names (imported lazily, so that reading a database does not load
 pycolmap or OpenCV):
@@ -8,7 +8,9 @@ pycolmap or OpenCV):
 - ``ply``: ``write_ply``, ``read_ply``, ``sample_colors``
 - ``report``: ``write_report``, ``to_jsonable``, ``read_json``
 - ``output``: ``staged_output_dir``, ``staged_output_file``, ``check_output_available``
-- ``vgg``: ``read_vgg_tracks``, ``import_vgg_tracks``
+- ``vgg``: ``read_vgg_tracks``, ``corner_files_from_glob``
+- ``zhang``: ``read_zhang_views``
+- ``project_db``: ``write_calibrated_cameras`` (selfcal's own project database)
 """
 
 from __future__ import annotations
@@ -31,7 +33,9 @@ _PUBLIC = {
     "staged_output_file": "output",
     "check_output_available": "output",
     "read_vgg_tracks": "vgg",
-    "import_vgg_tracks": "vgg",
+    "corner_files_from_glob": "vgg",
+    "read_zhang_views": "zhang",
+    "write_calibrated_cameras": "project_db",
 }
 __all__ = sorted(_PUBLIC)
 
