@@ -9,7 +9,8 @@ What is here:
   points through the database keypoints each observation came from.
 - :func:`delta1` is Hartley's Δ1 (§11.2): RMS 3-D point error after a
   similarity alignment (Horn/Umeyama), in the units of the true scene.
-- :func:`k_errors` are the calibration errors used in every table.
+- ``k_errors`` (:func:`selfcal_cli.evaluation.metrics.k_errors`, the one definition) are the
+  calibration errors used in every table.
 - :func:`ml_floor` is the ML floor: the metric BA of
   :mod:`selfcal_cli.metric.bundle` started at the ground truth (K, R, t, X)
   on the same noisy observations the pipeline used, with the same free
@@ -34,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from selfcal_cli.evaluation.metrics import k_errors  # noqa: F401  (the one definition; the scripts import it from here)
 from selfcal_cli.geometry.alignment import umeyama
 from selfcal_cli.metric.bundle import MetricBAOptions, run_metric_bundle_adjustment
 from selfcal_cli.geometry.camera_models import intrinsics_from_K
@@ -158,32 +160,6 @@ def scene_delta1(sim: Simulated, scene: MetricScene) -> float:
     return delta1(scene.X[ok], sim.scene.X[pt[ok]])
 
 
-def k_errors(K: np.ndarray, K_true: np.ndarray) -> dict[str, float]:
-    """Calibration errors of K (3,3) against K_true (3,3), both with K[2,2] = 1.
-
-    ``fx_rel``, ``fy_rel`` relative focal errors, ``focal_rel`` the larger;
-    ``cx_px``, ``cy_px``, ``pp_px`` (distance), ``skew_px`` absolute;
-    ``aspect_rel`` of fx/fy; ``K_px`` = ‖K − K_true‖_F (the five parameters
-    in pixels), ``K_rel`` = K_px / fy_true.
-    """
-    K = np.asarray(K, float) / K[2, 2]
-    T = np.asarray(K_true, float) / K_true[2, 2]
-    d = K - T
-    out = {
-        "fx_rel": abs(d[0, 0]) / T[0, 0],
-        "fy_rel": abs(d[1, 1]) / T[1, 1],
-        "cx_px": abs(d[0, 2]),
-        "cy_px": abs(d[1, 2]),
-        "pp_px": float(np.hypot(d[0, 2], d[1, 2])),
-        "skew_px": abs(d[0, 1]),
-        "aspect_rel": abs(K[0, 0] / K[1, 1] - T[0, 0] / T[1, 1]) / (T[0, 0] / T[1, 1]),
-        "K_px": float(np.linalg.norm(d)),
-    }
-    out["focal_rel"] = max(out["fx_rel"], out["fy_rel"])
-    out["K_rel"] = out["K_px"] / T[1, 1]
-    return {k: float(v) for k, v in out.items()}
-
-
 def k_row(K: np.ndarray) -> dict[str, float]:
     """Hartley's table columns of K: pu, pv, kv, skew, ku/kv."""
     K = np.asarray(K, float) / K[2, 2]
@@ -228,7 +204,8 @@ def ml_floor(sim: Simulated, scene: MetricScene, *, model: str = "FULL_K",
                         np.asarray(scene.image_ids), list(scene.image_names))
     res = run_metric_bundle_adjustment(start, options)
     K = res.scene.intrinsics.K
-    return Floor(K, k_errors(K, truth.K), delta1(res.scene.X, truth.X[used]), res.rms_reprojection_error_px, len(sub), res.iterations)
+    return Floor(K, k_errors(K, truth.K), delta1(res.scene.X, truth.X[used]), res.rms_reprojection_error_px, len(sub),
+                 res.iterations)
 
 
 # ---------------------------------------------------------------- the two tools

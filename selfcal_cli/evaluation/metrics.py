@@ -57,22 +57,63 @@ def model_intrinsics(rec: pycolmap.Reconstruction) -> dict:
             "params": np.asarray(camera.params, float), "num_cameras": rec.num_cameras()}
 
 
-def k_errors(estimated: dict, truth: dict) -> dict:
-    """Absolute and relative errors of the five K parameters.
+def _k_params(K) -> dict:
+    """{"fx","fy","cx","cy","skew"} of a dict with those keys or of a K (3,3) (normalised so that K[2,2] = 1)."""
+    if isinstance(K, dict):
+        return {k: float(K[k]) for k in K_NAMES}
+    K = np.asarray(K, dtype=float)
+    if K.shape != (3, 3):
+        raise ValueError(f"{K.shape=} but expected (3,3) or a dict with {K_NAMES}.")
+    K = K / K[2, 2]
+    return {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "skew": K[0, 1]}
 
-    Relative errors divide by the true value (None where it is 0, e.g. a
-    zero skew); ``focal_rel_error`` is the larger of the fx and fy ones and
-    ``aspect_error`` the error of fx/fy (Hartley's k_u/k_v).
+
+def k_errors(estimated, truth) -> dict:
+    """Errors of the five K parameters, for ``selfcal evaluate`` and every benchmark table.
+
+    ``estimated`` and ``truth`` are ``{"fx","fy","cx","cy","skew"}`` dicts or
+    K (3,3) arrays. Returns
+
+    - ``estimated``, ``ground_truth``, ``abs_error`` (signed), ``rel_error``
+      (None where the truth is 0, e.g. a zero skew) per parameter;
+    - ``focal_rel_error`` (= ``focal_rel``) the larger of the fx and fy relative
+      errors, ``aspect_error`` the signed error of fx/fy (Hartley's k_u/k_v);
+    - the benchmarks' flat figures: ``fx_rel``, ``fy_rel``, ``cx_px``,
+      ``cy_px``, ``pp_px`` (distance), ``skew_px`` (absolute), ``aspect_rel``
+      (relative error of fx/fy), ``K_px`` = ‖K − K_true‖_F (the five
+      parameters in pixels) and ``K_rel`` = K_px / fy_true.
+
+    >>> e = k_errors({"fx": 101.0, "fy": 100.0, "cx": 50.0, "cy": 40.0, "skew": 0.0},
+    ...              np.array([[100.0, 0, 50], [0, 100, 43], [0, 0, 1]]))
+    >>> round(e["fx_rel"], 6), e["cy_px"], round(e["K_px"], 6), e["rel_error"]["skew"]
+    (0.01, 3.0, 3.162278, None)
     """
-    abs_error = {k: float(estimated[k] - truth[k]) for k in K_NAMES}
-    rel_error = {k: (abs(abs_error[k]) / abs(truth[k]) if truth[k] != 0 else None) for k in K_NAMES}
+    est, tru = _k_params(estimated), _k_params(truth)
+    abs_error = {k: float(est[k] - tru[k]) for k in K_NAMES}
+    rel_error = {k: (abs(abs_error[k]) / abs(tru[k]) if tru[k] != 0 else None) for k in K_NAMES}
+    K_est = np.array([[est["fx"], est["skew"], est["cx"]], [0.0, est["fy"], est["cy"]], [0.0, 0.0, 1.0]])
+    K_tru = np.array([[tru["fx"], tru["skew"], tru["cx"]], [0.0, tru["fy"], tru["cy"]], [0.0, 0.0, 1.0]])
+    d = K_est - K_tru
+    flat = {
+        "fx_rel": abs(d[0, 0]) / K_tru[0, 0],
+        "fy_rel": abs(d[1, 1]) / K_tru[1, 1],
+        "cx_px": abs(d[0, 2]),
+        "cy_px": abs(d[1, 2]),
+        "pp_px": float(np.hypot(d[0, 2], d[1, 2])),
+        "skew_px": abs(d[0, 1]),
+        "aspect_rel": abs(K_est[0, 0] / K_est[1, 1] - K_tru[0, 0] / K_tru[1, 1]) / (K_tru[0, 0] / K_tru[1, 1]),
+        "K_px": float(np.linalg.norm(d)),
+    }
+    flat["focal_rel"] = max(flat["fx_rel"], flat["fy_rel"])
+    flat["K_rel"] = flat["K_px"] / K_tru[1, 1]
     return {
-        "estimated": {k: float(estimated[k]) for k in K_NAMES},
-        "ground_truth": {k: float(truth[k]) for k in K_NAMES},
+        "estimated": {k: float(est[k]) for k in K_NAMES},
+        "ground_truth": {k: float(tru[k]) for k in K_NAMES},
         "abs_error": abs_error,
         "rel_error": rel_error,
         "focal_rel_error": max(rel_error["fx"], rel_error["fy"]),
-        "aspect_error": float(estimated["fx"] / estimated["fy"] - truth["fx"] / truth["fy"]),
+        "aspect_error": float(est["fx"] / est["fy"] - tru["fx"] / tru["fy"]),
+        **{k: float(v) for k, v in flat.items()},
     }
 
 
