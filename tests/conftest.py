@@ -16,6 +16,17 @@ if not SHARED_DATA.is_dir():  # the checkout may live elsewhere; the data stay i
 COLMAP38 = Path("/usr/bin/colmap")
 
 
+# Fixtures that read /work/shared/data: a test that uses one belongs to the real_data tier.
+REAL_DATA_FIXTURES = {"vgg_house_dir"}
+
+
+def pytest_collection_modifyitems(items) -> None:
+    """Tiers: tests that read the shared data are ``real_data`` whether or not they say so."""
+    for item in items:
+        if REAL_DATA_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.real_data)
+
+
 @pytest.fixture(scope="session")
 def colmap_binary() -> Path:
     """The Debian COLMAP 3.8 binary, or skip."""

@@ -40,6 +40,7 @@ def _import(tmp_path, corners_glob, tracks, *extra, name="database.db"):
     return result, tmp_path / name
 
 
+@pytest.mark.real_data
 class TestVggHouse:
     @pytest.fixture(scope="class")
     def house(self, vgg_house_dir, tmp_path_factory):

@@ -99,6 +99,7 @@ def zhang():
     return views, model
 
 
+@pytest.mark.real_data
 class TestZhang:
     """Zhang's 5 real views (256 corners each, strong radial distortion k1 ~ -0.23)."""
 

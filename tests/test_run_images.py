@@ -30,7 +30,8 @@ def temple_available() -> bool:
 
 
 def requires_temple(f):
-    return pytest.mark.skipif(not temple_available(), reason=f"temple images not found in {TEMPLE}")(f)
+    """Reads the Middlebury temple photos: the ``real_data`` tier, skipped when they are absent."""
+    return pytest.mark.real_data(pytest.mark.skipif(not temple_available(), reason=f"temple images not found in {TEMPLE}")(f))
 
 
 def _rotation(axis, deg: float) -> np.ndarray:

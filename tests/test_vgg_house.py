@@ -19,9 +19,13 @@ import json
 
 import numpy as np
 import pycolmap
+import pytest
 from click.testing import CliRunner
 
 from selfcal_cli.cli.main import cli
+
+
+pytestmark = pytest.mark.real_data
 
 
 def test_house_end_to_end(vgg_house_dir, tmp_path):
