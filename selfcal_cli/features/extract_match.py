@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, NotEnoughViewsError
+from ..io.database import size_group_key
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".webp")
 MATCHERS = ("auto", "exhaustive", "sequential")
@@ -215,6 +216,34 @@ def _match(database_path: Path, matcher: str, options: FeatureOptions, rng: np.r
                                   verification_options=verification, device=pycolmap.Device.cpu)
 
 
+def _size_groups(image_dir: Path, options: FeatureOptions):
+    """The readable images by size: groups to extract (the calibrated one first), groups too small, unreadable files."""
+    files = list_image_files(image_dir)
+    sizes, unreadable = scan_images(files)
+    warnings = [f"skipped {name}: not a readable image" for name in unreadable]
+    readable = sum(len(v) for v in sizes.values())
+    if readable < 3:
+        raise NotEnoughViewsError(
+            f"{image_dir} has {readable} readable image(s)" + (f" ({len(unreadable)} unreadable)" if unreadable else "")
+            + "; self-calibration needs at least 3 views of the scene")
+    groups, skipped = [], []
+    for (w, h), names in sorted(sizes.items(), key=lambda kv: size_group_key(kv[0], len(kv[1]))):
+        group = ImageGroup(w, h, tuple(names))
+        if len(names) >= options.min_group_size:
+            groups.append(group)
+        else:
+            skipped.append(group)
+            warnings.append(f"skipped {len(names)} image(s) of size {w}x{h} ({', '.join(names[:3])}"
+                            f"{', ...' if len(names) > 3 else ''}): a camera needs at least "
+                            f"{options.min_group_size} images of one size")
+    if not groups:
+        raise NotEnoughViewsError(
+            f"no image size in {image_dir} has {options.min_group_size} images (sizes: "
+            + ", ".join(f"{w}x{h} x{len(n)}" for (w, h), n in sorted(sizes.items()))
+            + "); one camera needs at least 3 views of one size")
+    return groups, skipped, unreadable, warnings
+
+
 def run_features(image_dir: str | Path, database_path: str | Path, options: FeatureOptions = FeatureOptions(), *,
                  rng: np.random.Generator, progress: Progress | None = None) -> FeatureResult:
     """Scan, group by size, extract SIFT and match into a new COLMAP database.
@@ -240,29 +269,7 @@ def run_features(image_dir: str | Path, database_path: str | Path, options: Feat
     if database_path.exists():
         raise InputError(f"{database_path} already exists; the feature stage writes a new database")
     t0 = time.perf_counter()
-    files = list_image_files(image_dir)
-    sizes, unreadable = scan_images(files)
-    warnings = [f"skipped {name}: not a readable image" for name in unreadable]
-    readable = sum(len(v) for v in sizes.values())
-    if readable < 3:
-        raise NotEnoughViewsError(
-            f"{image_dir} has {readable} readable image(s)" + (f" ({len(unreadable)} unreadable)" if unreadable else "")
-            + "; self-calibration needs at least 3 views of the scene")
-    groups, skipped = [], []
-    for (w, h), names in sorted(sizes.items(), key=lambda kv: (-len(kv[1]), kv[0])):
-        group = ImageGroup(w, h, tuple(names))
-        if len(names) >= options.min_group_size:
-            groups.append(group)
-        else:
-            skipped.append(group)
-            warnings.append(f"skipped {len(names)} image(s) of size {w}x{h} ({', '.join(names[:3])}"
-                            f"{', ...' if len(names) > 3 else ''}): a camera needs at least "
-                            f"{options.min_group_size} images of one size")
-    if not groups:
-        raise NotEnoughViewsError(
-            f"no image size in {image_dir} has {options.min_group_size} images (sizes: "
-            + ", ".join(f"{w}x{h} x{len(n)}" for (w, h), n in sorted(sizes.items()))
-            + "); one camera needs at least 3 views of one size")
+    groups, skipped, unreadable, warnings = _size_groups(image_dir, options)
     scan_seconds = time.perf_counter() - t0
 
     total = sum(len(g.names) for g in groups)

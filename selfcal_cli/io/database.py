@@ -45,6 +45,18 @@ REQUIRED_TABLES = ("cameras", "images", "keypoints", "two_view_geometries")
 DEFAULT_FOCAL_FACTOR = 1.2
 
 
+def size_group_key(size: tuple[int, int], num_images: int) -> tuple[int, int, int]:
+    """Sort key of camera groups, the calibrated one first: more images, then the wider, then the taller size.
+
+    The one camera-group policy of selfcal (:mod:`selfcal_cli.pipelines.camera_group` chooses with it,
+    the feature stage orders its groups by it).
+
+    >>> sorted([((480, 640), 2), ((640, 480), 2), ((320, 240), 5)], key=lambda g: size_group_key(*g))
+    [((320, 240), 5), ((640, 480), 2), ((480, 640), 2)]
+    """
+    return (-int(num_images), -int(size[0]), -int(size[1]))
+
+
 def pair_id_to_image_ids(pair_id: int) -> tuple[int, int]:
     """Inverse of COLMAP's ``ImagePairToPairId``."""
     return int(pair_id // MAX_NUM_IMAGES), int(pair_id % MAX_NUM_IMAGES)

@@ -14,7 +14,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 from ..errors import InputError, NotEnoughViewsError
-from ..io.database import DatabaseContents
+from ..io.database import DatabaseContents, size_group_key
 
 __all__ = ["CameraGroup", "largest_size", "other_sizes_warning", "choose_camera_group", "subset_database"]
 
@@ -25,7 +25,7 @@ def largest_size(sizes: Mapping[tuple[int, int], Sequence]) -> tuple[int, int]:
     >>> largest_size({(640, 480): [1, 2], (480, 640): [3, 4], (320, 240): [5]})
     (640, 480)
     """
-    return max(sizes, key=lambda wh: (len(sizes[wh]), wh))
+    return min(sizes, key=lambda wh: size_group_key(wh, len(sizes[wh])))
 
 
 def other_sizes_warning(num_skipped: int, width: int, height: int) -> str:

@@ -159,6 +159,71 @@ def _fixed_weight_cost(H, x, y, q, W, free_idx, q_prior, eps, options) -> float:
     return float(np.sum(r * r) + rp @ rp)
 
 
+@dataclass(frozen=True)
+class _Linearisation:
+    B: np.ndarray  # (6,4) tangent basis of z = (x, y)
+    W: np.ndarray  # the weights of (12), held fixed for the step
+    r: np.ndarray  # residuals of (12) and of the priors
+    J: np.ndarray  # their Jacobian in (tangent of z, free q)
+    g: np.ndarray  # J^T r
+    N_floor: np.ndarray  # J^T J with its diagonal floored
+    diag: np.ndarray  # the floored diagonal, the LM damping's scale
+
+
+@dataclass(frozen=True)
+class _Problem:
+    """Eq. (12) with its priors for one set of homographies and free parameters (the loop's fixed data)."""
+
+    H: np.ndarray
+    rho: np.ndarray
+    H_covariance: np.ndarray | None
+    eps: float
+    free_idx: np.ndarray
+    q_prior: np.ndarray
+    options: AutocalibrationOptions
+
+    @property
+    def limits(self) -> np.ndarray:
+        """Largest step per variable: absolute for the direction basis, log units for f and a, absolute else."""
+        o = self.options
+        return np.concatenate([
+            np.full(4, o.max_step_direction),
+            np.array([o.max_step_log_f, o.max_step_log_a, o.max_step_skew, o.max_step_principal_point,
+                      o.max_step_principal_point])[self.free_idx],
+        ])
+
+    def linearise(self, x, y, q) -> _Linearisation:
+        B = tangent_basis(x, y)
+        W, r, Jz, Jq = residuals_and_jacobian(self.H, x, y, q, self.rho, self.H_covariance,
+                                              self.eps if self.eps > 0 else 1.0)
+        rp, Jp = _prior(q, self.free_idx, self.q_prior, self.eps, self.options)
+        J = np.zeros((len(r) + len(rp), 4 + len(self.free_idx)))
+        J[: len(r), :4] = Jz @ B
+        J[: len(r), 4:] = Jq[:, self.free_idx]
+        J[len(r):, 4:] = Jp
+        r = np.concatenate([r, rp])
+        g, N = J.T @ r, J.T @ J
+        diag = np.maximum(np.diag(N), self.options.min_diagonal * max(np.max(np.diag(N)), np.finfo(float).tiny))
+        return _Linearisation(B, W, r, J, g, N + np.diag(diag - np.diag(N)), diag)
+
+    def try_step(self, lam: float, lin: _Linearisation, x, y, q):
+        """The damped step at ``lam``, shortened to the limits, gauge-fixed: (cost, max |step|, trial state)."""
+        try:
+            L = np.linalg.cholesky(lin.N_floor + lam * np.diag(lin.diag))
+        except np.linalg.LinAlgError:  # not positive definite yet: more damping
+            return np.inf, np.inf, None
+        delta = -np.linalg.solve(L.T, np.linalg.solve(L, lin.g))
+        ratio = np.max(np.abs(delta) / self.limits)
+        if ratio > 1.0:
+            delta = delta / ratio
+        z = np.concatenate([x, y]) + lin.B @ delta[:4]
+        x_t, y_t = gauge_fix(z[:3], z[3:])
+        q_t = q.copy()
+        q_t[self.free_idx] += delta[4:]
+        cost_t = _fixed_weight_cost(self.H, x_t, y_t, q_t, lin.W, self.free_idx, self.q_prior, self.eps, self.options)
+        return cost_t, float(np.max(np.abs(delta))), (x_t, y_t, q_t, delta)
+
+
 def autocalibrate(
     H: np.ndarray,
     x0: np.ndarray,
@@ -200,58 +265,19 @@ def autocalibrate(
     free_idx = np.array([i for i, name in enumerate(CALIBRATION_NAMES) if name in free], dtype=int)
     free = tuple(CALIBRATION_NAMES[i] for i in free_idx)
     m = len(H)
-    rho = np.ones(m) if image_weights is None else np.asarray(image_weights, float)
-    q_prior = np.zeros(5) if q_prior is None else np.asarray(q_prior, float)
-    eps = float(noise_variance)
-    limits = np.concatenate(
-        [
-            np.full(4, options.max_step_direction),
-            np.array(
-                [options.max_step_log_f, options.max_step_log_a, options.max_step_skew,
-                 options.max_step_principal_point, options.max_step_principal_point]
-            )[free_idx],
-        ]
-    )
+    problem = _Problem(H, np.ones(m) if image_weights is None else np.asarray(image_weights, float), H_covariance,
+                       float(noise_variance), free_idx, np.zeros(5) if q_prior is None else np.asarray(q_prior, float),
+                       options)
     x, y = gauge_fix(np.asarray(x0, float), np.asarray(y0, float))
     q = np.asarray(q0, dtype=float).copy()
     lam = options.lambda_initial
     converged, reason, stalls, it = False, "maximum iterations", 0, 0
-
-    def linearise(x, y, q):
-        B = tangent_basis(x, y)
-        W, r, Jz, Jq = residuals_and_jacobian(H, x, y, q, rho, H_covariance, eps if eps > 0 else 1.0)
-        rp, Jp = _prior(q, free_idx, q_prior, eps, options)
-        J = np.zeros((len(r) + len(rp), 4 + len(free_idx)))
-        J[: len(r), :4] = Jz @ B
-        J[: len(r), 4:] = Jq[:, free_idx]
-        J[len(r):, 4:] = Jp
-        return B, W, np.concatenate([r, rp]), J
-
     damping = DampingOptions(lambda_factor=10.0, max_lambda=options.lambda_max)
     for it in range(1, options.max_iterations + 1):
-        B, W, r, J = linearise(x, y, q)
-        cost = float(r @ r)
-        g, N = J.T @ r, J.T @ J
-        diag = np.maximum(np.diag(N), options.min_diagonal * max(np.max(np.diag(N)), np.finfo(float).tiny))
-        N_floor = N + np.diag(diag - np.diag(N))
-
-        def try_step(lam, B=B, W=W, g=g, N_floor=N_floor, diag=diag, x=x, y=y, q=q):
-            try:
-                L = np.linalg.cholesky(N_floor + lam * np.diag(diag))
-            except np.linalg.LinAlgError:  # not positive definite yet: more damping
-                return np.inf, np.inf, None
-            delta = -np.linalg.solve(L.T, np.linalg.solve(L, g))
-            ratio = np.max(np.abs(delta) / limits)
-            if ratio > 1.0:
-                delta = delta / ratio
-            z = np.concatenate([x, y]) + B @ delta[:4]
-            x_t, y_t = gauge_fix(z[:3], z[3:])
-            q_t = q.copy()
-            q_t[free_idx] += delta[4:]
-            cost_t = _fixed_weight_cost(H, x_t, y_t, q_t, W, free_idx, q_prior, eps, options)
-            return cost_t, float(np.max(np.abs(delta))), (x_t, y_t, q_t, delta)
-
-        trial = damped_iteration(try_step, cost, lam, damping, accept_equal=True)
+        lin = problem.linearise(x, y, q)
+        cost = float(lin.r @ lin.r)
+        trial = damped_iteration(lambda lam, lin=lin, x=x, y=y, q=q: problem.try_step(lam, lin, x, y, q), cost, lam,
+                                 damping, accept_equal=True)
         lam = trial.lam
         if trial.termination is not None:
             converged, reason = True, "no further decrease (regulariser at its limit)"
@@ -266,14 +292,14 @@ def autocalibrate(
             converged, reason = True, "cost stalled"
             break
 
-    _, _, r, J = linearise(x, y, q)
+    lin = problem.linearise(x, y, q)
     try:
-        cov = np.linalg.inv(J.T @ J)[4:, 4:]
+        cov = np.linalg.inv(lin.J.T @ lin.J)[4:, 4:]
     except np.linalg.LinAlgError:
         cov = np.full((len(free_idx), len(free_idx)), np.inf)
     K = K_from_q(q)
-    rp, _ = _prior(q, free_idx, q_prior, eps, options)
-    residuals = r[: 2 * m].reshape(m, 2)
+    rp, _ = _prior(q, free_idx, problem.q_prior, problem.eps, options)
+    residuals = lin.r[: 2 * m].reshape(m, 2)
     return AutocalibrationFit(
         q=q, K=K, x=x, y=y, free=free, cost=float(np.sum(residuals**2)), prior_cost=float(rp @ rp),
         iterations=it, converged=converged, stop_reason=reason, q_covariance_unit=cov, residuals=residuals,
