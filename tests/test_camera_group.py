@@ -14,12 +14,11 @@ from selfcal_cli.pipelines.camera_group import choose_camera_group, largest_size
 from selfcal_cli.pipelines.planar import input_from_contents
 
 
-def _contents(sizes: list[tuple[int, int]], *, missing_camera: bool = False) -> DatabaseContents:
+def _contents(sizes: list[tuple[int, int]]) -> DatabaseContents:
     """One camera per image, of the given sizes; every pair of images matched (8 matches)."""
     cameras = {k + 1: CameraRecord(k + 1, "SIMPLE_RADIAL", w, h, np.array([1.2 * max(w, h), w / 2, h / 2, 0.0]), False)
                for k, (w, h) in enumerate(sizes)}
-    images = {k + 1: ImageRecord(k + 1, f"im{k}.png", k + 1 + (100 if missing_camera and k == 0 else 0))
-              for k in range(len(sizes))}
+    images = {k + 1: ImageRecord(k + 1, f"im{k}.png", k + 1) for k in range(len(sizes))}
     keypoints = {k + 1: np.zeros((8, 2)) for k in range(len(sizes))}
     pairs = [TwoViewGeometryRecord(i, j, np.column_stack([np.arange(8), np.arange(8)]), "PLANAR", None, None)
              for i in images for j in images if i < j]
@@ -34,8 +33,8 @@ def test_most_common_size_wins():
 
 @pytest.mark.parametrize("order", [[(480, 640), (640, 480)], [(640, 480), (480, 640)]])
 def test_ties_go_to_the_wider_then_the_taller_size_whatever_the_order(order):
-    sizes = [order[0]] * 3 + [order[1]] * 3
-    assert (choose_camera_group(_contents(sizes)).width, choose_camera_group(_contents(sizes)).height) == (640, 480)
+    group = choose_camera_group(_contents([order[0]] * 3 + [order[1]] * 3))
+    assert (group.width, group.height) == (640, 480)
     assert largest_size({(640, 480): [1], (640, 520): [2]}) == (640, 520)
 
 
