@@ -11,8 +11,10 @@ from selfcal_cli.planar.bundle import (PlaneBundleOptions, PlaneBundleState, _li
 from selfcal_cli.planar.cost import CALIBRATION_NAMES, q_from_K
 from selfcal_cli.planar.distortion import (colmap_distortion_from_undistortion, fit_homographies_with_distortion,
                                            undistort)
+from selfcal_cli.geometry.sampson import sampson_residuals_H as sampson_residuals
+from selfcal_cli.projective.two_view import refine_homography_sampson
 from selfcal_cli.planar.homographies import (HomographyOptions, Standardisation, choose_key_view, fit_homography,
-                                             homography_noise_variance, refine_homography_sampson, sampson_residuals)
+                                             homography_noise_variance)
 from selfcal_cli.simulate.planar import PlanarSceneOptions, make_planar_scene
 
 STD = Standardisation(1024.0, 256.0, 256.0)
@@ -60,7 +62,7 @@ class TestHomographies:
         err = np.linalg.norm(_transfer(fit.H, ps.x[0]) - ps.x[1], axis=1)
         assert np.sqrt(np.mean(err**2)) < 0.6
         # 2-D transfer error: the noise of x2 (sqrt(2) sigma) and of x1 mapped by H (about as much).
-        assert fit.rms_px == pytest.approx(2.0, rel=0.3)
+        assert fit.rms_transfer_error_px == pytest.approx(2.0, rel=0.3)
 
     def test_noise_variance_scales_with_the_noise(self):
         base = make_planar_scene(PlanarSceneOptions(num_views=2, num_points=200, noise_px=0.0),

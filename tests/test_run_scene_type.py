@@ -9,7 +9,9 @@ import pytest
 
 from selfcal_cli.geometry.rotation import rotation_from_axis_angle
 from selfcal_cli.io.database import CameraRecord, DatabaseContents, ImageRecord, TwoViewGeometryRecord
-from selfcal_cli.pipelines.scene_type import (SceneTypeOptions, gric, run_scene_type, sampson_sq_F, sampson_sq_H)
+from selfcal_cli.geometry.sampson import sampson_distance_sq_F as sampson_sq_F, sampson_distance_sq_H as sampson_sq_H
+from selfcal_cli.pipelines.scene_type import SceneTypeOptions, run_scene_type
+from selfcal_cli.projective.two_view import gric
 
 K = np.array([[800.0, 0.0, 320.0], [0.0, 800.0, 240.0], [0.0, 0.0, 1.0]])
 
@@ -114,3 +116,47 @@ class TestDecision:
         X = rng.uniform(-1, 1, (100, 3))
         d = run_scene_type(_contents(X, _orbit(5, 5.0), 0.5, rng), rng=rng, image_ids=[1, 2, 3])
         assert d.num_pairs == 3
+
+
+def _random_pose_views(rng, X: np.ndarray, noise_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Two views of X from random poses 2.5-4 units away, looking at the origin's side."""
+    from selfcal_cli.geometry.rotation import rotation_from_axis_angle
+
+    Kc = np.array([[800.0, 0, 320], [0, 800, 240], [0, 0, 1]])
+    xs = []
+    for _ in range(2):
+        R = rotation_from_axis_angle(rng.normal(0, 0.4, 3))
+        C = np.array([rng.normal(0, 1), rng.normal(0, 1), -rng.uniform(2.5, 4.0)])
+        Xc = (X - C) @ R.T
+        x = Xc @ Kc.T
+        xs.append(x[:, :2] / x[:, 2:] + rng.normal(0, noise_px, (len(X), 2)))
+    return xs[0], xs[1]
+
+
+@pytest.mark.parametrize("n", [24, 40, 80, 160])
+def test_planar_margin_bounds_the_degenerate_f(n):
+    """PLANAR_MARGIN's Monte Carlo: views of a plane are called "general" in at most 2 of 60 geometries."""
+    from selfcal_cli.projective.two_view import pair_geometry
+
+    rng = np.random.default_rng(n)
+    general = 0
+    for trial in range(60):
+        X = np.column_stack([rng.uniform(-1, 1, (n, 2)), np.zeros(n)])
+        g = pair_geometry(*_random_pose_views(rng, X, 0.5), max_error_px=4.0, seed=trial)
+        general += g is not None and g.kind == "general"
+    assert general <= 2
+
+
+@pytest.mark.parametrize("n", [50, 160])
+def test_parallax_survives_the_planar_margin(n):
+    """Points throughout a sphere seen from the same random poses: "general" in at least 58 of 60 geometries."""
+    from selfcal_cli.projective.two_view import pair_geometry
+
+    rng = np.random.default_rng(100 + n)
+    general = 0
+    for trial in range(60):
+        d = rng.normal(size=(n, 3))
+        X = d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(0, 1, (n, 1)) ** (1 / 3)
+        g = pair_geometry(*_random_pose_views(rng, X, 0.5), max_error_px=4.0, seed=trial)
+        general += g is not None and g.kind == "general"
+    assert general >= 58

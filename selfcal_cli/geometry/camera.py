@@ -87,11 +87,6 @@ def KRt_from_P(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return K / scale, R, t / scale
 
 
-def camera_center(P: np.ndarray) -> np.ndarray:
-    """Homogeneous centre C_h (4,), the right null vector of P."""
-    return np.linalg.svd(np.asarray(P, float))[2][-1]
-
-
 def project(P: np.ndarray, X: np.ndarray) -> np.ndarray:
     """Pixels ``x (N,2)`` of points ``X (N,3)`` or ``X_h (N,4)`` through P (3,4)."""
     X = np.asarray(X, dtype=float)
@@ -99,11 +94,6 @@ def project(P: np.ndarray, X: np.ndarray) -> np.ndarray:
         X = np.concatenate([X, np.ones((*X.shape[:-1], 1))], axis=-1)
     x_h = X @ np.asarray(P, float).T
     return x_h[..., :2] / x_h[..., 2:]
-
-
-def depths(P: np.ndarray, X_h: np.ndarray) -> np.ndarray:
-    """The third coordinate w of ``P @ X_h`` for each row of X_h (Hartley §9)."""
-    return np.asarray(X_h, float) @ np.asarray(P, float)[2]
 
 
 def max_triangulation_angle_deg(R: np.ndarray, t: np.ndarray, X: np.ndarray, view: np.ndarray, point: np.ndarray) -> np.ndarray:
@@ -124,3 +114,17 @@ def max_triangulation_angle_deg(R: np.ndarray, t: np.ndarray, X: np.ndarray, vie
     largest = np.zeros(len(X))
     np.maximum.at(largest, point, deviation)
     return np.degrees(np.minimum(2.0 * largest, np.pi))
+
+
+def rms_reprojection_error_px(residuals: np.ndarray) -> float:
+    """selfcal's one RMS reprojection error: sqrt of the mean over observations of the squared 2-D error norm.
+
+    ``residuals`` (M,2) are predicted minus observed pixels; NaN when M = 0.
+    This is the RMS *per image point* (a per-coordinate RMS would be this
+    over sqrt(2)); every ``rms_reprojection_error_px`` in selfcal's reports is this figure.
+
+    >>> rms_reprojection_error_px(np.array([[3.0, 4.0], [0.0, 0.0]]))
+    3.5355339059327378
+    """
+    r = np.asarray(residuals, dtype=float).reshape(-1, 2)
+    return float(np.sqrt(np.mean(np.sum(r * r, axis=1)))) if len(r) else float("nan")

@@ -34,14 +34,14 @@ from typing import Any, Callable
 
 import numpy as np
 import scipy.sparse
-import scipy.sparse.linalg
 
 try:  # small dense LAPACK calls are far slower with BLAS threads on a shared 2-core machine
     from threadpoolctl import threadpool_limits
 except ImportError:  # pragma: no cover - optional
     threadpool_limits = None
 
-from .lm import damped_iteration, solve_augmented
+from .lm import damped_iteration
+from .reduced_system import PairStructure, assemble, free_inverse, solve_free
 
 __all__ = [
     "Linearization", "BundleProblem", "SchurOptions", "SchurIteration", "SchurResult", "GaussNewtonStep",
@@ -182,67 +182,6 @@ def _loss(s: np.ndarray, kind: str, scale: float) -> tuple[np.ndarray, np.ndarra
     raise ValueError(f"loss={kind!r} but expected 'squared', 'huber' or 'cauchy'.")
 
 
-def _ragged_arange(counts: np.ndarray) -> np.ndarray:
-    """Concatenation of arange(n) for every n in ``counts``."""
-    total = int(counts.sum())
-    starts = np.repeat(np.cumsum(counts) - counts, counts)
-    return np.arange(total) - starts
-
-
-@dataclass(frozen=True)
-class _PairStructure:
-    """The observation pairs of every point, grouped by the pair of views they couple.
-
-    Pair q couples observations ``first[q]`` and ``second[q]`` (indices into
-    the point-sorted observations) of one point, with view(first) <=
-    view(second); q runs over the groups ``bounds[g]:bounds[g+1]`` of the
-    view pairs ``(rows[g], cols[g])``. Both orders of two distinct
-    observations in one view are listed, so that every group sums to its
-    block of ``Σ_j W_j V_j⁻¹ W_jᵀ`` as is.
-    """
-
-    first: np.ndarray
-    second: np.ndarray
-    rows: np.ndarray
-    cols: np.ndarray
-    bounds: np.ndarray
-
-    @classmethod
-    def build(cls, view: np.ndarray, point_bounds: np.ndarray, num_views: int) -> "_PairStructure":
-        M = len(view)
-        ends = np.repeat(point_bounds[1:], np.diff(point_bounds))  # end of each observation's point
-        first = np.repeat(np.arange(M), ends - np.arange(M))
-        second = first + _ragged_arange(ends - np.arange(M))
-        swap = view[first] > view[second]
-        first[swap], second[swap] = second[swap], first[swap].copy()
-        both = (view[first] == view[second]) & (first != second)
-        first, second = np.concatenate([first, second[both]]), np.concatenate([second, first[both]])
-        key = view[first].astype(np.int64) * num_views + view[second]
-        order = np.argsort(key, kind="stable")
-        first, second, key = first[order], second[order], key[order]
-        starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
-        return cls(first, second, key[starts] // num_views, key[starts] % num_views, np.r_[starts, len(key)])
-
-    def blocks(self, HW: np.ndarray, max_pairs: int) -> np.ndarray:
-        """(G,c,c) group sums of ``HW_first HW_secondᵀ``: one GEMM per group and chunk of pairs."""
-        c, p = HW.shape[1], HW.shape[2]
-        out = np.zeros((len(self.rows), c, c))
-        n = len(self.first)
-        for q0 in range(0, n, max_pairs):
-            q1 = min(q0 + max_pairs, n)
-            # rows (pair, k) of the transposed blocks: Σ_q Σ_k a_qk b_qkᵀ = A_gᵀ B_g
-            A = np.swapaxes(HW[self.first[q0:q1]], 1, 2).reshape(-1, c)
-            B = np.swapaxes(HW[self.second[q0:q1]], 1, 2).reshape(-1, c)
-            g0 = int(np.searchsorted(self.bounds, q0, side="right")) - 1
-            g1 = int(np.searchsorted(self.bounds, q1, side="left"))
-            for g in range(g0, g1):
-                a = (max(self.bounds[g], q0) - q0) * p
-                b = (min(self.bounds[g + 1], q1) - q0) * p
-                if b > a:
-                    out[g] += A[a:b].T @ B[a:b]
-        return out
-
-
 class _Engine:
     """Per-problem index structures (observations sorted by point, their pairs)."""
 
@@ -262,7 +201,7 @@ class _Engine:
         fs = np.zeros(self.s, bool) if pr.fixed_shared is None else np.asarray(pr.fixed_shared, bool)
         self.free_frame, self.free_shared = ~ff, ~fs
         self.free = np.concatenate([self.free_frame.ravel(), self.free_shared])
-        self.pairs = _PairStructure.build(self.view, np.searchsorted(self.point, np.arange(0, N + 1)), V)
+        self.pairs = PairStructure.build(self.view, np.searchsorted(self.point, np.arange(0, N + 1)), V)
         self.dense = int(self.free.sum()) <= options.dense_limit
 
     def cost(self, r: np.ndarray) -> float:
@@ -314,9 +253,6 @@ class _Engine:
         rows, cols = self.pairs.rows, self.pairs.cols
         diagonal = rows == cols
         blocks[diagonal] += blk["U"][rows[diagonal]]
-        off = ~diagonal
-        r_idx = rows[:, None] * c + np.arange(c)  # (G,c) global rows of each block
-        c_idx = cols[:, None] * c + np.arange(c)
         if s:
             HS = blk["Sj"] @ F  # (N,s,p)
             Scs = blk["Ucs"] - (self.Pv @ (HW @ np.swapaxes(HS[self.point], 1, 2)).reshape(-1, c * s)).reshape(-1, c, s)
@@ -325,51 +261,11 @@ class _Engine:
         # Hartley's N′_ii = (1 + λ) N_ii: the damping scales the diagonal of U, not of S.
         d = np.concatenate([np.diagonal(blk["U"], axis1=1, axis2=2).ravel(), np.diag(blk["Uss"]) if s else np.zeros(0)])
         damping = lam * np.maximum(d, md) * self.free
-        seen = np.zeros(V, bool)
-        seen[rows[diagonal]] = True
-        lonely = np.flatnonzero(~seen)  # views without points: their U block alone
-        if self.dense:
-            S = np.zeros((self.D, self.D))
-            S[r_idx[:, :, None], c_idx[:, None, :]] = blocks
-            S[c_idx[off][:, :, None], r_idx[off][:, None, :]] = np.swapaxes(blocks[off], 1, 2)
-            for v in lonely:
-                S[v * c:(v + 1) * c, v * c:(v + 1) * c] = blk["U"][v]
-            if s:
-                S[: V * c, V * c:] = Scs.reshape(V * c, s)
-                S[V * c:, : V * c] = S[: V * c, V * c:].T
-                S[V * c:, V * c:] = Sss
-            S[np.diag_indices(self.D)] += damping
-            return S, b, Vinv
-        parts_r = [np.broadcast_to(r_idx[:, :, None], blocks.shape).ravel(),
-                   np.broadcast_to(c_idx[off][:, :, None], blocks[off].shape).ravel()]
-        parts_c = [np.broadcast_to(c_idx[:, None, :], blocks.shape).ravel(),
-                   np.broadcast_to(r_idx[off][:, None, :], blocks[off].shape).ravel()]
-        parts_v = [blocks.ravel(), np.swapaxes(blocks[off], 1, 2).ravel()]
-        for v in lonely:
-            ii = v * c + np.arange(c)
-            parts_r.append(np.repeat(ii, c))
-            parts_c.append(np.tile(ii, c))
-            parts_v.append(blk["U"][v].ravel())
-        if s:
-            frame_rows = np.repeat(np.arange(V * c), s)
-            shared_cols = np.tile(V * c + np.arange(s), V * c)
-            parts_r += [frame_rows, shared_cols, np.repeat(V * c + np.arange(s), s)]
-            parts_c += [shared_cols, frame_rows, np.tile(V * c + np.arange(s), s)]
-            parts_v += [Scs.ravel(), Scs.ravel(), Sss.ravel()]
-        S = scipy.sparse.coo_matrix((np.concatenate(parts_v), (np.concatenate(parts_r), np.concatenate(parts_c))),
-                                    shape=(self.D, self.D)).tocsc()
-        S = S + scipy.sparse.diags(damping)
+        S = assemble(self.pairs, blocks, blk["U"], damping, Scs if s else None, Sss if s else None, dense=self.dense)
         return S, b, Vinv
 
     def _solve_frames(self, S, b: np.ndarray) -> np.ndarray:
-        f = self.free
-        dc = np.zeros(self.D)
-        if self.dense:
-            dc[f] = solve_augmented(S[np.ix_(f, f)], b[f], 0.0, 0.0)
-        else:
-            idx = np.flatnonzero(f)
-            dc[f] = scipy.sparse.linalg.splu(S[idx][:, idx].tocsc(), permc_spec="MMD_AT_PLUS_A").solve(b[f])
-        return dc
+        return solve_free(S, b, self.free, dense=self.dense)
 
     def solve(self, blk: dict, lam: float):
         """Increments (d_frame (V,c), d_shared (s,), d_point (N,p)) for one λ."""
@@ -383,32 +279,7 @@ class _Engine:
         return d_frame, d_shared, d_point
 
     def inverse(self, S) -> tuple[np.ndarray | None, np.ndarray, int]:
-        """S⁺ restricted to the free parameters: (full (D,D) or None, shared block (s,s), rank deficiency).
-
-        Dense: Jacobi-scaled eigendecomposition, directions below
-        ``covariance_rcond`` are gauge. Sparse: the gauge must be fixed by
-        the masks; the shared block comes from s solves with the factor.
-        """
-        f = self.free
-        s0 = self.V * self.c
-        if self.dense:
-            Sf = S[np.ix_(f, f)]
-            scale = np.sqrt(np.maximum(np.diag(Sf), 1e-300))
-            evals, Q = np.linalg.eigh(Sf / np.outer(scale, scale))
-            keep = evals > self.opt.covariance_rcond * evals.max()
-            full = np.zeros((self.D, self.D))
-            full[np.ix_(f, f)] = (Q[:, keep] / evals[keep]) @ Q[:, keep].T / np.outer(scale, scale)
-            return full, full[s0:, s0:], int((~keep).sum())
-        idx = np.flatnonzero(f)
-        lu = scipy.sparse.linalg.splu(S[idx][:, idx].tocsc(), permc_spec="MMD_AT_PLUS_A")
-        shared = np.zeros((self.s, self.s))
-        free_shared = np.flatnonzero(self.free_shared)
-        if len(free_shared):
-            E = np.zeros((len(idx), len(free_shared)))
-            pos = np.searchsorted(idx, s0 + free_shared)
-            E[pos, np.arange(len(free_shared))] = 1.0
-            shared[np.ix_(free_shared, free_shared)] = lu.solve(E)[pos]
-        return None, shared, 0
+        return free_inverse(S, self.free, self.V * self.c, dense=self.dense, rcond=self.opt.covariance_rcond)
 
     def covariance(self, blk: dict, cost: float, M: int):
         S, _, _ = self.reduced_system(blk, 0.0)

@@ -34,12 +34,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..io.database import DatabaseContents
-from ..projective.initial_pair import is_rotation_like
-from ..projective.two_view import ransac_options
+from ..projective.two_view import PLANAR_MARGIN, pair_geometry
 
 SCENE_TYPES = ("planar", "general")
 COLMAP_PLANAR_CONFIGS = ("PLANAR", "PANORAMIC", "PLANAR_OR_PANORAMIC")
-CHI2_1_MEDIAN = 0.4549364231195724  # median of chi-square with 1 degree of freedom
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -56,6 +54,7 @@ class SceneTypeOptions:
     # With no parallax F is degenerate (F = [e']x H for any e') and its free epipole absorbs part of the
     # noise, so GRIC favours F by up to ~0.4 per point; a rotation-like H within this margin counts as "no parallax".
     degenerate_margin_per_point: float = 0.7
+    planar_margin: float = PLANAR_MARGIN  # F must beat H by this in GRIC to show parallax (degenerate F on a plane)
 
 
 @dataclass(frozen=True)
@@ -99,70 +98,23 @@ class SceneTypeDecision:
         }
 
 
-def sampson_sq_F(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """Squared Sampson distances (N,) of correspondences x1, x2 (N,2) to x2^T F x1 = 0 (Hartley-Zisserman 11.9)."""
-    h1 = np.column_stack([x1, np.ones(len(x1))])
-    h2 = np.column_stack([x2, np.ones(len(x2))])
-    Fx1 = h1 @ F.T
-    Ftx2 = h2 @ F
-    num = np.sum(h2 * Fx1, axis=1) ** 2
-    den = Fx1[:, 0] ** 2 + Fx1[:, 1] ** 2 + Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2
-    return num / np.maximum(den, 1e-300)
-
-
-def sampson_sq_H(H: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """Squared Sampson distances (N,) to x2 ~ H x1: e^2 = r^T (J J^T)^-1 r, r the 2 algebraic residuals (H-Z 4.2.6)."""
-    h1 = np.column_stack([x1, np.ones(len(x1))])
-    a, b, c = (h1 @ H.T).T
-    u2, v2 = x2[:, 0], x2[:, 1]
-    r = np.column_stack([u2 * c - a, v2 * c - b])
-    # Jacobian rows w.r.t. (u1, v1, u2, v2)
-    J1 = np.column_stack([u2 * H[2, 0] - H[0, 0], u2 * H[2, 1] - H[0, 1], c, np.zeros_like(c)])
-    J2 = np.column_stack([v2 * H[2, 0] - H[1, 0], v2 * H[2, 1] - H[1, 1], np.zeros_like(c), c])
-    s11, s12, s22 = np.sum(J1 * J1, 1), np.sum(J1 * J2, 1), np.sum(J2 * J2, 1)
-    det = np.maximum(s11 * s22 - s12 ** 2, 1e-300)
-    return (s22 * r[:, 0] ** 2 - 2 * s12 * r[:, 0] * r[:, 1] + s11 * r[:, 1] ** 2) / det
-
-
-def gric(e_sq: np.ndarray, sigma: float, *, d: int, k: int, r: int = 4, lambda3: float = 2.0) -> float:
-    """Torr's GRIC of a model of dimension ``d`` with ``k`` parameters on ``n = len(e_sq)`` data of dimension r."""
-    n = len(e_sq)
-    rho = np.minimum(e_sq / sigma ** 2, lambda3 * (r - d))
-    return float(rho.sum() + np.log(r) * d * n + np.log(r * n) * k)
-
-
 def pair_evidence(x1: np.ndarray, x2: np.ndarray, names: tuple[str, str], colmap_config: str,
                   options: SceneTypeOptions, *, rng: np.random.Generator) -> PairEvidence | None:
-    """F and H by RANSAC on one pair's matches (pixels, (N,2)), their GRIC and the pair's kind.
+    """F and H by RANSAC on one pair's matches (pixels, (N,2)), their GRIC and the pair's kind
+    (:func:`selfcal_cli.projective.two_view.pair_geometry`, the test the projective stage applies too).
 
     None when F or H cannot be fitted (too few points).
     """
-    import pycolmap
-
-    num_matches = len(x1)
-    if len(x1) > options.max_points_per_pair:
-        idx = np.linspace(0, len(x1) - 1, options.max_points_per_pair).astype(int)
-        x1, x2 = x1[idx], x2[idx]
-    ransac = ransac_options(options.max_error_px, int(rng.integers(0, 2**31 - 1)))
-    f = pycolmap.estimate_fundamental_matrix(x1, x2, ransac)
-    h = pycolmap.estimate_homography_matrix(x1, x2, ransac)
-    if f is None or h is None:
+    g = pair_geometry(x1, x2, max_error_px=options.max_error_px, seed=int(rng.integers(0, 2**31 - 1)),
+                      max_points=options.max_points_per_pair, min_sigma_px=options.min_sigma_px,
+                      lambda3=options.gric_lambda3, rotation_tolerance=options.rotation_tolerance,
+                      degenerate_margin_per_point=options.degenerate_margin_per_point,
+                      planar_margin=options.planar_margin)
+    if g is None:
         return None
-    F, H = np.asarray(f["F"]), np.asarray(h["H"])
-    eF, eH = sampson_sq_F(F, x1, x2), sampson_sq_H(H, x1, x2)
-    f_inl = eF < options.max_error_px ** 2
-    sigma = max(options.min_sigma_px, float(np.sqrt(np.median(eF[f_inl]) / CHI2_1_MEDIAN)) if f_inl.any() else 1.0)
-    gF = gric(eF, sigma, d=3, k=7, lambda3=options.gric_lambda3)
-    gH = gric(eH, sigma, d=2, k=8, lambda3=options.gric_lambda3)
-    ratio = float((f_inl & (eH < options.max_error_px ** 2)).sum() / max(int(f_inl.sum()), 1))
-    rotation = is_rotation_like(H, tolerance=options.rotation_tolerance)
-    if rotation and gH - gF < options.degenerate_margin_per_point * len(x1):
-        kind = "no_parallax"
-    else:
-        kind = "general" if gF < gH else "planar"
-    return PairEvidence(image1=names[0], image2=names[1], num_matches=num_matches, colmap_config=colmap_config,
-                        H_F_inlier_ratio=ratio, sigma_px=sigma, gric_F=gF, gric_H=gH, H_rotation_like=rotation,
-                        kind=kind)
+    return PairEvidence(image1=names[0], image2=names[1], num_matches=len(x1), colmap_config=colmap_config,
+                        H_F_inlier_ratio=g.H_F_inlier_ratio, sigma_px=g.sigma_px, gric_F=g.gric_F, gric_H=g.gric_H,
+                        H_rotation_like=g.rotation_like, kind=g.kind)
 
 
 def run_scene_type(contents: DatabaseContents, options: SceneTypeOptions = SceneTypeOptions(), *,

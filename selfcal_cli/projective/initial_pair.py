@@ -24,9 +24,9 @@ from scipy.sparse.csgraph import connected_components
 
 from ..errors import DegenerateConfigurationError, NotEnoughViewsError
 from ..scene import Observations
-from .two_view import PairGeometry, is_rotation_like, pair_geometry, quasi_euclidean_pair
+from .two_view import PairGeometry, pair_geometry, quasi_euclidean_pair
 
-__all__ = ["InitialPair", "covisibility", "tested_pairs", "check_degenerate", "choose_initial_pair", "is_rotation_like"]
+__all__ = ["InitialPair", "covisibility", "tested_pairs", "check_degenerate", "choose_initial_pair"]
 
 
 @dataclass(frozen=True)

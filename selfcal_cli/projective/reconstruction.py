@@ -345,7 +345,7 @@ def run_projective_reconstruction(
         raise DegenerateConfigurationError(
             f"the initial pair (images {a} and {b}) triangulates only {int(state.triangulated.sum())} points; "
             "the matches are too few or too noisy")
-    counters = _Counters(methods={"initial pair": 2})
+    counters = _Counters(methods={"initial_pair": 2})
     _bundle(state, options, scale, counters, final=True)
     last_global = 2
     failed: dict[int, str] = {}

@@ -1,6 +1,7 @@
-"""Two-view projective geometry: F, its canonical camera pair, parallax tests.
+"""Two-view projective geometry: COLMAP's RANSAC options, F's canonical camera pair (§6), transfer errors.
 
-All inputs are normalised image coordinates (see docs/conventions.md).
+All inputs are normalised image coordinates (see docs/conventions.md). The
+Sampson errors of F and H are in :mod:`selfcal_cli.geometry.sampson`.
 """
 
 from __future__ import annotations
@@ -10,49 +11,30 @@ from dataclasses import dataclass
 import numpy as np
 import pycolmap
 
-from ..geometry.homogeneous import hartley_normalization, null_space_vector, skew_matrix, to_homogeneous
+from ..geometry.homogeneous import null_space_vector, orthonormal_complement, skew_matrix, to_homogeneous
+from ..geometry.sampson import sampson_distance_sq_F, sampson_distance_sq_H, sampson_residuals_H
+from ..optim.lm import DampingOptions, damped_iteration
 
 
-def ransac_options(max_error_px: float, seed: int) -> pycolmap.RANSACOptions:
+def ransac_options(max_error_px: float, seed: int, *, confidence: float | None = None,
+                   min_num_trials: int | None = None, max_num_trials: int | None = None,
+                   min_inlier_ratio: float | None = None) -> pycolmap.RANSACOptions:
     """COLMAP's RANSAC options for F and H with a pixel threshold and a fixed seed (repeatable runs).
 
-    pycolmap's floor of 1000 trials stays: with 100, the first all-inlier
+    The one builder of ``pycolmap.RANSACOptions`` in selfcal: the options
+    left at None keep pycolmap's defaults. pycolmap's floor of 1000 trials
+    stays unless ``min_num_trials`` is given: with 100, the first all-inlier
     sample of a noisy pure rotation ended H's search with a rough H, and
     GRIC then preferred F (tests/test_run_scene_type.py).
     """
     options = pycolmap.RANSACOptions()
     options.max_error = max_error_px
+    for name, value in (("confidence", confidence), ("min_num_trials", min_num_trials),
+                        ("max_num_trials", max_num_trials), ("min_inlier_ratio", min_inlier_ratio)):
+        if value is not None:
+            setattr(options, name, value)
     options.random_seed = int(seed)
     return options
-
-
-def fundamental_eight_point(x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """F (3,3), ||F|| = 1, rank 2, with ``x2_h^T F x1_h = 0``.
-
-    Normalised 8-point algorithm (Hartley & Zisserman, algorithm 11.1);
-    minimal sample 8, any N >= 8 in least squares.
-    """
-    x1, x2 = np.asarray(x1, float), np.asarray(x2, float)
-    if x1.shape != x2.shape or x1.ndim != 2 or x1.shape[1] != 2 or len(x1) < 8:
-        raise ValueError(f"{x1.shape=} and {x2.shape=} but expected two (N,2), N >= 8.")
-    T1, T2 = hartley_normalization(x1), hartley_normalization(x2)
-    a = to_homogeneous(x1) @ T1.T
-    b = to_homogeneous(x2) @ T2.T
-    A = (b[:, :, None] * a[:, None, :]).reshape(-1, 9)
-    F = null_space_vector(A).reshape(3, 3)
-    U, S, Vt = np.linalg.svd(F)
-    F = U @ np.diag([S[0], S[1], 0.0]) @ Vt
-    F = T2.T @ F @ T1
-    return F / np.linalg.norm(F)
-
-
-def sampson_distance_sq(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """Squared Sampson distance (N,) of correspondences to F (H&Z eq. 11.9)."""
-    a, b = to_homogeneous(x1), to_homogeneous(x2)
-    Fa, Ftb = a @ F.T, b @ F
-    num = np.einsum("ij,ij->i", b, Fa) ** 2
-    den = Fa[:, 0] ** 2 + Fa[:, 1] ** 2 + Ftb[:, 0] ** 2 + Ftb[:, 1] ** 2
-    return num / np.maximum(den, np.finfo(float).tiny)
 
 
 def canonical_cameras(F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -70,35 +52,10 @@ def canonical_cameras(F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return P0, P1 / np.linalg.norm(P1)
 
 
-def homography_dlt(x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """H (3,3) with ``x2 ~ H x1`` by the normalised DLT (H&Z algorithm 4.2)."""
-    T1, T2 = hartley_normalization(x1), hartley_normalization(x2)
-    a = to_homogeneous(x1) @ T1.T
-    b = to_homogeneous(x2) @ T2.T
-    zeros = np.zeros_like(a)
-    rows1 = np.hstack([zeros, -b[:, 2:3] * a, b[:, 1:2] * a])
-    rows2 = np.hstack([b[:, 2:3] * a, zeros, -b[:, 0:1] * a])
-    H = null_space_vector(np.vstack([rows1, rows2])).reshape(3, 3)
-    return np.linalg.solve(T2, H @ T1)
-
-
 def transfer_error(H: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
     """Distance (N,) from x2 to H x1."""
     p = to_homogeneous(x1) @ H.T
     return np.linalg.norm(p[:, :2] / p[:, 2:] - x2, axis=1)
-
-
-def homography_sampson_sq(H: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """Squared Sampson distances (N,) to ``x2 ~ H x1``: ``rᵀ (J Jᵀ)⁻¹ r`` of the 2 algebraic residuals (H&Z 4.2.6)."""
-    h1 = to_homogeneous(x1)
-    a, b, c = (h1 @ H.T).T
-    u2, v2 = x2[:, 0], x2[:, 1]
-    r = np.column_stack([u2 * c - a, v2 * c - b])
-    J1 = np.column_stack([u2 * H[2, 0] - H[0, 0], u2 * H[2, 1] - H[0, 1], c, np.zeros_like(c)])
-    J2 = np.column_stack([v2 * H[2, 0] - H[1, 0], v2 * H[2, 1] - H[1, 1], np.zeros_like(c), c])
-    s11, s12, s22 = np.sum(J1 * J1, 1), np.sum(J1 * J2, 1), np.sum(J2 * J2, 1)
-    det = np.maximum(s11 * s22 - s12 ** 2, np.finfo(float).tiny)
-    return (s22 * r[:, 0] ** 2 - 2 * s12 * r[:, 0] * r[:, 1] + s11 * r[:, 1] ** 2) / det
 
 
 def gric(e_sq: np.ndarray, sigma: float, *, d: int, k: int, r: int = 4, lambda3: float = 2.0) -> float:
@@ -152,9 +109,17 @@ def is_rotation_like(H: np.ndarray, *, tolerance: float = 0.02) -> bool:
     return bool(np.max(np.abs(moduli - 1.0)) < tolerance)
 
 
+# Under a planar scene F is degenerate too (F = [e']ₓ H for any e') and fits the noise better than
+# its 7 parameters say, the more so the fewer the matches. Pairs of random views of a plane (0.5 px,
+# 60 geometries per size; tests/test_run_scene_type.py repeats it) put the 99th percentile of
+# GRIC_H − GRIC_F at 30-51 for 24-80 matches and below 20 beyond 160, while a pair whose every
+# match shows parallax gains at most ~1.5 a match (Hartley's Table 1, 50 matches: 61-78).
+PLANAR_MARGIN = 55.0
+
+
 def pair_geometry(x1: np.ndarray, x2: np.ndarray, *, max_error_px: float, seed: int, max_points: int = 500,
                   min_sigma_px: float = 0.25, lambda3: float = 2.0, rotation_tolerance: float = 0.02,
-                  degenerate_margin_per_point: float = 0.7) -> PairGeometry | None:
+                  degenerate_margin_per_point: float = 0.7, planar_margin: float = PLANAR_MARGIN) -> PairGeometry | None:
     """F and H by LO-RANSAC on a pair's matches (pixels, (N,2)), Torr's GRIC of each and the pair's kind.
 
     At most ``max_points`` evenly spaced matches are used (a statistic, not
@@ -162,8 +127,9 @@ def pair_geometry(x1: np.ndarray, x2: np.ndarray, *, max_error_px: float, seed: 
     (χ²₁ median), floored at ``min_sigma_px``. With no parallax F is
     degenerate (F = [e']ₓ H for any e') and its free epipole absorbs part of
     the noise, so GRIC favours F by up to ~0.4 per point: a rotation-like H
-    within ``degenerate_margin_per_point`` of F counts as "no_parallax".
-    None when F or H cannot be fitted.
+    within ``degenerate_margin_per_point`` of F counts as "no_parallax". The same degeneracy on a
+    plane lets F win by up to ``planar_margin`` in total (see PLANAR_MARGIN): F must win by more
+    for the pair to count as "general". None when F or H cannot be fitted.
     """
     x1, x2 = np.asarray(x1, float), np.asarray(x2, float)
     sample = np.arange(len(x1))
@@ -178,7 +144,12 @@ def pair_geometry(x1: np.ndarray, x2: np.ndarray, *, max_error_px: float, seed: 
     if f is None or h is None:
         return None
     F, H = np.asarray(f["F"]), np.asarray(h["H"])
-    eF, eH = sampson_distance_sq(F, a, b), homography_sampson_sq(H, a, b)
+    # pycolmap refines F by its Sampson error but not H: refine H the same way
+    # on its inliers, or GRIC compares a polished F with a rough H.
+    h_inl = sampson_distance_sq_H(H, a, b) < max_error_px ** 2
+    if h_inl.sum() >= 8:
+        H = refine_homography_sampson(H, a[h_inl], b[h_inl])
+    eF, eH = sampson_distance_sq_F(F, a, b), sampson_distance_sq_H(H, a, b)
     f_inl = eF < max_error_px ** 2
     sigma = max(min_sigma_px, float(np.sqrt(np.median(eF[f_inl]) / CHI2_1_MEDIAN)) if f_inl.any() else 1.0)
     gF = gric(eF, sigma, d=3, k=7, lambda3=lambda3)
@@ -188,7 +159,7 @@ def pair_geometry(x1: np.ndarray, x2: np.ndarray, *, max_error_px: float, seed: 
     if rotation and gH - gF < degenerate_margin_per_point * len(a):
         kind = "no_parallax"
     else:
-        kind = "general" if gF < gH else "planar"
+        kind = "general" if gH - gF > planar_margin else "planar"
     return PairGeometry(F, H, f_inl, sample, sigma, gF, gH, ratio, rotation, kind)
 
 
@@ -255,3 +226,42 @@ def quasi_euclidean_pair(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> tuple
     angle = np.degrees(np.arccos(np.clip(np.sum(rays1 * rays2, axis=1), -1.0, 1.0)))
     P0 = np.hstack([np.eye(3), np.zeros((3, 1))])
     return P0, P1 / np.linalg.norm(P1), float(np.median(angle))
+
+
+def refine_homography_sampson(H: np.ndarray, x1: np.ndarray, x2: np.ndarray, *, max_iterations: int = 30,
+                              step_tolerance: float = 1e-12, fd_step: float = 1e-6) -> np.ndarray:
+    """Minimise the Sampson error of H (3,3) over correspondences x1, x2 (N,2).
+
+    Levenberg-Marquardt (the shared damped loop
+    :func:`selfcal_cli.optim.lm.damped_iteration`) on the unit sphere of h
+    (8 tangent directions from a Householder basis), Jacobian by central
+    differences evaluated as one batch. Returns H with unit Frobenius norm.
+    """
+    h = np.asarray(H, float).ravel()
+    h = h / np.linalg.norm(h)
+    r = sampson_residuals_H(h, x1, x2)
+    cost, lam = float(r @ r), 1e-3
+    # A trial is still made at the first λ above 1e10, the last one tried.
+    damping = DampingOptions(lambda_factor=10.0, max_lambda=1e11)
+    for _ in range(max_iterations):
+        B = orthonormal_complement(h)  # (9,8)
+        batch = np.concatenate([h + fd_step * B.T, h - fd_step * B.T])
+        rb = sampson_residuals_H(batch, x1, x2)
+        J = ((rb[:8] - rb[8:]) / (2.0 * fd_step)).T  # (2N,8)
+        g, N = J.T @ r, J.T @ J
+        d = np.maximum(np.diag(N), 1e-12 * max(np.max(np.diag(N)), 1e-300))
+
+        def try_step(lam, B=B, g=g, N=N, d=d, h=h):
+            delta = -np.linalg.solve(N + lam * np.diag(d), g)
+            h_new = h + B @ delta
+            h_new /= np.linalg.norm(h_new)
+            r_new = sampson_residuals_H(h_new, x1, x2)
+            return float(r_new @ r_new), float(np.max(np.abs(delta))), (h_new, r_new)
+
+        trial = damped_iteration(try_step, cost, lam, damping, accept_equal=True)
+        if trial.termination is not None:
+            break
+        (h, r), cost, lam = trial.payload, trial.cost, max(trial.lam / 10.0, 1e-12)
+        if trial.step < step_tolerance:
+            break
+    return h.reshape(3, 3)

@@ -1,0 +1,173 @@
+"""The reduced camera system of the Schur-complement bundle LM (Hartley §4.4), assembled and solved.
+
+``S = U′ − Σ_j W_j V′_j⁻¹ W_jᵀ`` couples two views whenever a point is
+seen by both. Point j seen by k_j views adds one c×c block per pair of its
+observations, so S costs Σ_j k_j² blocks (Ceres' and COLMAP's cost), not
+views² × points: :class:`PairStructure` enumerates the pairs once per
+problem, grouped by the pair of views they couple, and each group's sum is
+one GEMM. S is assembled dense (Cholesky) or block-sparse (SuperLU) by
+:func:`assemble`, solved by :func:`solve_free` and inverted on the free
+parameters by :func:`free_inverse` (covariances).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse
+import scipy.sparse.linalg
+
+from .lm import solve_augmented
+
+__all__ = ["PairStructure", "assemble", "solve_free", "free_inverse"]
+
+
+def _ragged_arange(counts: np.ndarray) -> np.ndarray:
+    """Concatenation of arange(n) for every n in ``counts``."""
+    total = int(counts.sum())
+    starts = np.repeat(np.cumsum(counts) - counts, counts)
+    return np.arange(total) - starts
+
+
+@dataclass(frozen=True)
+class PairStructure:
+    """The observation pairs of every point, grouped by the pair of views they couple.
+
+    Pair q couples observations ``first[q]`` and ``second[q]`` (indices into
+    the point-sorted observations) of one point, with view(first) <=
+    view(second); q runs over the groups ``bounds[g]:bounds[g+1]`` of the
+    view pairs ``(rows[g], cols[g])``. Both orders of two distinct
+    observations in one view are listed, so that every group sums to its
+    block of ``Σ_j W_j V_j⁻¹ W_jᵀ`` as is.
+    """
+
+    first: np.ndarray
+    second: np.ndarray
+    rows: np.ndarray
+    cols: np.ndarray
+    bounds: np.ndarray
+
+    @classmethod
+    def build(cls, view: np.ndarray, point_bounds: np.ndarray, num_views: int) -> "PairStructure":
+        M = len(view)
+        ends = np.repeat(point_bounds[1:], np.diff(point_bounds))  # end of each observation's point
+        first = np.repeat(np.arange(M), ends - np.arange(M))
+        second = first + _ragged_arange(ends - np.arange(M))
+        swap = view[first] > view[second]
+        first[swap], second[swap] = second[swap], first[swap].copy()
+        both = (view[first] == view[second]) & (first != second)
+        first, second = np.concatenate([first, second[both]]), np.concatenate([second, first[both]])
+        key = view[first].astype(np.int64) * num_views + view[second]
+        order = np.argsort(key, kind="stable")
+        first, second, key = first[order], second[order], key[order]
+        starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+        return cls(first, second, key[starts] // num_views, key[starts] % num_views, np.r_[starts, len(key)])
+
+    def blocks(self, HW: np.ndarray, max_pairs: int) -> np.ndarray:
+        """(G,c,c) group sums of ``HW_first HW_secondᵀ``: one GEMM per group and chunk of pairs."""
+        c, p = HW.shape[1], HW.shape[2]
+        out = np.zeros((len(self.rows), c, c))
+        n = len(self.first)
+        for q0 in range(0, n, max_pairs):
+            q1 = min(q0 + max_pairs, n)
+            # rows (pair, k) of the transposed blocks: Σ_q Σ_k a_qk b_qkᵀ = A_gᵀ B_g
+            A = np.swapaxes(HW[self.first[q0:q1]], 1, 2).reshape(-1, c)
+            B = np.swapaxes(HW[self.second[q0:q1]], 1, 2).reshape(-1, c)
+            g0 = int(np.searchsorted(self.bounds, q0, side="right")) - 1
+            g1 = int(np.searchsorted(self.bounds, q1, side="left"))
+            for g in range(g0, g1):
+                a = (max(self.bounds[g], q0) - q0) * p
+                b = (min(self.bounds[g + 1], q1) - q0) * p
+                if b > a:
+                    out[g] += A[a:b].T @ B[a:b]
+        return out
+
+
+def assemble(pairs: PairStructure, blocks: np.ndarray, U: np.ndarray, damping: np.ndarray, Scs: np.ndarray | None,
+             Sss: np.ndarray | None, *, dense: bool):
+    """S (D,D), dense or CSC, from the view-pair blocks (G,c,c) (U on the diagonal groups, minus the
+    point terms), the diagonal U of views without points (V,c,c), the frame-shared coupling Scs (V,c,s)
+    and Sss (s,s) (None when s = 0), plus ``damping`` (D,) on the diagonal."""
+    V, c = U.shape[0], U.shape[1]
+    s = 0 if Sss is None else len(Sss)
+    D = V * c + s
+    rows, cols = pairs.rows, pairs.cols
+    off = rows != cols
+    r_idx = rows[:, None] * c + np.arange(c)  # (G,c) global rows of each block
+    c_idx = cols[:, None] * c + np.arange(c)
+    seen = np.zeros(V, bool)
+    seen[rows[~off]] = True
+    lonely = np.flatnonzero(~seen)  # views without points: their U block alone
+    if dense:
+        S = np.zeros((D, D))
+        S[r_idx[:, :, None], c_idx[:, None, :]] = blocks
+        S[c_idx[off][:, :, None], r_idx[off][:, None, :]] = np.swapaxes(blocks[off], 1, 2)
+        for v in lonely:
+            S[v * c:(v + 1) * c, v * c:(v + 1) * c] = U[v]
+        if s:
+            S[: V * c, V * c:] = Scs.reshape(V * c, s)
+            S[V * c:, : V * c] = S[: V * c, V * c:].T
+            S[V * c:, V * c:] = Sss
+        S[np.diag_indices(D)] += damping
+        return S
+    parts_r = [np.broadcast_to(r_idx[:, :, None], blocks.shape).ravel(),
+               np.broadcast_to(c_idx[off][:, :, None], blocks[off].shape).ravel()]
+    parts_c = [np.broadcast_to(c_idx[:, None, :], blocks.shape).ravel(),
+               np.broadcast_to(r_idx[off][:, None, :], blocks[off].shape).ravel()]
+    parts_v = [blocks.ravel(), np.swapaxes(blocks[off], 1, 2).ravel()]
+    for v in lonely:
+        ii = v * c + np.arange(c)
+        parts_r.append(np.repeat(ii, c))
+        parts_c.append(np.tile(ii, c))
+        parts_v.append(U[v].ravel())
+    if s:
+        frame_rows = np.repeat(np.arange(V * c), s)
+        shared_cols = np.tile(V * c + np.arange(s), V * c)
+        parts_r += [frame_rows, shared_cols, np.repeat(V * c + np.arange(s), s)]
+        parts_c += [shared_cols, frame_rows, np.tile(V * c + np.arange(s), s)]
+        parts_v += [Scs.ravel(), Scs.ravel(), Sss.ravel()]
+    S = scipy.sparse.coo_matrix((np.concatenate(parts_v), (np.concatenate(parts_r), np.concatenate(parts_c))),
+                                shape=(D, D)).tocsc()
+    return S + scipy.sparse.diags(damping)
+
+
+def _sparse_factor(S, idx: np.ndarray):
+    return scipy.sparse.linalg.splu(S[idx][:, idx].tocsc(), permc_spec="MMD_AT_PLUS_A")
+
+
+def solve_free(S, b: np.ndarray, free: np.ndarray, *, dense: bool) -> np.ndarray:
+    """x (D,) with ``S_ff x_f = b_f`` on the free parameters and zeros on the fixed ones."""
+    x = np.zeros(len(b))
+    if dense:
+        x[free] = solve_augmented(S[np.ix_(free, free)], b[free], 0.0, 0.0)
+    else:
+        x[free] = _sparse_factor(S, np.flatnonzero(free)).solve(b[free])
+    return x
+
+
+def free_inverse(S, free: np.ndarray, s0: int, *, dense: bool, rcond: float) -> tuple[np.ndarray | None, np.ndarray, int]:
+    """S⁺ on the free parameters: (full (D,D) or None, the block from ``s0`` on, rank deficiency).
+
+    Dense: Jacobi-scaled eigendecomposition, directions below ``rcond`` of
+    the largest eigenvalue count as gauge. Sparse: the gauge must be fixed
+    by the masks; the trailing block comes from solves with the factor.
+    """
+    D = len(free)
+    if dense:
+        Sf = S[np.ix_(free, free)]
+        scale = np.sqrt(np.maximum(np.diag(Sf), 1e-300))
+        evals, Q = np.linalg.eigh(Sf / np.outer(scale, scale))
+        keep = evals > rcond * evals.max()
+        full = np.zeros((D, D))
+        full[np.ix_(free, free)] = (Q[:, keep] / evals[keep]) @ Q[:, keep].T / np.outer(scale, scale)
+        return full, full[s0:, s0:], int((~keep).sum())
+    idx = np.flatnonzero(free)
+    tail = np.zeros((D - s0, D - s0))
+    free_tail = np.flatnonzero(free[s0:])
+    if len(free_tail):
+        E = np.zeros((len(idx), len(free_tail)))
+        pos = np.searchsorted(idx, s0 + free_tail)
+        E[pos, np.arange(len(free_tail))] = 1.0
+        tail[np.ix_(free_tail, free_tail)] = _sparse_factor(S, idx).solve(E)[pos]
+    return None, tail, 0
