@@ -30,7 +30,7 @@ import logging
 import shutil
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -177,6 +177,7 @@ class Floor:
     rms_reprojection_error_px: float  # per image point
     num_observations: int
     iterations: int
+    intrinsics_std: dict = field(default_factory=dict)  # the floor BA's covariance (with compute_covariance)
 
 
 def ml_floor(sim: Simulated, scene: MetricScene, *, model: str = "FULL_K",
@@ -205,7 +206,7 @@ def ml_floor(sim: Simulated, scene: MetricScene, *, model: str = "FULL_K",
     res = run_metric_bundle_adjustment(start, options)
     K = res.scene.intrinsics.K
     return Floor(K, k_errors(K, truth.K), delta1(res.scene.X, truth.X[used]), res.rms_reprojection_error_px, len(sub),
-                 res.iterations)
+                 res.iterations, res.intrinsics_std)
 
 
 # ---------------------------------------------------------------- the two tools

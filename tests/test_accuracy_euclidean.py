@@ -20,10 +20,12 @@ Bands:
   coordinate (3 views leave 2M − dof small: the expected RMS is ~0.7 σ).
 - 15 % wrong matches (Table 2 setting): focal within 0.5 % (median of 3).
 - COLMAP-friendly camera (square pixels, centred principal point, no skew,
-  20 views x 200 points, 1 px): selfcal ``SIMPLE_RADIAL`` focal error no
-  larger than ``pycolmap.incremental_mapping``'s on the same database
-  (median of 5 seeds). COLMAP keeps the principal point fixed at the image
-  centre, which is the truth here, so its principal point is not compared.
+  20 views x 200 points, 1 px): selfcal ``SIMPLE_RADIAL`` focal error within
+  1.5x of the ML floor of that model, and no larger than
+  ``pycolmap.incremental_mapping``'s on the same database plus one predicted
+  standard deviation of f (medians of 5 seeds): both are ML estimates, so
+  "no larger" alone compares two draws of the same scatter. COLMAP keeps
+  the principal point fixed at the image centre, which is the truth here.
 """
 
 from __future__ import annotations
@@ -118,14 +120,23 @@ def test_outliers_fifteen_percent_focal(tmp_path):
     assert max(focal) < 2 * OUTLIER_FOCAL_REL, focal
 
 
-def test_colmap_friendly_case_at_least_as_accurate_as_colmap(tmp_path):
+def test_colmap_friendly_case_on_the_floor_and_as_accurate_as_colmap(tmp_path):
+    """Both are ML estimates of nearly the same observations, so their errors differ by the estimator's own
+    scatter: selfcal must be on the ML floor of its camera model, and no worse than COLMAP by more than one
+    predicted standard deviation of f (COLMAP holds the principal point at its true value; selfcal estimates it)."""
+    from common import MetricBAOptions
+
     options = GeneralSceneOptions(num_views=20, num_points=200, noise_px=1.0, fx=1000.0, fy=1000.0, cx=500.0,
                                   cy=400.0, skew=0.0)
-    ours, theirs = [], []
+    ours, theirs, floor, sigma = [], [], [], []
     for seed in MORE_SEEDS:
         sim, run = _run(tmp_path, options, seed, model="SIMPLE_RADIAL")
         col = run_colmap(sim, seed=seed)
         assert col.ok and col.num_registered == 20
+        fl = ml_floor(sim, run.outcome.scene, model="SIMPLE_RADIAL", options=MetricBAOptions(compute_covariance=True))
         ours.append(k_errors(run.K_model, sim.scene.K)["focal_rel"])
         theirs.append(k_errors(col.K, sim.scene.K)["focal_rel"])
-    assert np.median(ours) <= np.median(theirs), (ours, theirs)
+        floor.append(fl.errors["focal_rel"])
+        sigma.append(fl.intrinsics_std["f"] / sim.scene.K[0, 0])
+    assert np.median(ours) <= FLOOR_RATIO * np.median(floor), (ours, floor)
+    assert np.median(ours) <= np.median(theirs) + np.median(sigma), (ours, theirs, sigma)

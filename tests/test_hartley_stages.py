@@ -97,6 +97,53 @@ class TestCheirality:
                 ok |= bool(ineq.contains(pi[:3] / pi[3]).all())
         assert ok
 
+    @staticmethod
+    def _beyond_infinity(sc, rng, num_bad: int):
+        """Table 2 in a random projective frame plus points just beyond the true plane at infinity.
+
+        Each added point (d, -eps) lies in a direction d that every camera sees in front of it, so its
+        depths are positive like a real point's, but it sits on the far side of the plane at infinity:
+        what a distant point becomes when the noise flips its side.
+        """
+        P = np.array([P_from_KRt(sc.K, R, t) for R, t in zip(sc.R, sc.t)])
+        X_h = np.hstack([sc.X, np.ones((len(sc.X), 1))])
+        dirs = sc.X[:num_bad] - sc.centers.mean(axis=0)
+        bad = np.hstack([dirs / np.linalg.norm(dirs, axis=1, keepdims=True), -1e-3 * np.ones((num_bad, 1))])
+        X_all = np.vstack([X_h, bad])
+        view, point = np.divmod(np.arange(len(P) * len(X_all)), len(X_all))
+        seen = np.einsum("mj,mj->m", P[view, 2], X_all[point]) > 0  # each point observed where it is in front
+        view, point = view[seen], point[seen]
+        H = np.eye(4) + 0.3 * rng.normal(size=(4, 4))
+        Pp, Xp = P @ np.linalg.inv(H), X_all @ H.T
+        Pp, Xp, violating = fix_signs(Pp, Xp, view, point)
+        pi = np.linalg.inv(H).T @ np.array([0, 0, 0, 1.0])
+        return Pp, Xp, violating, pi[:3] / pi[3], len(X_h)
+
+    def test_least_violation_names_the_points_beyond_infinity(self, table2_scene):
+        """Hartley's LP has no solution once four points sit beyond infinity; the robust LP names only those."""
+        from selfcal_cli.quasi_affine.cheiral import run_cheiral_lp
+
+        Pp, Xp, violating, v_true, n_good = self._beyond_infinity(table2_scene, np.random.default_rng(4), 4)
+        assert not violating.any()  # every depth positive: only the plane at infinity tells them apart
+        strict = cheiral_inequalities(Pp, Xp, det_sign=1, point_sign=1)
+        from selfcal_cli.quasi_affine.cheiral import solve_cheiral_lp
+        assert solve_cheiral_lp(strict) is None or solve_cheiral_lp(strict)[1] <= 0  # four such points leave Hartley's strict LP without a solution
+        best = run_cheiral_lp(Pp, Xp)[0]
+        # The L1-least violation leaves out the fewest points that restore a solution: only added ones.
+        removed = set(np.flatnonzero(best.removed).tolist())
+        assert removed and removed <= set(range(n_good, n_good + 4))
+        assert best.margin > 0 and best.inequalities.contains(best.v).all()
+        # Every real point's inequality is kept, and the true plane satisfies all of them.
+        assert strict.without_points(np.arange(len(Xp)) >= n_good).contains(v_true).all()
+
+    def test_too_many_violators_are_refused(self, table2_scene):
+        from selfcal_cli.errors import EstimationError
+        from selfcal_cli.quasi_affine.cheiral import run_cheiral_lp
+
+        Pp, Xp, _, _, _ = self._beyond_infinity(table2_scene, np.random.default_rng(4), 12)  # 12 of 62 points
+        with pytest.raises(EstimationError, match="even without the 5% of points"):
+            run_cheiral_lp(Pp, Xp)
+
     def test_quasi_affine_keeps_points_on_one_side(self, table2_scene):
         _, _, proj, qa, _ = _pipeline(table2_scene)
         Xq = qa.X_h @ qa.H.T

@@ -24,6 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse
 from scipy.optimize import linprog
 
 from ..errors import EstimationError
@@ -48,6 +49,11 @@ class CheiralInequalities:
         """Whether v (3,) or each row of v (S,3) satisfies every inequality."""
         v = np.atleast_2d(v)
         return np.all(v @ self.F.T - self.g > margin, axis=1)
+
+    def without_points(self, removed: np.ndarray) -> "CheiralInequalities":
+        """The inequalities with the point rows ``removed`` (num_points,) left out (the camera rows stay)."""
+        keep = np.concatenate([~np.asarray(removed, bool), np.ones(len(self.g) - self.num_points, bool)])
+        return CheiralInequalities(self.F[keep], self.g[keep], int((~np.asarray(removed, bool)).sum()))
 
 
 def camera_centers(P: np.ndarray) -> np.ndarray:
@@ -76,11 +82,14 @@ def cheiral_inequalities(P: np.ndarray, X_h: np.ndarray, *, det_sign: int, point
 
 @dataclass(frozen=True)
 class CheiralSolution:
+    """A feasible sign case: its plane ``v``, margin, inequalities (violators left out) and the removed points."""
+
     det_sign: int
     point_sign: int
     v: np.ndarray  # (3,)
     margin: float
     inequalities: CheiralInequalities
+    removed: np.ndarray  # (num_points,) bool: points whose inequality (7) no plane satisfies with the others
 
 
 def solve_cheiral_lp(ineq: CheiralInequalities, *, v_bound: float = 1e6) -> tuple[np.ndarray, float] | None:
@@ -120,32 +129,78 @@ def smallest_feasible_plane(ineq: CheiralInequalities, margin: float) -> np.ndar
     return res.x[:3] if res.status == 0 else None
 
 
-def run_cheiral_lp(P: np.ndarray, X_h: np.ndarray) -> list[CheiralSolution]:
+def least_violation(ineq: CheiralInequalities, *, slack_tolerance: float = 1e-7) -> np.ndarray | None:
+    """Points (num_points,) bool whose inequality (7) the L1-least violating plane breaks.
+
+    The LP ``min Σ_j s_j`` over (v, s) subject to ``f_jᵀ v + s_j >= g_j +
+    MIN_MARGIN`` for the points, ``f_iᵀ v >= g_i + MIN_MARGIN`` for the
+    cameras and ``s >= 0``: the fewest and smallest violations of (7) that
+    leave every camera's (8) intact (rows of unit norm, so s_j is a
+    distance). Returns None when the camera rows alone have no solution.
+    """
+    n, K = ineq.num_points, len(ineq.g)
+    slack = scipy.sparse.vstack([-scipy.sparse.identity(n, format="csr"), scipy.sparse.csr_matrix((K - n, n))])
+    A_ub = scipy.sparse.hstack([scipy.sparse.csr_matrix(-ineq.F), slack]).tocsr()
+    c = np.concatenate([np.zeros(3), np.ones(n)])
+    res = linprog(c, A_ub=A_ub, b_ub=-ineq.g - MIN_MARGIN, bounds=[(-1e6, 1e6)] * 3 + [(0, None)] * n,
+                  method="highs")
+    if res.status != 0:
+        return None
+    return res.x[3:] > slack_tolerance
+
+
+def _sign_case(ineq: CheiralInequalities, det_sign: int, point_sign: int,
+               max_removed: int) -> CheiralSolution | None:
+    """The max-margin plane of one sign case, leaving out the least set of violating points if needed."""
+    removed = np.zeros(ineq.num_points, bool)
+    out = solve_cheiral_lp(ineq)
+    if out is None or out[1] <= MIN_MARGIN:
+        violating = least_violation(ineq)
+        if violating is None or violating.sum() > max_removed:
+            return None
+        removed = violating
+        ineq = ineq.without_points(removed)
+        out = solve_cheiral_lp(ineq)
+        if out is None or out[1] <= MIN_MARGIN:
+            return None
+    v = smallest_feasible_plane(ineq, 0.5 * out[1])
+    v = out[0] if v is None else v
+    return CheiralSolution(det_sign, point_sign, v, float(ineq.margins(v).min()), ineq, removed)
+
+
+def run_cheiral_lp(P: np.ndarray, X_h: np.ndarray, *, max_removed_fraction: float = 0.05) -> list[CheiralSolution]:
     """Solve the cheiral LP for both signs of det A' and both point sides (Hartley §9).
 
-    Returns the feasible solutions (margin > 0), best margin first.
+    Hartley's inequalities hold for the true scene, but on real photos the
+    noise or a surviving wrong match flips the side of a few points (distant
+    ones, a grazing view). A sign case whose strict LP is infeasible is
+    solved again without the points of :func:`least_violation`, when they
+    are at most ``max_removed_fraction`` of all; each solution says which
+    points it left out (``removed``). Returns the feasible solutions, fewest
+    removed points first, then best margin.
 
     Raises
     ------
     EstimationError
-        Neither sign is feasible: the reconstruction violates cheirality
-        (outliers, or a wrong projective reconstruction).
+        No sign case is feasible, even without that share of the points: the
+        reconstruction violates cheirality (outliers, or a wrong projective
+        reconstruction).
     """
     solutions = []
+    max_removed = int(max_removed_fraction * len(X_h))
     for point_sign in (1, -1):
         for det_sign in (1, -1):
             ineq = cheiral_inequalities(P, X_h, det_sign=det_sign, point_sign=point_sign)
-            out = solve_cheiral_lp(ineq)
-            if out is not None and out[1] > MIN_MARGIN:
-                v = smallest_feasible_plane(ineq, 0.5 * out[1])
-                v = out[0] if v is None else v
-                solutions.append(CheiralSolution(det_sign, point_sign, v, float(ineq.margins(v).min()), ineq))
+            solution = _sign_case(ineq, det_sign, point_sign, max_removed)
+            if solution is not None:
+                solutions.append(solution)
     if not solutions:
         raise EstimationError(
-            "the cheiral inequalities have no solution: the projective reconstruction puts points behind "
-            "cameras; check the matches for outliers (re-run COLMAP's matcher with stricter verification)"
+            f"the cheiral inequalities have no solution, even without the {max_removed_fraction:.0%} of points that "
+            f"violate them most: the projective reconstruction of {len(P)} views and {len(X_h)} points puts points "
+            "behind cameras; check the matches for outliers (re-run COLMAP's matcher with stricter verification)"
         )
-    return sorted(solutions, key=lambda s: -s.margin)
+    return sorted(solutions, key=lambda s: (int(s.removed.sum()), -s.margin))
 
 
 def quasi_affine_transform(v: np.ndarray) -> np.ndarray:
@@ -203,3 +258,4 @@ def sample_cheiral_region(
         if count >= num_samples:
             break
     return np.concatenate(samples)[:num_samples]
+

@@ -60,6 +60,7 @@ class CentredRegion:
     H_centred: np.ndarray  # (4,4)
     u_max_margin: np.ndarray  # (3,)
     margin: float
+    removed_points: np.ndarray  # (R,) indices of the points left out of its inequalities (7) (cheirality violators)
 
     def to_projective(self, u: np.ndarray) -> np.ndarray:
         return plane_before_transform(u, self.H_centred)
@@ -73,6 +74,7 @@ class QuasiAffineResult:
     v: np.ndarray  # (3,) max-margin plane of the best region, projective frame
     regions: tuple[CentredRegion, ...]  # feasible sign cases, best margin first
     num_violating_observations: int
+    removed_points: np.ndarray  # (R,) indices of the points left out of the best region's inequalities (7)
     seconds: float
 
     @property
@@ -81,7 +83,7 @@ class QuasiAffineResult:
         return quasi_affine_transform(self.v)
 
 
-def _centred_region(P: np.ndarray, X_h: np.ndarray, v: np.ndarray) -> list[CentredRegion]:
+def _centred_region(P: np.ndarray, X_h: np.ndarray, v: np.ndarray, removed: np.ndarray) -> list[CentredRegion]:
     Hq = quasi_affine_transform(v)
     Xq = X_h @ Hq.T
     Xq = Xq * np.sign(Xq[:, 3:])  # same points, positive last coordinate
@@ -103,7 +105,7 @@ def _centred_region(P: np.ndarray, X_h: np.ndarray, v: np.ndarray) -> list[Centr
         out = solve_cheiral_lp(ineq, v_bound=1e3)
         if out is None:
             continue
-        regions.append(CentredRegion(det_sign, ineq, H, out[0], out[1]))
+        regions.append(CentredRegion(det_sign, ineq, H, out[0], out[1], removed))
     return regions
 
 
@@ -169,11 +171,13 @@ def run_quasi_affine(
     bounding = np.ones(len(X_h), bool) if x is None else bounding_points(P, x, view, point, len(X_h))
     regions = []
     for sol in run_cheiral_lp(P, X_h[bounding]):
-        regions += _centred_region(P, X_h[bounding], sol.v)
+        index = np.flatnonzero(bounding)
+        regions += _centred_region(P, X_h[index[~sol.removed]], sol.v, index[sol.removed])
     if not regions:
         raise EstimationError("the cheiral region is empty once centred on the points; the reconstruction violates cheirality")
-    regions.sort(key=lambda r: -r.margin)
+    regions.sort(key=lambda r: (len(r.removed_points), -r.margin))
     return QuasiAffineResult(
         P=P, X_h=X_h, reference_view=reference_view, v=regions[0].to_projective(regions[0].u_max_margin),
-        regions=tuple(regions), num_violating_observations=int(violating.sum()), seconds=time.perf_counter() - start,
+        regions=tuple(regions), num_violating_observations=int(violating.sum()),
+        removed_points=regions[0].removed_points, seconds=time.perf_counter() - start,
     )

@@ -53,4 +53,4 @@ def quasi_affine_figures(qa: QuasiAffineResult) -> dict:
     """``report["stages"]["quasi_affine"]``: the feasible sign cases and the max-margin plane."""
     return {"num_feasible_sign_cases": len(qa.regions), "det_sign": qa.regions[0].det_sign,
             "margin": qa.regions[0].margin, "v": qa.v, "num_violating_observations": qa.num_violating_observations,
-            "seconds": qa.seconds}
+            "num_points_left_out_by_cheirality": len(qa.removed_points), "seconds": qa.seconds}
