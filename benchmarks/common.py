@@ -19,6 +19,11 @@ What is here:
 - :func:`run_colmap` runs ``pycolmap.incremental_mapping`` (default options)
   on a copy of the database with COLMAP's logging silenced and reads back
   its camera.
+- :func:`colmap_features` (COLMAP's default extraction and exhaustive
+  matching on the CPU), :func:`global_mapping_on_copy`
+  (``calibrate_view_graph`` + ``global_mapping`` on a copy of the database)
+  and :func:`model_camera` are COLMAP's photos-to-model chains of
+  bench_real.py.
 
 Benchmarks do I/O and print; nothing under ``selfcal_cli`` imports this.
 """
@@ -292,6 +297,90 @@ def incremental_mapping_on_copy(database: Path, image_dir: Path | None, *, seed:
 def largest_model(recs: dict):
     """COLMAP's largest reconstruction: most registered images, then most points."""
     return max(recs.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+
+
+# ---------------------------------------------------------------- COLMAP's own photos-to-model chains
+def colmap_features(image_dir: Path, database: Path, *, seed: int) -> dict[str, float]:
+    """COLMAP's defaults from photos to a database, on the CPU: SIFT extraction, then exhaustive matching.
+
+    ``pycolmap.extract_features`` with default ``ImageReaderOptions``
+    (SIMPLE_RADIAL, f = 1.2 max(w, h), no prior) and
+    ``FeatureExtractionOptions`` (SIFT at up to 3200 px, 8192 features), one
+    camera for all images (``CameraMode.SINGLE``); ``pycolmap.match_exhaustive``
+    with default options but the verification RANSAC's ``random_seed``.
+    Returns the seconds of ``extraction`` and ``matching``.
+    """
+    import pycolmap
+
+    silence_colmap()
+    t = time.perf_counter()
+    pycolmap.extract_features(database, image_dir, camera_mode=pycolmap.CameraMode.SINGLE,
+                              reader_options=pycolmap.ImageReaderOptions(),
+                              extraction_options=pycolmap.FeatureExtractionOptions(), device=pycolmap.Device.cpu)
+    extraction = time.perf_counter() - t
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = int(seed)
+    t = time.perf_counter()
+    pycolmap.match_exhaustive(database, matching_options=pycolmap.FeatureMatchingOptions(),
+                              verification_options=verification, device=pycolmap.Device.cpu)
+    return {"extraction": extraction, "matching": time.perf_counter() - t}
+
+
+def database_cameras(database: Path) -> list[dict]:
+    """The cameras of a COLMAP database: ``camera_id``, ``model``, ``params``, ``has_prior_focal_length``."""
+    import pycolmap
+
+    db = pycolmap.Database.open(database)
+    try:
+        return [{"camera_id": int(c.camera_id), "model": c.model.name, "params": [float(p) for p in c.params],
+                 "has_prior_focal_length": bool(c.has_prior_focal_length)} for c in db.read_all_cameras()]
+    finally:
+        db.close()
+
+
+def global_mapping_on_copy(database: Path, image_dir: Path, *, seed: int,
+                           calibrate: bool = True) -> tuple[dict, dict[str, float], dict]:
+    """``pycolmap.calibrate_view_graph`` then ``pycolmap.global_mapping`` (GLOMAP) on a temporary copy of ``database``.
+
+    The view-graph calibration (focal lengths from the fundamental matrices)
+    edits the database it is given, hence the copy. Default options but the
+    seeds (``ViewGraphCalibrationOptions.random_seed``,
+    ``GlobalPipelineOptions.random_seed``). Returns the reconstructions, the
+    seconds of ``view_graph_calibration`` and ``global_mapping``, and what the
+    calibration did: ``calibrated`` (its return value) and the database
+    ``cameras`` after it.
+    """
+    import pycolmap
+
+    silence_colmap()
+    seconds, info = {}, {}
+    with tempfile.TemporaryDirectory(prefix="bench_glomap_") as tmp:
+        tmp = Path(tmp)
+        shutil.copy2(database, tmp / "database.db")
+        (tmp / "sparse").mkdir()
+        if calibrate:
+            options = pycolmap.ViewGraphCalibrationOptions()
+            options.random_seed = int(seed)
+            t = time.perf_counter()
+            info["calibrated"] = bool(pycolmap.calibrate_view_graph(tmp / "database.db", options))
+            seconds["view_graph_calibration"] = time.perf_counter() - t
+            info["cameras"] = database_cameras(tmp / "database.db")
+        options = pycolmap.GlobalPipelineOptions()
+        options.random_seed = int(seed)
+        t = time.perf_counter()
+        recs = pycolmap.global_mapping(tmp / "database.db", image_dir, tmp / "sparse", options)
+        seconds["global_mapping"] = time.perf_counter() - t
+        return recs, seconds, info
+
+
+def model_camera(rec) -> dict:
+    """The first camera of a reconstruction: ``model``, ``fx``, ``fy``, ``cx``, ``cy`` (COLMAP pixels), ``k1`` (None without), ``params``."""
+    cam = next(iter(rec.cameras.values()))
+    K = np.asarray(cam.calibration_matrix(), float)
+    extra = list(cam.extra_params_idxs())
+    return {"model": cam.model.name, "fx": float(K[0, 0]), "fy": float(K[1, 1]), "cx": float(K[0, 2]),
+            "cy": float(K[1, 2]), "k1": float(cam.params[extra[0]]) if extra else None,
+            "params": [float(p) for p in cam.params]}
 
 
 def run_colmap(sim_or_db: Simulated | Path, *, seed: int = 0) -> ColmapRun:
