@@ -67,7 +67,7 @@ def run_one(noise: float, seed: int, workdir: Path) -> dict:
     sim = simulate(workdir / f"n{noise}_s{seed}", table2_options(noise), seed=seed, max_error_px=thr)
     row = {"noise": noise, "seed": seed, "threshold_px": thr}
     try:
-        run = run_selfcal(sim.database, "PINHOLE", seed=seed, max_error_px=thr)
+        run = run_selfcal(sim.database, "PINHOLE", seed=seed, max_error_px=thr, priors=False)  # Hartley's ML
     except Exception as exc:  # a failed run is a result of the benchmark, not a crash
         row.update(ok=False, error=f"{type(exc).__name__}: {exc}")
         return row

@@ -43,6 +43,7 @@ import numpy as np
 from selfcal_cli.evaluation.metrics import k_errors  # noqa: F401  (the one definition; the scripts import it from here)
 from selfcal_cli.geometry.alignment import umeyama
 from selfcal_cli.metric.bundle import MetricBAOptions, run_metric_bundle_adjustment
+from selfcal_cli.metric.priors import CalibrationPriors
 from selfcal_cli.geometry.camera_models import intrinsics_from_K
 from selfcal_cli.pipelines.euclidean import EuclideanOptions, run_euclidean
 from selfcal_cli.scene import MetricScene, Observations
@@ -234,12 +235,14 @@ class SelfcalRun:
 
 
 def run_selfcal(database: Path, camera_model: str = "PINHOLE", *, seed: int = 0,
-                max_error_px: float = DEFAULT_MAX_ERROR_PX) -> SelfcalRun:
+                max_error_px: float = DEFAULT_MAX_ERROR_PX, priors: bool = True) -> SelfcalRun:
     """The Euclidean pipeline in-process, as ``selfcal euclidean --seed seed`` runs it.
 
-    ``max_error_px`` is the projective stage's inlier threshold (the CLI's 4 px default).
+    ``max_error_px`` is the projective stage's inlier threshold (the CLI's 4 px default);
+    ``priors=False`` is ``--no-priors``: Hartley's maximum-likelihood calibration, what his
+    tables and the ML floor measure.
     """
-    options = EuclideanOptions(camera_model=camera_model,
+    options = EuclideanOptions(camera_model=camera_model, priors=CalibrationPriors(enabled=priors),
                                projective=ProjectiveOptions(max_reprojection_error_px=max_error_px))
     t = time.perf_counter()
     outcome = run_euclidean(Path(database), options, rng=np.random.default_rng(seed))

@@ -24,6 +24,8 @@ class Tracks:
     image_ids: np.ndarray  # (V,) database ids of the views
     num_tracks: int
     num_conflicting_tracks: int  # tracks that had to drop keypoints
+    num_matches: int = 0  # verified matches read
+    num_unconfirmed_matches: int = 0  # matches of inconsistent components that no third view confirmed (dropped)
 
 
 def _find(parent: np.ndarray, i: np.ndarray) -> np.ndarray:
@@ -109,8 +111,10 @@ def build_tracks(database: DatabaseContents, *, min_track_length: int = 2) -> Tr
     # third view (the edge closes a triangle); a wrong match rarely does.
     conflicting = _conflicting_components(label, view_of_node, edges)
     in_conflict = np.isin(label[edges[:, 0]], conflicting)
+    num_matches, unconfirmed = len(edges), 0
     if in_conflict.any():
         support = _triangle_support(edges, num_nodes, in_conflict)
+        unconfirmed = int((in_conflict & (support == 0)).sum())
         edges = edges[~in_conflict | (support > 0)]
         label = union_find_components(num_nodes, edges)
 
@@ -146,4 +150,5 @@ def build_tracks(database: DatabaseContents, *, min_track_length: int = 2) -> Tr
     order = np.lexsort((view_kept, track))
     obs = Observations(view=view_kept[order], point=track[order], x=x[order], keypoint=kp_kept[order])
     return Tracks(observations=obs, image_ids=image_ids, num_tracks=int(track.max() + 1) if len(track) else 0,
-                  num_conflicting_tracks=int(len(conflicting)))
+                  num_conflicting_tracks=int(len(conflicting)), num_matches=int(num_matches),
+                  num_unconfirmed_matches=unconfirmed)

@@ -64,9 +64,10 @@ def table1(noise: float) -> GeneralSceneOptions:
                                skew=20.0, width=700, height=600, distance_mean=8.0, distance_std=0.8)
 
 
-def _run(tmp_path: Path, options: GeneralSceneOptions, seed: int, *, model: str = "PINHOLE", outliers: float = 0.0):
+def _run(tmp_path: Path, options: GeneralSceneOptions, seed: int, *, model: str = "PINHOLE", outliers: float = 0.0,
+         priors: bool = True):
     sim = simulate(tmp_path / f"s{seed}", options, seed=seed, outlier_fraction=outliers)
-    return sim, run_selfcal(sim.database, model, seed=seed)
+    return sim, run_selfcal(sim.database, model, seed=seed, priors=priors)
 
 
 def test_noise_free_table2_is_exact(tmp_path):
@@ -95,8 +96,9 @@ def test_table2_one_pixel_matches_targets_and_floor(tmp_path):
 
 @pytest.mark.parametrize("noise", [0.1, 0.5])
 def test_three_views_work(tmp_path, noise):
+    """Hartley's Table 1 experiment, his ML method (no priors): on the ML floor, stds that cover the truth."""
     for seed in SEEDS:
-        sim, run = _run(tmp_path, table1(noise), seed)
+        sim, run = _run(tmp_path, table1(noise), seed, priors=False)
         assert run.report["num_registered_images"] == 3
         K, T = run.K_full, sim.scene.K
         std = run.report["full_K"]["std"]
@@ -109,6 +111,23 @@ def test_three_views_work(tmp_path, noise):
         assert k_errors(K, T)["K_rel"] < FLOOR_RATIO * floor.errors["K_rel"]
         rms = run.report["stages"]["metric_ba"]["rms_reprojection_error_px"] / np.sqrt(2.0)  # per coordinate
         assert 0.5 * noise < rms < 1.2 * noise, rms
+
+
+def test_three_views_with_priors_cost_no_accuracy(tmp_path):
+    """The default priors (square pixels and no skew within 2 %, a weak principal-point prior) meet Table 1's
+    atypical camera (aspect 0.9, skew 20): K stays within 1.5x of the ML floor (measured 0.4-0.99x: the
+    skew and principal-point priors help three views more than the aspect prior's pull costs)."""
+    for seed in SEEDS:
+        sim, run = _run(tmp_path, table1(0.5), seed)
+        floor = ml_floor(sim, run.outcome.full_k_scene)
+        assert k_errors(run.K_full, sim.scene.K)["K_rel"] < FLOOR_RATIO * floor.errors["K_rel"], seed
+
+
+def test_table2_with_priors_determined(tmp_path):
+    """Fifteen views determine Table 2's aspect (0.9) and skew (-50) against the 1 % priors."""
+    sim, run = _run(tmp_path, table2(1.0), 0)
+    determined = run.report["determined"]
+    assert determined["aspect"] and determined["skew"] and determined["cx"] and determined["cy"], determined
 
 
 def test_outliers_fifteen_percent_focal(tmp_path):

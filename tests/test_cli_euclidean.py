@@ -206,6 +206,37 @@ class TestBadInput:
         assert_one_line_error(r, "planar scene", "selfcal planar")
         assert not (tmp_path / "o").exists()
 
+    def test_random_verified_matches(self, tmp_path):
+        """Every verified match of every pair replaced by a random keypoint pair: one line naming them, in seconds."""
+        import sqlite3
+        import time
+
+        db = _simulate(tmp_path / "s", "--points", "300", "--views", "12")
+        rng = np.random.default_rng(0)
+        with sqlite3.connect(db) as con:
+            sizes = dict(con.execute("SELECT image_id, rows FROM keypoints"))
+            for pair_id, n in con.execute("SELECT pair_id, rows FROM two_view_geometries").fetchall():
+                a, b = divmod(pair_id, 2147483647)
+                m = np.column_stack([rng.choice(sizes[a], n, replace=False), rng.choice(sizes[b], n, replace=False)])
+                con.execute("UPDATE two_view_geometries SET data = ? WHERE pair_id = ?", (m.astype(np.uint32).tobytes(), pair_id))
+        t0 = time.perf_counter()
+        r = _run("euclidean", "--database", str(db), "--output", str(tmp_path / "o"))
+        assert time.perf_counter() - t0 < 60
+        assert_one_line_error(r, "verified matches", "wrong (random) matches", "12 views")
+        assert not (tmp_path / "o").exists()
+
+    @pytest.mark.parametrize("args,needle", [
+        (("--prior", "aspect=-0.1"), "positive number"),
+        (("--prior", "focal=0.1"), "NAME one of aspect, skew, principal_point, distortion"),
+        (("--prior", "principal_point=5000,400,0.1"), "outside the 1000x800 image"),
+        (("--prior", "skew=0.1", "--no-priors"), "contradict"),
+    ])
+    def test_prior_that_makes_no_sense(self, tmp_path, args, needle):
+        db = Path(__file__).resolve().parents[1] / "sample_projects" / "hartley_table2" / "database.db"
+        r = _run("euclidean", "--database", str(db), "--output", str(tmp_path / "o"), *args)
+        assert_one_line_error(r, needle)
+        assert not (tmp_path / "o").exists()
+
     def test_pure_rotation(self, tmp_path):
         db = _simulate(tmp_path / "s", "--pure-rotation", "--points", "80")
         r = _run("euclidean", "--database", str(db), "--output", str(tmp_path / "o"))

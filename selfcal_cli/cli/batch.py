@@ -30,6 +30,7 @@ from pathlib import Path
 import click
 
 from .options import echo, overwrite_option, progress_enabled, seed_option, text_option
+from .options import priors_from_cli
 from .run import run_options
 
 SUMMARY_NAME = "selfcal_summary"
@@ -145,10 +146,12 @@ def write_summary(root: Path, rows: list[dict]) -> tuple[Path, Path]:
     return csv_path, json_path
 
 
-def _run_args(matcher, max_image_size, camera_model, scene, num_threads, no_preview, seed, overwrite, text) -> list[str]:
+def _run_args(matcher, max_image_size, camera_model, scene, num_threads, no_preview, seed, overwrite, text,
+              prior=(), no_priors=False) -> list[str]:
     args = ["--matcher", matcher, "--max-image-size", str(max_image_size), "--camera-model", camera_model,
             "--scene", scene, "--num-threads", str(num_threads), "--seed", str(seed)]
     args += ["--no-preview"] * bool(no_preview) + ["--overwrite"] * bool(overwrite) + ["--text"] * bool(text)
+    args += [a for item in prior for a in ("--prior", item)] + ["--no-priors"] * bool(no_priors)
     return args
 
 
@@ -179,7 +182,7 @@ def _run_local(todo: list[Dataset], run_args: list[str], *, jobs: int, timeout: 
 @text_option
 @click.pass_context
 def batch(ctx, root, jobs, projects, timeout, scheduler, connect_timeout, matcher, max_image_size, camera_model, scene,
-          num_threads, no_preview, seed, overwrite, text):
+          num_threads, no_preview, prior, no_priors, seed, overwrite, text):
     """Run `selfcal run` on every image folder under ROOT, JOBS at a time.
 
     Carries on after a failure; datasets whose project has a report.json
@@ -197,7 +200,9 @@ def batch(ctx, root, jobs, projects, timeout, scheduler, connect_timeout, matche
         raise InputError(f"no image folders under {root}")
     if num_threads == -1 and scheduler is None:  # share the cores between the parallel runs (on a cluster: per worker)
         num_threads = max(1, (os.cpu_count() or 1) // jobs)
-    run_args = _run_args(matcher, max_image_size, camera_model, scene, num_threads, no_preview, seed, overwrite, text)
+    priors_from_cli(prior, no_priors)  # a prior that makes no sense fails here, not in every dataset
+    run_args = _run_args(matcher, max_image_size, camera_model, scene, num_threads, no_preview, seed, overwrite, text,
+                         prior, no_priors)
     todo = [d for d in datasets if overwrite or not (d.project_dir / "report.json").is_file()]
     outcomes = {d.name: {"dataset": d.name, "status": "resumed", "error": ""} for d in datasets if d not in todo}
     if scheduler is None:

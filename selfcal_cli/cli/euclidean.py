@@ -7,7 +7,8 @@ from pathlib import Path
 import click
 import numpy as np
 
-from .options import StageProgress, echo, overwrite_option, progress_enabled, seed_option, text_option
+from .options import (StageProgress, echo, overwrite_option, prior_options, priors_from_cli, progress_enabled,
+                      seed_option, text_option)
 
 
 def summary_lines(report: dict) -> list[str]:
@@ -46,11 +47,12 @@ def summary_lines(report: dict) -> list[str]:
               help="Image folder; colours the point cloud.")
 @click.option("--camera-model", type=click.Choice(["PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"]),
               default="PINHOLE", show_default=True, help="COLMAP camera model of the written model.")
+@prior_options
 @seed_option
 @overwrite_option
 @text_option
 @click.pass_context
-def euclidean(ctx, database, output, image_path, camera_model, seed, overwrite, text):
+def euclidean(ctx, database, output, image_path, camera_model, prior, no_priors, seed, overwrite, text):
     """Self-calibrate a general 3-D scene from a COLMAP database (Hartley 1994).
 
     Projective reconstruction, cheiral inequalities, metric upgrade and a
@@ -59,9 +61,10 @@ def euclidean(ctx, database, output, image_path, camera_model, seed, overwrite, 
     """
     from ..pipelines.euclidean import EuclideanOptions, run_euclidean_project
 
+    options = EuclideanOptions(camera_model=camera_model, priors=priors_from_cli(prior, no_priors))
     progress = StageProgress(progress_enabled(ctx))
     try:
-        outcome = run_euclidean_project(database, output, EuclideanOptions(camera_model=camera_model),
+        outcome = run_euclidean_project(database, output, options,
                                         rng=np.random.default_rng(seed), seed=seed, image_path=image_path, text=text,
                                         overwrite=overwrite, progress=progress)
     finally:

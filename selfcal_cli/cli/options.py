@@ -59,3 +59,23 @@ class StageProgress:
         if self.bar is not None:
             self.bar.__exit__(None, None, None)
             self.bar, self.label = None, None
+
+
+PRIOR_HELP = ("A prior on the calibration, NAME=SIGMA (repeatable): aspect (of log(fx/fy), default 0.02), skew "
+              "(of skew/f, 0.02), principal_point (of its distance from the image centre / max(w,h), 0.25; or "
+              "CX,CY,SIGMA to centre it elsewhere, COLMAP pixels), distortion (of k1, k2, 0.5); SIGMA 'off' drops "
+              "one. Where the views determine a parameter the prior barely moves it; report.json says which they do.")
+
+
+def prior_options(f):
+    """``--prior NAME=SIGMA`` (repeatable) and ``--no-priors``."""
+    f = click.option("--no-priors", is_flag=True,
+                     help="No priors: the maximum-likelihood calibration (Hartley's cost alone).")(f)
+    return click.option("--prior", "prior", multiple=True, metavar="NAME=SIGMA", help=PRIOR_HELP)(f)
+
+
+def priors_from_cli(prior: tuple[str, ...], no_priors: bool):
+    """CalibrationPriors from ``--prior`` and ``--no-priors`` (InputError, one line, for a value that makes no sense)."""
+    from ..pipelines.euclidean.options import parse_priors
+
+    return parse_priors(prior, no_priors=no_priors)

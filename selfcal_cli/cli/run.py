@@ -8,7 +8,8 @@ import click
 import numpy as np
 
 from .options import (
-    StageProgress, echo, overwrite_option, progress_enabled, seed_option, text_option, verbosity_from_context,
+    StageProgress, echo, overwrite_option, prior_options, priors_from_cli, progress_enabled, seed_option, text_option,
+    verbosity_from_context,
 )
 
 
@@ -32,11 +33,11 @@ def run_options(f):
     ]
     for decorator in reversed(decorators):
         f = decorator(f)
-    return f
+    return prior_options(f)
 
 
 def build_run_options(*, matcher, max_image_size, camera_model, scene, num_threads, no_preview, text, overwrite,
-                      colmap_log: bool, seed: int | None = None):
+                      colmap_log: bool, seed: int | None = None, prior: tuple[str, ...] = (), no_priors: bool = False):
     from ..features.extract_match import FeatureOptions
     from ..pipelines.run import RunOptions
     from ..pipelines.scene_type import SceneTypeOptions
@@ -46,7 +47,7 @@ def build_run_options(*, matcher, max_image_size, camera_model, scene, num_threa
                               colmap_log=colmap_log)
     return RunOptions(features=features, scene=SceneTypeOptions(override=None if scene == "auto" else scene),
                       camera_model=camera_model, preview=not no_preview, text=text, overwrite=overwrite,
-                      seed=seed)
+                      seed=seed, priors=priors_from_cli(prior, no_priors))
 
 
 def summary_lines(report: dict) -> list[str]:
@@ -79,8 +80,8 @@ def summary_lines(report: dict) -> list[str]:
 @overwrite_option
 @text_option
 @click.pass_context
-def run(ctx, image_dir, project_dir, matcher, max_image_size, camera_model, scene, num_threads, no_preview, seed,
-        overwrite, text):
+def run(ctx, image_dir, project_dir, matcher, max_image_size, camera_model, scene, num_threads, no_preview, prior,
+        no_priors, seed, overwrite, text):
     """Calibrate the camera of a folder of photos and write a COLMAP project.
 
     \b
@@ -98,7 +99,8 @@ def run(ctx, image_dir, project_dir, matcher, max_image_size, camera_model, scen
 
     options = build_run_options(matcher=matcher, max_image_size=max_image_size, camera_model=camera_model,
                                 scene=scene, num_threads=num_threads, no_preview=no_preview, text=text,
-                                overwrite=overwrite, colmap_log=verbosity_from_context(ctx) >= 1, seed=seed)
+                                overwrite=overwrite, colmap_log=verbosity_from_context(ctx) >= 1, seed=seed,
+                                prior=prior, no_priors=no_priors)
     progress = StageProgress(progress_enabled(ctx))
     try:
         outcome = run_project(image_dir, project_dir, options, rng=np.random.default_rng(seed), progress=progress)

@@ -37,6 +37,7 @@ __all__ = [
     "intrinsics_from_K",
     "project_normalized",
     "project_normalized_jacobians",
+    "normalized_from_pixels",
 ]
 
 MODELS: dict[str, tuple[str, ...]] = {
@@ -193,3 +194,32 @@ def project_normalized_jacobians(model: str, params, xn: np.ndarray, *, jacobian
         Jp[:, 0, 6], Jp[:, 1, 6] = fx * 2.0 * uv, fy * (r2 + 2.0 * v2)
         Jp[:, 0, 7], Jp[:, 1, 7] = fx * (r2 + 2.0 * u2), fy * 2.0 * uv
     return x, Jp, Jx
+
+
+def normalized_from_pixels(model: str, params, x: np.ndarray, *, iterations: int = 20) -> np.ndarray:
+    """Normalised coordinates ``(X/Z, Y/Z)`` (M,2) of pixels x (M,2): the inverse of :func:`project_normalized`.
+
+    The linear part is inverted exactly; lens distortion by Gauss-Newton on
+    the distortion function from the undistorted guess (COLMAP's
+    ``IterativeUndistortion`` does the same), vectorised over the points.
+
+    >>> p = np.array([500.0, 320, 240, 0.05, -0.01])
+    >>> xn = np.array([[0.3, -0.2], [0.0, 0.0]])
+    >>> np.allclose(normalized_from_pixels("RADIAL", p, project_normalized("RADIAL", p, xn)), xn)
+    True
+    """
+    p = _check(model, params)
+    x = np.asarray(x, dtype=float)
+    K = K_from_intrinsics(Intrinsics(model, 0, 0, p))
+    xn = (np.column_stack([x, np.ones(len(x))]) @ np.linalg.inv(K).T)[:, :2]
+    linear = 4 if model == "OPENCV" else 3  # parameters before the distortion ones
+    if model in ("FULL_K", "SIMPLE_PINHOLE", "PINHOLE") or not np.any(p[linear:]):
+        return xn
+    y = xn.copy()
+    for _ in range(iterations):
+        pred, _, J = project_normalized_jacobians(model, p, y)
+        r = pred - x
+        y = y - np.linalg.solve(J, r[:, :, None])[:, :, 0]
+        if np.max(np.abs(r)) < 1e-10:
+            break
+    return y

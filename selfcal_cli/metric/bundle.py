@@ -26,10 +26,11 @@ import numpy as np
 
 from ..errors import InputError
 from ..geometry.camera import rms_reprojection_error_px
+from ..geometry.camera_models import params_names, project_normalized_jacobians
 from ..geometry.rotation import rotation_from_axis_angle
 from ..optim.schur import BundleProblem, Linearization, SchurOptions, gauss_newton_step, solve_bundle
 from ..scene import Intrinsics, MetricScene, view_components
-from ..geometry.camera_models import params_names, project_normalized_jacobians
+from .priors import CalibrationPriors, prior_residuals
 
 __all__ = [
     "MetricBAOptions", "MetricBAResult", "LinearizedRefinement", "run_metric_bundle_adjustment",
@@ -58,6 +59,7 @@ class MetricBAOptions:
     loss: str = "squared"
     loss_scale_px: float = 2.0
     compute_covariance: bool = True
+    priors: CalibrationPriors | None = None  # MAP priors on the calibration (metric/priors.py); None: ML
 
 
 @dataclass(frozen=True)
@@ -81,6 +83,9 @@ class MetricBAResult:
     sigma_px: float | None
     residuals_px: np.ndarray
     num_observations: int
+    intrinsics_covariance: np.ndarray | None = None  # (k,k) posterior covariance of the params (σ²-scaled)
+    prior_cost: float = 0.0  # Σ of the whitened prior residuals² at the solution (0 without priors)
+    noise_px: float | None = None  # the per-coordinate noise σ̂ the prior residuals are scaled by
 
 
 def metric_residuals(intr: Intrinsics, R: np.ndarray, t: np.ndarray, X: np.ndarray, obs) -> np.ndarray:
@@ -97,7 +102,27 @@ def _skew_rows(X: np.ndarray) -> np.ndarray:
     return S
 
 
-def _problem(scene: MetricScene, fixed_frame, fixed_shared) -> BundleProblem:
+def robust_noise_px(residuals_px: np.ndarray) -> float:
+    """Per-coordinate noise σ from residuals (M,2), robustly: median error norm / √(2 ln 2) (Rayleigh)."""
+    err = np.linalg.norm(residuals_px, axis=1)
+    return float(np.median(err) / np.sqrt(2.0 * np.log(2.0))) if len(err) else 1.0
+
+
+def _shared_prior(scene: MetricScene, priors: CalibrationPriors | None, noise_px: float):
+    """``state -> (r, J)`` of the priors in pixel units (σ̂ times the whitened residuals), or None."""
+    intr = scene.intrinsics
+    if priors is None or not priors.enabled:
+        return None
+    if len(prior_residuals(intr.model, intr.params, intr.width, intr.height, priors)[0]) == 0:
+        return None
+
+    def prior(state):
+        r, J, _ = prior_residuals(intr.model, state[0], intr.width, intr.height, priors)
+        return noise_px * r, noise_px * J
+    return prior
+
+
+def _problem(scene: MetricScene, fixed_frame, fixed_shared, prior=None) -> BundleProblem:
     obs, model = scene.observations, scene.intrinsics.model
     view, point = np.asarray(obs.view), np.asarray(obs.point)
 
@@ -124,7 +149,7 @@ def _problem(scene: MetricScene, fixed_frame, fixed_shared) -> BundleProblem:
 
     V, N = len(scene.R), len(scene.X)
     return BundleProblem(view, point, V, N, 6, len(params_names(model)), 3, residuals, linearize, retract,
-                         fixed_frame=fixed_frame, fixed_shared=fixed_shared)
+                         fixed_frame=fixed_frame, fixed_shared=fixed_shared, shared_prior=prior)
 
 
 def _gauge_mask(scene: MetricScene, options: MetricBAOptions) -> np.ndarray:
@@ -191,17 +216,34 @@ def run_metric_bundle_adjustment(
         compute_covariance=options.compute_covariance,
     )
     state0 = (np.asarray(scene.intrinsics.params, float).copy(), R, t, X)
-    problem = _problem(scene, _gauge_mask(scene, options), fixed_shared)
-    res = solve_bundle(problem, state0, sopt, callback=callback)
+    r0 = metric_residuals(scene.intrinsics, R, t, X, obs)
+    noise = robust_noise_px(r0)
+    prior = _shared_prior(scene, options.priors, noise)
+    gauge = _gauge_mask(scene, options)
+    res = solve_bundle(_problem(scene, gauge, fixed_shared, prior), state0, sopt, callback=callback)
+    if prior is not None:
+        # σ̂ came from the start, whose residuals can be twice the converged ones (Δ2 after §7):
+        # weigh the prior with the noise of the solution, warm-started from it.
+        refit = robust_noise_px(metric_residuals(dataclasses.replace(scene.intrinsics, params=res.state[0]),
+                                                 *res.state[1:], obs))
+        if abs(refit / max(noise, 1e-12) - 1.0) > 0.2:
+            noise = refit
+            prior = _shared_prior(scene, options.priors, noise)
+            again = solve_bundle(_problem(scene, gauge, fixed_shared, prior), res.state, sopt, callback=callback)
+            res = dataclasses.replace(again, iterations=res.iterations + again.iterations,
+                                      seconds=res.seconds + again.seconds, initial_cost=res.initial_cost)
     params, R1, t1, X1 = res.state
     intr = dataclasses.replace(scene.intrinsics, params=params)
     refined = dataclasses.replace(scene, intrinsics=intr, R=R1, t=t1, X=X1)
-    r0 = metric_residuals(scene.intrinsics, R, t, X, obs)
     r1 = metric_residuals(intr, R1, t1, X1, obs)
     std: dict[str, float] = {}
     if res.covariance_shared is not None:
         d = np.sqrt(np.maximum(np.diag(res.covariance_shared), 0.0))
         std = {n: float(s) for n, s in zip(names, d)}
+    prior_cost = 0.0
+    if prior is not None:
+        r_p, _ = prior(res.state)
+        prior_cost = float(r_p @ r_p) / noise**2
     return MetricBAResult(
         scene=refined,
         rms_reprojection_error_px_initial=rms_reprojection_error_px(r0),
@@ -213,6 +255,9 @@ def run_metric_bundle_adjustment(
         sigma_px=None if res.sigma2 is None else float(np.sqrt(res.sigma2)),
         residuals_px=r1,
         num_observations=len(obs),
+        intrinsics_covariance=res.covariance_shared,
+        prior_cost=prior_cost,
+        noise_px=noise if prior is not None else None,
     )
 
 
@@ -231,6 +276,7 @@ class LinearizedRefinement:
     params: np.ndarray
     intrinsics_std: dict[str, float]
     sigma_px: float
+    intrinsics_covariance: np.ndarray | None = None  # (k,k), σ²-scaled
 
 
 def linearized_refinement(scene: MetricScene, options: MetricBAOptions = MetricBAOptions()) -> LinearizedRefinement:
@@ -242,9 +288,10 @@ def linearized_refinement(scene: MetricScene, options: MetricBAOptions = MetricB
     """
     names, fixed_shared = _fixed_intrinsics(scene, options)
     gauge = _gauge_mask(scene, options)
-    problem = _problem(scene, gauge, fixed_shared)
     state = (np.asarray(scene.intrinsics.params, float), np.asarray(scene.R, float), np.asarray(scene.t, float),
              np.asarray(scene.X, float))
+    noise = robust_noise_px(metric_residuals(scene.intrinsics, *state[1:], scene.observations))
+    problem = _problem(scene, gauge, fixed_shared, _shared_prior(scene, options.priors, noise))
     step = gauss_newton_step(problem, state, SchurOptions())
     M = len(scene.observations)
     dof = int((~gauge).sum() + (~fixed_shared).sum() + 3 * len(scene.X))
@@ -253,4 +300,5 @@ def linearized_refinement(scene: MetricScene, options: MetricBAOptions = MetricB
     return LinearizedRefinement(
         cost=step.cost, decrease=step.decrease, params=np.asarray(scene.intrinsics.params, float) + step.d_shared,
         intrinsics_std={n: float(v) for n, v in zip(names, std)}, sigma_px=float(np.sqrt(sigma2)),
+        intrinsics_covariance=step.covariance_shared * sigma2,
     )

@@ -16,7 +16,8 @@ from ..errors import EstimationError
 from ..quasi_affine.cheiral import sample_cheiral_region
 from ..quasi_affine.stage import CentredRegion
 from .from_affine import calibration_from_plane
-from .upgrade import UpgradeResult, pack, refine_upgrade, upgrade_residuals
+from .priors import CalibrationPriors
+from .upgrade import UpgradePrior, UpgradeResult, pack, plane_for_calibration, refine_upgrade, upgrade_residuals
 
 
 @dataclass(frozen=True)
@@ -25,6 +26,12 @@ class PlaneSearchOptions:
     num_refined: int = 6  # best PD candidates refined by the §7 LM
     square_pixels: bool = False  # restrict K to fx = fy, skew 0 (Hartley footnote 2)
     centred_principal_point: bool = False  # also fix the principal point at the image centre (frame origin)
+    priors: CalibrationPriors | None = None  # MAP priors of the §7 refinement (None: Hartley's cost (5) alone)
+    # Guess-and-check seeds (Gherardi & Fusiello 2010): focal lengths from 0.3 to 10 image sizes (fields of
+    # view of 118 to 6 deg), square pixels and a centred principal point, each with its best plane at infinity.
+    focal_grid: int = 14
+    focal_grid_range: tuple[float, float] = (0.3, 10.0)
+    num_grid_refined: int = 4  # the best guess-and-check seeds refined beside the cheiral-region candidates
 
 
 @dataclass(frozen=True)
@@ -83,6 +90,23 @@ def score_plane_candidates(
     return PlaneCandidates(tuple(scored), num_candidates, num_pd)
 
 
+def _grid_seeds(P: np.ndarray, candidates: PlaneCandidates, *, reference_view: int, size: float,
+                options: PlaneSearchOptions) -> list[tuple[float, np.ndarray, np.ndarray]]:
+    """(cost (5), K, v) of the best guess-and-check seeds: K on a focal grid, v fitted with it held (§7)."""
+    v0 = candidates.scored[0][3]
+    seeds = []
+    for f in size * np.geomspace(*options.focal_grid_range, options.focal_grid):
+        K = np.diag([f, f, 1.0])
+        try:
+            v, cost = plane_for_calibration(P, K, v0, reference_view=reference_view)
+        except np.linalg.LinAlgError:
+            continue
+        if np.all(np.isfinite(v)):
+            seeds.append((cost, K, v))
+    seeds.sort(key=lambda s: s[0])
+    return seeds[: options.num_grid_refined]
+
+
 def search_plane_at_infinity(
     P: np.ndarray,
     regions: list[CentredRegion],
@@ -91,24 +115,51 @@ def search_plane_at_infinity(
     options: PlaneSearchOptions,
     rng: np.random.Generator,
     candidates: PlaneCandidates | None = None,
+    image_size: float | None = None,
+    prior_centre: tuple[float, float] = (0.0, 0.0),
 ) -> PlaneSearchResult:
-    """Find (K, v) minimising cost (5) from candidates inside the cheiral regions.
+    """Find (K, v) minimising cost (5) (with priors: its MAP version) from candidates inside the cheiral regions.
 
     Parameters
     ----------
-    P : (V,3,4) projective cameras, ``P[reference_view] = [I | 0]``.
+    P : (V,3,4) projective cameras, ``P[reference_view] = [I | 0]``, image
+        coordinates normalised with the image centre at the origin.
     regions : the feasible cheiral regions, centred (one per sign case).
     candidates : scored candidates of an earlier search of the same frame
         (then no sampling); otherwise they are drawn here.
+    image_size : max(w, h) in the frame's image units; needed for the
+        principal-point prior and the guess-and-check grid (None: neither).
+    prior_centre : the principal-point prior's centre in the frame's image units.
+
+    With priors, σ5 (one residual's noise) comes from Hartley's refinement
+    of the best candidate, then every candidate (and the best guess-and-check
+    seeds) is refined with the priors and the lowest MAP cost wins.
     """
     if candidates is None:
         candidates = score_plane_candidates(P, regions, reference_view=reference_view, options=options, rng=rng)
+    starts = [(K, v, det_sign) for _, det_sign, K, v in candidates.scored[: options.num_refined]]
+    use_priors = options.priors is not None and options.priors.enabled and image_size is not None
+    if image_size is not None and options.focal_grid > 0:
+        det_sign = candidates.scored[0][1]
+        starts += [(K, v, det_sign) for _, K, v in _grid_seeds(P, candidates, reference_view=reference_view,
+                                                                size=image_size, options=options)]
+    prior = None
+    if use_priors:
+        dof = max(6 * (len(P) - 1) - 8, 1)
+        best = candidates.scored[0]
+        try:
+            ml = refine_upgrade(P, best[2], best[3], reference_view=reference_view, square_pixels=options.square_pixels,
+                                centred=options.centred_principal_point)
+            sigma5 = float(np.sqrt(max(ml.cost, 1e-30) / dof))
+        except np.linalg.LinAlgError:
+            sigma5 = float(np.sqrt(max(best[0], 1e-30) / dof))
+        prior = UpgradePrior(options.priors, image_size, sigma5, tuple(prior_centre))
     refined = []
-    for cost, det_sign, K, v in candidates.scored[: options.num_refined]:
+    for K, v, det_sign in starts:
         try:
             res = refine_upgrade(
                 P, K, v, reference_view=reference_view, square_pixels=options.square_pixels,
-                centred=options.centred_principal_point,
+                centred=options.centred_principal_point, prior=prior,
             )
         except np.linalg.LinAlgError:
             continue
@@ -116,10 +167,10 @@ def search_plane_at_infinity(
             refined.append((res, det_sign))
     if not refined:
         raise EstimationError("the §7 refinement of K and the plane at infinity diverged from every candidate")
-    refined.sort(key=lambda r: r[0].cost)
+    refined.sort(key=lambda r: r[0].map_cost)
     best, det_sign = refined[0]
     return PlaneSearchResult(
         best=best, det_sign=det_sign, num_candidates=candidates.num_candidates,
-        num_positive_definite=candidates.num_positive_definite, refined_costs=tuple(r[0].cost for r in refined),
+        num_positive_definite=candidates.num_positive_definite, refined_costs=tuple(r[0].map_cost for r in refined),
         candidates=candidates,
     )

@@ -84,16 +84,21 @@ def euclidean_reconstruction(P: np.ndarray, X_h: np.ndarray, K: np.ndarray, v: n
 
 def run_metric_upgrade(
     qa: QuasiAffineResult, options: PlaneSearchOptions, *, rng: np.random.Generator,
-    candidates: PlaneCandidates | None = None,
+    candidates: PlaneCandidates | None = None, image_size: float | None = None,
+    prior_centre: tuple[float, float] = (0.0, 0.0),
 ) -> MetricUpgradeResult:
     """Hartley §10 steps 3-4 on the output of the quasi-affine stage.
 
     ``candidates``: the scored planes of an earlier upgrade of the same
     frame (``result.candidates``); only the §7 refinement is run again.
+    ``image_size``: max(w, h) in the frame's normalised image units (the
+    priors and the guess-and-check grid need it); ``prior_centre`` the
+    principal-point prior's centre there.
     """
     start = time.perf_counter()
     search = search_plane_at_infinity(
         qa.P, list(qa.regions), reference_view=qa.reference_view, options=options, rng=rng, candidates=candidates,
+        image_size=image_size, prior_centre=prior_centre,
     )
     K, v = search.best.K, search.best.v
     R, t, X, reflected = euclidean_reconstruction(qa.P, qa.X_h, K, v)

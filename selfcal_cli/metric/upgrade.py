@@ -16,6 +16,7 @@ import numpy as np
 
 from ..geometry.camera import rq_batch
 from ..optim.lm import LMOptions, levenberg_marquardt
+from .priors import CalibrationPriors
 
 _UPPER = np.triu_indices(3)
 
@@ -79,33 +80,98 @@ def upgrade_jacobian(p: np.ndarray, P_others: np.ndarray, *, relative_step: floa
 
 
 @dataclass(frozen=True)
+class UpgradePrior:
+    """The calibration priors (metric/priors.py) in the §7 frame: ``size`` is max(w, h) in its normalised
+    image units (the image centre is the origin), ``sigma5`` the noise of one residual of cost (5)."""
+
+    priors: CalibrationPriors
+    size: float
+    sigma5: float
+    centre: tuple[float, float] = (0.0, 0.0)  # the prior's principal point in the frame's units
+
+    def residuals(self, p: np.ndarray) -> np.ndarray:
+        """σ5 × the whitened prior residuals (q,) of the packed parameters p (aspect and skew only for the full K)."""
+        K, _ = unpack(p)
+        out = []
+        pr = self.priors
+        if len(p) == 8:
+            if pr.active("aspect"):
+                out.append(np.log(abs(K[0, 0] / K[1, 1])) / pr.aspect)
+            if pr.active("skew"):
+                out.append(K[0, 1] / K[0, 0] / pr.skew)
+        if len(p) >= 6 and pr.active("principal_point"):
+            out += [(K[0, 2] - self.centre[0]) / (pr.principal_point * self.size),
+                    (K[1, 2] - self.centre[1]) / (pr.principal_point * self.size)]
+        return self.sigma5 * np.array(out)
+
+
+@dataclass(frozen=True)
 class UpgradeResult:
     K: np.ndarray  # (3,3), in the frame's (normalised) image coordinates
     v: np.ndarray  # (3,)
-    cost: float
+    cost: float  # cost (5) at the solution
     initial_cost: float
     iterations: int
+    prior_cost: float = 0.0  # σ5² × the whitened prior residuals² at the solution (0 without priors)
+
+    @property
+    def map_cost(self) -> float:
+        """Cost (5) plus the prior's share: what the candidates are ranked by."""
+        return self.cost + self.prior_cost
 
 
 def refine_upgrade(
     P: np.ndarray, K0: np.ndarray, v0: np.ndarray, *, reference_view: int, options: LMOptions | None = None,
     square_pixels: bool = False,
     centred: bool = False,
+    prior: UpgradePrior | None = None,
 ) -> UpgradeResult:
-    """Minimise cost (5) over (K, v) from a starting point (Hartley §7, §10 step 4)."""
+    """Minimise cost (5) over (K, v) from a starting point (Hartley §7, §10 step 4), with priors a MAP cost."""
     others = np.arange(len(P)) != reference_view
     P_others = np.asarray(P, float)[others]
+    p0 = pack(K0, v0, square_pixels=square_pixels, centred=centred)
+    q = 0 if prior is None else len(prior.residuals(p0))
+
+    def residuals(p):
+        r = upgrade_residuals(p, P_others)
+        return r if q == 0 else np.concatenate([r, prior.residuals(p)])
+
+    def jacobian(p):
+        J = upgrade_jacobian(p, P_others)  # Hartley's forward differences, batched
+        if q == 0:
+            return J
+        steps = np.maximum(np.abs(1e-4 * p), 1e-6)
+        base = prior.residuals(p)
+        Jp = np.stack([(prior.residuals(p + np.eye(len(p))[k] * steps[k]) - base) / steps[k] for k in range(len(p))], 1)
+        return np.vstack([J, Jp])
+
     result = levenberg_marquardt(
-        lambda p: upgrade_residuals(p, P_others),
-        pack(K0, v0, square_pixels=square_pixels, centred=centred),
-        jac=lambda p: upgrade_jacobian(p, P_others),  # Hartley's forward differences, batched
+        residuals, p0, jac=jacobian,
         # A relative cost decrease of 1e-12 is far below what the noise resolves.
         options=options or LMOptions(max_iterations=200, min_increment=1e-14, function_tolerance=1e-12),
     )
     K, v = unpack(result.x)
+    cost5 = float(np.sum(upgrade_residuals(result.x, P_others) ** 2))
     # Upper-triangular K with a negative diagonal entry is the same conic;
     # keep the positive representative.
     D = np.diag(np.sign(np.diag(K)))
     K = K @ D
-    return UpgradeResult(K=K / K[2, 2], v=v, cost=float(result.cost), initial_cost=float(result.initial_cost),
-                         iterations=result.iterations)
+    return UpgradeResult(K=K / K[2, 2], v=v, cost=cost5, initial_cost=float(result.initial_cost),
+                         iterations=result.iterations, prior_cost=float(result.cost) - cost5)
+
+
+def plane_for_calibration(P: np.ndarray, K: np.ndarray, v0: np.ndarray, *, reference_view: int,
+                          max_iterations: int = 30) -> tuple[np.ndarray, float]:
+    """The plane at infinity v (3,) minimising cost (5) with K held fixed, from v0, and that cost.
+
+    The check of a guess-and-check over K (Gherardi & Fusiello, "Practical
+    autocalibration", ECCV 2010, sample the focal length): with K given,
+    (5) is a 3-parameter problem.
+    """
+    others = np.arange(len(P)) != reference_view
+    P_others = np.asarray(P, float)[others]
+    fixed = pack(K, np.zeros(3))[:5]
+    fun = lambda v: upgrade_residuals(np.concatenate([fixed, v]), P_others)
+    result = levenberg_marquardt(fun, np.asarray(v0, float),
+                                 options=LMOptions(max_iterations=max_iterations, function_tolerance=1e-10))
+    return result.x, float(result.cost)

@@ -73,6 +73,8 @@ class BundleProblem:
     weights : (M,) non-negative per-observation weights, or None.
     fixed_frame : (V,c) bool mask of frame parameters held fixed, or None.
     fixed_shared : (s,) bool mask of shared parameters held fixed, or None.
+    shared_prior : ``state -> (r (q,), J (q,s))``, residuals of a prior on the shared block in
+        the residuals' units (their squares join the cost: a MAP estimate) and their Jacobian, or None.
     """
 
     view: np.ndarray
@@ -88,6 +90,7 @@ class BundleProblem:
     weights: np.ndarray | None = None
     fixed_frame: np.ndarray | None = None
     fixed_shared: np.ndarray | None = None
+    shared_prior: Callable[[Any], tuple[np.ndarray, np.ndarray]] | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -204,15 +207,20 @@ class _Engine:
         self.pairs = PairStructure.build(self.view, np.searchsorted(self.point, np.arange(0, N + 1)), V)
         self.dense = int(self.free.sum()) <= options.dense_limit
 
-    def cost(self, r: np.ndarray) -> float:
+    def cost(self, r: np.ndarray, state=None) -> float:
+        """Σ ρ(w ‖r‖²) over the observations, plus the prior's squares when ``state`` is given."""
         rho, _ = _loss(self.w * np.einsum("mk,mk->m", r, r), self.opt.loss, self.opt.loss_scale)
-        return float(rho.sum())
+        prior = 0.0
+        if state is not None and self.pr.shared_prior is not None:
+            r_p, _ = self.pr.shared_prior(state)
+            prior = float(r_p @ r_p)
+        return float(rho.sum()) + prior
 
     def residuals(self, state) -> np.ndarray:
         return np.asarray(self.pr.residuals(state), float)[self.order]
 
-    def normal_blocks(self, lin: Linearization) -> dict:
-        """Undamped blocks of N = Jᵀ Ω J and g = Jᵀ Ω r (observations sorted)."""
+    def normal_blocks(self, lin: Linearization, state=None) -> dict:
+        """Undamped blocks of N = Jᵀ Ω J and g = Jᵀ Ω r (observations sorted), with the prior's at ``state``."""
         o = self.order
         r, A, B = lin.residuals[o], lin.J_frame[o] * self.free_frame[self.view][:, None, :], lin.J_point[o]
         _, drho = _loss(self.w * np.einsum("mk,mk->m", r, r), self.opt.loss, self.opt.loss_scale)
@@ -234,6 +242,11 @@ class _Engine:
             blk["Uss"] = Cw.reshape(-1, s).T @ C.reshape(-1, s)
             blk["Sj"] = (self.Pp @ (np.swapaxes(Cw, 1, 2) @ B).reshape(M, s * p)).reshape(-1, s, p)
             blk["gs"] = Cw.reshape(-1, s).T @ r.ravel()
+            if state is not None and self.pr.shared_prior is not None:
+                r_p, J_p = self.pr.shared_prior(state)
+                J_p = np.asarray(J_p, float) * self.free_shared[None, :]
+                blk["Uss"] = blk["Uss"] + J_p.T @ J_p
+                blk["gs"] = blk["gs"] + J_p.T @ np.asarray(r_p, float)
         return blk
 
     def reduced_system(self, blk: dict, lam: float):
@@ -318,7 +331,7 @@ def gauss_newton_step(problem: BundleProblem, state, options: SchurOptions = Sch
 def _gauss_newton_step(problem: BundleProblem, state, options: SchurOptions) -> GaussNewtonStep:
     eng = _Engine(problem, options)
     lin = problem.linearize(state)
-    blk = eng.normal_blocks(lin)
+    blk = eng.normal_blocks(lin, state)
     S, b, Vinv = eng.reduced_system(blk, 0.0)
     s0 = eng.V * eng.c
     if eng.dense:
@@ -330,7 +343,7 @@ def _gauss_newton_step(problem: BundleProblem, state, options: SchurOptions) -> 
     # gᵀ N⁻¹ g after eliminating the points: the reduced part plus gpᵀ V⁻¹ gp
     decrease = float(b @ dc + np.einsum("ni,nij,nj->", blk["gp"], Vinv, blk["gp"]))
     return GaussNewtonStep(
-        cost=eng.cost(np.asarray(lin.residuals, float)[eng.order]), decrease=decrease,
+        cost=eng.cost(np.asarray(lin.residuals, float)[eng.order], state), decrease=decrease,
         d_shared=dc[s0:], covariance_shared=shared,
     )
 
@@ -379,14 +392,14 @@ def _solve_bundle(problem: BundleProblem, state0, options: SchurOptions, callbac
         raise ValueError(f"{problem.point.shape=} but expected ({M},).")
     eng = _Engine(problem, options)
     state = state0
-    cost = eng.cost(eng.residuals(state))
+    cost = eng.cost(eng.residuals(state), state)
     initial_cost, history = cost, [cost]
     lam, termination, it = options.initial_lambda, "max_iterations", 0
     while it < options.max_iterations:
         if cost == 0.0:
             termination = "zero_cost"
             break
-        blk = eng.normal_blocks(problem.linearize(state))
+        blk = eng.normal_blocks(problem.linearize(state), state)
         it += 1
 
         def try_step(lam, blk=blk, state=state):
@@ -394,7 +407,7 @@ def _solve_bundle(problem: BundleProblem, state0, options: SchurOptions, callbac
             step = float(np.sqrt((d_frame**2).sum() + (d_shared**2).sum() + (d_point**2).sum()))
             new_state = problem.retract(state, d_frame, d_shared, d_point)
             r_new = eng.residuals(new_state)
-            return (eng.cost(r_new) if np.all(np.isfinite(r_new)) else np.inf), step, new_state
+            return (eng.cost(r_new, new_state) if np.all(np.isfinite(r_new)) else np.inf), step, new_state
 
         trial = damped_iteration(try_step, cost, lam, options)
         lam = trial.lam
@@ -416,7 +429,9 @@ def _solve_bundle(problem: BundleProblem, state0, options: SchurOptions, callbac
             break
     cov = cov_shared = sigma2 = dof = deficiency = None
     if options.compute_covariance:
-        cov, cov_shared, sigma2, dof, deficiency = eng.covariance(eng.normal_blocks(problem.linearize(state)), cost, M)
+        data_cost = eng.cost(eng.residuals(state))  # σ² from the observations; the prior enters N only
+        cov, cov_shared, sigma2, dof, deficiency = eng.covariance(eng.normal_blocks(problem.linearize(state), state),
+                                                                  data_cost, M)
     return SchurResult(
         state=state,
         cost=cost,

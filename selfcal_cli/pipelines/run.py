@@ -28,6 +28,7 @@ from ..errors import DegenerateConfigurationError, InputError, NotEnoughViewsErr
 from ..features.extract_match import FeatureOptions, FeatureResult, list_image_files, run_features
 from ..io.database import DatabaseContents, read_database
 from ..io.output import check_output_available, staged_output_dir
+from ..metric.priors import CalibrationPriors
 from ..scene import MetricScene
 from .camera_group import CameraGroup, choose_camera_group
 from .outputs import REPORT_NAME, WrittenModels, finish_report, write_model_outputs
@@ -45,6 +46,7 @@ class RunOptions:
     features: FeatureOptions = field(default_factory=FeatureOptions)
     scene: SceneTypeOptions = field(default_factory=SceneTypeOptions)
     camera_model: str = "auto"  # auto: PINHOLE for general scenes, the planar pipeline's choice for planes
+    priors: CalibrationPriors = field(default_factory=CalibrationPriors)  # of Hartley's pipeline (metric/priors.py)
     preview: bool = True
     preview_size: tuple[int, int] = (960, 720)
     preview_timeout_s: float = 120.0
@@ -83,7 +85,8 @@ def _calibrate(scene_type: str, database_path: Path, contents: DatabaseContents,
     from .euclidean import EuclideanOptions, run_euclidean
 
     model = EUCLIDEAN_AUTO_MODEL if options.camera_model == "auto" else options.camera_model
-    outcome = run_euclidean(database_path, EuclideanOptions(camera_model=model), rng=rng, progress=progress)
+    outcome = run_euclidean(database_path, EuclideanOptions(camera_model=model, priors=options.priors), rng=rng,
+                            progress=progress)
     return outcome.scene, outcome.report
 
 

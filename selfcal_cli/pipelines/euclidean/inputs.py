@@ -35,7 +35,8 @@ class TracksStage(StageResult):
     def figures(self) -> dict:
         t = self.tracks
         return stage_figures(num_tracks=t.num_tracks, num_observations=len(t.observations),
-                             num_conflicting_tracks=t.num_conflicting_tracks, seconds=self.seconds)
+                             num_conflicting_tracks=t.num_conflicting_tracks, num_matches=t.num_matches,
+                             num_unconfirmed_matches=t.num_unconfirmed_matches, seconds=self.seconds)
 
 
 def run_read_database(database_path: Path) -> DatabaseStage:

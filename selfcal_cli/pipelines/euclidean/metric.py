@@ -60,6 +60,7 @@ class PixelModel:
     std_full: dict
     full_estimate: str  # how K_full was found
     figures: dict  # report["stages"]["pixel_model_test"]
+    covariance_full: np.ndarray | None = None  # (5,5) of FULL_K's (fx, fy, cx, cy, skew)
 
 
 def fit_pixel_model(scene: MetricScene, ba_options: MetricBAOptions, options: EuclideanOptions,
@@ -96,7 +97,7 @@ def fit_pixel_model(scene: MetricScene, ba_options: MetricBAOptions, options: Eu
         stages["metric_ba"] = metric_ba_figures(sq)
         figures.update(statistic=float(score), square_pixels_accepted=True)
         return sq, PixelModel(True, K_lin, lin.intrinsics_std, "one Gauss-Newton step from the square-pixel optimum "
-                              "(score test accepted square pixels)", figures)
+                              "(score test accepted square pixels)", figures, lin.intrinsics_covariance)
     # The data ask for aspect or skew, so the square-pixel fit distorted the
     # structure: start the full K from the upgrade, and from the square-pixel
     # optimum only if that one still fits better (a local minimum in a valley).
@@ -113,7 +114,8 @@ def fit_pixel_model(scene: MetricScene, ba_options: MetricBAOptions, options: Eu
     figures.update(test="score, then likelihood ratio", delta_chi2=float(delta), statistic=float(delta),
                    square_pixels_accepted=accepted)
     return (sq if accepted else full), PixelModel(accepted, full.scene.intrinsics.K, full.intrinsics_std,
-                                                  "bundle adjustment with the full K", figures)
+                                                  "bundle adjustment with the full K", figures,
+                                                  full.intrinsics_covariance)
 
 
 def run_final_ba(full_scene: MetricScene, camera_model: str, ba_options: MetricBAOptions) -> MetricBAResult:

@@ -5,10 +5,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 from ...metric.bundle import MetricBAOptions
+from ...errors import InputError
+from ...metric.priors import PRIOR_NAMES, CalibrationPriors
 from ...metric.search import PlaneSearchOptions
 from ...projective.reconstruction import ProjectiveOptions
 
-__all__ = ["EuclideanOptions", "Constraints", "SUPPORTED_CAMERA_MODELS", "SQUARE_PIXEL_MODELS", "MIN_VIEWS"]
+__all__ = ["EuclideanOptions", "Constraints", "SUPPORTED_CAMERA_MODELS", "SQUARE_PIXEL_MODELS", "MIN_VIEWS", "parse_priors"]
 
 SUPPORTED_CAMERA_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
 MIN_VIEWS = 3  # Hartley §8: two infinite homographies are needed for C = K K^T
@@ -19,6 +21,7 @@ SQUARE_PIXEL_MODELS = {"PINHOLE": "SIMPLE_PINHOLE", "OPENCV": "RADIAL"}
 @dataclass(frozen=True)
 class EuclideanOptions:
     camera_model: str = "PINHOLE"
+    priors: CalibrationPriors = field(default_factory=CalibrationPriors)  # MAP priors of §7 and every metric BA
     projective: ProjectiveOptions = field(default_factory=ProjectiveOptions)
     search: PlaneSearchOptions = field(default_factory=PlaneSearchOptions)
     # A relative cost decrease of 1e-10 per step is far below what the noise
@@ -35,6 +38,11 @@ class EuclideanOptions:
     # fixes (a depth std above 1 % at 0.2 px and f = 1500); one such point can stall the metric BA
     # (COLMAP's mapper drops points below 1.5 deg). Kept if most points are such.
     min_triangulation_angle_deg: float = 1.0
+    # The tracks the projective stage's grid left out are triangulated with the calibrated cameras and
+    # join the written model's BA, under COLMAP's mapper filters (4 px, 1.5 deg).
+    densify: bool = True
+    densify_max_error_px: float = 4.0
+    densify_min_angle_deg: float = 1.5
     max_attempts: int = 3  # projective reconstructions tried when the plane search finds nothing
     max_other_components: int = 8  # groups of views besides the largest one, calibrated jointly with it
     other_component_samples: int = 100  # plane candidates per cheiral region of a further group of views
@@ -75,7 +83,7 @@ class Constraints:
     def search(self, options: EuclideanOptions) -> PlaneSearchOptions:
         """The plane search of the §7 refinement under these constraints."""
         return replace(options.search, square_pixels=self.square_pixels,
-                       centred_principal_point=self.centred_principal_point)
+                       centred_principal_point=self.centred_principal_point, priors=options.priors)
 
     def camera_model(self, options: EuclideanOptions) -> str:
         """The COLMAP model written under these constraints (one focal length with square pixels)."""
@@ -84,5 +92,37 @@ class Constraints:
 
     def metric_ba(self, options: EuclideanOptions) -> MetricBAOptions:
         """The metric BA options: a centred principal point is held fixed."""
-        ba = options.metric_ba
+        ba = replace(options.metric_ba, priors=options.priors)
         return replace(ba, fixed_intrinsics=ba.fixed_intrinsics + ("cx", "cy")) if self.centred_principal_point else ba
+
+
+def parse_priors(prior: tuple[str, ...], *, no_priors: bool = False) -> CalibrationPriors:
+    """CalibrationPriors from ``NAME=SIGMA`` strings (``principal_point=CX,CY,SIGMA``; SIGMA "off" drops one).
+
+    Raises InputError (one line) for a value that makes no sense.
+    """
+    if no_priors:
+        if prior:
+            raise InputError("--prior and --no-priors contradict each other; give one of them")
+        return CalibrationPriors(enabled=False)
+    changes: dict = {}
+    for item in prior:
+        name, sep, value = item.partition("=")
+        name, value = name.strip().replace("-", "_"), value.strip()
+        if not sep or name not in PRIOR_NAMES:
+            raise InputError(f"--prior {item!r}: expected NAME=SIGMA with NAME one of {', '.join(PRIOR_NAMES)}")
+        if value.lower() in ("off", "none"):
+            changes[name] = None
+            continue
+        parts = value.split(",")
+        if name == "principal_point" and len(parts) == 3:
+            try:
+                changes["principal_point_centre"] = (float(parts[0]), float(parts[1]))
+            except ValueError:
+                raise InputError(f"--prior {item!r}: expected principal_point=CX,CY,SIGMA (numbers)") from None
+            value = parts[2]
+        try:
+            changes[name] = float(value)
+        except ValueError:
+            raise InputError(f"--prior {item!r}: SIGMA must be a positive number or 'off'") from None
+    return replace(CalibrationPriors(), **changes)  # __post_init__ refuses a sigma that is not positive

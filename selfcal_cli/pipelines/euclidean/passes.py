@@ -30,6 +30,7 @@ from ...scene import MetricScene, view_components
 from ...tracks import Tracks
 from ..degeneracy import rotation_axis_spread
 from ..stages import stage_figures
+from .densify import densify
 from .checks import check_plausible, plausibility_warnings, principal_point_undetermined
 from .metric import PixelModel, fit_pixel_model, metric_ba_figures, principal_point_probe, run_final_ba
 from .options import SQUARE_PIXEL_MODELS, Constraints, EuclideanOptions
@@ -193,7 +194,10 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
             f"hold skew, so the {options.camera_model} model is fitted without it"
         )
 
-    final = run_final_ba(full.scene, camera_model, constraints.metric_ba(options))
+    written = full.scene
+    if options.densify and full.scene.observations.keypoint is not None:
+        written, stages["densify"] = densify(full.scene, prep.tracks, options)
+    final = run_final_ba(written, camera_model, constraints.metric_ba(options))
     stages["final_ba"] = stage_figures(
         camera_model=camera_model, rms_reprojection_error_px_initial=final.rms_reprojection_error_px_initial,
         rms_reprojection_error_px=final.rms_reprojection_error_px, iterations=final.iterations,

@@ -56,6 +56,7 @@ def prepare(database_path: Path, options: EuclideanOptions, *, rng: np.random.Ge
     """Read the database, build tracks, reconstruct projectively (§6), solve the cheiral LP (§9)."""
     read = run_read_database(database_path)
     db, group = read.db, read.group
+    options.priors.check_image(group.width, group.height)
     tracks = run_tracks(db)
     proj = run_projective(db, tracks.tracks, group.width, group.height, options, rng=rng, progress=progress)
     main = proj.main

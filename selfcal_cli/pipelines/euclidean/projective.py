@@ -17,7 +17,8 @@ from ..stages import StageResult, stage_figures
 from .options import MIN_VIEWS, EuclideanOptions
 from .quasi_affine import Component, component
 
-__all__ = ["ProjectiveStage", "OtherComponentsStage", "run_projective", "run_other_components", "unregistered_warnings"]
+__all__ = ["ProjectiveStage", "OtherComponentsStage", "run_projective", "run_other_components", "unregistered_warnings",
+           "input_summary"]
 
 logger = logging.getLogger("selfcal")
 
@@ -70,18 +71,31 @@ def run_projective(db: DatabaseContents, tracks: Tracks, width: int, height: int
         Fewer than 3 views could be registered.
     """
     obs = tracks.observations
-    proj = run_projective_reconstruction(
-        obs, len(tracks.image_ids), tracks.num_tracks, width, height, options.projective, rng=rng,
-        progress=(lambda k, n: progress("registering views", k, n)) if progress else None,
-    )
+    try:
+        proj = run_projective_reconstruction(
+            obs, len(tracks.image_ids), tracks.num_tracks, width, height, options.projective, rng=rng,
+            progress=(lambda k, n: progress("registering views", k, n)) if progress else None,
+        )
+    except (NotEnoughViewsError, DegenerateConfigurationError) as exc:
+        raise type(exc)(f"{exc} ({input_summary(tracks)})") from None
     if proj.registered.sum() < MIN_VIEWS:
         raise NotEnoughViewsError(
             f"only {int(proj.registered.sum())} views could be registered in the projective reconstruction (need "
-            f"{MIN_VIEWS}); the views overlap too little"
+            f"{MIN_VIEWS}); the views overlap too little ({input_summary(tracks)})"
         )
     main = component(proj, obs, tracks.num_tracks)
     pair = tuple(db.images[int(tracks.image_ids[v])].name for v in (proj.initial_pair.view1, proj.initial_pair.view2))
     return ProjectiveStage(main=main, initial_pair=pair, seconds=proj.seconds)
+
+
+def input_summary(tracks: Tracks) -> str:
+    """What the projective stage had to work with, for its error messages; names wrong matches when they dominate."""
+    text = (f"{len(tracks.image_ids)} views, {tracks.num_tracks} tracks with {len(tracks.observations)} observations "
+            f"from {tracks.num_matches} verified matches")
+    if tracks.num_unconfirmed_matches > 0.5 * max(tracks.num_matches, 1):
+        text += (f"; {tracks.num_unconfirmed_matches} of the matches join inconsistent tracks that no third view "
+                 "confirms, as wrong (random) matches do: re-run COLMAP's matcher with stricter geometric verification")
+    return text
 
 
 def run_other_components(tracks: Tracks, taken: np.ndarray, width: int, height: int, options: EuclideanOptions, *,

@@ -9,6 +9,7 @@ import numpy as np
 
 from ...geometry.camera import rms_reprojection_error_px
 from ...metric.bundle import MetricBAResult
+from ...metric.priors import determined, prior_figures
 from ...scene import view_components
 from ..report import calibration_of, contract_fields
 from .checks import outside_image
@@ -74,6 +75,32 @@ def _record_escalation(report: dict, earlier: PassResult, options: EuclideanOpti
     report.setdefault("earlier_passes", []).insert(0, {"camera": earlier.constraints.label, "seconds": own})
 
 
+def determined_parameters(c, constraints, options: EuclideanOptions) -> dict:
+    """Per parameter, whether the views determine it (posterior against prior, metric/priors.py).
+
+    The written model's parameters from its BA's posterior; aspect and skew
+    from the full 5-parameter K's when the written model has neither. A
+    parameter a constraint fixed (square pixels, a centred principal point)
+    is not determined by the views.
+    """
+    intr = c.final.scene.intrinsics
+    out = {}
+    if c.final.intrinsics_covariance is not None:
+        out = determined(c.final.intrinsics_covariance, intr.model, intr.params, intr.width, intr.height,
+                         options.priors, max_relative_focal_std=options.max_relative_focal_std)
+    if c.pixel_model is not None and c.pixel_model.covariance_full is not None:
+        K = c.K_full
+        full = determined(c.pixel_model.covariance_full, "FULL_K", np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]]),
+                          intr.width, intr.height, options.priors, max_relative_focal_std=options.max_relative_focal_std)
+        for name in ("aspect", "skew"):
+            out.setdefault(name, full[name])
+    if constraints.square_pixels:
+        out["aspect"] = out["skew"] = False
+    if constraints.centred_principal_point:
+        out["cx"] = out["cy"] = False
+    return out
+
+
 def euclidean_report(database_path: Path, prep: Prepared, passes: list[PassResult], options: EuclideanOptions,
                      seconds: float) -> dict:
     """report.json of the last pass, with the earlier passes' warnings and seconds."""
@@ -99,6 +126,8 @@ def euclidean_report(database_path: Path, prep: Prepared, passes: list[PassResul
                    "estimate": c.pixel_model.full_estimate if c.pixel_model else "square pixels assumed"},
         "components": component_figures(final),
         "degeneracy": {"rotation_axis_spread_deg": c.spread_deg},
+        "priors": prior_figures(options.priors),
+        "determined": determined_parameters(c, last.constraints, options),
     })
     for earlier in reversed(passes[:-1]):
         _record_escalation(report, earlier, options)

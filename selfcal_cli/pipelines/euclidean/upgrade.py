@@ -44,6 +44,15 @@ class UpgradeStage(StageResult):
         )
 
 
+def frame_geometry(comp: Component, options: EuclideanOptions) -> dict:
+    """``image_size`` (max(w, h)) and ``prior_centre`` (the principal-point prior's centre) in the
+    normalised image units of a group's projective frame, as run_metric_upgrade takes them."""
+    T = comp.proj.T
+    width, height = -2.0 * T[:2, 2] / T[0, 0]  # T = K₀⁻¹ sends the image centre to the origin
+    centre = T @ np.array([*options.priors.centre(width, height), 1.0])
+    return {"image_size": float(T[0, 0] * max(width, height)), "prior_centre": (float(centre[0]), float(centre[1]))}
+
+
 def main_candidates(main: Component, constraints: Constraints, options: EuclideanOptions, candidates: dict, *,
                     rng: np.random.Generator) -> PlaneCandidates:
     """The scored planes of the main group (drawn once, then taken from ``candidates``)."""
@@ -68,7 +77,8 @@ def one_axis_before_refinement(main: Component, candidates: PlaneCandidates) -> 
 def run_upgrade(main: Component, candidates: PlaneCandidates, constraints: Constraints, options: EuclideanOptions, *,
                 rng: np.random.Generator, t0: float) -> UpgradeStage:
     """§7's 8-parameter refinement from the best candidates (§10 steps 3-4); ``t0`` the stage's start."""
-    up = run_metric_upgrade(main.qa, constraints.search(options), rng=rng, candidates=candidates)
+    up = run_metric_upgrade(main.qa, constraints.search(options), rng=rng, candidates=candidates,
+                            **frame_geometry(main, options))
     K = np.linalg.inv(main.proj.T) @ up.K
     return UpgradeStage(result=up, K=K / K[2, 2], seconds=time.perf_counter() - t0)
 
@@ -125,7 +135,7 @@ def _other_component_part(comp: Component, K_norm: np.ndarray, constraints: Cons
     try:
         # Only its plane at infinity is used (K is the main group's): a lighter search.
         search = replace(constraints.search(options), num_samples=options.other_component_samples, num_refined=2)
-        up = run_metric_upgrade(comp.qa, search, rng=rng, candidates=candidates.get(key))
+        up = run_metric_upgrade(comp.qa, search, rng=rng, candidates=candidates.get(key), **frame_geometry(comp, options))
         candidates.setdefault(key, up.candidates)
     except EstimationError as exc:
         return f"a group of {len(comp.reg)} views that shares no points with the main one was left out: {exc}"
