@@ -38,11 +38,11 @@ def _simulate(folder: Path, *extra: str) -> Path:
 
 @pytest.fixture(scope="module")
 def euclidean_run(tmp_path_factory):
-    """One run on a simulated Table 2 database (1 px noise)."""
+    """One run on a simulated Table 2 database (1 px noise), written as PINHOLE."""
     root = tmp_path_factory.mktemp("euclidean")
     db = _simulate(root / "sim")
     before = _sha(db)
-    result = _run("euclidean", "--database", str(db), "--output", str(root / "out"))
+    result = _run("euclidean", "--database", str(db), "--output", str(root / "out"), "--camera-model", "PINHOLE")
     assert result.exit_code == 0, result.output
     return root, db, before, result
 
@@ -105,7 +105,7 @@ class TestOutputs:
     def test_same_seed_same_model(self, euclidean_run, tmp_path):
         """--seed fixes every random step (RANSAC included): a second run writes the same model."""
         root, db, *_ = euclidean_run
-        result = _run("-q", "euclidean", "--database", str(db), "--output", str(tmp_path / "again"))
+        result = _run("-q", "euclidean", "--database", str(db), "--output", str(tmp_path / "again"), "--camera-model", "PINHOLE")
         assert result.exit_code == 0, result.output
         for name in ("cameras.bin", "images.bin", "points3D.bin"):
             assert _sha(tmp_path / "again" / "sparse" / "0" / name) == _sha(root / "out" / "sparse" / "0" / name), name

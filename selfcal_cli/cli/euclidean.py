@@ -45,8 +45,10 @@ def summary_lines(report: dict) -> list[str]:
               help="Output folder: sparse/0, points.ply, report.json.")
 @click.option("--image-path", type=click.Path(path_type=Path, file_okay=False), default=None,
               help="Image folder; colours the point cloud.")
-@click.option("--camera-model", type=click.Choice(["PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"]),
-              default="PINHOLE", show_default=True, help="COLMAP camera model of the written model.")
+@click.option("--camera-model", type=click.Choice(["auto", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"]),
+              default="auto", show_default=True,
+              help="COLMAP camera model of the written model; auto: the one that predicts held-out views best "
+                   "(cross-validation; square pixels and no distortion unless the views clearly ask for more).")
 @prior_options
 @seed_option
 @overwrite_option

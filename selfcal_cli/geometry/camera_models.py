@@ -213,7 +213,7 @@ def normalized_from_pixels(model: str, params, x: np.ndarray, *, iterations: int
     K = K_from_intrinsics(Intrinsics(model, 0, 0, p))
     xn = (np.column_stack([x, np.ones(len(x))]) @ np.linalg.inv(K).T)[:, :2]
     linear = 4 if model == "OPENCV" else 3  # parameters before the distortion ones
-    if model in ("FULL_K", "SIMPLE_PINHOLE", "PINHOLE") or not np.any(p[linear:]):
+    if model in ("FULL_K", "SIMPLE_PINHOLE", "PINHOLE") or not np.any(p[linear:]) or len(x) == 0:
         return xn
     y = xn.copy()
     for _ in range(iterations):

@@ -302,3 +302,35 @@ def linearized_refinement(scene: MetricScene, options: MetricBAOptions = MetricB
         intrinsics_std={n: float(v) for n, v in zip(names, std)}, sigma_px=float(np.sqrt(sigma2)),
         intrinsics_covariance=step.covariance_shared * sigma2,
     )
+
+
+def refine_poses(scene: MetricScene, *, max_iterations: int = 10, huber_px: float | None = None) -> MetricScene:
+    """Refine every pose of ``scene`` alone (6 parameters each), the camera and the points held fixed.
+
+    Gauss–Newton per view on the reprojection error (Huber weights when
+    ``huber_px``), all views at once: each view's 6×6 normal equations are
+    independent. What a held-out view costs a camera model: its pose is the
+    only freedom left (see :mod:`selfcal_cli.metric.model_selection`).
+    """
+    obs = scene.observations
+    V = len(scene.R)
+    problem = _problem(scene, np.zeros((V, 6), bool), np.ones(len(scene.intrinsics.params), bool))
+    state = (np.asarray(scene.intrinsics.params, float), np.asarray(scene.R, float), np.asarray(scene.t, float),
+             np.asarray(scene.X, float))
+    for _ in range(max_iterations):
+        lin = problem.linearize(state)
+        r, J = lin.residuals, lin.J_frame  # (M,2), (M,2,6)
+        w = np.ones(len(r))
+        if huber_px is not None:
+            e = np.linalg.norm(r, axis=1)
+            w = np.where(e <= huber_px, 1.0, huber_px / np.maximum(e, 1e-300))
+        JtJ = np.zeros((V, 6, 6))
+        Jtr = np.zeros((V, 6))
+        np.add.at(JtJ, obs.view, w[:, None, None] * np.einsum("mki,mkj->mij", J, J))
+        np.add.at(Jtr, obs.view, w[:, None] * np.einsum("mki,mk->mi", J, r))
+        JtJ += 1e-9 * np.trace(JtJ, axis1=1, axis2=2)[:, None, None] * np.eye(6)
+        d = -np.linalg.solve(JtJ, Jtr[:, :, None])[:, :, 0]
+        state = problem.retract(state, d, np.zeros(len(state[0])), np.zeros_like(state[3]))
+        if np.max(np.abs(d)) < 1e-10:
+            break
+    return dataclasses.replace(scene, R=state[1], t=state[2])

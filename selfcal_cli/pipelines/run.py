@@ -38,7 +38,6 @@ from .scene_type import SceneTypeDecision, SceneTypeOptions, run_scene_type
 logger = logging.getLogger("selfcal")
 Progress = Callable[[str, int, int], None]
 CAMERA_MODELS = ("auto", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
-EUCLIDEAN_AUTO_MODEL = "PINHOLE"  # Hartley's pipeline frees fx, fy, cx, cy; COLMAP cannot hold skew
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -84,7 +83,7 @@ def _calibrate(scene_type: str, database_path: Path, contents: DatabaseContents,
         return result.scene, result.report
     from .euclidean import EuclideanOptions, run_euclidean
 
-    model = EUCLIDEAN_AUTO_MODEL if options.camera_model == "auto" else options.camera_model
+    model = options.camera_model  # "auto": Hartley's pipeline cross-validates the COLMAP models
     outcome = run_euclidean(database_path, EuclideanOptions(camera_model=model, priors=options.priors), rng=rng,
                             progress=progress)
     return outcome.scene, outcome.report

@@ -48,6 +48,9 @@ def densify(scene: MetricScene, tracks: Tracks, options: EuclideanOptions) -> tu
     """The scene with the left-out tracks that pass COLMAP's filters, and the stage's figures."""
     t0 = time.perf_counter()
     new, _ = _new_track_observations(scene, tracks)
+    if len(new) == 0:
+        return scene, stage_figures(num_candidate_tracks=0, num_points_added=0, num_observations_added=0,
+                                    seconds=time.perf_counter() - t0)
     ids, point = np.unique(new.point, return_inverse=True)
     new = Observations(new.view, point, new.x, new.keypoint)
     X, keep = triangulate_calibrated(scene.intrinsics, scene.R, scene.t, new, len(ids),

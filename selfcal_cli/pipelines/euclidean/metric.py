@@ -119,7 +119,7 @@ def fit_pixel_model(scene: MetricScene, ba_options: MetricBAOptions, options: Eu
 
 
 def run_final_ba(full_scene: MetricScene, camera_model: str, ba_options: MetricBAOptions) -> MetricBAResult:
-    """The BA in the written COLMAP camera model, started from the chosen pixel model's scene."""
+    """The BA in the written COLMAP camera model, started from the scene's camera (converted if it is another model)."""
     intr = full_scene.intrinsics
-    model_intr = intrinsics_from_K(intr.K, camera_model, intr.width, intr.height)
+    model_intr = intr if intr.model == camera_model else intrinsics_from_K(intr.K, camera_model, intr.width, intr.height)
     return run_metric_bundle_adjustment(replace(full_scene, intrinsics=model_intr), ba_options)

@@ -10,9 +10,12 @@ from ...metric.priors import PRIOR_NAMES, CalibrationPriors
 from ...metric.search import PlaneSearchOptions
 from ...projective.reconstruction import ProjectiveOptions
 
-__all__ = ["EuclideanOptions", "Constraints", "SUPPORTED_CAMERA_MODELS", "SQUARE_PIXEL_MODELS", "MIN_VIEWS", "parse_priors"]
+__all__ = ["EuclideanOptions", "Constraints", "SUPPORTED_CAMERA_MODELS", "AUTO_CANDIDATES", "SQUARE_PIXEL_MODELS",
+           "MIN_VIEWS", "parse_priors"]
 
-SUPPORTED_CAMERA_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
+SUPPORTED_CAMERA_MODELS = ("auto", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
+# --camera-model auto: the candidates, simplest first (metric/model_selection.py picks one)
+AUTO_CANDIDATES = ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "PINHOLE", "OPENCV")
 MIN_VIEWS = 3  # Hartley §8: two infinite homographies are needed for C = K K^T
 # With square pixels assumed, the written model must not free the aspect again.
 SQUARE_PIXEL_MODELS = {"PINHOLE": "SIMPLE_PINHOLE", "OPENCV": "RADIAL"}
@@ -20,7 +23,7 @@ SQUARE_PIXEL_MODELS = {"PINHOLE": "SIMPLE_PINHOLE", "OPENCV": "RADIAL"}
 
 @dataclass(frozen=True)
 class EuclideanOptions:
-    camera_model: str = "PINHOLE"
+    camera_model: str = "auto"  # a COLMAP model, or "auto": chosen by cross-validation over views
     priors: CalibrationPriors = field(default_factory=CalibrationPriors)  # MAP priors of §7 and every metric BA
     projective: ProjectiveOptions = field(default_factory=ProjectiveOptions)
     search: PlaneSearchOptions = field(default_factory=PlaneSearchOptions)
@@ -52,6 +55,11 @@ class EuclideanOptions:
     # temple's first 7 views: 52 px at the start, 775 px at the end), so the
     # start rarely flags what the end would not.
     early_check_margin: float = 1.0
+    # --camera-model auto with this many views or more: K-fold cross-validation over views (fewer: the
+    # pixel-model test decides square pixels, and no lens distortion is modelled)
+    model_selection_min_views: int = 6
+    model_selection_folds: int = 5
+    model_selection_max_points: int = 3000
     pixel_model_confidence: float = 0.99  # square pixels and zero skew kept below this chi-square quantile (2 dof) ...
     # ... or below BIC's penalty 2 ln(2M) of the 2 extra parameters, whichever is larger
 
@@ -86,9 +94,16 @@ class Constraints:
                        centred_principal_point=self.centred_principal_point, priors=options.priors)
 
     def camera_model(self, options: EuclideanOptions) -> str:
-        """The COLMAP model written under these constraints (one focal length with square pixels)."""
-        return SQUARE_PIXEL_MODELS.get(options.camera_model, options.camera_model) if self.square_pixels \
-            else options.camera_model
+        """The COLMAP model written under these constraints (one focal length with square pixels);
+        with "auto", the most general one the constraints allow (the pass may choose a simpler one)."""
+        model = "OPENCV" if options.camera_model == "auto" else options.camera_model
+        return SQUARE_PIXEL_MODELS.get(model, model) if self.square_pixels else model
+
+    def candidates(self, options: EuclideanOptions) -> list[str]:
+        """The camera models --camera-model auto chooses from under these constraints, simplest first."""
+        if self.square_pixels:
+            return [m for m in AUTO_CANDIDATES if m not in SQUARE_PIXEL_MODELS]
+        return list(AUTO_CANDIDATES)
 
     def metric_ba(self, options: EuclideanOptions) -> MetricBAOptions:
         """The metric BA options: a centred principal point is held fixed."""

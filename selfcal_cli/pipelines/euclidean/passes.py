@@ -26,6 +26,7 @@ import numpy as np
 
 from ...io.database import DatabaseContents
 from ...metric.bundle import MetricBAResult, run_metric_bundle_adjustment
+from ...metric.model_selection import cross_validate_models
 from ...scene import MetricScene, view_components
 from ...tracks import Tracks
 from ..degeneracy import rotation_axis_spread
@@ -136,6 +137,36 @@ def _pixel_model(scene: MetricScene, constraints: Constraints, options: Euclidea
     return full, None, None
 
 
+def _written_model(full: MetricBAResult, model: PixelModel | None, constraints: Constraints, options: EuclideanOptions,
+                   stages: dict, warnings: list, *, rng: np.random.Generator) -> tuple[str, MetricScene]:
+    """The COLMAP model to write and the scene its BA starts from.
+
+    ``--camera-model auto`` with enough views: cross-validation over views
+    (metric/model_selection.py). Otherwise the requested model, with square
+    pixels when the pixel-model test found the data do not ask for more.
+    """
+    camera_model = constraints.camera_model(options)
+    if options.camera_model == "auto" and len(full.scene.R) >= options.model_selection_min_views:
+        selection = cross_validate_models(full.scene, constraints.candidates(options), constraints.metric_ba(options),
+                                          rng=rng, num_folds=options.model_selection_folds,
+                                          max_points=options.model_selection_max_points)
+        stages["camera_model_selection"] = {**selection.figures(), "seconds": sum(x.seconds for x in selection.scores)}
+        return selection.model, replace(full.scene, intrinsics=selection.scores[selection.chosen].fit.scene.intrinsics)
+    if model and model.square:
+        # The data do not ask for aspect or skew (a score or likelihood-ratio
+        # test): the written camera keeps square pixels rather than drift in a valley.
+        camera_model = SQUARE_PIXEL_MODELS.get(camera_model, camera_model)
+        if options.camera_model == "auto":  # too few views to cross-validate: no lens distortion either
+            camera_model = "SIMPLE_PINHOLE"
+        warnings.append(
+            f"these views do not determine aspect ratio and skew (square pixels cost {model.figures['statistic']:.2f}"
+            f" in chi-square, below {model.figures['threshold']:.2f}); the camera is written as {camera_model}"
+        )
+    elif options.camera_model == "auto":
+        camera_model = "SIMPLE_PINHOLE" if constraints.square_pixels else "PINHOLE"
+    return camera_model, full.scene
+
+
 def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions, candidates: dict, *,
              rng: np.random.Generator) -> PassResult:
     """§7-§8 and §5 under one constraint set; ``candidates`` caches the scored planes across passes.
@@ -176,16 +207,8 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
     full, model, escalation = _pixel_model(scene, constraints, options, stages)
     if escalation is not None:
         return escalate(escalation)
-    camera_model = constraints.camera_model(options)
     K_full = model.K_full if model else full.scene.intrinsics.K
-    if model and model.square:
-        # The data do not ask for aspect or skew (a score or likelihood-ratio
-        # test): the written camera keeps square pixels rather than drift in a valley.
-        camera_model = SQUARE_PIXEL_MODELS.get(camera_model, camera_model)
-        warnings.append(
-            f"these views do not determine aspect ratio and skew (square pixels cost {model.figures['statistic']:.2f}"
-            f" in chi-square, below {model.figures['threshold']:.2f}); the camera is written as {camera_model}"
-        )
+    camera_model, start = _written_model(full, model, constraints, options, stages, warnings, rng=rng)
     std_full = model.std_full if model else full.intrinsics_std
     skew_std = std_full.get("skew", 0.0)
     if model and not model.square and abs(K_full[0, 1]) > options.skew_significance * max(skew_std, 1e-12):
@@ -194,9 +217,9 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
             f"hold skew, so the {options.camera_model} model is fitted without it"
         )
 
-    written = full.scene
-    if options.densify and full.scene.observations.keypoint is not None:
-        written, stages["densify"] = densify(full.scene, prep.tracks, options)
+    written = start
+    if options.densify and start.observations.keypoint is not None:
+        written, stages["densify"] = densify(start, prep.tracks, options)
     final = run_final_ba(written, camera_model, constraints.metric_ba(options))
     stages["final_ba"] = stage_figures(
         camera_model=camera_model, rms_reprojection_error_px_initial=final.rms_reprojection_error_px_initial,

@@ -1,0 +1,189 @@
+"""Which camera model predicts views it has not seen: cross-validation over views.
+
+The written camera should be the model that generalises, not the one a χ²
+test on tens of thousands of correlated residuals prefers (on a real
+facade it called the aspect ratio significant at 0.7 % when the lab says
+0.2 %). For each candidate COLMAP model, K-fold over the views: the model
+is fitted on the other views (the BA warm-started from its all-view fit),
+each held-out view's pose alone is refined with that camera and those
+points (:func:`selfcal_cli.metric.bundle.refine_poses`), and its
+reprojection errors are scored with Cauchy's robust loss (a wrong match
+must not decide the camera). In the manner of the one-standard-error rule
+(Breiman et al., *Classification and Regression Trees*, 1984; Hastie,
+Tibshirani & Friedman, §7.10) the simplest candidate is kept unless the best
+beats it by ``margin_se`` standard errors of their paired per-view
+difference: two by default, a one-sided test at about 97.7 %, because the
+best of five candidates is picked with optimism; and it must predict
+materially better, by ``min_relative_gain`` (1 %) of the held-out loss:
+significance is not relevance (on the temple ring's 47 views OPENCV won by
+three standard errors with a gain of 0.3 %, k2 = 0.75 and fx/fy = 0.995,
+where the ground truth is a pinhole camera; lens distortion that moves the
+image corners by pixels wins by orders of magnitude more).
+
+Calibration needs a few thousand well-spread points, not all of them: the
+candidates are fitted to at most ``max_points`` of the scene's points
+(drawn at random), which keeps the 5 x (1 + folds) bundle adjustments cheap.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..geometry.camera_models import intrinsics_from_K
+from ..scene import MetricScene, Observations
+from .bundle import MetricBAOptions, MetricBAResult, metric_residuals, refine_poses, robust_noise_px, \
+    run_metric_bundle_adjustment
+
+__all__ = ["ModelScore", "ModelSelection", "cross_validate_models", "view_folds"]
+
+
+@dataclass(frozen=True)
+class ModelScore:
+    """A candidate: its all-view fit, and its held-out loss per view (V,) (NaN where a view was not scored)."""
+
+    model: str
+    fit: MetricBAResult
+    per_view: np.ndarray
+    seconds: float
+
+    @property
+    def loss(self) -> float:
+        return float(np.nanmean(self.per_view))
+
+
+@dataclass(frozen=True)
+class ModelSelection:
+    chosen: int  # index into scores
+    scores: tuple[ModelScore, ...]
+    best: int  # the lowest mean loss
+    loss_scale_px: float
+    num_folds: int
+    margin_se: float
+    min_relative_gain: float
+
+    @property
+    def model(self) -> str:
+        return self.scores[self.chosen].model
+
+    def figures(self) -> dict:
+        best = self.scores[self.best]
+        rows = []
+        for s in self.scores:
+            d = s.per_view - best.per_view
+            ok = np.isfinite(d)
+            se = float(np.std(d[ok], ddof=1) / np.sqrt(ok.sum())) if ok.sum() > 1 else float("nan")
+            rows.append({"model": s.model, "held_out_loss_px2": s.loss, "minus_best": s.loss - best.loss,
+                         "standard_error": se, "params": s.fit.scene.intrinsics.params,
+                         "rms_reprojection_error_px": s.fit.rms_reprojection_error_px, "seconds": s.seconds})
+        return {"rule": f"{self.num_folds}-fold cross-validation over views, Cauchy loss (scale "
+                        f"{self.loss_scale_px:.3g} px) of each held-out view after refining its pose alone; the "
+                        f"simplest model unless the best beats it by {self.margin_se:g} standard errors of the "
+                        f"paired per-view difference and by {self.min_relative_gain:.0%} of the loss",
+                "chosen": self.model, "best": best.model, "candidates": rows}
+
+
+def view_folds(num_views: int, num_folds: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """Views split into ``num_folds`` folds of near-equal size, at random."""
+    return [np.sort(f) for f in np.array_split(rng.permutation(num_views), num_folds)]
+
+
+def _subscene(scene: MetricScene, views: np.ndarray) -> tuple[MetricScene, np.ndarray]:
+    """The scene of ``views`` and the points they see at least twice; also the points' original indices."""
+    obs = scene.observations
+    in_views = np.isin(obs.view, views)
+    count = np.bincount(obs.point[in_views], minlength=len(scene.X))
+    points = np.flatnonzero(count >= 2)
+    keep = in_views & (count[obs.point] >= 2)
+    vmap = -np.ones(len(scene.R), dtype=np.int64)
+    vmap[views] = np.arange(len(views))
+    pmap = -np.ones(len(scene.X), dtype=np.int64)
+    pmap[points] = np.arange(len(points))
+    sub = Observations(vmap[obs.view[keep]], pmap[obs.point[keep]], obs.x[keep],
+                       None if obs.keypoint is None else obs.keypoint[keep])
+    return MetricScene(scene.intrinsics, scene.R[views], scene.t[views], scene.X[points], sub,
+                       np.asarray(scene.image_ids)[views]), points
+
+
+def _held_out_loss(trained: MetricScene, points: np.ndarray, full: MetricScene, views: np.ndarray,
+                   scale: float, pose_iterations: int) -> np.ndarray:
+    """Mean Cauchy loss (len(views),) of each held-out view's observations of the trained points."""
+    obs = full.observations
+    pmap = -np.ones(len(full.X), dtype=np.int64)
+    pmap[points] = np.arange(len(points))
+    keep = np.isin(obs.view, views) & (pmap[obs.point] >= 0)
+    vmap = -np.ones(len(full.R), dtype=np.int64)
+    vmap[views] = np.arange(len(views))
+    sub = Observations(vmap[obs.view[keep]], pmap[obs.point[keep]], obs.x[keep])
+    held = MetricScene(trained.intrinsics, full.R[views], full.t[views], trained.X, sub, np.asarray(views))
+    held = refine_poses(held, max_iterations=pose_iterations, huber_px=scale)
+    r = metric_residuals(held.intrinsics, held.R, held.t, held.X, sub)
+    e2 = np.einsum("mk,mk->m", r, r)
+    loss = scale**2 * np.log1p(e2 / scale**2)
+    total = np.bincount(sub.view, weights=loss, minlength=len(views))
+    count = np.bincount(sub.view, minlength=len(views))
+    return np.where(count >= 6, total / np.maximum(count, 1), np.nan)
+
+
+def _point_subset(scene: MetricScene, max_points: int, rng: np.random.Generator) -> MetricScene:
+    """The scene with at most ``max_points`` of its points (at random) and their observations."""
+    if len(scene.X) <= max_points:
+        return scene
+    points = np.sort(rng.choice(len(scene.X), max_points, replace=False))
+    pmap = -np.ones(len(scene.X), dtype=np.int64)
+    pmap[points] = np.arange(len(points))
+    obs = scene.observations
+    keep = pmap[obs.point] >= 0
+    sub = Observations(obs.view[keep], pmap[obs.point[keep]], obs.x[keep],
+                       None if obs.keypoint is None else obs.keypoint[keep])
+    return replace(scene, X=scene.X[points], observations=sub)
+
+
+def cross_validate_models(scene: MetricScene, models: list[str], ba_options: MetricBAOptions, *,
+                          rng: np.random.Generator, num_folds: int = 5, max_points: int = 3000,
+                          fit_iterations: int = 50, training_iterations: int = 10, pose_iterations: int = 8,
+                          loss_scale_sigmas: float = 3.0, margin_se: float = 2.0,
+                          min_relative_gain: float = 0.01) -> ModelSelection:
+    """Fit every candidate (simplest first) to all views, cross-validate it over views, pick one (module docstring).
+
+    ``scene`` is the metric reconstruction to start from (its K); candidates
+    start at that K with zero distortion. The Cauchy scale is
+    ``loss_scale_sigmas`` times the per-point noise of the first candidate's fit.
+    """
+    scene = _point_subset(scene, max_points, rng)
+    V = len(scene.R)
+    folds = view_folds(V, min(num_folds, V), rng)
+    width, height = scene.intrinsics.width, scene.intrinsics.height
+    scores, scale = [], None
+    for model in models:
+        t0 = time.perf_counter()
+        start = replace(scene, intrinsics=intrinsics_from_K(scene.intrinsics.K, model, width, height))
+        fit = run_metric_bundle_adjustment(start, replace(ba_options, max_iterations=fit_iterations))
+        if scale is None:
+            scale = loss_scale_sigmas * np.sqrt(2.0) * robust_noise_px(fit.residuals_px)
+        per_view = np.full(V, np.nan)
+        training_options = replace(ba_options, max_iterations=training_iterations, compute_covariance=False)
+        for fold in folds:
+            train = np.setdiff1d(np.arange(V), fold)
+            sub, points = _subscene(fit.scene, train)
+            if len(points) < 10:
+                continue
+            trained = run_metric_bundle_adjustment(sub, training_options).scene
+            per_view[fold] = _held_out_loss(trained, points, fit.scene, fold, scale, pose_iterations)
+        scores.append(ModelScore(model, fit, per_view, time.perf_counter() - t0))
+    losses = np.array([s.loss for s in scores])
+    best = int(np.nanargmin(losses))
+    chosen = best
+    for k, s in enumerate(scores[:best]):  # simplest first: the first the best does not clearly beat
+        d = s.per_view - scores[best].per_view
+        ok = np.isfinite(d)
+        if ok.sum() < 2:
+            continue
+        within_noise = d[ok].mean() <= margin_se * np.std(d[ok], ddof=1) / np.sqrt(ok.sum())
+        negligible = d[ok].mean() <= min_relative_gain * np.nanmean(scores[best].per_view[ok])
+        if within_noise or negligible:
+            chosen = k
+            break
+    return ModelSelection(chosen, tuple(scores), best, float(scale), len(folds), margin_se, min_relative_gain)
