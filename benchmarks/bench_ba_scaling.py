@@ -14,9 +14,9 @@ M ≈ 4 N observations), depths 1-100, 0.5 px noise, a PINHOLE camera
   sparse (SuperLU) solve of the reduced camera system.
 
 Every solver starts from the same perturbed truth (focal lengths and the
-principal point off by 1 %, rotations by 2 mrad, centres and points by 0.2 %
-of their depth) and runs the same fixed number of iterations
-(``--iterations``, default 5) with every stopping tolerance at 0:
+principal point off by 1 %, rotations by 2 mrad, centres by 2 % of the view
+spacing, points by 0.2 % of their depth) and runs the same fixed number of
+iterations (``--iterations``, default 5) with every stopping tolerance at 0:
 
 - ``metric``: ``run_metric_bundle_adjustment`` (4 shared intrinsics, 6 per
   pose, 3 per point; one pose and one scale coordinate fixed;
@@ -32,8 +32,10 @@ of their depth) and runs the same fixed number of iterations
   through ``create_default_bundle_adjuster(...).solve()`` (what
   ``bundle_adjustment`` runs, with its summary).
 
-Per iteration: total solver seconds / iterations, and the median time
-between the LM callbacks (steady state: without the one-off index building).
+Per iteration: total solver seconds / iterations (pycolmap: Ceres'
+``total_time_in_seconds``), and steady state: the median time between the LM
+callbacks (without the one-off index building; Ceres: minimizer time). Each
+timed run is repeated ``--repeats`` times (default 2) and the fastest counts.
 A second, profiled run of each selfcal solver (cProfile) splits the time into
 the reduced-system build, its solve, the Jacobians, and the rest; a third
 (tracemalloc, one iteration) gives the peak memory. Growth exponents are
@@ -42,7 +44,8 @@ log(observations) or log(views).
 
     python benchmarks/bench_ba_scaling.py [--series points views] [--fixed-views 50 200]
         [--points 1000 3000 10000 30000 100000] [--views 50 100 200 500 1000] [--points-per-view 50]
-        [--iterations 5] [--solvers metric projective colmap] [--layout path|orbit] [--seed 0] [--docs]
+        [--iterations 5] [--repeats 2] [--solvers metric projective colmap] [--layout path|orbit] [--seed 0]
+        [--no-profile] [--no-memory] [--docs]
     python benchmarks/bench_ba_scaling.py --from-results FILE.json [--docs]
 
 Prints a markdown table, writes ``<tmp>/selfcal_benchmarks/ba_scaling.json``
@@ -65,7 +68,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common import DOCS, RESULTS, fmt, replace_section, save_results, silence_colmap
+from common import DOCS, fmt, replace_section, save_results, silence_colmap
 from selfcal_cli.geometry.homogeneous import hartley_normalization, to_homogeneous
 from selfcal_cli.geometry.rotation import rotation_from_axis_angle
 from selfcal_cli.metric.bundle import MetricBAOptions, run_metric_bundle_adjustment
@@ -79,19 +82,20 @@ NOISE_PX = 0.5
 MIN_TRACK, MAX_TRACK = 2, 6
 INTRINSICS_ERROR = 0.01  # relative error of fx, fy, cx, cy at the start
 ROTATION_ERROR = 2e-3  # rad, per rotation-vector component
-POSITION_ERROR = 2e-3  # of the depth, per coordinate (centres: of the spacing's scale, see perturbed_start)
+POINT_ERROR = 2e-3  # of the point's depth, per coordinate
+CENTRE_ERROR = 2e-2  # of the spacing of the views, per coordinate
 
-# Where the selfcal time goes: (label, (file suffix, function name)) summed as cumulative times from cProfile.
+# Where selfcal's time goes: label -> (file suffix, function name), cumulative cProfile seconds.
 PROFILE_PARTS = {
-    "setup": [("optim/schur.py", "__init__")],  # _Engine: sort, pair structure
-    "jacobians": [("bundle.py", "linearize")],
-    "normal_blocks": [("optim/schur.py", "normal_blocks")],
-    "pair_blocks": [("optim/reduced_system.py", "blocks")],  # the Σ_j k_j² GEMMs
-    "reduced_system": [("optim/schur.py", "reduced_system")],  # incl. pair_blocks and assemble
-    "assemble": [("optim/reduced_system.py", "assemble")],
-    "solve_S": [("optim/reduced_system.py", "solve_free")],
-    "residuals": [("optim/schur.py", "residuals")],
-    "retract": [("bundle.py", "retract")],
+    "setup": ("optim/schur.py", "__init__"),  # _Engine: observations sorted, pair structure
+    "jacobians": ("bundle.py", "linearize"),
+    "normal_blocks": ("optim/schur.py", "normal_blocks"),
+    "pair_blocks": ("optim/reduced_system.py", "blocks"),  # the Σ_j k_j² products, one GEMM per view pair
+    "assemble": ("optim/reduced_system.py", "assemble"),
+    "reduced_system": ("optim/schur.py", "reduced_system"),  # includes pair_blocks and assemble
+    "solve_S": ("optim/reduced_system.py", "solve_free"),  # Cholesky or SuperLU
+    "residuals": ("optim/schur.py", "residuals"),
+    "retract": ("bundle.py", "retract"),
 }
 
 
@@ -102,7 +106,6 @@ class Problem:
     layout: str
     num_views: int
     num_points: int
-    truth: MetricScene
     start: MetricScene
 
     @property
@@ -111,7 +114,7 @@ class Problem:
 
 
 def make_problem(series: str, layout: str, V: int, N: int, *, seed: int) -> Problem:
-    """The truth (noisy observations) and a perturbed start of a sparse path/orbit scene."""
+    """A perturbed start of a sparse path/orbit scene, with its noisy observations."""
     rng = np.random.default_rng(seed)
     options = SparseSceneOptions(layout=layout, num_views=V, num_points=N, min_track=MIN_TRACK, max_track=MAX_TRACK,
                                  noise_px=NOISE_PX, skew=0.0)
@@ -121,20 +124,20 @@ def make_problem(series: str, layout: str, V: int, N: int, *, seed: int) -> Prob
     obs = scene.observations_noisy
     truth = MetricScene(intr, scene.R, scene.t, scene.X, Observations(obs.view, obs.point, obs.x, obs.keypoint),
                         np.arange(1, V + 1), [f"view_{v:04d}.png" for v in range(V)])
-    return Problem(series, layout, V, len(scene.X), truth, perturbed_start(truth, rng))
+    return Problem(series, layout, V, len(scene.X), perturbed_start(truth, rng))
 
 
 def perturbed_start(truth: MetricScene, rng: np.random.Generator) -> MetricScene:
-    """Intrinsics off by 1 %, rotations by 2 mrad, centres and points by 0.2 % of their depth."""
+    """Intrinsics off by 1 %, rotations by 2 mrad, centres by 2 % of the view spacing, points by 0.2 % of their depth."""
     V = len(truth.R)
     obs = truth.observations
     C = -np.einsum("vji,vj->vi", truth.R, truth.t)
     first = np.full(len(truth.X), -1)
     first[obs.point[::-1]] = obs.view[::-1]  # a view that sees each point
     depth = np.linalg.norm(truth.X - C[first], axis=1)
-    X = truth.X + POSITION_ERROR * depth[:, None] * rng.standard_normal(truth.X.shape)
-    step = np.median(np.linalg.norm(np.diff(C, axis=0), axis=1))  # the spacing of the views
-    C0 = C + POSITION_ERROR * 10 * step * rng.standard_normal(C.shape)
+    X = truth.X + POINT_ERROR * depth[:, None] * rng.standard_normal(truth.X.shape)
+    spacing = np.median(np.linalg.norm(np.diff(C, axis=0), axis=1))
+    C0 = C + CENTRE_ERROR * spacing * rng.standard_normal(C.shape)
     R = rotation_from_axis_angle(ROTATION_ERROR * rng.standard_normal((V, 3))) @ truth.R
     t = -np.einsum("vij,vj->vi", R, C0)
     params = truth.intrinsics.params * (1 + INTRINSICS_ERROR * rng.standard_normal(4))
@@ -195,7 +198,6 @@ def time_selfcal(solver: str, problem: Problem, iterations: int) -> dict:
         rms0, rms1 = np.sqrt(2) * res.rms_px_initial, np.sqrt(2) * res.rms_px_final
     return {"seconds": res.seconds, "wall": wall, "iterations": res.iterations, "solves": int(sum(clock.trials)),
             "per_iteration": res.seconds / max(res.iterations, 1), "steady_per_iteration": clock.steady(),
-            "first_iteration": clock.times[0] - t0 if clock.times else None,
             "termination": res.termination, "rms_px_initial": rms0, "rms_px_final": rms1}
 
 
@@ -210,10 +212,9 @@ def profile_selfcal(solver: str, problem: Problem, iterations: int) -> dict:
     prof.disable()
     total = time.perf_counter() - t0
     stats = pstats.Stats(prof).stats  # {(file, line, name): (cc, nc, tt, ct, callers)}
-    parts = {}
-    for label, keys in PROFILE_PARTS.items():
-        parts[label] = sum(ct for (file, _, name), (_, _, _, ct, _) in stats.items()
-                           for suffix, fn in keys if name == fn and file.replace("\\", "/").endswith(suffix))
+    parts = {label: sum(ct for (file, _, name), (_, _, _, ct, _) in stats.items()
+                        if name == fn and file.replace("\\", "/").endswith(suffix))
+             for label, (suffix, fn) in PROFILE_PARTS.items()}
     # the heaviest functions by own time, for hot spots nobody thought of
     own = sorted(((tt, f"{Path(file).name}:{line}({name})") for (file, line, name), (_, _, tt, _, _) in stats.items()),
                  reverse=True)[:8]
@@ -246,15 +247,13 @@ def quiet_stderr():
 
 
 def colmap_reconstruction(scene: MetricScene):
-    """A ``pycolmap.Reconstruction`` of the start: one PINHOLE camera, one trivial frame per image, tracks."""
-    import pycolmap
-
+    """A ``pycolmap.Reconstruction`` of the start: one PINHOLE camera, one trivial frame per image, the tracks."""
     from selfcal_cli.io.model import build_reconstruction
 
     rec = build_reconstruction(scene)
     if rec.num_reg_images() != len(scene.R):
         raise RuntimeError(f"{rec.num_reg_images()} registered images in the pycolmap model, expected {len(scene.R)}")
-    return rec, pycolmap
+    return rec
 
 
 def colmap_options(iterations: int, threads: int):
@@ -282,13 +281,15 @@ def time_colmap(problem: Problem, iterations: int, *, threads: int = 1) -> dict:
     ``TWO_CAMS_FROM_WORLD`` and solves ``create_default_bundle_adjuster``:
     the second run does exactly that and keeps the summary.
     """
-    rec, pycolmap = colmap_reconstruction(problem.start)
+    import pycolmap
+
+    rec = colmap_reconstruction(problem.start)
     options = colmap_options(iterations, threads)
     with quiet_stderr():
         t0 = time.perf_counter()
         pycolmap.bundle_adjustment(rec, options)
         wall = time.perf_counter() - t0
-    rec, _ = colmap_reconstruction(problem.start)
+    rec = colmap_reconstruction(problem.start)
     config = pycolmap.BundleAdjustmentConfig()
     for image_id in rec.reg_image_ids():
         config.add_image(image_id)
@@ -487,20 +488,16 @@ def colmap_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-PROFILE_LABELS = ("setup", "jacobians", "normal_blocks", "pair_blocks", "assemble", "reduced_system", "solve_S",
-                  "residuals", "retract")
-
-
 def profile_table(rows: list[dict], *, ends_only: bool = False) -> str:
     """Shares of the engine's parts per solver and size (``ends_only``: the smallest and largest of each curve)."""
-    lines = ["| solver | series | views | points | " + " | ".join(PROFILE_LABELS) + " |",
-             "|---|---|---|---|" + "---|" * len(PROFILE_LABELS)]
+    lines = ["| solver | series | views | points | " + " | ".join(PROFILE_PARTS) + " |",
+             "|---|---|---|---|" + "---|" * len(PROFILE_PARTS)]
     for s in ("metric", "projective"):
         for name, rs in groups(rows).items():
             for r in ([rs[0], rs[-1]] if ends_only and len(rs) > 1 else rs):
                 prof = r.get(s, {}).get("profile")
                 if prof:
-                    cells = " | ".join(f"{100 * prof['share'][k]:.0f} %" for k in PROFILE_LABELS)
+                    cells = " | ".join(f"{100 * prof['share'][k]:.0f} %" for k in PROFILE_PARTS)
                     lines.append(f"| {s} | {name} | {r['views']} | {r['points']} | {cells} |")
     return "\n".join(lines)
 
