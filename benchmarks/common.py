@@ -44,6 +44,7 @@ from selfcal_cli.evaluation.metrics import k_errors  # noqa: F401  (the one defi
 from selfcal_cli.geometry.alignment import umeyama
 from selfcal_cli.metric.bundle import MetricBAOptions, run_metric_bundle_adjustment
 from selfcal_cli.metric.priors import CalibrationPriors
+from selfcal_cli.simulate.sparse import SparseSceneOptions, make_sparse_scene
 from selfcal_cli.geometry.camera_models import intrinsics_from_K
 from selfcal_cli.pipelines.euclidean import EuclideanOptions, run_euclidean
 from selfcal_cli.scene import MetricScene, Observations
@@ -103,7 +104,7 @@ class Simulated:
         return out
 
 
-def simulate(folder: Path, options: GeneralSceneOptions, *, seed: int, outlier_fraction: float = 0.0,
+def simulate(folder: Path, options, *, seed: int, outlier_fraction: float = 0.0,
              camera: CameraSpec | None = None, max_error_px: float = DEFAULT_MAX_ERROR_PX) -> Simulated:
     """Write ``folder/database.db`` and ``ground_truth.json`` like ``selfcal simulate general``.
 
@@ -121,9 +122,15 @@ def simulate(folder: Path, options: GeneralSceneOptions, *, seed: int, outlier_f
     if db.exists():
         db.unlink()
     rng = np.random.default_rng(seed)
-    scene = make_general_scene(options, rng=rng)
-    summary = write_simulated_database(db, scene, outlier_fraction=outlier_fraction, rng=rng, camera=camera,
-                                       verification=VerificationOptions(max_error_px=max_error_px))
+    if isinstance(options, SparseSceneOptions):  # path and orbit layouts: outliers in the scene, exact verification
+        scene = make_sparse_scene(options, rng=rng)
+        summary = write_simulated_database(db, scene, outlier_fraction=0.0, rng=rng, camera=camera,
+                                           verification=VerificationOptions(max_error_px=max_error_px),
+                                           verifier="exact")
+    else:
+        scene = make_general_scene(options, rng=rng)
+        summary = write_simulated_database(db, scene, outlier_fraction=outlier_fraction, rng=rng, camera=camera,
+                                           verification=VerificationOptions(max_error_px=max_error_px))
     truth = ground_truth_dict(scene, summary.image_ids, options=options, outlier_fraction=outlier_fraction, seed=seed)
     write_report(folder / "ground_truth.json", truth)
     return Simulated(scene, db, np.asarray(summary.image_ids, dtype=np.int64), summary.num_outliers_kept)

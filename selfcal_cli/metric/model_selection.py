@@ -145,11 +145,12 @@ def cross_validate_models(scene: MetricScene, models: list[str], ba_options: Met
                           rng: np.random.Generator, num_folds: int = 5, max_points: int = 3000,
                           fit_iterations: int = 50, training_iterations: int = 10, pose_iterations: int = 8,
                           loss_scale_sigmas: float = 3.0, margin_se: float = 2.0,
-                          min_relative_gain: float = 0.01) -> ModelSelection:
+                          min_relative_gain: float = 0.01, starts: dict | None = None) -> ModelSelection:
     """Fit every candidate (simplest first) to all views, cross-validate it over views, pick one (module docstring).
 
     ``scene`` is the metric reconstruction to start from (its K); candidates
-    start at that K with zero distortion. The Cauchy scale is
+    start at that K with zero distortion, or at ``starts[model]`` (an
+    Intrinsics, e.g. a lens distortion estimated earlier). The Cauchy scale is
     ``loss_scale_sigmas`` times the per-point noise of the first candidate's fit.
     """
     scene = _point_subset(scene, max_points, rng)
@@ -159,7 +160,8 @@ def cross_validate_models(scene: MetricScene, models: list[str], ba_options: Met
     scores, scale = [], None
     for model in models:
         t0 = time.perf_counter()
-        start = replace(scene, intrinsics=intrinsics_from_K(scene.intrinsics.K, model, width, height))
+        intr = (starts or {}).get(model) or intrinsics_from_K(scene.intrinsics.K, model, width, height)
+        start = replace(scene, intrinsics=intr)
         fit = run_metric_bundle_adjustment(start, replace(ba_options, max_iterations=fit_iterations))
         if scale is None:
             scale = loss_scale_sigmas * np.sqrt(2.0) * robust_noise_px(fit.residuals_px)

@@ -69,11 +69,12 @@ class PairStructure:
         c, p = HW.shape[1], HW.shape[2]
         out = np.zeros((len(self.rows), c, c))
         n = len(self.first)
+        HT = np.ascontiguousarray(np.swapaxes(HW, 1, 2))  # (M,p,c): a gather of its rows is already (pairs·p, c)
         for q0 in range(0, n, max_pairs):
             q1 = min(q0 + max_pairs, n)
             # rows (pair, k) of the transposed blocks: Σ_q Σ_k a_qk b_qkᵀ = A_gᵀ B_g
-            A = np.swapaxes(HW[self.first[q0:q1]], 1, 2).reshape(-1, c)
-            B = np.swapaxes(HW[self.second[q0:q1]], 1, 2).reshape(-1, c)
+            A = HT[self.first[q0:q1]].reshape(-1, c)
+            B = HT[self.second[q0:q1]].reshape(-1, c)
             g0 = int(np.searchsorted(self.bounds, q0, side="right")) - 1
             g1 = int(np.searchsorted(self.bounds, q1, side="left"))
             for g in range(g0, g1):
@@ -132,17 +133,23 @@ def assemble(pairs: PairStructure, blocks: np.ndarray, U: np.ndarray, damping: n
     return S + scipy.sparse.diags(damping)
 
 
-def _sparse_factor(S, idx: np.ndarray):
-    return scipy.sparse.linalg.splu(S[idx][:, idx].tocsc(), permc_spec="MMD_AT_PLUS_A")
+def _sparse_factor(S, idx: np.ndarray, *, spd: bool = False):
+    """SuperLU of ``S[idx, idx]``; ``spd``: a damped (positive definite) system, factored without pivoting
+    off the diagonal, symmetrically ordered (about twice as fast on long view graphs)."""
+    A = S[idx][:, idx].tocsc()
+    if spd:
+        return scipy.sparse.linalg.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                                        options={"SymmetricMode": True})
+    return scipy.sparse.linalg.splu(A, permc_spec="MMD_AT_PLUS_A")
 
 
-def solve_free(S, b: np.ndarray, free: np.ndarray, *, dense: bool) -> np.ndarray:
+def solve_free(S, b: np.ndarray, free: np.ndarray, *, dense: bool, damped: bool = False) -> np.ndarray:
     """x (D,) with ``S_ff x_f = b_f`` on the free parameters and zeros on the fixed ones."""
     x = np.zeros(len(b))
     if dense:
         x[free] = solve_augmented(S[np.ix_(free, free)], b[free], 0.0, 0.0)
     else:
-        x[free] = _sparse_factor(S, np.flatnonzero(free)).solve(b[free])
+        x[free] = _sparse_factor(S, np.flatnonzero(free), spd=damped).solve(b[free])
     return x
 
 

@@ -105,8 +105,10 @@ class SchurOptions:
     ``max_pairs_per_chunk`` bounds the observation pairs whose c×c products
     are formed at once (memory: ~530 bytes a pair for c = 11, p = 3).
     ``dense_limit``: reduced systems with at most this many unknowns are
-    dense (Cholesky); larger ones are sparse (SuperLU), and their
-    covariance is computed for the shared block only.
+    dense (Cholesky) when they have at most ``dense_always`` unknowns or at
+    least ``min_dense_fill`` of their view-pair blocks filled; the others
+    are sparse (SuperLU), and their covariance is computed for the shared
+    block only.
     ``covariance_rcond`` is the relative eigenvalue threshold (after Jacobi
     scaling) below which directions of a dense reduced system count as gauge
     freedom in the covariance. ``blas_threads`` limits BLAS/LAPACK threads
@@ -126,6 +128,8 @@ class SchurOptions:
     loss_scale: float = 1.0
     max_pairs_per_chunk: int = 200_000
     dense_limit: int = 2500
+    dense_always: int = 600  # at most this many unknowns: dense whatever the fill
+    min_dense_fill: float = 0.3  # between the two, dense when this share of the view-pair blocks is non-zero
     blas_threads: int | None = 1
     compute_covariance: bool = False
     covariance_rcond: float = 1e-10
@@ -205,7 +209,12 @@ class _Engine:
         self.free_frame, self.free_shared = ~ff, ~fs
         self.free = np.concatenate([self.free_frame.ravel(), self.free_shared])
         self.pairs = PairStructure.build(self.view, np.searchsorted(self.point, np.arange(0, N + 1)), V)
-        self.dense = int(self.free.sum()) <= options.dense_limit
+        # Dense Cholesky for small or well-filled systems; SuperLU when the view graph is sparse
+        # (a long path: few view pairs share points), where the dense D×D solve would dominate.
+        V = max(self.V, 1)
+        fill = min(1.0, (2 * len(self.pairs.rows) - V) / V**2)
+        unknowns = int(self.free.sum())
+        self.dense = unknowns <= options.dense_limit and (unknowns <= options.dense_always or fill >= options.min_dense_fill)
 
     def cost(self, r: np.ndarray, state=None) -> float:
         """Σ ρ(w ‖r‖²) over the observations, plus the prior's squares when ``state`` is given."""
@@ -277,13 +286,13 @@ class _Engine:
         S = assemble(self.pairs, blocks, blk["U"], damping, Scs if s else None, Sss if s else None, dense=self.dense)
         return S, b, Vinv
 
-    def _solve_frames(self, S, b: np.ndarray) -> np.ndarray:
-        return solve_free(S, b, self.free, dense=self.dense)
+    def _solve_frames(self, S, b: np.ndarray, *, damped: bool = False) -> np.ndarray:
+        return solve_free(S, b, self.free, dense=self.dense, damped=damped)
 
     def solve(self, blk: dict, lam: float):
         """Increments (d_frame (V,c), d_shared (s,), d_point (N,p)) for one λ."""
         S, b, Vinv = self.reduced_system(blk, lam)
-        dc = self._solve_frames(S, b)
+        dc = self._solve_frames(S, b, damped=lam > 0)
         d_frame, d_shared = dc[: self.V * self.c].reshape(self.V, self.c), dc[self.V * self.c:]
         rhs = -blk["gp"] - self.Pp @ (d_frame[self.view][:, None, :] @ blk["W"])[:, 0, :]
         if self.s:

@@ -30,6 +30,7 @@ import numpy as np
 from ..errors import DegenerateConfigurationError
 from ..scene import Observations
 from .bundle import ProjectiveBAOptions, reject_outliers, run_projective_bundle_adjustment
+from .distortion import DistortionEstimate, DivisionModel, estimate_division_model
 from .focal_search import FocalSearch, focal_from_fundamentals
 from .registration import RegistrationOptions, register_view
 from .resection import MIN_SAMPLE_SIZE
@@ -59,6 +60,11 @@ class ProjectiveOptions:
     planar_pair_fraction: float = 0.75  # this share of planar pairs among those with parallax: a planar scene
     min_initial_angle_deg: float = 8.0  # median ray angle under K₀ at which an initial pair's matches count in full
     nominal_focal: float | None = None  # K₀'s focal (e.g. a trusted EXIF prior); None: search the pairs' F
+    # Radial distortion removed before the reconstruction (Fitzgibbon's division model, projective/distortion.py):
+    # None estimates its λ from the tested pairs, a number uses it (one camera for every group of views).
+    division_lambda: float | None = None
+    estimate_distortion: bool = True
+    distortion_pairs: int = 10  # the best-matched general pairs that estimate λ
     registration: RegistrationOptions = field(default_factory=RegistrationOptions)
     max_points_per_image: int | None = 2500  # grid cap on the tracks used (None: all)
     local_ba_views: int = 6  # a new view and its best-connected registered neighbours
@@ -94,6 +100,7 @@ class ProjectiveResult:
     focal_search: FocalSearch
     num_tracks_selected: int
     registration_methods: dict[str, int]
+    distortion: DistortionEstimate  # the division model the observations were undistorted with
 
 
 class _State:
@@ -289,6 +296,19 @@ def _local_views(state: _State, view: int, C: np.ndarray, k: int) -> np.ndarray:
     return np.concatenate([[view], best]).astype(np.int64)
 
 
+def _distortion(tested: list, width: int, height: int, options: ProjectiveOptions) -> DistortionEstimate:
+    """The division model: the given λ, or the one the best general pairs' F prefer."""
+    none = DivisionModel.none(width, height)
+    if options.division_lambda is not None:
+        model = DivisionModel(float(options.division_lambda), none.centre, none.scale)
+        return DistortionEstimate(model, (), 0, float("nan"), float("nan"))
+    if not options.estimate_distortion:
+        return DistortionEstimate(none, (), 0, float("nan"), float("nan"))
+    pairs = [(x1[g.sample[g.F_inliers]], x2[g.sample[g.F_inliers]]) for _, _, g, x1, x2 in tested
+             if g.kind == "general"][: options.distortion_pairs]
+    return estimate_division_model(pairs, width, height)
+
+
 def _focal(tested: list, width: int, height: int, options: ProjectiveOptions) -> FocalSearch:
     general = [g for _, _, g, _, _ in tested if g.kind == "general"]
     if options.nominal_focal is not None:
@@ -325,6 +345,10 @@ def run_projective_reconstruction(
     start = time.perf_counter()
     C = covisibility(obs, num_views, num_tracks)
     tested = tested_pairs(obs, C, options, rng)
+    distortion = _distortion(tested, width, height, options)
+    if distortion.model.lam != 0.0:  # the pinhole stages see undistorted points; the pairs are fitted again
+        obs = Observations(obs.view, obs.point, distortion.model.undistort(obs.x), obs.keypoint)
+        tested = tested_pairs(obs, C, options, rng)
     check_degenerate(tested, options)
     focal = _focal(tested, width, height, options)
     T = image_normalization(width, height, focal.focal)
@@ -399,4 +423,5 @@ def run_projective_reconstruction(
         num_local_ba_runs=counters.local_runs, num_rejected_observations=counters.rejected,
         ba_iterations=counters.iterations, seconds=time.perf_counter() - start, unregistered_reasons=reasons,
         focal_search=focal, num_tracks_selected=int(used.sum()), registration_methods=dict(counters.methods),
+        distortion=distortion,
     )

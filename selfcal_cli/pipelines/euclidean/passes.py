@@ -26,8 +26,10 @@ import numpy as np
 
 from ...io.database import DatabaseContents
 from ...metric.bundle import MetricBAResult, run_metric_bundle_adjustment
+from ...geometry.camera_models import intrinsics_from_K
 from ...metric.model_selection import cross_validate_models
-from ...scene import MetricScene, view_components
+from ...projective.distortion import DivisionModel, polynomial_from_division
+from ...scene import Intrinsics, MetricScene, Observations, view_components
 from ...tracks import Tracks
 from ..degeneracy import rotation_axis_spread
 from ..stages import stage_figures
@@ -138,7 +140,8 @@ def _pixel_model(scene: MetricScene, constraints: Constraints, options: Euclidea
 
 
 def _written_model(full: MetricBAResult, model: PixelModel | None, constraints: Constraints, options: EuclideanOptions,
-                   stages: dict, warnings: list, *, rng: np.random.Generator) -> tuple[str, MetricScene]:
+                   stages: dict, warnings: list, *, db: DatabaseContents, division: DivisionModel,
+                   rng: np.random.Generator) -> tuple[str, MetricScene]:
     """The COLMAP model to write and the scene its BA starts from.
 
     ``--camera-model auto`` with enough views: cross-validation over views
@@ -146,12 +149,17 @@ def _written_model(full: MetricBAResult, model: PixelModel | None, constraints: 
     pixels when the pixel-model test found the data do not ask for more.
     """
     camera_model = constraints.camera_model(options)
+    scene, starts = full.scene, {}
+    if division.lam != 0.0:
+        # The pinhole stages saw undistorted points; the written model sees the database's own pixels.
+        scene = with_database_pixels(full.scene, db)
+        starts = radial_starts(full.scene.intrinsics, division)
     if options.camera_model == "auto" and len(full.scene.R) >= options.model_selection_min_views:
-        selection = cross_validate_models(full.scene, constraints.candidates(options), constraints.metric_ba(options),
+        selection = cross_validate_models(scene, constraints.candidates(options), constraints.metric_ba(options),
                                           rng=rng, num_folds=options.model_selection_folds,
-                                          max_points=options.model_selection_max_points)
+                                          max_points=options.model_selection_max_points, starts=starts)
         stages["camera_model_selection"] = {**selection.figures(), "seconds": sum(x.seconds for x in selection.scores)}
-        return selection.model, replace(full.scene, intrinsics=selection.scores[selection.chosen].fit.scene.intrinsics)
+        return selection.model, replace(scene, intrinsics=selection.scores[selection.chosen].fit.scene.intrinsics)
     if model and model.square:
         # The data do not ask for aspect or skew (a score or likelihood-ratio
         # test): the written camera keeps square pixels rather than drift in a valley.
@@ -164,7 +172,40 @@ def _written_model(full: MetricBAResult, model: PixelModel | None, constraints: 
         )
     elif options.camera_model == "auto":
         camera_model = "SIMPLE_PINHOLE" if constraints.square_pixels else "PINHOLE"
-    return camera_model, full.scene
+    if division.lam != 0.0 and options.camera_model == "auto":  # the division model found a lens distortion
+        camera_model = {"SIMPLE_PINHOLE": "SIMPLE_RADIAL", "PINHOLE": "OPENCV"}.get(camera_model, camera_model)
+    if camera_model in starts:
+        scene = replace(scene, intrinsics=starts[camera_model])
+    elif division.lam != 0.0:
+        warnings.append(f"the images have radial distortion (division model λ = {division.lam:.3g}) that "
+                        f"{camera_model} cannot hold; give --camera-model SIMPLE_RADIAL, RADIAL or OPENCV, or auto")
+    return camera_model, scene
+
+
+def with_database_pixels(scene: MetricScene, db: DatabaseContents) -> MetricScene:
+    """The scene with its observations' pixels read again from the database keypoints (no undistortion)."""
+    obs = scene.observations
+    x = obs.x.copy()
+    for v, image_id in enumerate(scene.image_ids):
+        sel = obs.view == v
+        x[sel] = db.keypoints[int(image_id)][obs.keypoint[sel]]
+    return replace(scene, observations=Observations(obs.view, obs.point, x, obs.keypoint))
+
+
+def radial_starts(intr: Intrinsics, division: DivisionModel) -> dict[str, Intrinsics]:
+    """Each radial COLMAP model at the scene's K with COLMAP's k1 (and k2) fitted to the division model."""
+    K = intr.K
+    radius = float(np.hypot(intr.width, intr.height) / 2.0)
+    out = {}
+    for model, terms in (("SIMPLE_RADIAL", 1), ("RADIAL", 2), ("OPENCV", 2)):
+        base = intrinsics_from_K(K, model, intr.width, intr.height)
+        k = polynomial_from_division(division, float((K[0, 0] + K[1, 1]) / 2.0), (K[0, 2], K[1, 2]),
+                                     num_terms=terms, max_radius_px=radius)
+        params = base.params.copy()
+        first = 4 if model == "OPENCV" else 3
+        params[first:first + terms] = k
+        out[model] = replace(base, params=params)
+    return out
 
 
 def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions, candidates: dict, *,
@@ -208,7 +249,8 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
     if escalation is not None:
         return escalate(escalation)
     K_full = model.K_full if model else full.scene.intrinsics.K
-    camera_model, start = _written_model(full, model, constraints, options, stages, warnings, rng=rng)
+    camera_model, start = _written_model(full, model, constraints, options, stages, warnings, db=prep.db,
+                                         division=main.proj.distortion.model, rng=rng)
     std_full = model.std_full if model else full.intrinsics_std
     skew_std = std_full.get("skew", 0.0)
     if model and not model.square and abs(K_full[0, 1]) > options.skew_significance * max(skew_std, 1e-12):

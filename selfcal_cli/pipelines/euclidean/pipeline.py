@@ -64,7 +64,8 @@ def prepare(database_path: Path, options: EuclideanOptions, *, rng: np.random.Ge
               "quasi_affine": quasi_affine_figures(main.qa)}
     # Views that share no points with the main group may form groups of their
     # own: each is reconstructed on its own, and all share the one K.
-    others = run_other_components(tracks.tracks, main.proj.registered, group.width, group.height, options, rng=rng)
+    others = run_other_components(tracks.tracks, main.proj.registered, group.width, group.height, options, rng=rng,
+                                  division_lambda=main.proj.distortion.model.lam)
     if others.others:
         stages["other_components"] = others.figures()
     warnings = group.warnings + unregistered_warnings(db, tracks.tracks, main, others.others)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
@@ -12,6 +12,7 @@ import numpy as np
 from ...errors import DegenerateConfigurationError, EstimationError, NotEnoughViewsError
 from ...io.database import DatabaseContents
 from ...projective.reconstruction import run_projective_reconstruction
+from ...scene import Observations
 from ...tracks import Tracks
 from ..stages import StageResult, stage_figures
 from .options import MIN_VIEWS, EuclideanOptions
@@ -43,6 +44,7 @@ class ProjectiveStage(StageResult):
                           for kind in ("general", "planar", "no_parallax")},
             nominal_focal_px=proj.focal_search.focal, nominal_focal_determined=proj.focal_search.determined,
             registration_methods=proj.registration_methods, num_tracks_used=proj.num_tracks_selected,
+            lens_distortion=proj.distortion.figures(),
             num_ba_runs=proj.num_ba_runs, num_local_ba_runs=proj.num_local_ba_runs,
             ba_iterations=proj.ba_iterations, num_rejected_observations=proj.num_rejected_observations,
             seconds=self.seconds,
@@ -83,9 +85,15 @@ def run_projective(db: DatabaseContents, tracks: Tracks, width: int, height: int
             f"only {int(proj.registered.sum())} views could be registered in the projective reconstruction (need "
             f"{MIN_VIEWS}); the views overlap too little ({input_summary(tracks)})"
         )
-    main = component(proj, obs, tracks.num_tracks)
+    main = component(proj, undistorted(obs, proj), tracks.num_tracks)
     pair = tuple(db.images[int(tracks.image_ids[v])].name for v in (proj.initial_pair.view1, proj.initial_pair.view2))
     return ProjectiveStage(main=main, initial_pair=pair, seconds=proj.seconds)
+
+
+def undistorted(obs: Observations, proj) -> Observations:
+    """``obs`` with the pixels the projective reconstruction used (its division model applied)."""
+    model = proj.distortion.model
+    return obs if model.lam == 0.0 else Observations(obs.view, obs.point, model.undistort(obs.x), obs.keypoint)
 
 
 def input_summary(tracks: Tracks) -> str:
@@ -99,10 +107,12 @@ def input_summary(tracks: Tracks) -> str:
 
 
 def run_other_components(tracks: Tracks, taken: np.ndarray, width: int, height: int, options: EuclideanOptions, *,
-                         rng: np.random.Generator) -> OtherComponentsStage:
-    """Reconstruct the views the main group left out, group by group (the same camera: one K for all)."""
+                         rng: np.random.Generator, division_lambda: float = 0.0) -> OtherComponentsStage:
+    """Reconstruct the views the main group left out, group by group (the same camera: one K and one
+    lens distortion, ``division_lambda`` of the main group, for all)."""
     t0 = time.perf_counter()
     obs, num_tracks = tracks.observations, tracks.num_tracks
+    options = replace(options, projective=replace(options.projective, division_lambda=division_lambda))
     others: list[Component] = []
     taken = taken.copy()
     while len(others) < options.max_other_components and (~taken).sum() >= MIN_VIEWS:
@@ -116,7 +126,7 @@ def run_other_components(tracks: Tracks, taken: np.ndarray, width: int, height: 
         if proj.registered.sum() < MIN_VIEWS:
             continue
         try:
-            others.append(component(proj, rest, num_tracks))
+            others.append(component(proj, undistorted(rest, proj), num_tracks))
         except EstimationError as exc:  # no quasi-affine frame: leave this group out
             logger.info("a group of %d views has no quasi-affine frame: %s", proj.registered.sum(), exc)
     return OtherComponentsStage(others=tuple(others), taken=taken, seconds=time.perf_counter() - t0)
