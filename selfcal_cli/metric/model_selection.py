@@ -32,26 +32,47 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..geometry.camera_models import intrinsics_from_K
+from ..geometry.camera_models import intrinsics_from_K, params_names
 from ..scene import MetricScene, Observations
 from .bundle import MetricBAOptions, MetricBAResult, metric_residuals, refine_poses, robust_noise_px, \
     run_metric_bundle_adjustment
 
-__all__ = ["ModelScore", "ModelSelection", "cross_validate_models", "view_folds"]
+__all__ = ["ModelScore", "ModelSelection", "cross_validate_models", "fold_fits", "view_folds", "jackknife_of"]
 
 
 @dataclass(frozen=True)
 class ModelScore:
-    """A candidate: its all-view fit, and its held-out loss per view (V,) (NaN where a view was not scored)."""
+    """A candidate: its all-view fit, its held-out loss per view (V,) (NaN where a view was not scored),
+    and its params fitted without each fold (G,k) (NaN rows where a fold was skipped)."""
 
     model: str
     fit: MetricBAResult
     per_view: np.ndarray
     seconds: float
+    fold_params: np.ndarray
+    fold_sizes: np.ndarray  # (G,) views left out by each fold
 
     @property
     def loss(self) -> float:
         return float(np.nanmean(self.per_view))
+
+    def jackknife_std(self) -> dict[str, float]:
+        """Delete-d jackknife std of each parameter over the folds of views (Shao & Wu 1989).
+
+        ``var = (n − d) / (d G) Σ_f (θ_f − θ̄)²`` with n views, G folds of d
+        views each: the spread of the fits that each leave out a fold, which
+        sees model error (a drifting K, unmodelled distortion) that the
+        bundle adjustment's covariance, noise only, does not.
+        """
+        ok = np.all(np.isfinite(self.fold_params), axis=1)
+        G = int(ok.sum())
+        if G < 3:
+            return {}
+        n = int(self.fold_sizes.sum())
+        d = float(np.mean(self.fold_sizes[ok]))
+        dev = self.fold_params[ok] - self.fold_params[ok].mean(axis=0)
+        var = (n - d) / (d * G) * np.sum(dev**2, axis=0)
+        return dict(zip(params_names(self.model), np.sqrt(var).tolist()))
 
 
 @dataclass(frozen=True)
@@ -141,6 +162,24 @@ def _point_subset(scene: MetricScene, max_points: int, rng: np.random.Generator)
     return replace(scene, X=scene.X[points], observations=sub)
 
 
+def fold_fits(scene: MetricScene, folds: list[np.ndarray], ba_options: MetricBAOptions, *, loss_scale: float,
+              pose_iterations: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """The scene's camera fitted without each fold (warm-started): held-out loss per view (V,) and params (G,k)."""
+    V = len(scene.R)
+    per_view = np.full(V, np.nan)
+    params = np.full((len(folds), len(scene.intrinsics.params)), np.nan)
+    options = replace(ba_options, compute_covariance=False)
+    for g, fold in enumerate(folds):
+        train = np.setdiff1d(np.arange(V), fold)
+        sub, points = _subscene(scene, train)
+        if len(points) < 10:
+            continue
+        trained = run_metric_bundle_adjustment(sub, options).scene
+        params[g] = trained.intrinsics.params
+        per_view[fold] = _held_out_loss(trained, points, scene, fold, loss_scale, pose_iterations)
+    return per_view, params
+
+
 def cross_validate_models(scene: MetricScene, models: list[str], ba_options: MetricBAOptions, *,
                           rng: np.random.Generator, num_folds: int = 5, max_points: int = 3000,
                           fit_iterations: int = 50, training_iterations: int = 10, pose_iterations: int = 8,
@@ -165,16 +204,10 @@ def cross_validate_models(scene: MetricScene, models: list[str], ba_options: Met
         fit = run_metric_bundle_adjustment(start, replace(ba_options, max_iterations=fit_iterations))
         if scale is None:
             scale = loss_scale_sigmas * np.sqrt(2.0) * robust_noise_px(fit.residuals_px)
-        per_view = np.full(V, np.nan)
-        training_options = replace(ba_options, max_iterations=training_iterations, compute_covariance=False)
-        for fold in folds:
-            train = np.setdiff1d(np.arange(V), fold)
-            sub, points = _subscene(fit.scene, train)
-            if len(points) < 10:
-                continue
-            trained = run_metric_bundle_adjustment(sub, training_options).scene
-            per_view[fold] = _held_out_loss(trained, points, fit.scene, fold, scale, pose_iterations)
-        scores.append(ModelScore(model, fit, per_view, time.perf_counter() - t0))
+        per_view, fold_params = fold_fits(fit.scene, folds, replace(ba_options, max_iterations=training_iterations),
+                                          loss_scale=scale, pose_iterations=pose_iterations)
+        scores.append(ModelScore(model, fit, per_view, time.perf_counter() - t0, fold_params,
+                                 np.array([len(f) for f in folds])))
     losses = np.array([s.loss for s in scores])
     best = int(np.nanargmin(losses))
     chosen = best
@@ -189,3 +222,14 @@ def cross_validate_models(scene: MetricScene, models: list[str], ba_options: Met
             chosen = k
             break
     return ModelSelection(chosen, tuple(scores), best, float(scale), len(folds), margin_se, min_relative_gain)
+
+
+def jackknife_of(scene: MetricScene, ba_options: MetricBAOptions, *, rng: np.random.Generator, num_folds: int = 5,
+                 max_points: int = 3000, training_iterations: int = 10) -> dict[str, float]:
+    """The delete-d jackknife std of ``scene``'s camera over folds of views (as :meth:`ModelScore.jackknife_std`)."""
+    sub = _point_subset(scene, max_points, rng)
+    folds = view_folds(len(sub.R), min(num_folds, len(sub.R)), rng)
+    scale = 3.0 * np.sqrt(2.0) * robust_noise_px(metric_residuals(sub.intrinsics, sub.R, sub.t, sub.X, sub.observations))
+    _, params = fold_fits(sub, folds, replace(ba_options, max_iterations=training_iterations), loss_scale=scale)
+    score = ModelScore(sub.intrinsics.model, None, np.zeros(0), 0.0, params, np.array([len(f) for f in folds]))
+    return score.jackknife_std()

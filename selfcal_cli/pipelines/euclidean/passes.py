@@ -27,7 +27,7 @@ import numpy as np
 from ...io.database import DatabaseContents
 from ...metric.bundle import MetricBAResult, run_metric_bundle_adjustment
 from ...geometry.camera_models import intrinsics_from_K
-from ...metric.model_selection import cross_validate_models
+from ...metric.model_selection import cross_validate_models, jackknife_of
 from ...projective.distortion import DivisionModel, polynomial_from_division
 from ...scene import Intrinsics, MetricScene, Observations, view_components
 from ...tracks import Tracks
@@ -86,6 +86,7 @@ class Calibrated:
     pixel_model: PixelModel | None  # None when square pixels were a constraint, not a test
     camera_model: str
     spread_deg: float | None
+    jackknife_std: dict  # the written camera's delete-d jackknife std over folds of views ({} with too few views)
 
 
 @dataclass(frozen=True)
@@ -141,8 +142,9 @@ def _pixel_model(scene: MetricScene, constraints: Constraints, options: Euclidea
 
 def _written_model(full: MetricBAResult, model: PixelModel | None, constraints: Constraints, options: EuclideanOptions,
                    stages: dict, warnings: list, *, db: DatabaseContents, division: DivisionModel,
-                   rng: np.random.Generator) -> tuple[str, MetricScene]:
-    """The COLMAP model to write and the scene its BA starts from.
+                   rng: np.random.Generator) -> tuple[str, MetricScene, dict | None]:
+    """The COLMAP model to write, the scene its BA starts from, and its camera's jackknife std over folds of
+    views (None when the model was not cross-validated).
 
     ``--camera-model auto`` with enough views: cross-validation over views
     (metric/model_selection.py). Otherwise the requested model, with square
@@ -159,7 +161,8 @@ def _written_model(full: MetricBAResult, model: PixelModel | None, constraints: 
                                           rng=rng, num_folds=options.model_selection_folds,
                                           max_points=options.model_selection_max_points, starts=starts)
         stages["camera_model_selection"] = {**selection.figures(), "seconds": sum(x.seconds for x in selection.scores)}
-        return selection.model, replace(scene, intrinsics=selection.scores[selection.chosen].fit.scene.intrinsics)
+        chosen = selection.scores[selection.chosen]
+        return selection.model, replace(scene, intrinsics=chosen.fit.scene.intrinsics), chosen.jackknife_std()
     if model and model.square:
         # The data do not ask for aspect or skew (a score or likelihood-ratio
         # test): the written camera keeps square pixels rather than drift in a valley.
@@ -179,7 +182,7 @@ def _written_model(full: MetricBAResult, model: PixelModel | None, constraints: 
     elif division.lam != 0.0:
         warnings.append(f"the images have radial distortion (division model λ = {division.lam:.3g}) that "
                         f"{camera_model} cannot hold; give --camera-model SIMPLE_RADIAL, RADIAL or OPENCV, or auto")
-    return camera_model, scene
+    return camera_model, scene, None
 
 
 def with_database_pixels(scene: MetricScene, db: DatabaseContents) -> MetricScene:
@@ -249,8 +252,8 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
     if escalation is not None:
         return escalate(escalation)
     K_full = model.K_full if model else full.scene.intrinsics.K
-    camera_model, start = _written_model(full, model, constraints, options, stages, warnings, db=prep.db,
-                                         division=main.proj.distortion.model, rng=rng)
+    camera_model, start, jackknife = _written_model(full, model, constraints, options, stages, warnings, db=prep.db,
+                                                    division=main.proj.distortion.model, rng=rng)
     std_full = model.std_full if model else full.intrinsics_std
     skew_std = std_full.get("skew", 0.0)
     if model and not model.square and abs(K_full[0, 1]) > options.skew_significance * max(skew_std, 1e-12):
@@ -263,6 +266,9 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
     if options.densify and start.observations.keypoint is not None:
         written, stages["densify"] = densify(start, prep.tracks, options)
     final = run_final_ba(written, camera_model, constraints.metric_ba(options))
+    if jackknife is None and len(final.scene.R) >= options.model_selection_min_views:
+        jackknife = jackknife_of(final.scene, constraints.metric_ba(options), rng=rng,
+                                 num_folds=options.model_selection_folds, max_points=options.model_selection_max_points)
     stages["final_ba"] = stage_figures(
         camera_model=camera_model, rms_reprojection_error_px_initial=final.rms_reprojection_error_px_initial,
         rms_reprojection_error_px=final.rms_reprojection_error_px, iterations=final.iterations,
@@ -276,7 +282,7 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
     K_final = final.scene.intrinsics.K
     check_plausible(K_final, width, height, options)
     warnings += plausibility_warnings(K_final, K_full, final.intrinsics_std, options)
-    calibrated = Calibrated(final, full.scene, K_upgrade, K_full, std_full, model, camera_model, spread)
+    calibrated = Calibrated(final, full.scene, K_upgrade, K_full, std_full, model, camera_model, spread, jackknife or {})
     return PassResult(constraints, stages, tuple(warnings), calibrated=calibrated)
 
 

@@ -35,6 +35,12 @@ def calibration_std(std: dict) -> dict:
     return out
 
 
+def honest_std(noise: dict, jackknife: dict) -> dict:
+    """Per calibration key, the larger of the noise-only and the jackknife std (see calibration_std_method)."""
+    a, b = calibration_std(noise), calibration_std(jackknife) if jackknife else {}
+    return {k: max(a[k], b.get(k, 0.0)) for k in a}
+
+
 def component_figures(result: MetricBAResult) -> list[dict]:
     """Images, points and RMS of each connected group of views in the final scene (largest first)."""
     scene = result.scene
@@ -114,7 +120,7 @@ def euclidean_report(database_path: Path, prep: Prepared, passes: list[PassResul
         logger.warning("warning: %s", message)
     report = contract_fields(
         command="euclidean", method=METHOD, scene=final.scene, residuals_px=final.residuals_px,
-        calibration=calibration_of(final.scene.intrinsics.K), calibration_std=calibration_std(final.intrinsics_std),
+        calibration=calibration_of(final.scene.intrinsics.K), calibration_std=honest_std(final.intrinsics_std, c.jackknife_std),
         stages=stages, warnings=warnings, seconds=seconds,
     )
     report.update({
@@ -126,6 +132,12 @@ def euclidean_report(database_path: Path, prep: Prepared, passes: list[PassResul
                    "estimate": c.pixel_model.full_estimate if c.pixel_model else "square pixels assumed"},
         "components": component_figures(final),
         "degeneracy": {"rotation_axis_spread_deg": c.spread_deg},
+        "calibration_std_noise": calibration_std(final.intrinsics_std),
+        "calibration_std_jackknife": calibration_std(c.jackknife_std) if c.jackknife_std else None,
+        "calibration_std_method": (
+            "the larger of the bundle adjustment's covariance (noise only) and a delete-d jackknife over "
+            f"{options.model_selection_folds} folds of views (model error)" if c.jackknife_std else
+            "the bundle adjustment's covariance (noise only: too few views for a jackknife over views)"),
         "priors": prior_figures(options.priors),
         "determined": determined_parameters(c, last.constraints, options),
     })
