@@ -30,7 +30,7 @@ from pathlib import Path
 import click
 
 from .options import echo, overwrite_option, progress_enabled, seed_option, text_option
-from .options import priors_from_cli
+from .options import priors_from_cli, scale_from_cli
 from .run import run_options
 
 SUMMARY_NAME = "selfcal_summary"
@@ -38,8 +38,8 @@ DEFAULT_PROJECTS = "selfcal_projects"
 CSV_COLUMNS = ("dataset", "status", "error", "scene", "decision_source", "camera_model", "fx", "fy", "cx", "cy",
                "skew", "fx_std", "fy_std", "cx_std", "cy_std", "skew_std", "rms_reprojection_error_px",
                "mean_reprojection_error_px", "num_images",
-               "num_registered_images", "num_points", "num_warnings", "warnings", "seconds", "image_dir",
-               "project_dir")
+               "num_registered_images", "num_points", "calibration_views", "mapper", "peak_rss_mb", "num_warnings",
+               "warnings", "seconds", "image_dir", "project_dir")
 
 
 @dataclass(frozen=True)
@@ -118,6 +118,8 @@ def summary_row(dataset: Dataset, outcome: dict) -> dict:
                    mean_reprojection_error_px=report["mean_reprojection_error_px"], num_images=report["num_images"],
                    num_registered_images=report["num_registered_images"], num_points=report["num_points"],
                    warnings=report["warnings"], num_warnings=len(report["warnings"]),
+                   calibration_views=(report.get("calibration_views") or {}).get("num_views"),
+                   mapper=(report.get("mapper") or {}).get("name"), peak_rss_mb=report.get("peak_rss_mb"),
                    K=[[c["fx"], c["skew"], c["cx"]], [0.0, c["fy"], c["cy"]], [0.0, 0.0, 1.0]])
         for key in ("fx", "fy", "cx", "cy", "skew"):
             row[key] = c[key]
@@ -147,9 +149,10 @@ def write_summary(root: Path, rows: list[dict]) -> tuple[Path, Path]:
 
 
 def _run_args(matcher, max_image_size, camera_model, scene, num_threads, no_preview, seed, overwrite, text,
-              prior=(), no_priors=False) -> list[str]:
+              prior=(), no_priors=False, calibration_views="auto", mapper="auto") -> list[str]:
     args = ["--matcher", matcher, "--max-image-size", str(max_image_size), "--camera-model", camera_model,
-            "--scene", scene, "--num-threads", str(num_threads), "--seed", str(seed)]
+            "--scene", scene, "--num-threads", str(num_threads), "--seed", str(seed),
+            "--calibration-views", str(calibration_views), "--mapper", mapper]
     args += ["--no-preview"] * bool(no_preview) + ["--overwrite"] * bool(overwrite) + ["--text"] * bool(text)
     args += [a for item in prior for a in ("--prior", item)] + ["--no-priors"] * bool(no_priors)
     return args
@@ -182,7 +185,7 @@ def _run_local(todo: list[Dataset], run_args: list[str], *, jobs: int, timeout: 
 @text_option
 @click.pass_context
 def batch(ctx, root, jobs, projects, timeout, scheduler, connect_timeout, matcher, max_image_size, camera_model, scene,
-          num_threads, no_preview, prior, no_priors, seed, overwrite, text):
+          num_threads, no_preview, prior, no_priors, calibration_views, mapper, seed, overwrite, text):
     """Run `selfcal run` on every image folder under ROOT, JOBS at a time.
 
     Carries on after a failure; datasets whose project has a report.json
@@ -201,8 +204,9 @@ def batch(ctx, root, jobs, projects, timeout, scheduler, connect_timeout, matche
     if num_threads == -1 and scheduler is None:  # share the cores between the parallel runs (on a cluster: per worker)
         num_threads = max(1, (os.cpu_count() or 1) // jobs)
     priors_from_cli(prior, no_priors)  # a prior that makes no sense fails here, not in every dataset
+    scale_from_cli(calibration_views, mapper)  # so does --calibration-views 2
     run_args = _run_args(matcher, max_image_size, camera_model, scene, num_threads, no_preview, seed, overwrite, text,
-                         prior, no_priors)
+                         prior, no_priors, calibration_views, mapper)
     todo = [d for d in datasets if overwrite or not (d.project_dir / "report.json").is_file()]
     outcomes = {d.name: {"dataset": d.name, "status": "resumed", "error": ""} for d in datasets if d not in todo}
     if scheduler is None:

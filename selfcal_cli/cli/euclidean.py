@@ -8,10 +8,12 @@ import click
 import numpy as np
 
 from .options import (StageProgress, echo, overwrite_option, prior_options, priors_from_cli, progress_enabled,
-                      seed_option, text_option)
+                      scale_from_cli, scale_options, seed_option, text_option, verbosity_from_context)
 
 
 def summary_lines(report: dict) -> list[str]:
+    if "calibration_report" in report:  # a COLMAP mapper built the models: its figures, then the calibration's
+        return mapped_summary_lines(report)
     c = report["calibration"]
     s = report.get("calibration_std", {})
     groups = report.get("components", [])
@@ -38,6 +40,21 @@ def summary_lines(report: dict) -> list[str]:
     return lines
 
 
+def mapped_summary_lines(report: dict) -> list[str]:
+    """The summary of models that COLMAP's mapper built with the calibration of a subset of the views."""
+    views, mapper, c = report["calibration_views"], report["mapper"], report["calibration"]
+    lines = [f"calibrated on {views['num_views']} of {views['num_group_images']} images: "
+             + ", ".join(views["images"][:12]) + (", ..." if len(views["images"]) > 12 else ""),
+             f"calibration (COLMAP pixels, {report['camera_model']}): "
+             + ", ".join(f"{k} {c[k]:.3f}" for k in ("fx", "fy", "cx", "cy")),
+             f"COLMAP's {mapper['name']} mapper (intrinsics {mapper['intrinsics']}) registered "
+             f"{mapper['num_registered_images']} of {mapper['num_images']} images, {report['num_points']} points, "
+             f"{report['num_models']} model(s); rms {report['rms_reprojection_error_px']:.3f} px per image point",
+             "seconds: " + ", ".join(f"{k} {v['seconds']:.1f}" for k, v in report["stages"].items())
+             + f", total {report['seconds']:.1f}; peak memory {report['peak_rss_mb']:.0f} MB"]
+    return lines + [f"warning: {w}" for w in report["warnings"]]
+
+
 @click.command()
 @click.option("--database", "database", type=click.Path(path_type=Path), required=True,
               help="COLMAP database.db with features and verified matches (read only).")
@@ -48,28 +65,35 @@ def summary_lines(report: dict) -> list[str]:
 @click.option("--camera-model", type=click.Choice(["PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"]),
               default="PINHOLE", show_default=True, help="COLMAP camera model of the written model.")
 @prior_options
+@scale_options
 @seed_option
 @overwrite_option
 @text_option
 @click.pass_context
-def euclidean(ctx, database, output, image_path, camera_model, prior, no_priors, seed, overwrite, text):
+def euclidean(ctx, database, output, image_path, camera_model, prior, no_priors, calibration_views, mapper, seed,
+              overwrite, text):
     """Self-calibrate a general 3-D scene from a COLMAP database (Hartley 1994).
 
     Projective reconstruction, cheiral inequalities, metric upgrade and a
     final bundle adjustment with one shared camera. The database is never
-    modified.
+    modified. With --calibration-views N only N views calibrate; with
+    --mapper incremental or global COLMAP maps every image with that
+    calibration fixed, from OUTPUT/database.db (a copy of the database
+    holding the calibrated camera).
     """
-    from ..pipelines.euclidean import EuclideanOptions, run_euclidean_project
+    from ..pipelines.euclidean import EuclideanOptions
+    from ..pipelines.mapped_euclidean import run_euclidean_database
 
     options = EuclideanOptions(camera_model=camera_model, priors=priors_from_cli(prior, no_priors))
+    scale = scale_from_cli(calibration_views, mapper, colmap_log=verbosity_from_context(ctx) >= 1)
     progress = StageProgress(progress_enabled(ctx))
     try:
-        outcome = run_euclidean_project(database, output, options,
-                                        rng=np.random.default_rng(seed), seed=seed, image_path=image_path, text=text,
-                                        overwrite=overwrite, progress=progress)
+        outcome = run_euclidean_database(database, output, options, scale, rng=np.random.default_rng(seed), seed=seed,
+                                         image_path=image_path, text=text, overwrite=overwrite, progress=progress)
     finally:
         progress.close()
     for line in summary_lines(outcome.report):
         echo(ctx, line)
     models = ", ".join(str(output / folder) for folder in outcome.written.folders)
-    echo(ctx, f"wrote {models}, {output / 'points.ply'}, {output / 'report.json'}")
+    extra = f"{output / 'database.db'}, " if (output / "database.db").exists() else ""
+    echo(ctx, f"wrote {extra}{models}, {output / 'points.ply'}, {output / 'report.json'}")

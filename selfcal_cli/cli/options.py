@@ -79,3 +79,42 @@ def priors_from_cli(prior: tuple[str, ...], no_priors: bool):
     from ..pipelines.euclidean.options import parse_priors
 
     return parse_priors(prior, no_priors=no_priors)
+
+
+class CalibrationViewsType(click.ParamType):
+    """``auto``, ``all`` or a number of views (checked by the pipeline: below 3 is a one-line error)."""
+
+    name = "N|all|auto"
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, int) or str(value).lower() in ("auto", "all"):
+            return value if isinstance(value, int) else str(value).lower()
+        try:
+            return int(str(value))
+        except ValueError:
+            self.fail(f"{value!r} is not a number of views, 'all' or 'auto'", param, ctx)
+
+
+def scale_options(f):
+    """``--calibration-views`` and ``--mapper`` (issue 11: calibrate on a subset, map everything)."""
+    f = click.option(
+        "--mapper", type=click.Choice(["auto", "selfcal", "incremental", "global"]), default="auto",
+        show_default=True,
+        help="Who builds the final sparse/0 of all images: selfcal's own reconstruction (only the calibration views), "
+             "or COLMAP's incremental or global (GLOMAP) mapper with the calibration held fixed. auto: selfcal when "
+             "every view calibrates, incremental otherwise.")(f)
+    return click.option(
+        "--calibration-views", type=CalibrationViewsType(), default="auto", show_default=True,
+        help="Views that self-calibrate: a number N >= 3 (well connected and spread over the view graph), all, or "
+             "auto (all up to 100 images, 30 above).")(f)
+
+
+def scale_from_cli(calibration_views, mapper, *, num_threads: int = -1, colmap_log: bool = False):
+    """ScaleOptions from the CLI (InputError, one line, for a number below 3)."""
+    from ..pipelines.mapping import MapperOptions
+    from ..pipelines.subset_mapping import ScaleOptions, check_scale_options
+
+    options = ScaleOptions(calibration_views=calibration_views, mapper=mapper,
+                           mapping=MapperOptions(num_threads=num_threads, colmap_log=colmap_log))
+    check_scale_options(options)
+    return options

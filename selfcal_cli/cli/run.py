@@ -8,8 +8,8 @@ import click
 import numpy as np
 
 from .options import (
-    StageProgress, echo, overwrite_option, prior_options, priors_from_cli, progress_enabled, seed_option, text_option,
-    verbosity_from_context,
+    StageProgress, echo, overwrite_option, prior_options, priors_from_cli, progress_enabled, scale_from_cli,
+    scale_options, seed_option, text_option, verbosity_from_context,
 )
 
 
@@ -17,8 +17,9 @@ def run_options(f):
     """The options `selfcal run` shares with `selfcal batch` (they are passed on to each run)."""
     decorators = [
         click.option("--matcher", type=click.Choice(["auto", "exhaustive", "sequential"]), default="auto",
-                     show_default=True, help="Pairs to match: all (exhaustive), or neighbours in name order "
-                                             "(sequential, for video); auto: exhaustive up to 100 images."),
+                     show_default=True, help="Pairs to match: all (exhaustive), or neighbours in name order with "
+                                             "loop-closing pairs among evenly spaced key images (sequential, for video "
+                                             "and large folders); auto: exhaustive up to 100 images."),
         click.option("--max-image-size", type=click.IntRange(min=100), default=1600, show_default=True,
                      help="Longest image side (px) at which SIFT runs; keypoints are scaled back to full size."),
         click.option("--camera-model", type=click.Choice(["auto", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL",
@@ -33,11 +34,12 @@ def run_options(f):
     ]
     for decorator in reversed(decorators):
         f = decorator(f)
-    return prior_options(f)
+    return scale_options(prior_options(f))
 
 
 def build_run_options(*, matcher, max_image_size, camera_model, scene, num_threads, no_preview, text, overwrite,
-                      colmap_log: bool, seed: int | None = None, prior: tuple[str, ...] = (), no_priors: bool = False):
+                      colmap_log: bool, seed: int | None = None, prior: tuple[str, ...] = (), no_priors: bool = False,
+                      calibration_views="auto", mapper="auto"):
     from ..features.extract_match import FeatureOptions
     from ..pipelines.run import RunOptions
     from ..pipelines.scene_type import SceneTypeOptions
@@ -47,7 +49,20 @@ def build_run_options(*, matcher, max_image_size, camera_model, scene, num_threa
                               colmap_log=colmap_log)
     return RunOptions(features=features, scene=SceneTypeOptions(override=None if scene == "auto" else scene),
                       camera_model=camera_model, preview=not no_preview, text=text, overwrite=overwrite,
-                      seed=seed, priors=priors_from_cli(prior, no_priors))
+                      seed=seed, priors=priors_from_cli(prior, no_priors),
+                      scale=scale_from_cli(calibration_views, mapper, num_threads=num_threads, colmap_log=colmap_log))
+
+
+def _views_line(report: dict) -> str:
+    views, mapper = report["calibration_views"], report["mapper"]
+    names = views["images"]
+    line = (f"calibrated on {views['num_views']} of {views['num_group_images']} images"
+            + ("" if views["num_views"] == views["num_group_images"] else
+               ": " + ", ".join(names[:8]) + (", ..." if len(names) > 8 else "")))
+    if mapper["name"] == "selfcal":
+        return line + "; selfcal's model"
+    return line + (f"; COLMAP's {mapper['name']} mapper (intrinsics {mapper['intrinsics']}) registered "
+                   f"{mapper['num_registered_images']} of {mapper['num_images']}")
 
 
 def summary_lines(report: dict) -> list[str]:
@@ -57,6 +72,7 @@ def summary_lines(report: dict) -> list[str]:
         f"{report['num_images']} images, {report['features']['num_verified_pairs']} verified pairs "
         f"({report['features']['matcher']} matching)",
         f"scene: {st['pipeline_used']} ({st['source']}: {st['reason']})",
+        _views_line(report),
         f"registered {report['num_registered_images']} images, {report['num_points']} points, "
         f"rms reprojection error {report['rms_reprojection_error_px']:.3f} px per image point, mean (COLMAP's figure, "
         f"sparse/0) {report['mean_reprojection_error_px']:.3f} px"
@@ -67,7 +83,8 @@ def summary_lines(report: dict) -> list[str]:
         lines.append(f"  {key:>4} = {c[key]:10.3f}  ± {s.get(key, 0.0):.3f}")
     stages = report["stages"]
     lines.append("seconds: " + ", ".join(f"{k} {v['seconds']:.1f}" for k, v in stages.items()
-                                        if v.get("seconds") is not None) + f", total {report['seconds']:.1f}")
+                                        if v.get("seconds") is not None) + f", total {report['seconds']:.1f}; "
+                 f"peak memory {report['peak_rss_mb']:.0f} MB")
     lines += [f"warning: {w}" for w in report["warnings"]]
     return lines
 
@@ -81,7 +98,7 @@ def summary_lines(report: dict) -> list[str]:
 @text_option
 @click.pass_context
 def run(ctx, image_dir, project_dir, matcher, max_image_size, camera_model, scene, num_threads, no_preview, prior,
-        no_priors, seed, overwrite, text):
+        no_priors, calibration_views, mapper, seed, overwrite, text):
     """Calibrate the camera of a folder of photos and write a COLMAP project.
 
     \b
@@ -93,14 +110,17 @@ def run(ctx, image_dir, project_dir, matcher, max_image_size, camera_model, scen
     PROJECT_DIR/preview.png   points and cameras (Open3D, offscreen)
 
     The scene type (planar or general) is decided from the image pairs; the
-    images are never modified.
+    images are never modified. Up to 100 images every view calibrates and
+    selfcal writes the model; above, 30 views calibrate (--calibration-views)
+    and COLMAP's incremental mapper maps every image with that calibration
+    fixed (--mapper).
     """
     from ..pipelines.run import run_project
 
     options = build_run_options(matcher=matcher, max_image_size=max_image_size, camera_model=camera_model,
                                 scene=scene, num_threads=num_threads, no_preview=no_preview, text=text,
                                 overwrite=overwrite, colmap_log=verbosity_from_context(ctx) >= 1, seed=seed,
-                                prior=prior, no_priors=no_priors)
+                                prior=prior, no_priors=no_priors, calibration_views=calibration_views, mapper=mapper)
     progress = StageProgress(progress_enabled(ctx))
     try:
         outcome = run_project(image_dir, project_dir, options, rng=np.random.default_rng(seed), progress=progress)

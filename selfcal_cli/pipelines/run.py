@@ -1,12 +1,14 @@
 """``run_project``: an image folder to a calibrated COLMAP project.
 
 Stages: features and matches (pycolmap, CPU) into ``PROJECT_DIR/database.db``
--> scene type (planar or general, from the pairs' evidence) -> Hartley's
+-> scene type (planar or general, from the pairs' evidence) -> the
+calibration views (all, or N of them: :mod:`.subset_mapping`) -> Hartley's
 pipeline (:func:`selfcal_cli.pipelines.euclidean.run_euclidean`) or Triggs'
-(:func:`selfcal_cli.pipelines.planar.run_planar`) on that database -> the
-project: ``sparse/0``, ``points.ply`` coloured from the images, the
-database's camera set to the calibration (prior-focal flag on),
-``report.json`` and ``preview.png``.
+(:func:`selfcal_cli.pipelines.planar.run_planar`) on them -> the database's
+camera set to the calibration (prior-focal flag on) -> the models: selfcal's
+own, or COLMAP's incremental or global mapper of every image with the
+calibration fixed (:mod:`.mapping`) -> the project: ``sparse/0``,
+``points.ply`` coloured from the images, ``report.json`` and ``preview.png``.
 
 The whole project is written into a temporary folder beside PROJECT_DIR
 and renamed at the end, so a failed run leaves nothing behind and an
@@ -18,7 +20,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -34,6 +36,10 @@ from .camera_group import CameraGroup, choose_camera_group
 from .outputs import REPORT_NAME, WrittenModels, finish_report, write_model_outputs
 from .report import CONTRACT_KEYS
 from .scene_type import SceneTypeDecision, SceneTypeOptions, run_scene_type
+from .subset_mapping import (ScaleOptions, ScalePlan, calibration_database, calibration_views_report,
+                             check_scale_options, mapped_report, mapper_report, peak_rss_mb, plan_scale,
+                             run_view_selection, subset_warnings)
+from .view_selection import ViewSelection
 
 logger = logging.getLogger("selfcal")
 Progress = Callable[[str, int, int], None]
@@ -47,6 +53,7 @@ class RunOptions:
     scene: SceneTypeOptions = field(default_factory=SceneTypeOptions)
     camera_model: str = "auto"  # auto: PINHOLE for general scenes, the planar pipeline's choice for planes
     priors: CalibrationPriors = field(default_factory=CalibrationPriors)  # of Hartley's pipeline (metric/priors.py)
+    scale: ScaleOptions = field(default_factory=ScaleOptions)  # --calibration-views, --mapper (subset_mapping.py)
     preview: bool = True
     preview_size: tuple[int, int] = (960, 720)
     preview_timeout_s: float = 120.0
@@ -145,6 +152,70 @@ def _run_report(inner: dict, *, image_dir: Path, project_dir: Path, decision: Sc
     return report
 
 
+@dataclass
+class _Calibrated:
+    """The calibration of the chosen views: pipeline used, its scene and report, the views, the seconds."""
+
+    used: str
+    scene: MetricScene
+    inner: dict
+    selection: ViewSelection
+    plan: ScalePlan
+    seconds: float
+
+
+def _calibrate_views(decision: SceneTypeDecision, database_path: Path, contents: DatabaseContents,
+                     group: CameraGroup, options: RunOptions, warnings: list[str], *, rng: np.random.Generator,
+                     progress: Progress | None) -> _Calibrated:
+    """The calibration views of ``options.scale`` and the pipeline of ``decision`` on them."""
+    t0 = time.perf_counter()
+    plan = plan_scale(options.scale, len(group.image_ids))
+    selection = run_view_selection(contents, group, plan, options.scale.selection)
+    warnings += subset_warnings(selection, plan)
+    with calibration_database(database_path, contents, selection) as (path, subset):
+        used, scene, inner = _calibrate_with_fallback(decision, path, subset, options, warnings, rng=rng,
+                                                      progress=progress)
+    if not selection.is_all and "database" in inner:
+        inner["database"] = str(database_path)  # not the temporary database of the calibration views
+    return _Calibrated(used, scene, inner, selection, plan, time.perf_counter() - t0 - selection.seconds)
+
+
+def _models(cal: _Calibrated, tmp: Path, image_dir: Path, contents: DatabaseContents, group: CameraGroup,
+            options: RunOptions, *, rng: np.random.Generator, progress: Progress | None):
+    """The calibration into the project database, then the models: ``(written, updated cameras, mapping stage)``."""
+    from ..io.project_db import write_calibrated_cameras
+    from .mapping import run_colmap_mapper, write_mapped_outputs
+
+    database_path = tmp / "database.db"
+    cameras = {contents.images[int(i)].camera_id for i in cal.scene.image_ids}
+    if cal.plan.mapper == "selfcal":
+        updated = write_calibrated_cameras(database_path, sorted(cameras), cal.scene.intrinsics)
+        # One model per group of views (sparse/0 the largest); the point cloud and preview are sparse/0's.
+        return write_model_outputs(tmp, cal.scene, database=contents, text=options.text, image_path=image_dir), \
+            updated, None
+    updated = write_calibrated_cameras(database_path, sorted(cameras | set(group.camera_ids)), cal.scene.intrinsics)
+    mapping_options = replace(options.scale.mapping, num_threads=options.features.num_threads,
+                              colmap_log=options.features.colmap_log)
+    mapping = run_colmap_mapper(cal.plan.mapper, database_path, [contents.images[i].name for i in group.image_ids],
+                                mapping_options, rng=rng, progress=progress)
+    return write_mapped_outputs(tmp, mapping, database=contents, text=options.text, image_path=image_dir), updated, \
+        mapping
+
+
+def _preview(scene0: MetricScene, tmp: Path, options: RunOptions, warnings: list[str]):
+    """``preview.png`` of sparse/0 (a failure is a warning), or None with ``options.preview`` off."""
+    from ..render.preview import render_preview
+
+    if not options.preview:
+        return None
+    preview = render_preview(scene0.X, scene0.colors, scene0.R, scene0.t, scene0.intrinsics.K,
+                             (scene0.intrinsics.width, scene0.intrinsics.height), tmp / "preview.png",
+                             size=options.preview_size, timeout=options.preview_timeout_s)
+    if preview.warning:
+        warnings.append(preview.warning)
+    return preview
+
+
 def run_project(image_dir: str | Path, project_dir: str | Path, options: RunOptions = RunOptions(), *,
                 rng: np.random.Generator, progress: Progress | None = None) -> ProjectOutcome:
     """Features -> scene type -> calibration -> the COLMAP project in ``project_dir``.
@@ -159,14 +230,13 @@ def run_project(image_dir: str | Path, project_dir: str | Path, options: RunOpti
     DegenerateConfigurationError
         The camera only rotated, or the chosen pipeline finds the scene degenerate.
     """
-    from ..io.project_db import write_calibrated_cameras
     from ..io.report import write_report
-    from ..render.preview import render_preview
 
     t0 = time.perf_counter()
     image_dir, project_dir = Path(image_dir), Path(project_dir)
     if options.camera_model not in CAMERA_MODELS:
         raise InputError(f"camera model {options.camera_model!r} is not one of {', '.join(CAMERA_MODELS)}")
+    check_scale_options(options.scale)
     files = list_image_files(image_dir)
     if len(files) < 3:
         raise NotEnoughViewsError(f"{image_dir} has {len(files)} image(s); self-calibration needs at least 3 views")
@@ -179,42 +249,45 @@ def run_project(image_dir: str | Path, project_dir: str | Path, options: RunOpti
         logger.info("scene type: %s (%s)", decision.scene, decision.reason)
         if decision.scene == "rotation":
             raise DegenerateConfigurationError(f"pure rotation: {decision.reason}")
-        t_cal = time.perf_counter()
-        used, scene, inner = _calibrate_with_fallback(decision, database_path, contents, options, warnings,
-                                                      rng=rng, progress=progress)
-        calibration_seconds = time.perf_counter() - t_cal
+        cal = _calibrate_views(decision, database_path, contents, group, options, warnings, rng=rng,
+                               progress=progress)
+        inner = cal.inner
         warnings += inner.get("warnings", [])
         inner["seed"] = options.seed
 
         t_out = time.perf_counter()
-        updated = write_calibrated_cameras(database_path, [contents.images[int(i)].camera_id for i in scene.image_ids],
-                                           scene.intrinsics)
-        # One model per group of views (sparse/0 the largest); the point cloud and preview are sparse/0's.
-        written = write_model_outputs(tmp, scene, database=contents, text=options.text, image_path=image_dir)
-        inner["num_models"], inner["mean_reprojection_error_px"] = len(written.scenes), written.mean_reprojection_error_px
-        outputs_seconds = time.perf_counter() - t_out
+        written, updated, mapping = _models(cal, tmp, image_dir, contents, group, options, rng=rng, progress=progress)
+        if mapping is None:
+            inner["num_models"], inner["mean_reprojection_error_px"] = len(written.scenes), written.mean_reprojection_error_px
+        else:
+            warnings += list(mapping.warnings)
+        outputs_seconds = time.perf_counter() - t_out - (mapping.seconds if mapping else 0.0)
 
-        scene0, preview = written.scenes[0], None
-        if options.preview:
-            preview = render_preview(scene0.X, scene0.colors, scene0.R, scene0.t, scene0.intrinsics.K,
-                                     (scene0.intrinsics.width, scene0.intrinsics.height), tmp / "preview.png",
-                                     size=options.preview_size, timeout=options.preview_timeout_s)
-            if preview.warning:
-                warnings.append(preview.warning)
-
+        scene0, preview = written.scenes[0], _preview(written.scenes[0], tmp, options, warnings)
         stages = {
             "scan": {"seconds": features.scan_seconds},
             "feature_extraction": {"seconds": features.extraction_seconds, "num_keypoints": features.num_keypoints},
             "matching": {"seconds": features.matching_seconds, "matcher": features.matcher,
                          "num_verified_pairs": features.num_verified_pairs},
             "scene_type": {"seconds": decision.seconds},
-            "calibration": {"seconds": calibration_seconds, "pipeline": used, "stages": _stage_seconds(inner)},
+            "view_selection": cal.selection.figures(),
+            "calibration": {"seconds": cal.seconds, "pipeline": cal.used, "stages": _stage_seconds(inner)},
+            **({"mapping": mapping.figures()} if mapping else {}),
             "outputs": {"seconds": outputs_seconds},
             "preview": {"seconds": preview.seconds if preview else 0.0, "written": bool(preview and preview.path)},
         }
-        report = _run_report(inner, image_dir=image_dir, project_dir=project_dir, decision=decision, used=used,
+        report = _run_report(inner, image_dir=image_dir, project_dir=project_dir, decision=decision, used=cal.used,
                              features=features, updated=updated, stages=stages, warnings=warnings, options=options)
+        if mapping is not None:
+            report.update(mapped_report(inner, written, command="run", stages=stages, warnings=report["warnings"],
+                                        seed=options.seed))
+        registered = len({int(i) for s in written.scenes for i in s.image_ids})
+        report.update(calibration_views=calibration_views_report(cal.selection, options.scale.calibration_views),
+                      mapper=mapper_report(cal.plan.mapper, num_registered_images=registered,
+                                           num_images=mapping.num_images if mapping else len(cal.selection.image_ids),
+                                           seconds=mapping.seconds if mapping else None))
         finish_report(report, written)
         report["seconds"] = time.perf_counter() - t0
+        report["peak_rss_mb"] = peak_rss_mb()
         write_report(tmp / REPORT_NAME, report)
     return ProjectOutcome(project_dir=project_dir, scene=scene0, report=report, written=written)

@@ -1,0 +1,123 @@
+"""``selfcal euclidean --calibration-views N --mapper M``: Hartley's method on a subset of a database, and the map.
+
+The database entry point of :mod:`.subset_mapping` (``selfcal run`` is the
+image-folder one). With every view and ``--mapper selfcal`` (the default up
+to 100 images) it is :func:`~.euclidean.run_euclidean_project` unchanged.
+Otherwise:
+
+1. ``view_selection``: the calibration views (:mod:`.view_selection`);
+2. ``calibration``: :func:`~.euclidean.run_euclidean` on a temporary
+   database of those views (the input database is only read);
+3. with ``--mapper selfcal``: its model of the calibration views, as
+   ``selfcal euclidean`` writes it, with ``calibration_views``, ``mapper``
+   and ``peak_rss_mb`` added to Hartley's report;
+4. with ``--mapper incremental|global``: ``OUTPUT/database.db``, a copy of
+   the database whose calibrated cameras hold the calibration (prior flag
+   on), then COLMAP's mapper of every image of the camera group with the
+   calibration fixed (:mod:`.mapping`): ``OUTPUT/sparse/*`` are its models,
+   ``report.json`` has the contract keys of those models, the same three
+   keys and Hartley's report of the calibration in ``calibration_report``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ..io.database import read_database
+from ..io.output import check_output_available, staged_output_dir
+from ..scene import MetricScene
+from .camera_group import choose_camera_group
+from .mapping import run_colmap_mapper, write_mapped_outputs
+from .outputs import REPORT_NAME, WrittenModels, finish_report, write_outputs
+from .subset_mapping import (ScaleOptions, calibration_database, calibration_views_report, mapped_report,
+                             mapper_report, peak_rss_mb, plan_scale, run_view_selection, subset_warnings)
+
+__all__ = ["MappedOutcome", "run_euclidean_database"]
+
+Progress = Callable[[str, int, int], None]
+
+
+@dataclass
+class MappedOutcome:
+    """The written models (``scene``: sparse/0's), the report, and the calibration's own outcome."""
+
+    scene: MetricScene
+    report: dict
+    written: WrittenModels
+    calibration: object  # EuclideanOutcome of the calibration views
+
+
+def _stage_seconds(report: dict) -> dict:
+    return {name: stage.get("seconds") for name, stage in report.get("stages", {}).items() if isinstance(stage, dict)}
+
+
+def run_euclidean_database(database_path: Path, output: Path, options, scale: ScaleOptions = ScaleOptions(), *,
+                           rng: np.random.Generator, seed: int | None = None, image_path: Path | None = None,
+                           text: bool = False, overwrite: bool = False, progress: Progress | None = None):
+    """Hartley's method on the calibration views of ``database_path`` and the models of ``scale.mapper``.
+
+    ``options`` are the :class:`~.euclidean.EuclideanOptions`. Returns the
+    :class:`~.euclidean.EuclideanOutcome` of ``run_euclidean_project`` for
+    all views mapped by selfcal, a :class:`MappedOutcome` otherwise.
+    """
+    from .euclidean import run_euclidean, run_euclidean_project
+
+    t0 = time.perf_counter()
+    database_path, output = Path(database_path), Path(output)
+    check_output_available(output, overwrite=overwrite)
+    db = read_database(database_path)
+    group = choose_camera_group(db)
+    plan = plan_scale(scale, len(group.image_ids))
+    if plan.num_views is None and plan.mapper == "selfcal":
+        return run_euclidean_project(database_path, output, options, rng=rng, seed=seed, image_path=image_path,
+                                     text=text, overwrite=overwrite, progress=progress)
+    selection = run_view_selection(db, group, plan, scale.selection)
+    t_cal = time.perf_counter()
+    with calibration_database(database_path, db, selection) as (path, _):
+        outcome = run_euclidean(path, options, rng=rng, progress=progress)
+    inner = outcome.report
+    inner.update(database=str(database_path), seed=seed)
+    views = calibration_views_report(selection, scale.calibration_views)
+    stages = {"view_selection": selection.figures(),
+              "calibration": {"seconds": time.perf_counter() - t_cal, "pipeline": "euclidean",
+                              "stages": _stage_seconds(inner)}}
+    warnings = subset_warnings(selection, plan) + list(inner.get("warnings", []))
+    if plan.mapper == "selfcal":
+        inner["stages"] = {"view_selection": selection.figures(), **inner["stages"]}
+        inner.update(warnings=warnings, calibration_views=views, seconds=time.perf_counter() - t0,
+                     mapper=mapper_report("selfcal", num_images=len(selection.image_ids),
+                                          num_registered_images=len(outcome.scene.image_ids)),
+                     peak_rss_mb=peak_rss_mb())
+        outcome.written = write_outputs(output, outcome.scene, inner, database=outcome.database,
+                                        image_path=image_path, text=text, overwrite=overwrite)
+        return outcome
+    with staged_output_dir(output, overwrite=overwrite) as tmp:
+        from ..io.database_subset import copy_database
+        from ..io.project_db import write_calibrated_cameras
+
+        project_db = copy_database(database_path, tmp / "database.db")
+        write_calibrated_cameras(project_db, list(group.camera_ids), outcome.scene.intrinsics)
+        names = [db.images[i].name for i in group.image_ids]
+        mapping = run_colmap_mapper(plan.mapper, project_db, names, scale.mapping, rng=rng, progress=progress)
+        t_out = time.perf_counter()
+        written = write_mapped_outputs(tmp, mapping, database=db, text=text, image_path=image_path)
+        stages.update(mapping=mapping.figures(), outputs={"seconds": time.perf_counter() - t_out})
+        report = mapped_report(inner, written, command="euclidean", stages=stages,
+                               warnings=warnings + list(mapping.warnings), seed=seed)
+        report.update(database=str(database_path), output_database=str(output / "database.db"),
+                      calibration_views=views, calibration_report=inner,
+                      mapper=mapper_report(plan.mapper, num_images=mapping.num_images,
+                                           num_registered_images=report["num_registered_images"],
+                                           seconds=mapping.seconds))
+        finish_report(report, written)
+        report["seconds"] = time.perf_counter() - t0
+        report["peak_rss_mb"] = peak_rss_mb()
+        from ..io.report import write_report
+
+        write_report(tmp / REPORT_NAME, report)
+    return MappedOutcome(scene=written.scenes[0], report=report, written=written, calibration=outcome)

@@ -1,0 +1,207 @@
+"""COLMAP's mappers build the final model of every image, with selfcal's calibration held fixed (issue 11).
+
+``--mapper incremental`` runs ``pycolmap.incremental_mapping``, ``--mapper
+global`` runs ``pycolmap.global_mapping`` (GLOMAP), on a database whose
+cameras hold the calibration (``io/project_db.write_calibrated_cameras``,
+prior flag on). The intrinsics are **fixed**, not refined from the
+calibration as a prior: ``ba_refine_focal_length``,
+``ba_refine_principal_point`` and ``ba_refine_extra_params`` are off
+(incremental), and the global mapper's bundle adjustment has
+``refine_focal_length``, ``refine_principal_point`` and
+``refine_extra_params`` off. Only the images of the calibrated camera
+group are mapped (``image_names``), so no other camera is refined or left
+at COLMAP's guess. The mapper reads the database and does not change its
+tables (pycolmap rewrites the SQLite header when it opens the file).
+
+The reconstructions come back as :class:`~selfcal_cli.scene.MetricScene`
+(database image ids and keypoint indices), so that they are written,
+coloured and reported exactly as selfcal's own: :func:`write_mapped_outputs`.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import EstimationError, InputError
+from ..geometry.camera import rms_reprojection_error_px
+from ..io.database import DatabaseContents
+from ..metric.bundle import metric_residuals
+from ..scene import Intrinsics, MetricScene, Observations
+from .outputs import WrittenModels, write_model_outputs
+from .stages import StageResult, stage_figures
+
+__all__ = ["MAPPERS", "COLMAP_MAPPERS", "MapperOptions", "MappingStage", "run_colmap_mapper",
+           "scene_from_reconstruction", "merge_scenes", "write_mapped_outputs", "model_figures"]
+
+MAPPERS = ("selfcal", "incremental", "global")
+COLMAP_MAPPERS = ("incremental", "global")
+INTRINSICS_FIXED = "fixed"  # what the report says: the mapper's bundle adjustments keep the calibration
+
+
+@dataclass(frozen=True, kw_only=True)
+class MapperOptions:
+    """COLMAP's defaults but the fixed intrinsics, the seed and the threads."""
+
+    num_threads: int = -1
+    min_num_matches: int = 15  # verified inliers for a pair to count (COLMAP's default)
+    colmap_log: bool = False
+
+
+@dataclass(frozen=True, kw_only=True)
+class MappingStage(StageResult):
+    """The mapper's reconstructions as scenes (largest first) and what it was given."""
+
+    mapper: str
+    scenes: tuple[MetricScene, ...]
+    num_images: int  # images given to the mapper
+    warnings: tuple[str, ...] = field(default_factory=tuple)
+
+    @property
+    def num_registered_images(self) -> int:
+        return len({int(i) for s in self.scenes for i in s.image_ids})
+
+    def figures(self) -> dict:
+        return stage_figures(mapper=self.mapper, intrinsics=INTRINSICS_FIXED, num_images=self.num_images,
+                             num_registered_images=self.num_registered_images, num_models=len(self.scenes),
+                             registered_per_model=[len(s.image_ids) for s in self.scenes], seconds=self.seconds)
+
+
+def _incremental_options(names: Sequence[str], options: MapperOptions, seed: int):
+    import pycolmap
+
+    o = pycolmap.IncrementalPipelineOptions()
+    o.random_seed, o.num_threads, o.min_num_matches = seed, int(options.num_threads), int(options.min_num_matches)
+    o.image_names = list(names)
+    o.extract_colors = False  # selfcal colours the points from the images, as for its own models
+    o.ba_refine_focal_length = o.ba_refine_principal_point = o.ba_refine_extra_params = False
+    return o
+
+
+def _global_options(names: Sequence[str], options: MapperOptions, seed: int):
+    import pycolmap
+
+    o = pycolmap.GlobalPipelineOptions()
+    o.random_seed, o.num_threads, o.min_num_matches = seed, int(options.num_threads), int(options.min_num_matches)
+    o.image_names = list(names)
+    ba = o.mapper.bundle_adjustment
+    ba.refine_focal_length = ba.refine_principal_point = ba.refine_extra_params = False
+    return o
+
+
+def scene_from_reconstruction(rec) -> MetricScene:
+    """A ``pycolmap.Reconstruction`` with one camera as a scene (database ids, ``point2D_idx`` as keypoints).
+
+    Raises
+    ------
+    EstimationError
+        The reconstruction holds several cameras (the mapper was given one).
+    """
+    if len(rec.cameras) != 1:
+        raise EstimationError(f"the mapper's model holds {len(rec.cameras)} cameras; selfcal maps one camera group")
+    cam = next(iter(rec.cameras.values()))
+    intr = Intrinsics(cam.model.name, int(cam.width), int(cam.height), np.asarray(cam.params, float).copy())
+    image_ids = np.array(sorted(rec.images), dtype=np.int64)
+    point_ids = np.array(sorted(rec.point3D_ids()), dtype=np.int64)
+    point_index = {int(p): j for j, p in enumerate(point_ids)}
+    R, t, views, points, xs, keypoints = [], [], [], [], [], []
+    for v, image_id in enumerate(image_ids):
+        image = rec.images[int(image_id)]
+        M = np.asarray(image.cam_from_world().matrix(), float)
+        R.append(M[:, :3])
+        t.append(M[:, 3])
+        for k, p in enumerate(image.points2D):
+            if p.has_point3D():
+                views.append(v)
+                points.append(point_index[int(p.point3D_id)])
+                xs.append(p.xy)
+                keypoints.append(k)
+    X = np.array([rec.points3D[int(p)].xyz for p in point_ids], float).reshape(-1, 3)
+    colors = np.array([rec.points3D[int(p)].color for p in point_ids], np.uint8).reshape(-1, 3)
+    obs = Observations(np.array(views, np.int64), np.array(points, np.int64), np.array(xs, float).reshape(-1, 2),
+                       np.array(keypoints, np.int64))
+    return MetricScene(intr, np.array(R).reshape(-1, 3, 3), np.array(t).reshape(-1, 3), X, obs, image_ids,
+                       [rec.images[int(i)].name for i in image_ids], colors)
+
+
+def merge_scenes(scenes: Sequence[MetricScene]) -> MetricScene:
+    """Scenes with one camera as one scene whose groups of views are the scenes (their frames are unrelated)."""
+    views = np.cumsum([0] + [len(s.R) for s in scenes])
+    points = np.cumsum([0] + [len(s.X) for s in scenes])
+    obs = Observations(
+        np.concatenate([s.observations.view + views[k] for k, s in enumerate(scenes)]),
+        np.concatenate([s.observations.point + points[k] for k, s in enumerate(scenes)]),
+        np.concatenate([s.observations.x for s in scenes]),
+        np.concatenate([s.observations.keypoint for s in scenes]))
+    return MetricScene(scenes[0].intrinsics, np.concatenate([s.R for s in scenes]), np.concatenate([s.t for s in scenes]),
+                       np.concatenate([s.X for s in scenes]), obs, np.concatenate([s.image_ids for s in scenes]),
+                       [n for s in scenes for n in s.image_names], np.concatenate([s.colors for s in scenes]))
+
+
+def run_colmap_mapper(mapper: str, database_path: Path, image_names: Sequence[str], options: MapperOptions, *,
+                      rng: np.random.Generator, progress=None) -> MappingStage:
+    """``pycolmap.incremental_mapping`` or ``global_mapping`` of ``image_names`` with the database's cameras fixed.
+
+    Raises
+    ------
+    InputError
+        ``mapper`` is not one of :data:`COLMAP_MAPPERS`.
+    EstimationError
+        The mapper registered no image.
+    """
+    import pycolmap
+
+    from ..features.extract_match import colmap_logging
+
+    if mapper not in COLMAP_MAPPERS:
+        raise InputError(f"mapper {mapper!r} is not one of {', '.join(COLMAP_MAPPERS)}")
+    t0 = time.perf_counter()
+    seed = int(rng.integers(0, 2**31 - 1))
+    if progress:
+        progress(f"mapping ({mapper})", 0, 1)
+    with tempfile.TemporaryDirectory(prefix="selfcal-mapper-") as tmp, colmap_logging(options.colmap_log):
+        if mapper == "incremental":
+            recs = pycolmap.incremental_mapping(database_path, tmp, tmp, _incremental_options(image_names, options, seed))
+        else:
+            recs = pycolmap.global_mapping(database_path, tmp, tmp, _global_options(image_names, options, seed))
+        recs = sorted(recs.values(), key=lambda r: (-r.num_reg_images(), -r.num_points3D()))
+        scenes = tuple(scene_from_reconstruction(r) for r in recs if r.num_reg_images() > 0 and r.num_points3D() > 0)
+    if progress:
+        progress(f"mapping ({mapper})", 1, 1)
+    if not scenes:
+        raise EstimationError(f"COLMAP's {mapper} mapper registered none of the {len(image_names)} images with the "
+                              "calibrated camera; try --mapper selfcal or another --mapper")
+    stage = MappingStage(mapper=mapper, scenes=scenes, num_images=len(image_names), seconds=0.0)
+    warnings = []
+    if stage.num_registered_images < len(image_names):
+        warnings.append(f"COLMAP's {mapper} mapper registered {stage.num_registered_images} of the "
+                        f"{len(image_names)} images" + (f" in {len(scenes)} models" if len(scenes) > 1 else ""))
+    return MappingStage(mapper=mapper, scenes=scenes, num_images=len(image_names), warnings=tuple(warnings),
+                        seconds=time.perf_counter() - t0)
+
+
+def write_mapped_outputs(folder: Path, mapping: MappingStage, *, database: DatabaseContents, text: bool,
+                         image_path: Path | None) -> WrittenModels:
+    """``folder/sparse/<k>`` (one per COLMAP model, the largest first) and ``points.ply``, as selfcal writes its own."""
+    return write_model_outputs(folder, merge_scenes(mapping.scenes), database=database, text=text,
+                               image_path=image_path)
+
+
+def model_figures(written: WrittenModels) -> dict:
+    """The contract keys that describe the written models: counts over all of them, the RMS per image point."""
+    residuals = np.concatenate([metric_residuals(s.intrinsics, s.R, s.t, s.X, s.observations) for s in written.scenes])
+    scene0 = written.scenes[0]
+    return {
+        "camera_model": scene0.intrinsics.model,
+        "num_registered_images": len({int(i) for s in written.scenes for i in s.image_ids}),
+        "num_points": int(sum(len(s.X) for s in written.scenes)),
+        "num_observations": int(sum(len(s.observations) for s in written.scenes)),
+        "num_models": len(written.scenes),
+        "rms_reprojection_error_px": rms_reprojection_error_px(residuals),
+        "mean_reprojection_error_px": written.mean_reprojection_error_px,
+    }
