@@ -3,7 +3,13 @@
 The database is COLMAP's own (``PROJECT_DIR/database.db``, written by
 ``pycolmap.extract_features`` and ``pycolmap.match_exhaustive`` /
 ``match_sequential``), so every later stage and COLMAP itself read the same
-file. Images are grouped by size, one camera per group (COLMAP's
+file. Sequential matching (``--matcher sequential``, and ``auto`` above 100
+images) pairs each image with its next ``sequential_overlap`` ones and
+COLMAP's quadratic offsets (i + 2^k), then closes loops without a
+vocabulary tree: up to ``loop_key_images`` evenly spaced key images (every
+ceil(N / 50)-th in name order) are matched with one another
+(:func:`loop_closure_pairs`, at most 1225 pairs), so an orbit's last views
+meet its first ones. Images are grouped by size, one camera per group (COLMAP's
 ``CameraMode.SINGLE`` per group): one camera has one size. A group with too
 few images for self-calibration is reported and not extracted. Files that
 OpenCV cannot decode are skipped with a warning before COLMAP sees them, so
@@ -42,6 +48,7 @@ class FeatureOptions:
     matcher: str = "auto"  # "auto": exhaustive up to ``exhaustive_max_images`` images, sequential above
     exhaustive_max_images: int = 100
     sequential_overlap: int = 10  # each image is matched with this many next ones (and quadratic further ones)
+    loop_key_images: int = 50  # sequential: evenly spaced key images matched with one another (0: no loop pairs)
     max_image_size: int = 1600  # longest side (px) at which SIFT runs; keypoints are rescaled to full size
     max_num_features: int = 8192
     camera_model: str = "SIMPLE_RADIAL"  # camera written at extraction (COLMAP's default prior f = 1.2 max(w, h))
@@ -199,6 +206,45 @@ def _database_counts(database_path: Path) -> tuple[dict[str, int], int, int]:
     return {k: int(v) for k, v in kp.items()}, int(matched), int(verified)
 
 
+def loop_closure_pairs(names: list[str], *, overlap: int, num_keys: int) -> list[tuple[str, str]]:
+    """Pairs of key images (every ceil(N / num_keys)-th name in sorted order) further apart than ``overlap``.
+
+    The pairs sequential matching leaves out: between distant parts of a
+    sequence, e.g. the end and the start of an orbit. At most
+    num_keys (num_keys - 1) / 2 pairs.
+
+    >>> loop_closure_pairs([f"{i:02d}" for i in range(12)], overlap=3, num_keys=4)
+    [('00', '06'), ('00', '09'), ('03', '09')]
+    """
+    if num_keys < 2 or len(names) < 2:
+        return []
+    ordered = sorted(names)
+    stride = -(-len(ordered) // num_keys)
+    keys = list(range(0, len(ordered), stride))
+    return [(ordered[a], ordered[b]) for k, a in enumerate(keys) for b in keys[k + 1:] if b - a > overlap]
+
+
+def _match_loops(database_path: Path, options: FeatureOptions, matching, verification) -> int:
+    """Loop-closing pairs among key images (:func:`loop_closure_pairs`) through COLMAP's imported-pairs matcher."""
+    import tempfile
+
+    import pycolmap
+
+    with closing(sqlite3.connect(f"{database_path.resolve().as_uri()}?mode=ro", uri=True)) as conn:
+        names = [row[0] for row in conn.execute("SELECT name FROM images")]
+    pairs = loop_closure_pairs(names, overlap=options.sequential_overlap, num_keys=options.loop_key_images)
+    if not pairs:
+        return 0
+    with tempfile.TemporaryDirectory(prefix="selfcal-loops-") as tmp:
+        pair_list = Path(tmp) / "loop_pairs.txt"
+        pair_list.write_text("".join(f"{a} {b}\n" for a, b in pairs), encoding="utf-8")
+        pairing = pycolmap.ImportedPairingOptions()
+        pairing.match_list_path = str(pair_list)
+        pycolmap.match_image_pairs(database_path, matching_options=matching, pairing_options=pairing,
+                                   verification_options=verification, device=pycolmap.Device.cpu)
+    return len(pairs)
+
+
 def _match(database_path: Path, matcher: str, options: FeatureOptions, rng: np.random.Generator) -> None:
     import pycolmap
 
@@ -214,6 +260,7 @@ def _match(database_path: Path, matcher: str, options: FeatureOptions, rng: np.r
         pairing.overlap = int(options.sequential_overlap)
         pycolmap.match_sequential(database_path, matching_options=matching, pairing_options=pairing,
                                   verification_options=verification, device=pycolmap.Device.cpu)
+        _match_loops(database_path, options, matching, verification)
 
 
 def _size_groups(image_dir: Path, options: FeatureOptions):
