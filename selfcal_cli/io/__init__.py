@@ -11,6 +11,7 @@ pycolmap or OpenCV):
 - ``vgg``: ``read_vgg_tracks``, ``corner_files_from_glob``
 - ``zhang``: ``read_zhang_views``
 - ``project_db``: ``write_calibrated_cameras`` (selfcal's own project database)
+- ``database_subset``: ``write_subset_database``, ``copy_database`` (new files only)
 """
 
 from __future__ import annotations
@@ -36,6 +37,8 @@ _PUBLIC = {
     "corner_files_from_glob": "vgg",
     "read_zhang_views": "zhang",
     "write_calibrated_cameras": "project_db",
+    "write_subset_database": "database_subset",
+    "copy_database": "database_subset",
 }
 __all__ = sorted(_PUBLIC)
 

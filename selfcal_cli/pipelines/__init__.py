@@ -11,6 +11,10 @@
 - ``report``: the report contract (``CONTRACT_KEYS``, docs/report.md)
 - ``outputs``: writing the models, point cloud and report (``write_outputs``)
 - ``degeneracy``: the single-axis rotation test (Hartley §11.3)
+- ``view_selection``: the calibration views (``select_calibration_views``)
+- ``subset_mapping``: ``--calibration-views`` / ``--mapper`` (``ScaleOptions``, ``plan_scale``)
+- ``mapping``: COLMAP's mappers with the calibration fixed (``run_colmap_mapper``, ``write_mapped_outputs``)
+- ``mapped_euclidean``: ``selfcal euclidean --calibration-views N --mapper M`` (``run_euclidean_database``)
 
 Import from the module; this file imports nothing, so that ``selfcal --help`` stays fast.
 """
