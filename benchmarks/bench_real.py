@@ -6,6 +6,9 @@ a fresh temporary folder:
 1. ``selfcal``: ``run_project`` with default options and the seed (what
    ``selfcal run IMAGES PROJECT --no-preview --seed S`` does); K from
    ``report["calibration"]``, per-stage seconds from ``report["stages"]``.
+1b. ``selfcal_subset``: the same with ``--calibration-views 8 --mapper
+   incremental`` (8 views calibrate, ``pycolmap.incremental_mapping`` maps
+   every image with that calibration fixed; issue 11's target).
 2. ``COLMAP incremental``: ``pycolmap.extract_features`` (CPU, default
    options, one SIMPLE_RADIAL camera, no prior), ``pycolmap.match_exhaustive``
    (CPU), ``pycolmap.incremental_mapping`` (default options, ``random_seed``).
@@ -53,6 +56,7 @@ from common import (  # noqa: E402
 
 from selfcal_cli.geometry.distortion import radial_distort, radial_undistort  # noqa: E402
 from selfcal_cli.pipelines.run import RunOptions, run_project  # noqa: E402
+from selfcal_cli.pipelines.subset_mapping import ScaleOptions  # noqa: E402
 
 DATA = Path("/work/shared/data")
 TEMPLE = DATA / "middlebury_templeRing"
@@ -67,12 +71,14 @@ HALF = 0.5
 K1 = -0.08  # SIMPLE_RADIAL k1 added to entry_half (normalised by the true fx)
 JPEG_QUALITY = 95
 INTERPOLATION_MARGIN_PX = 2.0  # distance of a remap source from the image edge for bicubic to use image pixels only
-METHODS = ("selfcal", "incremental", "view_graph")
-METHOD_NAMES = {"selfcal": "selfcal run", "incremental": "COLMAP incremental",
-                "view_graph": "COLMAP view graph + global"}
+METHODS = ("selfcal", "selfcal_subset", "incremental", "view_graph")
+SUBSET_VIEWS = 8  # selfcal_subset: run --calibration-views 8 --mapper incremental (issue 11's target)
+METHOD_NAMES = {"selfcal": "selfcal run", "selfcal_subset": f"selfcal run, {SUBSET_VIEWS} views + incremental",
+                "incremental": "COLMAP incremental", "view_graph": "COLMAP view graph + global"}
 STAGE_NAMES = {"scan": "scan", "feature_extraction": "extract", "matching": "match", "scene_type": "scene",
                "calibration": "calib", "outputs": "out", "preview": "preview", "extraction": "extract",
-               "incremental_mapping": "map", "view_graph_calibration": "vg calib", "global_mapping": "global map"}
+               "incremental_mapping": "map", "view_graph_calibration": "vg calib", "global_mapping": "global map",
+               "view_selection": "views", "mapping": "map"}
 
 
 # ---------------------------------------------------------------- the sets
@@ -238,23 +244,27 @@ def camera_errors(camera: dict, truth: dict) -> dict:
     return out
 
 
-def run_selfcal(images: Path, work: Path, seed: int) -> dict:
-    """``selfcal run IMAGES PROJECT --no-preview --seed seed``, in process."""
+def run_selfcal(images: Path, work: Path, seed: int, scale: ScaleOptions | None = None) -> dict:
+    """``selfcal run IMAGES PROJECT --no-preview --seed seed`` (with ``scale``: ``--calibration-views``, ``--mapper``), in process."""
     t = time.perf_counter()
+    options = RunOptions(preview=False, seed=seed, **({"scale": scale} if scale else {}))
     try:
-        report = run_project(images, work / "project", RunOptions(preview=False, seed=seed),
-                             rng=np.random.default_rng(seed)).report
+        report = run_project(images, work / "project", options, rng=np.random.default_rng(seed)).report
     except Exception as exc:  # a benchmark records failures
         return {"ok": False, "error": _failure(exc), "stages": {}, "seconds": time.perf_counter() - t}
     seconds = time.perf_counter() - t
     components = report["calibration_report"].get("components") or [{"num_images": report["num_registered_images"]}]
+    if "mapping" in report["stages"]:  # COLMAP's mapper wrote the models
+        components = [{"num_images": n} for n in report["stages"]["mapping"]["registered_per_model"]]
     return {"ok": True, **{k: report["calibration"][k] for k in ("fx", "fy", "cx", "cy", "skew")},
             "k1": report["camera_params"].get("k1"), "model": report["camera_model"],
             "std": report["calibration_std"], "num_registered": int(components[0]["num_images"]),
             "num_registered_all_models": report["num_registered_images"], "num_models": report["num_models"],
             "stages": {k: v["seconds"] for k, v in report["stages"].items() if v.get("seconds") is not None},
             "seconds": seconds, "report_seconds": report["seconds"], "scene": report["scene_type"]["scene"],
-            "warnings": report["warnings"], "mean_reprojection_error_px": report["mean_reprojection_error_px"]}
+            "warnings": report["warnings"], "mean_reprojection_error_px": report["mean_reprojection_error_px"],
+            "calibration_views": report["calibration_views"]["images"], "mapper": report["mapper"],
+            "peak_rss_mb": report["peak_rss_mb"]}
 
 
 def _colmap_row(recs: dict, stages: dict, extra: dict | None = None) -> dict:
@@ -315,6 +325,10 @@ def bench_set(real_set: RealSet, methods: list[str], seed: int, work: Path) -> d
     if "selfcal" in methods:
         (work / "selfcal").mkdir()
         result["rows"]["selfcal"] = run_selfcal(images, work / "selfcal", seed)
+    if "selfcal_subset" in methods:
+        (work / "selfcal_subset").mkdir()
+        scale = ScaleOptions(calibration_views=min(SUBSET_VIEWS, len(names)), mapper="incremental")
+        result["rows"]["selfcal_subset"] = run_selfcal(images, work / "selfcal_subset", seed, scale)
     colmap = [m for m in ("incremental", "view_graph") if m in methods]
     if colmap:
         (work / "colmap").mkdir()
@@ -406,7 +420,7 @@ def main() -> None:
         conditions = "\n".join(f"- {r['conditions']}" for r in runs)
         results = [res for r in runs for res in r["sets"]]
     else:
-        methods = [m for m in METHODS if m in args.methods or (m != "selfcal" and "colmap" in args.methods)]
+        methods = [m for m in METHODS if m in args.methods or (m in ("incremental", "view_graph") and "colmap" in args.methods)]
         logging.getLogger("selfcal").setLevel(logging.ERROR)
         silence_colmap()
         results = []
