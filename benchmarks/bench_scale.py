@@ -42,7 +42,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import (  # noqa: E402
-    DOCS, REPO, RESULTS, global_mapping_on_copy, incremental_mapping_on_copy, k_errors, largest_model, model_camera,
+    DOCS, REPO, global_mapping_on_copy, incremental_mapping_on_copy, k_errors, largest_model, model_camera,
     replace_section, save_results,
 )
 

@@ -200,6 +200,26 @@ class TestBadInput:
         assert result.exit_code == 2 and "Invalid value for '--calibration-views'" in result.output
 
 
+def test_batch_passes_the_options_on_and_reports_them(tmp_path):
+    from selfcal_cli.cli.batch import CSV_COLUMNS, Dataset, _run_args, summary_row
+
+    args = _run_args("auto", 1600, "auto", "auto", 1, True, 0, False, False, calibration_views=8,
+                     mapper="incremental")
+    assert args[args.index("--calibration-views") + 1] == "8" and args[args.index("--mapper") + 1] == "incremental"
+    assert {"calibration_views", "mapper", "peak_rss_mb"} <= set(CSV_COLUMNS)
+    project = tmp_path / "p"
+    project.mkdir()
+    calibration = dict(fx=1.0, fy=1.0, cx=0.0, cy=0.0, skew=0.0)
+    (project / "report.json").write_text(json.dumps({
+        "calibration": calibration, "calibration_std": calibration, "camera_model": "PINHOLE",
+        "scene_type": {"pipeline_used": "general", "source": "evidence", "reason": ""},
+        "rms_reprojection_error_px": 0.5, "mean_reprojection_error_px": 0.4, "num_images": 47,
+        "num_registered_images": 47, "num_points": 10, "warnings": [], "peak_rss_mb": 480.0,
+        "calibration_views": {"num_views": 8}, "mapper": {"name": "incremental"}}))
+    row = summary_row(Dataset("d", tmp_path, project), {"status": "ok", "error": "", "wall_seconds": 1.0})
+    assert (row["calibration_views"], row["mapper"], row["peak_rss_mb"]) == (8, "incremental", 480.0)
+
+
 # ---------------------------------------------------------------- slow: a simulated path of 40 views
 PATH_ARGS = ("--layout", "path", "--views", "40", "--points", "2000", "--min-track", "2", "--max-track", "10",
              "--skew", "0", "--noise", "1.0", "--seed", "0")
@@ -327,4 +347,10 @@ def test_temple_47_calibrated_on_8_views_mapped_by_colmap(tmp_path, colmap_binar
     assert abs(c["fx"] / TEMPLE_K["fx"] - 1) < 0.01 and abs(c["fy"] / TEMPLE_K["fy"] - 1) < 0.01, c
     assert report["stages"]["mapping"]["num_registered_images"] == 47
     assert report["peak_rss_mb"] > 0 and report["seconds"] > 0
+    assert report["mapper"]["name"] == "incremental" and report["mapper"]["intrinsics"] == "fixed"
+    assert missing_contract_keys(report) == [] and report["command"] == "run"
+    import re
+
+    documented = set(re.findall(r"`([A-Za-z_][A-Za-z0-9_]*)`", DOCS.read_text(encoding="utf-8")))
+    assert not sorted(_keys(report) - documented)
     run_colmap(colmap_binary, "model_analyzer", "--path", str(tmp_path / "p" / "sparse" / "0"))
