@@ -115,7 +115,7 @@ def test_cluster_batch_gives_the_local_pool_summary_and_resumes(tmp_path, dask_c
         for key, value in row.items():
             if key == "project_dir":
                 assert value == str((tmp_path / "cluster" / name).resolve())
-            elif key != "seconds":
+            elif key not in ("seconds", "peak_rss_mb"):  # measurements of the run, not results
                 assert value == local_rows[name][key], (name, key)
     assert rows["broken"]["status"] == "failed" and "1 readable image" in rows["broken"]["error"]
     assert rows["plane_a"]["status"] == "ok" and abs(float(rows["plane_a"]["fx"]) / 600 - 1) < 0.02
