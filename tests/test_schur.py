@@ -105,7 +105,7 @@ class TestSchurEqualsDenseLM:
                                     weights=None if w is None else np.repeat(w, 2),
                                     options=LMOptions(max_iterations=n_it, min_increment=0.0))
         sparse = solve_bundle(model.problem(w, fixed), x0, SchurOptions(
-            max_iterations=n_it, min_increment=0.0, function_tolerance=0.0, max_pairs_per_chunk=7,
+            max_iterations=n_it, min_increment=0.0, function_tolerance=0.0, max_pairs_per_chunk=7, damping="hartley",
             dense_limit=dense_limit, compute_covariance=True))
         assert sparse.iterations == dense.iterations == n_it
         np.testing.assert_allclose(sparse.cost_history, dense.cost_history, rtol=1e-10)
@@ -212,3 +212,38 @@ class TestSchurEqualsDenseLM:
         b = solve_bundle(model.problem(w, fixed), x0, opts)
         np.testing.assert_allclose(a.cost_history, b.cost_history, rtol=1e-10)
         np.testing.assert_allclose(a.state, b.state, rtol=1e-9, atol=1e-10)
+
+
+class TestGainRatioDamping:
+    def test_predicted_decrease_is_the_linear_model(self):
+        """The predicted decrease is the Gauss–Newton model's: exact for a residual linear in the step."""
+        from selfcal_cli.optim.schur import _Engine
+        model, _, x0, fixed, _ = make(np.random.default_rng(11), 5, 30, 0.5)
+        problem = model.problem(fixed=fixed)
+        eng = _Engine(problem, SchurOptions())
+        lin = problem.linearize(x0)
+        blk = eng.normal_blocks(lin)
+        for lam in (1e-3, 1.0, 1e3):
+            d_frame, d_shared, d_point = eng.solve(blk, lam)
+            delta = np.concatenate([d_frame.ravel(), d_shared, d_point.ravel()])
+            J = model.dense_jacobian(x0)
+            r = lin.residuals.ravel()
+            linear = r @ r - np.sum((r + J @ delta) ** 2)
+            assert eng.predicted_decrease(blk, lam, d_frame, d_shared, d_point) == pytest.approx(linear, rel=1e-8)
+
+    def test_same_minimum_fewer_solves_than_hartley(self):
+        """Nielsen's rule reaches Hartley's minimum with no more linear solves (trials) in all."""
+        model, _, x0, fixed, _ = make(np.random.default_rng(12), 8, 60, 0.5)
+        runs = {}
+        for damping in ("gain_ratio", "hartley"):
+            trials = []
+            r = solve_bundle(model.problem(fixed=fixed), x0, SchurOptions(max_iterations=200, damping=damping),
+                             callback=lambda it: trials.append(it.trials) and False)
+            runs[damping] = (r, sum(trials))
+        assert runs["gain_ratio"][0].cost == pytest.approx(runs["hartley"][0].cost, rel=1e-9)
+        assert runs["gain_ratio"][1] <= runs["hartley"][1]
+
+    def test_unknown_damping_is_refused(self):
+        model, _, x0, fixed, _ = make(np.random.default_rng(13), 4, 12, 0.5)
+        with pytest.raises(ValueError, match="damping"):
+            solve_bundle(model.problem(fixed=fixed), x0, SchurOptions(damping="ceres"))

@@ -27,8 +27,8 @@ from typing import Callable
 import numpy as np
 import scipy.linalg
 
-__all__ = ["LMOptions", "LMResult", "DampingOptions", "DampedTrial", "damped_iteration", "levenberg_marquardt",
-           "numerical_jacobian", "solve_augmented"]
+__all__ = ["LMOptions", "LMResult", "DampingOptions", "DampedTrial", "damped_iteration", "gain_ratio_iteration",
+           "levenberg_marquardt", "numerical_jacobian", "solve_augmented"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -189,6 +189,34 @@ def damped_iteration(try_step, cost: float, lam: float, options, *, accept_equal
         lam *= options.lambda_factor
         if lam > options.max_lambda:
             return DampedTrial(cost_new, step, payload, lam, trials, "lambda_overflow")
+
+
+def gain_ratio_iteration(try_step, cost: float, lam: float, nu: float, options) -> tuple[DampedTrial, float]:
+    """One LM iteration with Nielsen's λ update (Madsen, Nielsen & Tingleff 2004, §3.2), the rule of Ceres.
+
+    ``try_step(lam) -> (cost_new, step_norm, payload, predicted)``, where
+    ``predicted`` is the decrease the damped linear model promises. With the
+    gain ratio ρ = actual / predicted, an accepted step scales λ by
+    ``max(1/3, 1 − (2ρ − 1)³)`` and a rejected one by ``nu``, which doubles
+    on every rejection in a row. Hartley's ÷10 / ×10 (:func:`damped_iteration`)
+    overshoots in the long valleys of projective bundle adjustment: every
+    iteration then solves twice, the first time with too small a λ. Returns
+    the trial (with λ for the next iteration already updated) and ``nu``.
+    """
+    trials = 0
+    while True:
+        trials += 1
+        cost_new, step, payload, predicted = try_step(lam)
+        if cost_new < cost:
+            rho = (cost - cost_new) / predicted if predicted > 0 else 0.0
+            lam_next = max(lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), 1e-300)
+            return DampedTrial(cost_new, step, payload, lam_next, trials, None), 2.0
+        if step < options.min_increment:
+            return DampedTrial(cost_new, step, payload, lam, trials, "small_increment"), nu
+        lam *= nu
+        nu *= 2.0
+        if lam > options.max_lambda:
+            return DampedTrial(cost_new, step, payload, lam, trials, "lambda_overflow"), nu
 
 
 def levenberg_marquardt(

@@ -7,7 +7,7 @@ views² × points: :class:`PairStructure` enumerates the pairs once per
 problem, grouped by the pair of views they couple, and each group's sum is
 one GEMM. S is assembled dense (Cholesky) or block-sparse (SuperLU) by
 :func:`assemble`, solved by :func:`solve_free` and inverted on the free
-parameters by :func:`free_inverse` (covariances).
+parameters by :func:`free_inverse` (covariances); :func:`inverse_sqrt` factors the point blocks V′⁻¹.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import scipy.sparse.linalg
 
 from .lm import solve_augmented
 
-__all__ = ["PairStructure", "assemble", "solve_free", "free_inverse"]
+__all__ = ["PairStructure", "assemble", "solve_free", "free_inverse", "inverse_sqrt"]
 
 
 def _ragged_arange(counts: np.ndarray) -> np.ndarray:
@@ -178,3 +178,50 @@ def free_inverse(S, free: np.ndarray, s0: int, *, dense: bool, rcond: float) -> 
         E[pos, np.arange(len(free_tail))] = 1.0
         tail[np.ix_(free_tail, free_tail)] = _sparse_factor(S, idx).solve(E)[pos]
     return None, tail, 0
+
+
+def inverse_sqrt(Vb: np.ndarray) -> np.ndarray:
+    """F (N,p,p) with ``F Fᵀ = Vb⁻¹`` for symmetric positive (semi)definite blocks.
+
+    F = L⁻ᵀ from the Cholesky factor (closed form for 3×3 blocks, the points
+    of every bundle here: a dozen array operations instead of N LAPACK
+    calls); blocks that are not numerically positive definite get the
+    eigenvalue-floored square root instead.
+    """
+    F = _inverse_sqrt_3x3(Vb) if Vb.shape[1:] == (3, 3) else None
+    if F is None:
+        try:
+            F = np.swapaxes(np.linalg.inv(np.linalg.cholesky(Vb)), 1, 2)
+            bad = np.zeros(len(Vb), bool)
+        except np.linalg.LinAlgError:
+            F, bad = np.empty_like(Vb), np.ones(len(Vb), bool)
+    else:
+        bad = ~np.all(np.isfinite(F.reshape(len(F), -1)), axis=1)
+    if bad.any():
+        evals, Q = np.linalg.eigh(Vb[bad])
+        floor = np.maximum(evals[:, -1:], 1e-300) * 1e-14
+        F[bad] = Q / np.sqrt(np.maximum(evals, floor))[:, None, :]
+    return F
+
+
+def _inverse_sqrt_3x3(A: np.ndarray) -> np.ndarray:
+    """L⁻ᵀ (N,3,3) of the Cholesky factors L of (N,3,3) blocks; rows that are not
+    positive definite (relative pivot below 1e-14) come back as NaN."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        scale = np.maximum(np.max(np.abs(A.reshape(len(A), 9)), axis=1), 1e-300)
+        a11 = A[:, 0, 0]
+        l11 = np.sqrt(np.where(a11 > 1e-14 * scale, a11, np.nan))
+        l21, l31 = A[:, 1, 0] / l11, A[:, 2, 0] / l11
+        d2 = A[:, 1, 1] - l21**2
+        l22 = np.sqrt(np.where(d2 > 1e-14 * scale, d2, np.nan))
+        l32 = (A[:, 2, 1] - l31 * l21) / l22
+        d3 = A[:, 2, 2] - l31**2 - l32**2
+        l33 = np.sqrt(np.where(d3 > 1e-14 * scale, d3, np.nan))
+        # L⁻¹ is lower triangular: m11 = 1/l11, m22 = 1/l22, m33 = 1/l33 and
+        m21 = -l21 / (l11 * l22)
+        m32 = -l32 / (l22 * l33)
+        m31 = (l21 * l32 - l22 * l31) / (l11 * l22 * l33)
+        F = np.zeros_like(A)  # F = (L⁻¹)ᵀ, upper triangular
+        F[:, 0, 0], F[:, 1, 1], F[:, 2, 2] = 1.0 / l11, 1.0 / l22, 1.0 / l33
+        F[:, 0, 1], F[:, 0, 2], F[:, 1, 2] = m21, m31, m32
+    return F

@@ -21,15 +21,17 @@ its observations (Ceres' and COLMAP's cost, Σ_j k_j² blocks, not views² ×
 points): the pairs are enumerated once per problem, grouped by the pair of
 views they couple, and each group's sum is one GEMM. S is dense for up to
 ``dense_limit`` unknowns (Cholesky), block-sparse beyond (sparse LU), so a
-long sequence of views costs what its view graph costs. λ follows Hartley:
-×10 until the error decreases (one iteration), then /10.
+long sequence of views costs what its view graph costs. λ follows
+Nielsen's gain-ratio rule by default (one solve per iteration where
+Hartley's ×10 / ÷10 spends two in the long valleys of projective BA);
+``damping="hartley"`` restores the paper's schedule.
 """
 
 from __future__ import annotations
 
 import contextlib
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Callable
 
 import numpy as np
@@ -40,8 +42,8 @@ try:  # small dense LAPACK calls are far slower with BLAS threads on a shared 2-
 except ImportError:  # pragma: no cover - optional
     threadpool_limits = None
 
-from .lm import damped_iteration
-from .reduced_system import PairStructure, assemble, free_inverse, solve_free
+from .lm import damped_iteration, gain_ratio_iteration
+from .reduced_system import PairStructure, assemble, free_inverse, inverse_sqrt, solve_free
 
 __all__ = [
     "Linearization", "BundleProblem", "SchurOptions", "SchurIteration", "SchurResult", "GaussNewtonStep",
@@ -102,8 +104,12 @@ class SchurOptions:
     accepted step lowers the cost by less than that fraction;
     ``min_increment`` stops when the full increment norm falls below it.
     ``min_diagonal`` floors N_ii in the damping term (see ``optim.lm``).
+    ``damping`` is "gain_ratio" (Nielsen's λ update from the ratio of the
+    actual to the predicted decrease, :func:`optim.lm.gain_ratio_iteration`)
+    or "hartley" (÷ / × ``lambda_factor``, Hartley §4.2).
     ``max_pairs_per_chunk`` bounds the observation pairs whose c×c products
-    are formed at once (memory: ~530 bytes a pair for c = 11, p = 3).
+    are formed at once (memory: ~530 bytes a pair for c = 11, p = 3); chunks
+    that stay in the cache between the gather and the GEMM halve the time.
     ``dense_limit``: reduced systems with at most this many unknowns are
     dense (Cholesky) when they have at most ``dense_always`` unknowns or at
     least ``min_dense_fill`` of their view-pair blocks filled; the others
@@ -121,12 +127,13 @@ class SchurOptions:
     initial_lambda: float = 1e-3
     lambda_factor: float = 10.0
     max_lambda: float = 1e16
+    damping: str = "gain_ratio"
     function_tolerance: float = 1e-12
     min_increment: float = 1e-12
     min_diagonal: float = 1e-12
     loss: str = "squared"
     loss_scale: float = 1.0
-    max_pairs_per_chunk: int = 200_000
+    max_pairs_per_chunk: int = 8192
     dense_limit: int = 2500
     dense_always: int = 600  # at most this many unknowns: dense whatever the fill
     min_dense_fill: float = 0.3  # between the two, dense when this share of the view-pair blocks is non-zero
@@ -190,31 +197,53 @@ def _loss(s: np.ndarray, kind: str, scale: float) -> tuple[np.ndarray, np.ndarra
 
 
 class _Engine:
-    """Per-problem index structures (observations sorted by point, their pairs)."""
+    """Per-problem index structures: the observations grouped by view, their pairs per point.
+
+    Everything stays in the problem's own order of observations (no
+    permutation per iteration); per-point sums go through the sparse
+    indicator ``Pp``, per-view sums are one GEMM per view.
+    """
 
     def __init__(self, pr: BundleProblem, options: SchurOptions):
         self.pr, self.opt = pr, options
         M, V, N = len(pr.view), pr.num_views, pr.num_points
         self.V, self.N, self.c, self.s, self.p = V, N, pr.frame_size, pr.shared_size, pr.point_size
         self.D = V * self.c + self.s
-        self.order = np.argsort(pr.point, kind="stable")
-        self.view = np.asarray(pr.view)[self.order]
-        self.point = np.asarray(pr.point)[self.order]
+        self.view = np.asarray(pr.view, dtype=np.int64)
+        self.point = np.asarray(pr.point, dtype=np.int64)
         ones = np.ones(M)
         self.Pv = scipy.sparse.csr_matrix((ones, (self.view, np.arange(M))), shape=(V, M))
         self.Pp = scipy.sparse.csr_matrix((ones, (self.point, np.arange(M))), shape=(N, M))
-        self.w = np.ones(M) if pr.weights is None else np.asarray(pr.weights, float)[self.order]
+        self.by_view = None if np.all(np.diff(self.view) >= 0) else np.argsort(self.view, kind="stable")
+        self.view_bounds = np.searchsorted(np.sort(self.view), np.arange(V + 1))
+        self.w = np.ones(M) if pr.weights is None else np.asarray(pr.weights, float)
         ff = np.zeros((V, self.c), bool) if pr.fixed_frame is None else np.asarray(pr.fixed_frame, bool)
         fs = np.zeros(self.s, bool) if pr.fixed_shared is None else np.asarray(pr.fixed_shared, bool)
         self.free_frame, self.free_shared = ~ff, ~fs
         self.free = np.concatenate([self.free_frame.ravel(), self.free_shared])
-        self.pairs = PairStructure.build(self.view, np.searchsorted(self.point, np.arange(0, N + 1)), V)
+        by_point = np.argsort(self.point, kind="stable")
+        pairs = PairStructure.build(self.view[by_point], np.searchsorted(self.point[by_point], np.arange(0, N + 1)), V)
+        self.pairs = replace(pairs, first=by_point[pairs.first], second=by_point[pairs.second])
         # Dense Cholesky for small or well-filled systems; SuperLU when the view graph is sparse
         # (a long path: few view pairs share points), where the dense D×D solve would dominate.
         V = max(self.V, 1)
         fill = min(1.0, (2 * len(self.pairs.rows) - V) / V**2)
         unknowns = int(self.free.sum())
         self.dense = unknowns <= options.dense_limit and (unknowns <= options.dense_always or fill >= options.min_dense_fill)
+
+    def _per_view(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """(V,a,b) sums over each view's observations of ``left_mᵀ right_m`` for (M,k,a) and (M,k,b):
+        one GEMM per view, several times faster than M small products and a sparse sum."""
+        if self.by_view is not None:
+            left, right = left[self.by_view], right[self.by_view]
+        a, b = left.shape[2], right.shape[2]
+        out = np.zeros((self.V, a, b))
+        L, R = left.reshape(-1, a), right.reshape(-1, b)
+        k = left.shape[1]
+        for v in np.flatnonzero(np.diff(self.view_bounds)):
+            i, j = self.view_bounds[v] * k, self.view_bounds[v + 1] * k
+            out[v] = L[i:j].T @ R[i:j]
+        return out
 
     def cost(self, r: np.ndarray, state=None) -> float:
         """Σ ρ(w ‖r‖²) over the observations, plus the prior's squares when ``state`` is given."""
@@ -226,28 +255,27 @@ class _Engine:
         return float(rho.sum()) + prior
 
     def residuals(self, state) -> np.ndarray:
-        return np.asarray(self.pr.residuals(state), float)[self.order]
+        return np.asarray(self.pr.residuals(state), float)
 
     def normal_blocks(self, lin: Linearization, state=None) -> dict:
-        """Undamped blocks of N = Jᵀ Ω J and g = Jᵀ Ω r (observations sorted), with the prior's at ``state``."""
-        o = self.order
-        r, A, B = lin.residuals[o], lin.J_frame[o] * self.free_frame[self.view][:, None, :], lin.J_point[o]
+        """Undamped blocks of N = Jᵀ Ω J and g = Jᵀ Ω r, with the prior's at ``state``."""
+        r, A, B = np.asarray(lin.residuals, float), lin.J_frame * self.free_frame[self.view][:, None, :], lin.J_point
         _, drho = _loss(self.w * np.einsum("mk,mk->m", r, r), self.opt.loss, self.opt.loss_scale)
         om = (self.w * drho)[:, None, None]
         Aw, Bw = om * A, om * B
         M, c, p, s = len(r), self.c, self.p, self.s
-        AwT, BwT = np.swapaxes(Aw, 1, 2), np.swapaxes(Bw, 1, 2)
+        BwT = np.swapaxes(Bw, 1, 2)
         blk = {
-            "U": (self.Pv @ (AwT @ A).reshape(M, c * c)).reshape(-1, c, c),
+            "U": self._per_view(Aw, A),
             "Vb": (self.Pp @ (BwT @ B).reshape(M, p * p)).reshape(-1, p, p),
-            "W": AwT @ B,
-            "gc": self.Pv @ (AwT @ r[:, :, None])[:, :, 0],
+            "W": np.swapaxes(Aw, 1, 2) @ B,
+            "gc": self._per_view(Aw, r[:, :, None])[:, :, 0],
             "gp": self.Pp @ (BwT @ r[:, :, None])[:, :, 0],
         }
         if s:
-            C = lin.J_shared[o] * self.free_shared[None, None, :]
+            C = lin.J_shared * self.free_shared[None, None, :]
             Cw = om * C
-            blk["Ucs"] = (self.Pv @ (AwT @ C).reshape(M, c * s)).reshape(-1, c, s)
+            blk["Ucs"] = self._per_view(Aw, C)
             blk["Uss"] = Cw.reshape(-1, s).T @ C.reshape(-1, s)
             blk["Sj"] = (self.Pp @ (np.swapaxes(Cw, 1, 2) @ B).reshape(M, s * p)).reshape(-1, s, p)
             blk["gs"] = Cw.reshape(-1, s).T @ r.ravel()
@@ -264,7 +292,7 @@ class _Engine:
         Vb = blk["Vb"].copy()
         k = np.arange(p)
         Vb[:, k, k] += lam * np.maximum(Vb[:, k, k], md)
-        F = _inverse_sqrt(Vb)  # V′⁻¹ = F Fᵀ
+        F = inverse_sqrt(Vb)  # V′⁻¹ = F Fᵀ
         Vinv = F @ np.swapaxes(F, 1, 2)
         y = np.einsum("nij,nj->ni", Vinv, blk["gp"])  # V′⁻¹ g_p
         b = -np.concatenate([blk["gc"].ravel(), blk["gs"] if s else np.zeros(0)])
@@ -299,6 +327,20 @@ class _Engine:
             rhs -= np.einsum("nij,i->nj", blk["Sj"], d_shared)
         d_point = np.einsum("nij,nj->ni", Vinv, rhs)
         return d_frame, d_shared, d_point
+
+    def predicted_decrease(self, blk: dict, lam: float, d_frame, d_shared, d_point) -> float:
+        """The decrease ``−gᵀδ + δᵀ D_λ δ`` that the model ``cost + 2 gᵀδ + δᵀ N δ`` promises for the step
+        of ``(N + D_λ) δ = −g`` (the cost is Σ r²; D_λ the damping of :meth:`reduced_system`)."""
+        md, k = self.opt.min_diagonal, np.arange(self.p)
+        d = np.concatenate([np.diagonal(blk["U"], axis1=1, axis2=2).ravel(),
+                            np.diag(blk["Uss"]) if self.s else np.zeros(0)])
+        dc = np.concatenate([d_frame.ravel(), d_shared])
+        g_dot = float(blk["gc"].ravel() @ d_frame.ravel() + np.sum(blk["gp"] * d_point))
+        if self.s:
+            g_dot += float(blk["gs"] @ d_shared)
+        damp = float(np.sum(lam * np.maximum(d, md) * self.free * dc**2)
+                     + np.sum(lam * np.maximum(blk["Vb"][:, k, k], md) * d_point**2))
+        return -g_dot + damp
 
     def inverse(self, S) -> tuple[np.ndarray | None, np.ndarray, int]:
         return free_inverse(S, self.free, self.V * self.c, dense=self.dense, rcond=self.opt.covariance_rcond)
@@ -352,7 +394,7 @@ def _gauss_newton_step(problem: BundleProblem, state, options: SchurOptions) -> 
     # gᵀ N⁻¹ g after eliminating the points: the reduced part plus gpᵀ V⁻¹ gp
     decrease = float(b @ dc + np.einsum("ni,nij,nj->", blk["gp"], Vinv, blk["gp"]))
     return GaussNewtonStep(
-        cost=eng.cost(np.asarray(lin.residuals, float)[eng.order], state), decrease=decrease,
+        cost=eng.cost(np.asarray(lin.residuals, float), state), decrease=decrease,
         d_shared=dc[s0:], covariance_shared=shared,
     )
 
@@ -362,17 +404,6 @@ def _blas_threads(options: SchurOptions):
     if threadpool_limits is None or options.blas_threads is None:
         return contextlib.nullcontext()
     return threadpool_limits(limits=options.blas_threads)
-
-
-def _inverse_sqrt(Vb: np.ndarray) -> np.ndarray:
-    """F (N,p,p) with ``F Fᵀ = Vb⁻¹`` for symmetric positive (semi)definite blocks."""
-    try:
-        L = np.linalg.cholesky(Vb)
-        return np.swapaxes(np.linalg.inv(L), 1, 2)
-    except np.linalg.LinAlgError:
-        evals, Q = np.linalg.eigh(Vb)
-        floor = np.maximum(evals[:, -1:], 1e-300) * 1e-14
-        return Q / np.sqrt(np.maximum(evals, floor))[:, None, :]
 
 
 def solve_bundle(problem: BundleProblem, state0, options: SchurOptions = SchurOptions(), *, callback=None) -> SchurResult:
@@ -403,7 +434,9 @@ def _solve_bundle(problem: BundleProblem, state0, options: SchurOptions, callbac
     state = state0
     cost = eng.cost(eng.residuals(state), state)
     initial_cost, history = cost, [cost]
-    lam, termination, it = options.initial_lambda, "max_iterations", 0
+    lam, nu, termination, it = options.initial_lambda, 2.0, "max_iterations", 0
+    if options.damping not in ("gain_ratio", "hartley"):
+        raise ValueError(f"{options.damping=} but expected 'gain_ratio' or 'hartley'.")
     while it < options.max_iterations:
         if cost == 0.0:
             termination = "zero_cost"
@@ -416,14 +449,19 @@ def _solve_bundle(problem: BundleProblem, state0, options: SchurOptions, callbac
             step = float(np.sqrt((d_frame**2).sum() + (d_shared**2).sum() + (d_point**2).sum()))
             new_state = problem.retract(state, d_frame, d_shared, d_point)
             r_new = eng.residuals(new_state)
-            return (eng.cost(r_new, new_state) if np.all(np.isfinite(r_new)) else np.inf), step, new_state
+            cost_new = eng.cost(r_new, new_state) if np.all(np.isfinite(r_new)) else np.inf
+            return cost_new, step, new_state, eng.predicted_decrease(blk, lam, d_frame, d_shared, d_point)
 
-        trial = damped_iteration(try_step, cost, lam, options)
+        if options.damping == "gain_ratio":
+            trial, nu = gain_ratio_iteration(try_step, cost, lam, nu, options)
+        else:
+            trial = damped_iteration(lambda lam: try_step(lam)[:3], cost, lam, options)
         lam = trial.lam
         if trial.termination is not None:  # no decrease found
             termination = trial.termination
             break
-        lam /= options.lambda_factor
+        if options.damping != "gain_ratio":
+            lam /= options.lambda_factor
         step, decrease = trial.step, cost - trial.cost
         state, cost = trial.payload, trial.cost
         history.append(cost)
