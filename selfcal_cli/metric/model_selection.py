@@ -39,6 +39,15 @@ from .bundle import MetricBAOptions, MetricBAResult, metric_residuals, refine_po
 
 __all__ = ["ModelScore", "ModelSelection", "cross_validate_models", "fold_fits", "view_folds", "jackknife_of"]
 
+# The fits only score models and spread folds: Ceres' default tolerance. A
+# step that lowers the cost by 1e-6 of itself moves K by a small fraction of
+# its noise; the written camera's own BA converges to 1e-10 afterwards.
+TRAINING_TOLERANCE = 1e-6
+# Every fit starts at a converged metric BA (or the all-view fit): Gauss–Newton
+# steps are safe from the first iteration, and λ = 1e-3 would damp the focal
+# length (a weak direction) for half a dozen iterations.
+WARM_START_LAMBDA = 1e-6
+
 
 @dataclass(frozen=True)
 class ModelScore:
@@ -163,12 +172,13 @@ def _point_subset(scene: MetricScene, max_points: int, rng: np.random.Generator)
 
 
 def fold_fits(scene: MetricScene, folds: list[np.ndarray], ba_options: MetricBAOptions, *, loss_scale: float,
-              pose_iterations: int = 8) -> tuple[np.ndarray, np.ndarray]:
+              pose_iterations: int = 8, function_tolerance: float = TRAINING_TOLERANCE) -> tuple[np.ndarray, np.ndarray]:
     """The scene's camera fitted without each fold (warm-started): held-out loss per view (V,) and params (G,k)."""
     V = len(scene.R)
     per_view = np.full(V, np.nan)
     params = np.full((len(folds), len(scene.intrinsics.params)), np.nan)
-    options = replace(ba_options, compute_covariance=False)
+    options = replace(ba_options, compute_covariance=False, initial_lambda=WARM_START_LAMBDA,
+                      function_tolerance=max(ba_options.function_tolerance, function_tolerance))
     for g, fold in enumerate(folds):
         train = np.setdiff1d(np.arange(V), fold)
         sub, points = _subscene(scene, train)
@@ -201,7 +211,10 @@ def cross_validate_models(scene: MetricScene, models: list[str], ba_options: Met
         t0 = time.perf_counter()
         intr = (starts or {}).get(model) or intrinsics_from_K(scene.intrinsics.K, model, width, height)
         start = replace(scene, intrinsics=intr)
-        fit = run_metric_bundle_adjustment(start, replace(ba_options, max_iterations=fit_iterations))
+        fit = run_metric_bundle_adjustment(start, replace(ba_options, max_iterations=fit_iterations,
+                                                          initial_lambda=WARM_START_LAMBDA,
+                                                          function_tolerance=max(ba_options.function_tolerance,
+                                                                                 TRAINING_TOLERANCE)))
         if scale is None:
             scale = loss_scale_sigmas * np.sqrt(2.0) * robust_noise_px(fit.residuals_px)
         per_view, fold_params = fold_fits(fit.scene, folds, replace(ba_options, max_iterations=training_iterations),

@@ -77,8 +77,10 @@ class ProjectiveOptions:
     robust_loss_scale_px: float = 2.0
     # Steps that lower the cost by less than 1e-10 of itself change nothing the
     # noise resolves; the default 1e-12 lets LM crawl along weak directions.
+    # Every BA here starts near a minimum (the last BA's, one new view): λ
+    # starts at Gauss–Newton and the gain ratio raises it when a step fails.
     ba: ProjectiveBAOptions = field(default_factory=lambda: ProjectiveBAOptions(function_tolerance=1e-10,
-                                                                                initial_lambda=1e-5))
+                                                                                initial_lambda=1e-8))
 
 
 @dataclass(frozen=True)

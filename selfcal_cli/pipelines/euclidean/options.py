@@ -30,7 +30,11 @@ class EuclideanOptions:
     # A relative cost decrease of 1e-10 per step is far below what the noise
     # resolves; the BA's default (1e-12) crawls along flat valleys of K. (A cap
     # of 40 iterations saved 15 s on the temple but cost accuracy with 3 views.)
-    metric_ba: MetricBAOptions = field(default_factory=lambda: MetricBAOptions(function_tolerance=1e-10, max_iterations=100))
+    # Every metric BA starts from §7's upgrade or an earlier BA: λ starts small
+    # (the gain ratio raises it when a step fails) instead of damping K for
+    # half a dozen iterations.
+    metric_ba: MetricBAOptions = field(default_factory=lambda: MetricBAOptions(function_tolerance=1e-10, max_iterations=100,
+                                                                               initial_lambda=1e-6))
     skew_significance: float = 3.0  # warn when |skew| exceeds this many standard deviations
     single_axis_threshold_deg: float = 2.0  # rotation axes spread below this: one-axis motion
     candidate_single_axis_threshold_deg: float = 0.5  # the same, before the §7 refinement (its cameras are rougher)
