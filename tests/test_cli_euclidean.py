@@ -225,6 +225,22 @@ class TestBadInput:
         assert_one_line_error(r, "verified matches", "wrong (random) matches", "12 views")
         assert not (tmp_path / "o").exists()
 
+    def test_views_of_two_focal_lengths(self, tmp_path):
+        """Half the views zoomed out (keypoints scaled by 0.7 about the principal point): the projective
+        cameras fit, Euclidean ones with one shared K cannot; an error, not a camera."""
+        import sqlite3
+
+        db = _simulate(tmp_path / "s", "--points", "300", "--views", "12")
+        with sqlite3.connect(db) as con:
+            rows = con.execute("SELECT image_id, rows, cols, data FROM keypoints ORDER BY image_id").fetchall()
+            for image_id, n, cols, data in rows[6:]:
+                kp = np.frombuffer(data, np.float32).reshape(n, cols).copy()
+                kp[:, :2] = (kp[:, :2] - [500.0, 400.0]) * 0.7 + [500.0, 400.0]
+                con.execute("UPDATE keypoints SET data = ? WHERE image_id = ?", (kp.tobytes(), image_id))
+        r = _run("euclidean", "--database", str(db), "--output", str(tmp_path / "o"))
+        assert_one_line_error(r, "false minimum", "one shared K")
+        assert not (tmp_path / "o").exists()
+
     @pytest.mark.parametrize("args,needle", [
         (("--prior", "aspect=-0.1"), "positive number"),
         (("--prior", "focal=0.1"), "NAME one of aspect, skew, principal_point, distortion"),

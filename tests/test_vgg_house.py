@@ -4,8 +4,8 @@ The house is a near-critical sequence: the supplied cameras rotate about
 one axis to within 1.7 deg, which leaves the full K undetermined (Hartley
 §11.3 found k_u/k_v = 0.57 on his house). selfcal must fit the tracks to
 sub-pixel accuracy, detect the single-axis motion and fall back to square
-pixels and zero skew, and then (the principal point being undetermined
-as well) fix the principal point at the image centre.
+pixels and zero skew, and then say what is still undetermined: the
+principal point, fixed at the image centre, and f, decided by the lens model.
 
 The supplied cameras and points live in a left-handed frame: with the
 supplied P scaled so that det P[:, :3] > 0, every supplied point has a
@@ -44,9 +44,15 @@ def test_house_end_to_end(vgg_house_dir, tmp_path):
     assert any("share one axis" in w for w in report["warnings"])
     rec = pycolmap.Reconstruction(str(tmp_path / "out" / "sparse" / "0"))
     assert rec.compute_mean_reprojection_error() < 1.0
-    assert report["principal_point_fixed_at_centre"] is True
     # Supplied per-view K drift from fx 666 to 594 (data README); ours is one K.
-    assert 560 < report["calibration"]["fx"] < 760
+    c, s = report["calibration"], report["calibration_std"]
+    assert 560 < c["fx"] < 760
+    # One-axis motion: radial distortion takes up what the geometry leaves
+    # free (SIMPLE_RADIAL f 756 / cy 274 against SIMPLE_PINHOLE f 644 / cy 446),
+    # so the principal point is fixed at the centre and f is reported as
+    # decided by the lens model.
+    assert report["principal_point_fixed_at_centre"] is True
+    assert report["determined"]["f"] is False and any("lens model decides" in w for w in report["warnings"])
     _check_structure(rec, vgg_house_dir)
 
 

@@ -39,6 +39,7 @@ from .bundle import MetricBAOptions, MetricBAResult, metric_residuals, refine_po
 
 __all__ = ["ModelScore", "ModelSelection", "cross_validate_models", "fold_fits", "view_folds", "jackknife_of"]
 
+DISTORTION_FREE = {"SIMPLE_RADIAL": "SIMPLE_PINHOLE", "RADIAL": "SIMPLE_PINHOLE", "OPENCV": "PINHOLE"}
 # The fits only score models and spread folds: Ceres' default tolerance. A
 # step that lowers the cost by 1e-6 of itself moves K by a small fraction of
 # its noise; the written camera's own BA converges to 1e-10 afterwards.
@@ -98,6 +99,28 @@ class ModelSelection:
     def model(self) -> str:
         return self.scores[self.chosen].model
 
+    def distortion_free(self) -> "ModelScore | None":
+        """The candidate with the chosen model's pixel geometry and no lens distortion (SIMPLE_PINHOLE for
+        SIMPLE_RADIAL and RADIAL, PINHOLE for OPENCV); None when the chosen model has none or it was not scored."""
+        name = DISTORTION_FREE.get(self.model)
+        return next((s for s in self.scores if s.model == name), None)
+
+    def rivals(self) -> list["ModelScore"]:
+        """The other candidates the held-out loss cannot tell from the best (within ``margin_se`` paired
+        standard errors), and the chosen model's distortion-free sibling."""
+        best = self.scores[self.best]
+        chosen = self.scores[self.chosen]
+        out = []
+        for s in self.scores:
+            if s is chosen:
+                continue
+            d = s.per_view - best.per_view
+            ok = np.isfinite(d)
+            se = float(np.std(d[ok], ddof=1) / np.sqrt(ok.sum())) if ok.sum() > 1 else np.inf
+            if s is best or s.loss - best.loss <= self.margin_se * se or s is self.distortion_free():
+                out.append(s)
+        return out
+
     def figures(self) -> dict:
         best = self.scores[self.best]
         rows = []
@@ -107,6 +130,7 @@ class ModelSelection:
             se = float(np.std(d[ok], ddof=1) / np.sqrt(ok.sum())) if ok.sum() > 1 else float("nan")
             rows.append({"model": s.model, "held_out_loss_px2": s.loss, "minus_best": s.loss - best.loss,
                          "standard_error": se, "params": s.fit.scene.intrinsics.params,
+                         "jackknife_std": s.jackknife_std(),
                          "rms_reprojection_error_px": s.fit.rms_reprojection_error_px, "seconds": s.seconds})
         return {"rule": f"{self.num_folds}-fold cross-validation over views, Cauchy loss (scale "
                         f"{self.loss_scale_px:.3g} px) of each held-out view after refining its pose alone; the "

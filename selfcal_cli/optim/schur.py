@@ -221,7 +221,10 @@ class _Engine:
         fs = np.zeros(self.s, bool) if pr.fixed_shared is None else np.asarray(pr.fixed_shared, bool)
         self.free_frame, self.free_shared = ~ff, ~fs
         self.free = np.concatenate([self.free_frame.ravel(), self.free_shared])
-        by_point = np.argsort(self.point, kind="stable")
+        # Pairs only among views with a free parameter: a local BA's fixed ring adds none to S.
+        self.moving = self.free_frame.any(axis=1)
+        kept = np.flatnonzero(self.moving[self.view])
+        by_point = kept[np.argsort(self.point[kept], kind="stable")]
         pairs = PairStructure.build(self.view[by_point], np.searchsorted(self.point[by_point], np.arange(0, N + 1)), V)
         self.pairs = replace(pairs, first=by_point[pairs.first], second=by_point[pairs.second])
         # Dense Cholesky for small or well-filled systems; SuperLU when the view graph is sparse
@@ -240,7 +243,7 @@ class _Engine:
         out = np.zeros((self.V, a, b))
         L, R = left.reshape(-1, a), right.reshape(-1, b)
         k = left.shape[1]
-        for v in np.flatnonzero(np.diff(self.view_bounds)):
+        for v in np.flatnonzero(np.diff(self.view_bounds) * self.moving):  # fixed views' blocks are zero
             i, j = self.view_bounds[v] * k, self.view_bounds[v + 1] * k
             out[v] = L[i:j].T @ R[i:j]
         return out

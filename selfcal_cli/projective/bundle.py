@@ -120,6 +120,7 @@ def _problem(obs: Observations, V: int, N: int, fixed_views, gauge_view: int | N
         return gauge_fixing_basis(p) if v == gauge_view else orthonormal_complement(p)
     order = np.argsort(view, kind="stable")
     by_view = np.split(order, np.searchsorted(view[order], np.arange(1, V)))
+    moving = [v for v in range(V) if v not in set(fixed_views)]
 
     def residuals(state):
         P, X = state
@@ -136,16 +137,17 @@ def _problem(obs: Observations, V: int, N: int, fixed_views, gauge_view: int | N
         D[:, :, 2] = -x_h[:, :2] / w[:, None] ** 2
         J_P = (D[:, :, :, None] * Xp[:, None, None, :]).reshape(-1, 2, 12)  # ∂/∂vec(P), row-major
         B_X = sphere_tangent_bases(X)  # (N,4,3)
-        J_frame = np.empty((len(w), 2, 11))
-        for v, rows in enumerate(by_view):  # one GEMM per view with its basis (12,11)
-            J_frame[rows] = J_P[rows] @ camera_basis(v, P[v])
+        J_frame = np.zeros((len(w), 2, 11))
+        for v in moving:  # one GEMM per view with its basis (12,11); fixed views' columns stay zero
+            J_frame[by_view[v]] = J_P[by_view[v]] @ camera_basis(v, P[v])
         J_point = (D @ Pm[view]) @ B_X[point]
         return Linearization(x_h[:, :2] / w[:, None] - obs.x, J_frame, None, J_point)
 
     def retract(state, d_frame, d_shared, d_point):
         P, X = state
-        B_P = np.stack([camera_basis(v, p) for v, p in enumerate(P)])
-        P_new = P + np.einsum("vij,vj->vi", B_P, d_frame)
+        P_new = P.copy()
+        for v in moving:
+            P_new[v] = P[v] + camera_basis(v, P[v]) @ d_frame[v]
         X_new = X + np.einsum("nij,nj->ni", sphere_tangent_bases(X), d_point)
         return (
             P_new / np.linalg.norm(P_new, axis=1, keepdims=True),

@@ -8,7 +8,7 @@ from ...errors import EstimationError
 from ...metric.bundle import MetricBAResult
 from .options import EuclideanOptions
 
-__all__ = ["check_plausible", "plausibility_warnings", "outside_image", "principal_point_undetermined"]
+__all__ = ["check_plausible", "check_consistent", "plausibility_warnings", "outside_image", "principal_point_undetermined"]
 
 
 def check_plausible(K: np.ndarray, width: int, height: int, options: EuclideanOptions) -> None:
@@ -25,6 +25,29 @@ def check_plausible(K: np.ndarray, width: int, height: int, options: EuclideanOp
             f"the calibration ended in a false minimum (fx {fx:.1f}, fy {fy:.1f} px for a {width}x{height} image): the "
             "views are close to a critical motion for self-calibration (narrow field of view, few rotation axes); "
             "add views that rotate about other axes, or give the focal length to COLMAP instead"
+        )
+
+
+def check_consistent(metric_rms_px: float, projective_rms_px: float, options: EuclideanOptions) -> None:
+    """Raise EstimationError when the metric model explains the tracks far worse than the projective one.
+
+    Both are per image point; the metric one is the BA of the pixel model the
+    data chose (skew included). A shared K and Euclidean cameras are a special
+    case of the projective cameras, so with the right upgrade the metric fit
+    is about as good (a few per cent worse, for the 11 - 6 parameters a view
+    it gives up). Many times worse means a false minimum of the upgrade, or
+    a projective frame that is not a projective transform of the scene
+    (a badly registered view that its own 11 parameters absorbed); no K
+    written from it would be a calibration.
+    """
+    limit = max(options.max_metric_to_projective_rms * projective_rms_px,
+                projective_rms_px + options.min_metric_rms_excess_px)
+    if metric_rms_px > limit:
+        raise EstimationError(
+            f"the calibration ended in a false minimum: the metric reconstruction reprojects at {metric_rms_px:.2f} px "
+            f"where the projective one fits the same tracks at {projective_rms_px:.2f} px (Euclidean cameras with one "
+            "shared K cannot explain them); if the photos come from a zoom lens or several cameras, calibrate each "
+            "camera's images on their own"
         )
 
 

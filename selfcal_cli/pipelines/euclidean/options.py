@@ -40,6 +40,10 @@ class EuclideanOptions:
     candidate_single_axis_threshold_deg: float = 0.5  # the same, before the §7 refinement (its cameras are rougher)
     max_plausible_aspect: float = 1.5  # fx/fy beyond [1/1.5, 1.5]: a false minimum, not a camera
     min_plausible_focal: float = 0.2  # of max(w, h): a field of view beyond 136 deg is no pinhole camera
+    # The metric BA's RMS against the projective stage's on the same tracks: a shared K costs a few
+    # per cent; 2x (and 0.5 px) more is no calibration (checks.check_consistent).
+    max_metric_to_projective_rms: float = 2.0
+    min_metric_rms_excess_px: float = 0.5
     max_relative_focal_std: float = 0.05  # a focal std above this share is reported
     # Points whose rays meet at less than this have a depth the noise barely
     # fixes (a depth std above 1 % at 0.2 px and f = 1500); one such point can stall the metric BA

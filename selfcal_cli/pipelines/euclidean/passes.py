@@ -26,7 +26,7 @@ import numpy as np
 
 from ...io.database import DatabaseContents
 from ...metric.bundle import MetricBAResult, run_metric_bundle_adjustment
-from ...geometry.camera_models import intrinsics_from_K
+from ...geometry.camera_models import intrinsics_from_K, params_names
 from ...metric.model_selection import cross_validate_models, jackknife_of
 from ...projective.distortion import DivisionModel, polynomial_from_division
 from ...scene import Intrinsics, MetricScene, Observations, view_components
@@ -34,7 +34,7 @@ from ...tracks import Tracks
 from ..degeneracy import rotation_axis_spread
 from ..stages import stage_figures
 from .densify import densify
-from .checks import check_plausible, plausibility_warnings, principal_point_undetermined
+from .checks import check_consistent, check_plausible, plausibility_warnings, principal_point_undetermined
 from .metric import PixelModel, fit_pixel_model, metric_ba_figures, principal_point_probe, run_final_ba
 from .options import SQUARE_PIXEL_MODELS, Constraints, EuclideanOptions
 from .quasi_affine import Component
@@ -162,7 +162,8 @@ def _written_model(full: MetricBAResult, model: PixelModel | None, constraints: 
                                           max_points=options.model_selection_max_points, starts=starts)
         stages["camera_model_selection"] = {**selection.figures(), "seconds": sum(x.seconds for x in selection.scores)}
         chosen = selection.scores[selection.chosen]
-        return selection.model, replace(scene, intrinsics=chosen.fit.scene.intrinsics), chosen.jackknife_std()
+        jackknife = _lens_model_trade_off(selection, scene, options, stages["camera_model_selection"], warnings)
+        return selection.model, replace(scene, intrinsics=chosen.fit.scene.intrinsics), jackknife
     if model and model.square:
         # The data do not ask for aspect or skew (a score or likelihood-ratio
         # test): the written camera keeps square pixels rather than drift in a valley.
@@ -183,6 +184,56 @@ def _written_model(full: MetricBAResult, model: PixelModel | None, constraints: 
         warnings.append(f"the images have radial distortion (division model λ = {division.lam:.3g}) that "
                         f"{camera_model} cannot hold; give --camera-model SIMPLE_RADIAL, RADIAL or OPENCV, or auto")
     return camera_model, scene, None
+
+
+def _lens_model_trade_off(selection, scene: MetricScene, options: EuclideanOptions, figures: dict,
+                          warnings: list) -> dict:
+    """The chosen camera's jackknife std, widened where only the lens model pins f or the principal point.
+
+    With every rotation about one axis, a shift of the principal point across
+    the axis is, to first order in the field of view, the same as turning
+    each camera about the axis; f and the principal point are then fixed
+    only by higher-order effects, which radial distortion mimics. Equally
+    good lens models (and the chosen one without distortion) then disagree
+    far beyond either's spread over folds of views: the VGG house,
+    SIMPLE_RADIAL f 756 / cy 274 against SIMPLE_PINHOLE f 644 / cy 446; ten
+    cropped temple views, cx 263 against 287-293 with a 6 px spread. Such a
+    parameter is not determined; its std becomes the largest gap. Under
+    general motion the views determine K and the test is not made: a real
+    lens (entry-P10 with k1 = -0.08) moves the pinhole's f for good reason.
+    """
+    chosen = selection.scores[selection.chosen]
+    jackknife = chosen.jackknife_std()
+    spread = rotation_axis_spread(scene.R, view_components(scene.observations, len(scene.R)))
+    rivals = selection.rivals()
+    if not rivals or spread is None or spread >= options.single_axis_threshold_deg:
+        return jackknife
+    ours = _named_params(chosen)
+    gaps: dict[str, float] = {}
+    for rival in rivals:
+        theirs, their_std = _named_params(rival), rival.jackknife_std()
+        for name in ("f", "fx", "fy", "cx", "cy"):
+            if name in ours and name in theirs:
+                gap = abs(ours[name] - theirs[name])
+                if gap > 3.0 * np.hypot(jackknife.get(name, 0.0), their_std.get(name, 0.0)):
+                    gaps[name] = max(gaps.get(name, 0.0), gap)
+    for name, gap in gaps.items():
+        jackknife[name] = max(jackknife.get(name, 0.0), gap)
+    undetermined = list(gaps) + ([n for n in ours if n.startswith("k")] if gaps else [])
+    figures["lens_model_trade_off"] = {"rivals": [r.model for r in rivals], "gaps_px": gaps,
+                                       "rotation_axis_spread_deg": spread, "not_determined": undetermined}
+    if gaps:
+        shown = ", ".join(f"{n} {ours[n]:.0f} ± {gap:.0f}" for n, gap in gaps.items())
+        warnings.append(
+            f"the views rotate about one axis and the lens model decides the calibration: {chosen.model} and "
+            f"{', '.join(r.model for r in rivals)} disagree far beyond their spread over folds of views ({shown} px); "
+            f"not determined: {', '.join(undetermined)}")
+    return jackknife
+
+
+def _named_params(score) -> dict:
+    intr = score.fit.scene.intrinsics
+    return {n: float(v) for n, v in zip(params_names(intr.model), intr.params)}
 
 
 def with_database_pixels(scene: MetricScene, db: DatabaseContents) -> MetricScene:
@@ -254,6 +305,10 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
     K_full = model.K_full if model else full.scene.intrinsics.K
     camera_model, start, jackknife = _written_model(full, model, constraints, options, stages, warnings, db=prep.db,
                                                     division=main.proj.distortion.model, rng=rng)
+    trade_off = stages.get("camera_model_selection", {}).get("lens_model_trade_off", {})
+    if square and not centred and {"cx", "cy"} & set(trade_off.get("not_determined", ())):
+        # What the views do not determine, the prior decides: the image centre.
+        return escalate(_principal_point(start.intrinsics.K, jackknife, constraints))
     std_full = model.std_full if model else full.intrinsics_std
     skew_std = std_full.get("skew", 0.0)
     if model and not model.square and abs(K_full[0, 1]) > options.skew_significance * max(skew_std, 1e-12):
@@ -281,6 +336,9 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
         return escalate(_principal_point(final.scene.intrinsics.K, final.intrinsics_std, constraints))
     K_final = final.scene.intrinsics.K
     check_plausible(K_final, width, height, options)
+    # The metric BA of the chosen pixel model, skew included: the written
+    # COLMAP model may not hold skew (warned above), which is no false minimum.
+    check_consistent(full.rms_reprojection_error_px, float(np.sqrt(2.0) * main.proj.rms_px), options)
     warnings += plausibility_warnings(K_final, K_full, final.intrinsics_std, options)
     calibrated = Calibrated(final, full.scene, K_upgrade, K_full, std_full, model, camera_model, spread, jackknife or {})
     return PassResult(constraints, stages, tuple(warnings), calibrated=calibrated)

@@ -81,7 +81,7 @@ def _record_escalation(report: dict, earlier: PassResult, options: EuclideanOpti
     report.setdefault("earlier_passes", []).insert(0, {"camera": earlier.constraints.label, "seconds": own})
 
 
-def determined_parameters(c, constraints, options: EuclideanOptions) -> dict:
+def determined_parameters(c, constraints, options: EuclideanOptions, stages: dict) -> dict:
     """Per parameter, whether the views determine it (posterior against prior, metric/priors.py).
 
     The written model's parameters from its BA's posterior; aspect and skew
@@ -104,6 +104,16 @@ def determined_parameters(c, constraints, options: EuclideanOptions) -> dict:
         out["aspect"] = out["skew"] = False
     if constraints.centred_principal_point:
         out["cx"] = out["cy"] = False
+    # The focal length judged by its honest std (noise or folds of views), and
+    # whatever only the lens model pins (passes._lens_model_trade_off).
+    f_std = honest_std(c.final.intrinsics_std, c.jackknife_std)
+    K = c.final.scene.intrinsics.K
+    for name, value in (("f", K[0, 0]), ("fx", K[0, 0]), ("fy", K[1, 1])):
+        if name in out:
+            std = f_std.get("fx" if name == "f" else name, 0.0)
+            out[name] = bool(out[name] and std <= options.max_relative_focal_std * value)
+    for name in stages.get("camera_model_selection", {}).get("lens_model_trade_off", {}).get("not_determined", ()):
+        out[name] = False
     return out
 
 
@@ -139,7 +149,7 @@ def euclidean_report(database_path: Path, prep: Prepared, passes: list[PassResul
             f"{options.model_selection_folds} folds of views (model error)" if c.jackknife_std else
             "the bundle adjustment's covariance (noise only: too few views for a jackknife over views)"),
         "priors": prior_figures(options.priors),
-        "determined": determined_parameters(c, last.constraints, options),
+        "determined": determined_parameters(c, last.constraints, options, stages),
     })
     for earlier in reversed(passes[:-1]):
         _record_escalation(report, earlier, options)
