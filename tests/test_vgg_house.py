@@ -4,8 +4,8 @@ The house is a near-critical sequence: the supplied cameras rotate about
 one axis to within 1.7 deg, which leaves the full K undetermined (Hartley
 §11.3 found k_u/k_v = 0.57 on his house). selfcal must fit the tracks to
 sub-pixel accuracy, detect the single-axis motion and fall back to square
-pixels and zero skew, and then say what is still undetermined: the
-principal point, fixed at the image centre, and f, decided by the lens model.
+pixels and zero skew, and then say what is still undetermined: f and the
+principal point's cy, which the lens model decides.
 
 The supplied cameras and points live in a left-handed frame: with the
 supplied P scaled so that det P[:, :3] > 0, every supplied point has a
@@ -49,10 +49,11 @@ def test_house_end_to_end(vgg_house_dir, tmp_path):
     assert 560 < c["fx"] < 760
     # One-axis motion: radial distortion takes up what the geometry leaves
     # free (SIMPLE_RADIAL f 756 / cy 274 against SIMPLE_PINHOLE f 644 / cy 446),
-    # so the principal point is fixed at the centre and f is reported as
-    # decided by the lens model.
-    assert report["principal_point_fixed_at_centre"] is True
-    assert report["determined"]["f"] is False and any("lens model decides" in w for w in report["warnings"])
+    # so f and cy are reported as not determined, with stds that cover the
+    # supplied cameras (views 0-6: f 608-666, cy 266-291).
+    assert report["determined"]["f"] is False and report["determined"]["cy"] is False
+    assert any("lens model decides" in w for w in report["warnings"])
+    assert abs(c["fx"] - 640.0) < 3 * s["fx"] and abs(c["cy"] - 280.0) < 3 * s["cy"]
     _check_structure(rec, vgg_house_dir)
 
 

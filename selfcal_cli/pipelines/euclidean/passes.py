@@ -198,7 +198,9 @@ def _lens_model_trade_off(selection, scene: MetricScene, options: EuclideanOptio
     far beyond either's spread over folds of views: the VGG house,
     SIMPLE_RADIAL f 756 / cy 274 against SIMPLE_PINHOLE f 644 / cy 446; ten
     cropped temple views, cx 263 against 287-293 with a 6 px spread. Such a
-    parameter is not determined; its std becomes the largest gap. Under
+    parameter is not determined; its std becomes the largest gap, and its
+    value stays the estimate with the priors (a principal point fixed at the
+    centre instead would bias f: 456 px for 1550 on the cropped temple). Under
     general motion the views determine K and the test is not made: a real
     lens (entry-P10 with k1 = -0.08) moves the pinhole's f for good reason.
     """
@@ -224,10 +226,13 @@ def _lens_model_trade_off(selection, scene: MetricScene, options: EuclideanOptio
                                        "rotation_axis_spread_deg": spread, "not_determined": undetermined}
     if gaps:
         shown = ", ".join(f"{n} {ours[n]:.0f} ± {gap:.0f}" for n, gap in gaps.items())
+        what = [w for w, keys in (("the focal length", ("f", "fx", "fy")), ("the principal point", ("cx", "cy")))
+                if set(keys) & set(gaps)]
         warnings.append(
             f"the views rotate about one axis and the lens model decides the calibration: {chosen.model} and "
-            f"{', '.join(r.model for r in rivals)} disagree far beyond their spread over folds of views ({shown} px); "
-            f"not determined: {', '.join(undetermined)}")
+            f"{', '.join(r.model for r in rivals)} disagree far beyond their spread over folds of views ({shown} px), "
+            f"so {' and '.join(what)} {'are' if len(what) > 1 else 'is'} not determined; the written values are the "
+            "estimate with the priors, the std the gap")
     return jackknife
 
 
@@ -305,10 +310,6 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
     K_full = model.K_full if model else full.scene.intrinsics.K
     camera_model, start, jackknife = _written_model(full, model, constraints, options, stages, warnings, db=prep.db,
                                                     division=main.proj.distortion.model, rng=rng)
-    trade_off = stages.get("camera_model_selection", {}).get("lens_model_trade_off", {})
-    if square and not centred and {"cx", "cy"} & set(trade_off.get("not_determined", ())):
-        # What the views do not determine, the prior decides: the image centre.
-        return escalate(_principal_point(start.intrinsics.K, jackknife, constraints))
     std_full = model.std_full if model else full.intrinsics_std
     skew_std = std_full.get("skew", 0.0)
     if model and not model.square and abs(K_full[0, 1]) > options.skew_significance * max(skew_std, 1e-12):
