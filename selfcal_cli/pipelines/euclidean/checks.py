@@ -36,9 +36,10 @@ def check_consistent(metric_rms_px: float, projective_rms_px: float, options: Eu
     case of the projective cameras, so with the right upgrade the metric fit
     is about as good (a few per cent worse, for the 11 - 6 parameters a view
     it gives up). Many times worse means a false minimum of the upgrade, or
-    a projective frame that is not a projective transform of the scene
-    (a badly registered view that its own 11 parameters absorbed); no K
-    written from it would be a calibration.
+    a projective frame that is not a projective transform of the scene (a
+    view that sees mostly one plane leaves 3 of its 11 parameters free, and
+    the projective BA lets them drift: entry-P10 cropped with 1200 tracks a
+    view); no K written from it would be a calibration.
     """
     limit = max(options.max_metric_to_projective_rms * projective_rms_px,
                 projective_rms_px + options.min_metric_rms_excess_px)
@@ -46,8 +47,8 @@ def check_consistent(metric_rms_px: float, projective_rms_px: float, options: Eu
         raise EstimationError(
             f"the calibration ended in a false minimum: the metric reconstruction reprojects at {metric_rms_px:.2f} px "
             f"where the projective one fits the same tracks at {projective_rms_px:.2f} px (Euclidean cameras with one "
-            "shared K cannot explain them); if the photos come from a zoom lens or several cameras, calibrate each "
-            "camera's images on their own"
+            "shared K cannot explain them): photos from a zoom lens or several cameras (calibrate each camera's images "
+            "on their own), or views that see little but one plane (add photos with depth in view)"
         )
 
 
