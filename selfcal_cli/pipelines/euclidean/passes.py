@@ -72,6 +72,7 @@ class Escalation:
     next: Constraints
     K: np.ndarray  # the K the pass saw (COLMAP pixels)
     std: dict  # its standard deviations (principal_point only)
+    scene: MetricScene | None = None  # the pass's metric scene: a second start for the next one (principal_point)
 
 
 @dataclass(frozen=True)
@@ -110,18 +111,23 @@ def _single_axis(spread: float, K_seen: np.ndarray, constraints: Constraints) ->
     return Escalation("single_axis", message, replace(constraints, square_pixels=True), K_seen, {})
 
 
-def _principal_point(K: np.ndarray, std: dict, constraints: Constraints) -> Escalation:
+def _principal_point(K: np.ndarray, std: dict, constraints: Constraints, scene: MetricScene) -> Escalation:
     # Even with square pixels a short single-axis arc leaves the principal
     # point free (Sturm's critical motions): fix it at the image centre.
     message = (
         f"the principal point is not determined either (cx {K[0, 2]:.0f} ± {std.get('cx', 0):.0f} px, "
         f"cy {K[1, 2]:.0f} ± {std.get('cy', 0):.0f} px); re-calibrated with it fixed at the image centre"
     )
-    return Escalation("principal_point", message, replace(constraints, centred_principal_point=True), K, std)
+    return Escalation("principal_point", message, replace(constraints, centred_principal_point=True), K, std, scene)
 
 
-def _pixel_model(scene: MetricScene, constraints: Constraints, options: EuclideanOptions, stages: dict):
-    """The metric BA (§5) of the pass: (result, pixel model or None, None), or (None, None, Escalation)."""
+def _pixel_model(scene: MetricScene, constraints: Constraints, options: EuclideanOptions, stages: dict,
+                 warm: MetricScene | None = None):
+    """The metric BA (§5) of the pass: (result, pixel model or None, None), or (None, None, Escalation).
+
+    ``warm``: the scene of the pass that found the principal point free, a
+    second start for the BA with it fixed at the centre.
+    """
     ba_options = constraints.metric_ba(options)
     if not constraints.square_pixels:
         # Square pixels first: that BA converges in a few tens of steps, while
@@ -134,10 +140,30 @@ def _pixel_model(scene: MetricScene, constraints: Constraints, options: Euclidea
     if not constraints.centred_principal_point:
         stages["principal_point_probe"], undetermined = principal_point_probe(scene, ba_options, options)
         if undetermined is not None:
-            return None, None, _principal_point(*undetermined, constraints)
+            return None, None, _principal_point(*undetermined, constraints, scene)
     full = run_metric_bundle_adjustment(scene, ba_options)
     stages["metric_ba"] = metric_ba_figures(full)
+    if warm is not None:
+        # Two starts: the new §7 upgrade with the centre imposed, and the free
+        # fit moved to the centre. Along a single-axis valley the first can end
+        # far down f (the temple's views 1-16: 1193 px, where this start kept
+        # 1535); the lower cost is the better fit of the same tracks.
+        other = run_metric_bundle_adjustment(centred_start(warm), ba_options)
+        stages["metric_ba_warm_start"] = metric_ba_figures(other)
+        kept = other.rms_reprojection_error_px < full.rms_reprojection_error_px
+        stages["metric_ba"]["start"] = "earlier pass, principal point moved to the centre" if kept else "upgrade"
+        full = other if kept else full
     return full, None, None
+
+
+def centred_start(scene: MetricScene) -> MetricScene:
+    """``scene`` with a square-pixel camera of its f and the principal point at the image centre."""
+    intr = scene.intrinsics
+    K = intr.K.copy()
+    K[0, 0] = K[1, 1] = (K[0, 0] + K[1, 1]) / 2.0
+    K[0, 1] = 0.0
+    K[0, 2], K[1, 2] = intr.width / 2.0, intr.height / 2.0
+    return replace(scene, intrinsics=intrinsics_from_K(K, "SIMPLE_PINHOLE", intr.width, intr.height))
 
 
 def _written_model(full: MetricBAResult, model: PixelModel | None, constraints: Constraints, options: EuclideanOptions,
@@ -268,8 +294,11 @@ def radial_starts(intr: Intrinsics, division: DivisionModel) -> dict[str, Intrin
 
 
 def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions, candidates: dict, *,
-             rng: np.random.Generator) -> PassResult:
+             rng: np.random.Generator, warm: MetricScene | None = None) -> PassResult:
     """§7-§8 and §5 under one constraint set; ``candidates`` caches the scored planes across passes.
+
+    ``warm``: the metric scene of the pass before, when it escalated because
+    the principal point was free (see :func:`_pixel_model`).
 
     Raises
     ------
@@ -304,7 +333,7 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
     scene = initial_scene(up, K_upgrade, main, prep.others, names, prep.tracks.image_ids, width, height, constraints,
                           options, candidates, stages, warnings, rng=rng)
 
-    full, model, escalation = _pixel_model(scene, constraints, options, stages)
+    full, model, escalation = _pixel_model(scene, constraints, options, stages, warm)
     if escalation is not None:
         return escalate(escalation)
     K_full = model.K_full if model else full.scene.intrinsics.K
@@ -334,7 +363,7 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
     if spread is not None and spread < options.single_axis_threshold_deg and not square:
         return escalate(_single_axis(spread, K_full, constraints))
     if square and not centred and principal_point_undetermined(final, width, height, options):
-        return escalate(_principal_point(final.scene.intrinsics.K, final.intrinsics_std, constraints))
+        return escalate(_principal_point(final.scene.intrinsics.K, final.intrinsics_std, constraints, full.scene))
     K_final = final.scene.intrinsics.K
     check_plausible(K_final, width, height, options)
     # The metric BA of the chosen pixel model, skew included: the written
@@ -354,5 +383,5 @@ def run_passes(prep: Prepared, options: EuclideanOptions, *, rng: np.random.Gene
         if escalation.next == passes[-1].constraints:
             raise RuntimeError(f"pass {escalation.next.label!r} escalated to itself")
         logger.info(escalation.message)
-        passes.append(run_pass(prep, escalation.next, options, candidates, rng=rng))
+        passes.append(run_pass(prep, escalation.next, options, candidates, rng=rng, warm=escalation.scene))
     return passes
