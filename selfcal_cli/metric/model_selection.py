@@ -114,9 +114,7 @@ class ModelSelection:
         for s in self.scores:
             if s is chosen:
                 continue
-            d = s.per_view - best.per_view
-            ok = np.isfinite(d)
-            se = float(np.std(d[ok], ddof=1) / np.sqrt(ok.sum())) if ok.sum() > 1 else np.inf
+            se = np.nan_to_num(_paired_standard_error(s, best), nan=np.inf)  # no evidence: a rival
             if s is best or s.loss - best.loss <= self.margin_se * se or s is self.distortion_free():
                 out.append(s)
         return out
@@ -125,11 +123,8 @@ class ModelSelection:
         best = self.scores[self.best]
         rows = []
         for s in self.scores:
-            d = s.per_view - best.per_view
-            ok = np.isfinite(d)
-            se = float(np.std(d[ok], ddof=1) / np.sqrt(ok.sum())) if ok.sum() > 1 else float("nan")
             rows.append({"model": s.model, "held_out_loss_px2": s.loss, "minus_best": s.loss - best.loss,
-                         "standard_error": se, "params": s.fit.scene.intrinsics.params,
+                         "standard_error": _paired_standard_error(s, best), "params": s.fit.scene.intrinsics.params,
                          "jackknife_std": s.jackknife_std(),
                          "rms_reprojection_error_px": s.fit.rms_reprojection_error_px, "seconds": s.seconds})
         return {"rule": f"{self.num_folds}-fold cross-validation over views, Cauchy loss (scale "
@@ -137,6 +132,13 @@ class ModelSelection:
                         f"simplest model unless the best beats it by {self.margin_se:g} standard errors of the "
                         f"paired per-view difference and by {self.min_relative_gain:.0%} of the loss",
                 "chosen": self.model, "best": best.model, "candidates": rows}
+
+
+def _paired_standard_error(score: ModelScore, best: ModelScore) -> float:
+    """Standard error of the mean per-view loss difference from the best (NaN with fewer than 2 views scored)."""
+    d = score.per_view - best.per_view
+    ok = np.isfinite(d)
+    return float(np.std(d[ok], ddof=1) / np.sqrt(ok.sum())) if ok.sum() > 1 else float("nan")
 
 
 def view_folds(num_views: int, num_folds: int, rng: np.random.Generator) -> list[np.ndarray]:

@@ -120,7 +120,8 @@ def _problem(obs: Observations, V: int, N: int, fixed_views, gauge_view: int | N
         return gauge_fixing_basis(p) if v == gauge_view else orthonormal_complement(p)
     order = np.argsort(view, kind="stable")
     by_view = np.split(order, np.searchsorted(view[order], np.arange(1, V)))
-    moving = [v for v in range(V) if v not in set(fixed_views)]
+    fixed = set(fixed_views)
+    moving = [v for v in range(V) if v not in fixed]
 
     def residuals(state):
         P, X = state
