@@ -111,11 +111,15 @@ def _single_axis(spread: float, K_seen: np.ndarray, constraints: Constraints) ->
     return Escalation("single_axis", message, replace(constraints, square_pixels=True), K_seen, {})
 
 
-def _principal_point(K: np.ndarray, std: dict, constraints: Constraints, scene: MetricScene) -> Escalation:
+def _principal_point(K: np.ndarray, std: dict, constraints: Constraints, scene: MetricScene,
+                     bent_deg: float | None = None) -> Escalation:
     # Even with square pixels a short single-axis arc leaves the principal
     # point free (Sturm's critical motions): fix it at the image centre.
+    how = "" if bent_deg is None else (
+        f": with it free, the square-pixel fit turned the one-axis motion into rotations about axes "
+        f"{bent_deg:.1f} deg apart")
     message = (
-        f"the principal point is not determined either (cx {K[0, 2]:.0f} ± {std.get('cx', 0):.0f} px, "
+        f"the principal point is not determined either{how} (cx {K[0, 2]:.0f} ± {std.get('cx', 0):.0f} px, "
         f"cy {K[1, 2]:.0f} ± {std.get('cy', 0):.0f} px); re-calibrated with it fixed at the image centre"
     )
     return Escalation("principal_point", message, replace(constraints, centred_principal_point=True), K, std, scene)
@@ -153,6 +157,14 @@ def _pixel_model(scene: MetricScene, constraints: Constraints, options: Euclidea
         kept = other.rms_reprojection_error_px < full.rms_reprojection_error_px
         stages["metric_ba"]["start"] = "earlier pass, principal point moved to the centre" if kept else "upgrade"
         full = other if kept else full
+    if not constraints.centred_principal_point and not Constraints.of(options).square_pixels:
+        # An earlier pass found one rotation axis, and a right K keeps it. A
+        # free principal point that bends it slid along the valley (ten cropped
+        # temple views: f 1244 for 1520, axes 12 deg apart after the BA, 0.41 before).
+        bent = rotation_axis_spread(full.scene.R, view_components(full.scene.observations, len(full.scene.R)))
+        if bent is not None and bent >= options.single_axis_threshold_deg:
+            return None, None, _principal_point(full.scene.intrinsics.K, full.intrinsics_std, constraints, full.scene,
+                                                bent_deg=bent)
     return full, None, None
 
 
@@ -168,7 +180,7 @@ def centred_start(scene: MetricScene) -> MetricScene:
 
 def _written_model(full: MetricBAResult, model: PixelModel | None, constraints: Constraints, options: EuclideanOptions,
                    stages: dict, warnings: list, *, db: DatabaseContents, division: DivisionModel,
-                   rng: np.random.Generator) -> tuple[str, MetricScene, dict | None]:
+                   one_axis: bool, rng: np.random.Generator) -> tuple[str, MetricScene, dict | None]:
     """The COLMAP model to write, the scene its BA starts from, and its camera's jackknife std over folds of
     views (None when the model was not cross-validated).
 
@@ -188,7 +200,8 @@ def _written_model(full: MetricBAResult, model: PixelModel | None, constraints: 
                                           max_points=options.model_selection_max_points, starts=starts)
         stages["camera_model_selection"] = {**selection.figures(), "seconds": sum(x.seconds for x in selection.scores)}
         chosen = selection.scores[selection.chosen]
-        jackknife = _lens_model_trade_off(selection, scene, options, stages["camera_model_selection"], warnings)
+        jackknife = _lens_model_trade_off(selection, scene, one_axis, options, stages["camera_model_selection"],
+                                          warnings)
         return selection.model, replace(scene, intrinsics=chosen.fit.scene.intrinsics), jackknife
     if model and model.square:
         # The data do not ask for aspect or skew (a score or likelihood-ratio
@@ -212,14 +225,14 @@ def _written_model(full: MetricBAResult, model: PixelModel | None, constraints: 
     return camera_model, scene, None
 
 
-def _lens_model_trade_off(selection, scene: MetricScene, options: EuclideanOptions, figures: dict,
+def _lens_model_trade_off(selection, scene: MetricScene, one_axis: bool, options: EuclideanOptions, figures: dict,
                           warnings: list) -> dict:
     """The chosen camera's jackknife std, widened where only the lens model pins f or the principal point.
 
-    With every rotation about one axis, a shift of the principal point across
-    the axis is, to first order in the field of view, the same as turning
-    each camera about the axis; f and the principal point are then fixed
-    only by higher-order effects, which radial distortion mimics. Equally
+    With every rotation about one axis and a narrow field of view, a shift of
+    the principal point across the axis is nearly the same as turning each
+    camera about the axis; f and the principal point are then fixed only
+    weakly, and radial distortion can take up what the geometry leaves. Equally
     good lens models (and the chosen one without distortion) then disagree
     far beyond either's spread over folds of views: the VGG house,
     SIMPLE_RADIAL f 756 / cy 274 against SIMPLE_PINHOLE f 644 / cy 446; ten
@@ -232,9 +245,12 @@ def _lens_model_trade_off(selection, scene: MetricScene, options: EuclideanOptio
     """
     chosen = selection.scores[selection.chosen]
     jackknife = chosen.jackknife_std()
+    # One axis: found by an earlier pass (on its upgrade's rotations, before a
+    # square-pixel BA could bend them: ten cropped temple views, 0.55 deg
+    # there and 2.01 deg here), or by this scene's rotations.
     spread = rotation_axis_spread(scene.R, view_components(scene.observations, len(scene.R)))
     rivals = selection.rivals()
-    if not rivals or spread is None or spread >= options.single_axis_threshold_deg:
+    if not rivals or not (one_axis or (spread is not None and spread < options.single_axis_threshold_deg)):
         return jackknife
     ours = _named_params(chosen)
     gaps: dict[str, float] = {}
@@ -251,7 +267,7 @@ def _lens_model_trade_off(selection, scene: MetricScene, options: EuclideanOptio
     figures["lens_model_trade_off"] = {"rivals": [r.model for r in rivals], "gaps_px": gaps,
                                        "rotation_axis_spread_deg": spread, "not_determined": undetermined}
     if gaps:
-        shown = ", ".join(f"{n} {ours[n]:.0f} ± {gap:.0f}" for n, gap in gaps.items())
+        shown = ", ".join(f"{n} by up to {gap:.0f}" for n, gap in gaps.items())
         what = [w for w, keys in (("the focal length", ("f", "fx", "fy")), ("the principal point", ("cx", "cy")))
                 if set(keys) & set(gaps)]
         warnings.append(
@@ -297,13 +313,11 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
              rng: np.random.Generator, warm: MetricScene | None = None) -> PassResult:
     """§7-§8 and §5 under one constraint set; ``candidates`` caches the scored planes across passes.
 
-    ``warm``: the metric scene of the pass before, when it escalated because
-    the principal point was free (see :func:`_pixel_model`).
+    ``warm``: the scene of the pass before when it found the principal point
+    free (:func:`_pixel_model`). Square pixels the options did not ask for:
+    an earlier pass found one rotation axis.
 
-    Raises
-    ------
-    EstimationError
-        No plane at infinity, or the calibration ends in a false minimum.
+    Raises EstimationError: no plane at infinity, or the calibration ends in a false minimum.
     """
     stages, warnings = {}, []
     main, width, height = prep.main, prep.width, prep.height
@@ -338,7 +352,8 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
         return escalate(escalation)
     K_full = model.K_full if model else full.scene.intrinsics.K
     camera_model, start, jackknife = _written_model(full, model, constraints, options, stages, warnings, db=prep.db,
-                                                    division=main.proj.distortion.model, rng=rng)
+                                                    division=main.proj.distortion.model, rng=rng,
+                                                    one_axis=square and not Constraints.of(options).square_pixels)
     std_full = model.std_full if model else full.intrinsics_std
     skew_std = std_full.get("skew", 0.0)
     if model and not model.square and abs(K_full[0, 1]) > options.skew_significance * max(skew_std, 1e-12):
