@@ -225,6 +225,17 @@ class TestBadInput:
         assert_one_line_error(r, "verified matches", "wrong (random) matches", "12 views")
         assert not (tmp_path / "o").exists()
 
+    def test_skew_of_the_camera_is_warned(self, tmp_path):
+        """The bundled sample's camera has skew -50 px (Hartley's Table 2): no COLMAP model holds it, the model
+        choice keeps two focal lengths, and the report says the skew is the camera's."""
+        db = Path(__file__).resolve().parents[1] / "sample_projects" / "hartley_table2" / "database.db"
+        r = _run("-q", "euclidean", "--database", str(db), "--output", str(tmp_path / "o"))
+        assert r.exit_code == 0, r.output
+        report = json.loads((tmp_path / "o" / "report.json").read_text())
+        assert report["camera_model"] in ("PINHOLE", "OPENCV")
+        assert abs(report["full_K"]["K"][0][1] + 50.0) < 5.0
+        assert any("significant skew" in w and report["camera_model"] in w for w in report["warnings"])
+
     def test_views_of_two_focal_lengths(self, tmp_path):
         """Half the views zoomed out (keypoints scaled by 0.7 about the principal point): the projective
         cameras fit, Euclidean ones with one shared K cannot; an error, not a camera."""

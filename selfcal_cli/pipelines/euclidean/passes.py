@@ -225,6 +225,21 @@ def _written_model(full: MetricBAResult, model: PixelModel | None, constraints: 
     return camera_model, scene, None
 
 
+def _skew_warning(model: PixelModel | None, K_full: np.ndarray, std_full: dict, camera_model: str,
+                  options: EuclideanOptions) -> list[str]:
+    """A warning when the 5-parameter K has a skew the data ask for, which no COLMAP model can hold."""
+    skew_std = std_full.get("skew", 0.0)
+    # The chi-square of tens of thousands of correlated residuals finds "skew" in
+    # any model error (entry-P10: -18.6 px, std 0.34); when the held-out views
+    # do not even ask for an aspect ratio, it is not called the camera's.
+    held_out_square = options.camera_model == "auto" and "f" in params_names(camera_model)
+    if not model or model.square or held_out_square or \
+            abs(K_full[0, 1]) <= options.skew_significance * max(skew_std, 1e-12):
+        return []
+    return [f"the camera has a significant skew ({K_full[0, 1]:.3g} px, std {skew_std:.2g}); COLMAP models cannot "
+            f"hold skew, so the {camera_model} model is fitted without it"]
+
+
 def _lens_model_trade_off(selection, scene: MetricScene, one_axis: bool, options: EuclideanOptions, figures: dict,
                           warnings: list) -> dict:
     """The chosen camera's jackknife std, widened where only the lens model pins f or the principal point.
@@ -355,12 +370,7 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
                                                     division=main.proj.distortion.model, rng=rng,
                                                     one_axis=square and not Constraints.of(options).square_pixels)
     std_full = model.std_full if model else full.intrinsics_std
-    skew_std = std_full.get("skew", 0.0)
-    if model and not model.square and abs(K_full[0, 1]) > options.skew_significance * max(skew_std, 1e-12):
-        warnings.append(
-            f"the camera has a significant skew ({K_full[0, 1]:.3g} px, std {skew_std:.2g}); COLMAP models cannot "
-            f"hold skew, so the {options.camera_model} model is fitted without it"
-        )
+    warnings += _skew_warning(model, K_full, std_full, camera_model, options)
 
     written = start
     if options.densify and start.observations.keypoint is not None:
