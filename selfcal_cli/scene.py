@@ -16,7 +16,7 @@ import numpy as np
 
 from .geometry.camera_models import Intrinsics
 
-__all__ = ["Intrinsics", "MetricScene", "Observations", "split_scene", "view_components"]
+__all__ = ["Intrinsics", "MetricScene", "Observations", "split_scene", "subscene", "view_components"]
 
 
 @dataclass(frozen=True)
@@ -92,18 +92,23 @@ def split_scene(scene: MetricScene) -> list[MetricScene]:
     obs = scene.observations
     out = []
     for group in range(int(label.max()) + 1):
-        views = np.flatnonzero(label == group)
         keep = label[obs.view] == group
-        points = np.unique(obs.point[keep])
-        vmap = -np.ones(len(scene.R), dtype=np.int64)
-        vmap[views] = np.arange(len(views))
-        pmap = -np.ones(len(scene.X), dtype=np.int64)
-        pmap[points] = np.arange(len(points))
-        sub = Observations(vmap[obs.view[keep]], pmap[obs.point[keep]], obs.x[keep],
-                           None if obs.keypoint is None else obs.keypoint[keep])
-        out.append(MetricScene(
-            scene.intrinsics, scene.R[views], scene.t[views], scene.X[points], sub,
-            np.asarray(scene.image_ids)[views], [scene.image_names[v] for v in views] if scene.image_names else [],
-            None if scene.colors is None else scene.colors[points],
-        ))
+        out.append(subscene(scene, np.flatnonzero(label == group), np.unique(obs.point[keep]), keep))
     return out
+
+
+def subscene(scene: MetricScene, views: np.ndarray, points: np.ndarray, keep: np.ndarray) -> MetricScene:
+    """The scene of the view indices ``views`` and point indices ``points``, in that order, with the observations
+    ``keep`` (bool mask) re-indexed into them; every kept observation must be of a kept view and point."""
+    obs = scene.observations
+    vmap = -np.ones(len(scene.R), dtype=np.int64)
+    vmap[views] = np.arange(len(views))
+    pmap = -np.ones(len(scene.X), dtype=np.int64)
+    pmap[points] = np.arange(len(points))
+    sub = Observations(vmap[obs.view[keep]], pmap[obs.point[keep]], obs.x[keep],
+                       None if obs.keypoint is None else obs.keypoint[keep])
+    return MetricScene(
+        scene.intrinsics, scene.R[views], scene.t[views], scene.X[points], sub,
+        np.asarray(scene.image_ids)[views], [scene.image_names[v] for v in views] if scene.image_names else [],
+        None if scene.colors is None else scene.colors[points],
+    )

@@ -33,7 +33,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..geometry.camera_models import intrinsics_from_K, params_names
-from ..scene import MetricScene, Observations
+from ..scene import MetricScene, Observations, subscene
 from .bundle import MetricBAOptions, MetricBAResult, metric_residuals, refine_poses, robust_noise_px, \
     run_metric_bundle_adjustment
 
@@ -153,14 +153,7 @@ def _subscene(scene: MetricScene, views: np.ndarray) -> tuple[MetricScene, np.nd
     count = np.bincount(obs.point[in_views], minlength=len(scene.X))
     points = np.flatnonzero(count >= 2)
     keep = in_views & (count[obs.point] >= 2)
-    vmap = -np.ones(len(scene.R), dtype=np.int64)
-    vmap[views] = np.arange(len(views))
-    pmap = -np.ones(len(scene.X), dtype=np.int64)
-    pmap[points] = np.arange(len(points))
-    sub = Observations(vmap[obs.view[keep]], pmap[obs.point[keep]], obs.x[keep],
-                       None if obs.keypoint is None else obs.keypoint[keep])
-    return MetricScene(scene.intrinsics, scene.R[views], scene.t[views], scene.X[points], sub,
-                       np.asarray(scene.image_ids)[views]), points
+    return subscene(scene, views, points, keep), points
 
 
 def _held_out_loss(trained: MetricScene, points: np.ndarray, full: MetricScene, views: np.ndarray,
