@@ -231,12 +231,15 @@ class TestCli:
             assert needle in result.output
 
     def test_sample_project_is_reproduced(self, tmp_path):
-        """The sphere layout keeps its draws: sample_projects/hartley_table2 comes out byte for byte."""
+        """The sphere layout keeps its draws: sample_projects/hartley_table2 comes out again, to the last
+        bits that differ between CPUs (another draw would change every value in its leading digits)."""
+        import json
         from pathlib import Path
 
         sample = Path(__file__).resolve().parents[1] / "sample_projects" / "hartley_table2" / "ground_truth.json"
         assert CliRunner().invoke(cli, ["simulate", "general", str(tmp_path / "t2"), "--seed", "7"]).exit_code == 0
-        assert (tmp_path / "t2" / "ground_truth.json").read_bytes() == sample.read_bytes()
+        _assert_same_json(json.loads((tmp_path / "t2" / "ground_truth.json").read_text()),
+                          json.loads(sample.read_text()))
 
 
 @pytest.mark.slow
@@ -250,3 +253,20 @@ def test_incremental_mapping_registers_a_path_scene(tmp_path):
     assert rec.num_reg_images() == 60
     assert rec.compute_mean_reprojection_error() < 1.0
     assert abs(rec.cameras[1].params[0] / 1000 - 1) < 0.01
+
+
+def _assert_same_json(a, b, path="") -> None:
+    """Equal structure and strings; numbers equal to 1e-12 relative (floating-point rounding of one CPU)."""
+    assert type(a) is type(b) or {type(a), type(b)} <= {int, float}, path
+    if isinstance(a, dict):
+        assert a.keys() == b.keys(), path
+        for k in a:
+            _assert_same_json(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, list):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            _assert_same_json(x, y, f"{path}[{i}]")
+    elif isinstance(a, (int, float)) and not isinstance(a, bool):
+        assert a == pytest.approx(b, rel=1e-12, abs=1e-12), path
+    else:
+        assert a == b, path

@@ -66,14 +66,17 @@ def mapped_summary_lines(report: dict) -> list[str]:
               default="auto", show_default=True,
               help="COLMAP camera model of the written model; auto: the one that predicts held-out views best "
                    "(cross-validation; square pixels and no distortion unless the views clearly ask for more).")
+@click.option("--num-threads", type=int, default=-1, show_default=True,
+              help="Cores for selfcal's independent fits (image pairs, candidate camera models) and COLMAP's "
+                   "mapping (-1: all cores).")
 @prior_options
 @scale_options
 @seed_option
 @overwrite_option
 @text_option
 @click.pass_context
-def euclidean(ctx, database, output, image_path, camera_model, prior, no_priors, calibration_views, mapper, seed,
-              overwrite, text):
+def euclidean(ctx, database, output, image_path, camera_model, num_threads, prior, no_priors, calibration_views, mapper,
+              seed, overwrite, text):
     """Self-calibrate a general 3-D scene from a COLMAP database (Hartley 1994).
 
     Projective reconstruction, cheiral inequalities, metric upgrade and a
@@ -86,8 +89,9 @@ def euclidean(ctx, database, output, image_path, camera_model, prior, no_priors,
     from ..pipelines.euclidean import EuclideanOptions
     from ..pipelines.mapped_euclidean import run_euclidean_database
 
-    options = EuclideanOptions(camera_model=camera_model, priors=priors_from_cli(prior, no_priors))
-    scale = scale_from_cli(calibration_views, mapper, colmap_log=verbosity_from_context(ctx) >= 1)
+    options = EuclideanOptions(camera_model=camera_model, priors=priors_from_cli(prior, no_priors), workers=num_threads)
+    scale = scale_from_cli(calibration_views, mapper, num_threads=num_threads,
+                           colmap_log=verbosity_from_context(ctx) >= 1)
     progress = StageProgress(progress_enabled(ctx))
     try:
         outcome = run_euclidean_database(database, output, options, scale, rng=np.random.default_rng(seed), seed=seed,

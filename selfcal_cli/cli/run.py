@@ -29,7 +29,8 @@ def run_options(f):
         click.option("--scene", type=click.Choice(["auto", "planar", "general"]), default="auto", show_default=True,
                      help="Scene type; auto decides from the image pairs (homography against fundamental matrix)."),
         click.option("--num-threads", type=int, default=-1, show_default=True,
-                     help="Threads of feature extraction and matching (-1: all cores)."),
+                     help="Cores for feature extraction, matching and mapping, and for selfcal's independent "
+                          "fits (image pairs, candidate camera models) (-1: all cores)."),
         click.option("--no-preview", is_flag=True, help="Do not render preview.png."),
     ]
     for decorator in reversed(decorators):

@@ -29,7 +29,7 @@ from ..geometry.camera import rms_reprojection_error_px
 from ..geometry.camera_models import params_names, project_normalized_jacobians
 from ..geometry.rotation import rotation_from_axis_angle
 from ..optim.schur import BundleProblem, Linearization, SchurOptions, gauss_newton_step, solve_bundle
-from ..scene import Intrinsics, MetricScene, view_components
+from ..scene import Intrinsics, MetricScene, Observations, view_components
 from .priors import CalibrationPriors, prior_residuals
 
 __all__ = [
@@ -95,13 +95,6 @@ def metric_residuals(intr: Intrinsics, R: np.ndarray, t: np.ndarray, X: np.ndarr
     return x - obs.x
 
 
-def _skew_rows(X: np.ndarray) -> np.ndarray:
-    S = np.zeros((len(X), 3, 3))
-    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -X[:, 2], X[:, 1], -X[:, 0]
-    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = X[:, 2], -X[:, 1], X[:, 0]
-    return S
-
-
 def robust_noise_px(residuals_px: np.ndarray) -> float:
     """Per-coordinate noise σ from residuals (M,2), robustly: median error norm / √(2 ln 2) (Rayleigh)."""
     err = np.linalg.norm(residuals_px, axis=1)
@@ -140,8 +133,10 @@ def _problem(scene: MetricScene, fixed_frame, fixed_shared, prior=None) -> Bundl
         dn[:, 0, 0] = dn[:, 1, 1] = 1.0 / z
         dn[:, :, 2] = -Xc[:, :2] / z[:, None] ** 2
         G = Jx @ dn  # (M,2,3) ∂pixel/∂x_cam
-        J_rot = -G @ (Rm @ _skew_rows(Xp))  # R Δ(ω) X ≈ R (X + ω × X)
-        return Linearization(x - obs.x, np.concatenate([J_rot, G], axis=2), Jp, G @ Rm)
+        J_point = G @ Rm
+        # R Δ(ω) X ≈ R (X + ω × X): ∂/∂ω = −G R [X]ₓ, whose rows aᵀ[X]ₓ are (a × X)ᵀ for a the rows of G R
+        J_rot = -np.cross(J_point, Xp[:, None, :])
+        return Linearization(x - obs.x, np.concatenate([J_rot, G], axis=2), Jp, J_point)
 
     def retract(state, d_frame, d_shared, d_point):
         params, R, t, X = state
@@ -150,6 +145,13 @@ def _problem(scene: MetricScene, fixed_frame, fixed_shared, prior=None) -> Bundl
     V, N = len(scene.R), len(scene.X)
     return BundleProblem(view, point, V, N, 6, len(params_names(model)), 3, residuals, linearize, retract,
                          fixed_frame=fixed_frame, fixed_shared=fixed_shared, shared_prior=prior)
+
+
+def _sorted_by_view(scene: MetricScene) -> MetricScene:
+    """The scene with its observations sorted by view: the engine's per-view sums are then slices, not gathers."""
+    obs = scene.observations
+    order = np.argsort(obs.view, kind="stable")
+    return dataclasses.replace(scene, observations=Observations(obs.view[order], obs.point[order], obs.x[order]))
 
 
 def _gauge_mask(scene: MetricScene, options: MetricBAOptions) -> np.ndarray:
@@ -220,7 +222,8 @@ def run_metric_bundle_adjustment(
     noise = robust_noise_px(r0)
     prior = _shared_prior(scene, options.priors, noise)
     gauge = _gauge_mask(scene, options)
-    res = solve_bundle(_problem(scene, gauge, fixed_shared, prior), state0, sopt, callback=callback)
+    by_view = _sorted_by_view(scene)  # the residuals returned below keep the scene's own order
+    res = solve_bundle(_problem(by_view, gauge, fixed_shared, prior), state0, sopt, callback=callback)
     if prior is not None:
         # σ̂ came from the start, whose residuals can be twice the converged ones (Δ2 after §7):
         # weigh the prior with the noise of the solution, warm-started from it.
@@ -229,7 +232,7 @@ def run_metric_bundle_adjustment(
         if abs(refit / max(noise, 1e-12) - 1.0) > 0.2:
             noise = refit
             prior = _shared_prior(scene, options.priors, noise)
-            again = solve_bundle(_problem(scene, gauge, fixed_shared, prior), res.state, sopt, callback=callback)
+            again = solve_bundle(_problem(by_view, gauge, fixed_shared, prior), res.state, sopt, callback=callback)
             res = dataclasses.replace(again, iterations=res.iterations + again.iterations,
                                       seconds=res.seconds + again.seconds, initial_cost=res.initial_cost)
     params, R1, t1, X1 = res.state

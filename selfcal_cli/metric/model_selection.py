@@ -33,6 +33,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..geometry.camera_models import intrinsics_from_K, params_names
+from ..parallel import parallel_map
 from ..scene import MetricScene, Observations, subscene
 from .bundle import MetricBAOptions, MetricBAResult, metric_residuals, refine_poses, robust_noise_px, \
     run_metric_bundle_adjustment
@@ -190,55 +191,88 @@ def _point_subset(scene: MetricScene, max_points: int, rng: np.random.Generator)
     return replace(scene, X=scene.X[points], observations=sub)
 
 
-def fold_fits(scene: MetricScene, folds: list[np.ndarray], ba_options: MetricBAOptions, *, loss_scale: float,
-              pose_iterations: int = 8, function_tolerance: float = TRAINING_TOLERANCE) -> tuple[np.ndarray, np.ndarray]:
-    """The scene's camera fitted without each fold (warm-started): held-out loss per view (V,) and params (G,k)."""
-    V = len(scene.R)
-    per_view = np.full(V, np.nan)
+def _fold_fit(task: tuple) -> tuple[np.ndarray, np.ndarray, float]:
+    """One fold: the camera fitted without ``fold``, its held-out loss per fold view and its params (a task
+    of :func:`fold_fits`, module level so that it runs in a worker process too)."""
+    scene, fold, options, loss_scale, pose_iterations = task
+    t0 = time.perf_counter()
+    train = np.setdiff1d(np.arange(len(scene.R)), fold)
+    sub, points = _subscene(scene, train)
+    if len(points) < 10:
+        return np.full(len(fold), np.nan), np.full(len(scene.intrinsics.params), np.nan), time.perf_counter() - t0
+    trained = run_metric_bundle_adjustment(sub, options).scene
+    loss = _held_out_loss(trained, points, scene, fold, loss_scale, pose_iterations)
+    return loss, trained.intrinsics.params, time.perf_counter() - t0
+
+
+def _training_options(ba_options: MetricBAOptions, function_tolerance: float) -> MetricBAOptions:
+    return replace(ba_options, compute_covariance=False, initial_lambda=WARM_START_LAMBDA,
+                   function_tolerance=max(ba_options.function_tolerance, function_tolerance))
+
+
+def _fold_tasks(scene: MetricScene, folds: list[np.ndarray], ba_options: MetricBAOptions, loss_scale: float,
+                pose_iterations: int, function_tolerance: float) -> list[tuple]:
+    options = _training_options(ba_options, function_tolerance)
+    return [(scene, fold, options, loss_scale, pose_iterations) for fold in folds]
+
+
+def _gather_folds(scene: MetricScene, folds: list[np.ndarray], results: list[tuple]) -> tuple[np.ndarray, np.ndarray, float]:
+    """Held-out loss per view (V,), params (G,k) and the seconds the fold fits took in all."""
+    per_view = np.full(len(scene.R), np.nan)
     params = np.full((len(folds), len(scene.intrinsics.params)), np.nan)
-    options = replace(ba_options, compute_covariance=False, initial_lambda=WARM_START_LAMBDA,
-                      function_tolerance=max(ba_options.function_tolerance, function_tolerance))
-    for g, fold in enumerate(folds):
-        train = np.setdiff1d(np.arange(V), fold)
-        sub, points = _subscene(scene, train)
-        if len(points) < 10:
-            continue
-        trained = run_metric_bundle_adjustment(sub, options).scene
-        params[g] = trained.intrinsics.params
-        per_view[fold] = _held_out_loss(trained, points, scene, fold, loss_scale, pose_iterations)
+    for g, (fold, (loss, p, _)) in enumerate(zip(folds, results)):
+        per_view[fold], params[g] = loss, p
+    return per_view, params, float(sum(r[2] for r in results))
+
+
+def fold_fits(scene: MetricScene, folds: list[np.ndarray], ba_options: MetricBAOptions, *, loss_scale: float,
+              pose_iterations: int = 8, function_tolerance: float = TRAINING_TOLERANCE,
+              workers: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """The scene's camera fitted without each fold (warm-started): held-out loss per view (V,) and params (G,k)."""
+    tasks = _fold_tasks(scene, folds, ba_options, loss_scale, pose_iterations, function_tolerance)
+    per_view, params, _ = _gather_folds(scene, folds, parallel_map(_fold_fit, tasks, workers=workers))
     return per_view, params
+
+
+def _candidate_fit(task: tuple) -> tuple[MetricBAResult, float]:
+    """A candidate's all-view fit from the scene's K (a task of :func:`cross_validate_models`)."""
+    start, options = task
+    t0 = time.perf_counter()
+    return run_metric_bundle_adjustment(start, options), time.perf_counter() - t0
 
 
 def cross_validate_models(scene: MetricScene, models: list[str], ba_options: MetricBAOptions, *,
                           rng: np.random.Generator, num_folds: int = 5, max_points: int = 3000,
                           fit_iterations: int = 50, training_iterations: int = 10, pose_iterations: int = 8,
                           loss_scale_sigmas: float = 3.0, margin_se: float = 2.0,
-                          min_relative_gain: float = 0.01, starts: dict | None = None) -> ModelSelection:
+                          min_relative_gain: float = 0.01, starts: dict | None = None,
+                          workers: int = 1) -> ModelSelection:
     """Fit every candidate (simplest first) to all views, cross-validate it over views, pick one (module docstring).
 
     ``scene`` is the metric reconstruction to start from (its K); candidates
     start at that K with zero distortion, or at ``starts[model]`` (an
     Intrinsics, e.g. a lens distortion estimated earlier). The Cauchy scale is
     ``loss_scale_sigmas`` times the per-point noise of the first candidate's fit.
+    The candidates' fits, then all their fold fits, run on up to ``workers``
+    processes (:func:`selfcal_cli.parallel.parallel_map`); the selection is the same for any number.
     """
     scene = _point_subset(scene, max_points, rng)
     V = len(scene.R)
     folds = view_folds(V, min(num_folds, V), rng)
     width, height = scene.intrinsics.width, scene.intrinsics.height
-    scores, scale = [], None
-    for model in models:
-        t0 = time.perf_counter()
-        intr = (starts or {}).get(model) or intrinsics_from_K(scene.intrinsics.K, model, width, height)
-        start = replace(scene, intrinsics=intr)
-        fit = run_metric_bundle_adjustment(start, replace(ba_options, max_iterations=fit_iterations,
-                                                          initial_lambda=WARM_START_LAMBDA,
-                                                          function_tolerance=max(ba_options.function_tolerance,
-                                                                                 TRAINING_TOLERANCE)))
-        if scale is None:
-            scale = loss_scale_sigmas * np.sqrt(2.0) * robust_noise_px(fit.residuals_px)
-        per_view, fold_params = fold_fits(fit.scene, folds, replace(ba_options, max_iterations=training_iterations),
-                                          loss_scale=scale, pose_iterations=pose_iterations)
-        scores.append(ModelScore(model, fit, per_view, time.perf_counter() - t0, fold_params,
+    fit_options = replace(ba_options, max_iterations=fit_iterations, initial_lambda=WARM_START_LAMBDA,
+                          function_tolerance=max(ba_options.function_tolerance, TRAINING_TOLERANCE))
+    starts = [replace(scene, intrinsics=(starts or {}).get(m) or intrinsics_from_K(scene.intrinsics.K, m, width, height))
+              for m in models]
+    fits = parallel_map(_candidate_fit, [(start, fit_options) for start in starts], workers=workers)
+    scale = loss_scale_sigmas * np.sqrt(2.0) * robust_noise_px(fits[0][0].residuals_px)
+    training = replace(ba_options, max_iterations=training_iterations)
+    tasks = [_fold_tasks(fit.scene, folds, training, scale, pose_iterations, TRAINING_TOLERANCE) for fit, _ in fits]
+    results = parallel_map(_fold_fit, [t for per_model in tasks for t in per_model], workers=workers)
+    scores = []
+    for k, (model, (fit, fit_seconds)) in enumerate(zip(models, fits)):
+        per_view, fold_params, fold_seconds = _gather_folds(fit.scene, folds, results[k * len(folds):(k + 1) * len(folds)])
+        scores.append(ModelScore(model, fit, per_view, fit_seconds + fold_seconds, fold_params,
                                  np.array([len(f) for f in folds])))
     losses = np.array([s.loss for s in scores])
     best = int(np.nanargmin(losses))
@@ -257,11 +291,12 @@ def cross_validate_models(scene: MetricScene, models: list[str], ba_options: Met
 
 
 def jackknife_of(scene: MetricScene, ba_options: MetricBAOptions, *, rng: np.random.Generator, num_folds: int = 5,
-                 max_points: int = 3000, training_iterations: int = 10) -> dict[str, float]:
+                 max_points: int = 3000, training_iterations: int = 10, workers: int = 1) -> dict[str, float]:
     """The delete-d jackknife std of ``scene``'s camera over folds of views (as :meth:`ModelScore.jackknife_std`)."""
     sub = _point_subset(scene, max_points, rng)
     folds = view_folds(len(sub.R), min(num_folds, len(sub.R)), rng)
     scale = 3.0 * np.sqrt(2.0) * robust_noise_px(metric_residuals(sub.intrinsics, sub.R, sub.t, sub.X, sub.observations))
-    _, params = fold_fits(sub, folds, replace(ba_options, max_iterations=training_iterations), loss_scale=scale)
+    _, params = fold_fits(sub, folds, replace(ba_options, max_iterations=training_iterations), loss_scale=scale,
+                          workers=workers)
     score = ModelScore(sub.intrinsics.model, None, np.zeros(0), 0.0, params, np.array([len(f) for f in folds]))
     return score.jackknife_std()

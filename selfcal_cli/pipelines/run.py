@@ -91,8 +91,8 @@ def _calibrate(scene_type: str, database_path: Path, contents: DatabaseContents,
     from .euclidean import EuclideanOptions, run_euclidean
 
     model = options.camera_model  # "auto": Hartley's pipeline cross-validates the COLMAP models
-    outcome = run_euclidean(database_path, EuclideanOptions(camera_model=model, priors=options.priors), rng=rng,
-                            progress=progress)
+    euclidean = EuclideanOptions(camera_model=model, priors=options.priors, workers=options.features.num_threads)
+    outcome = run_euclidean(database_path, euclidean, rng=rng, progress=progress)
     return outcome.scene, outcome.report
 
 
@@ -244,7 +244,8 @@ def run_project(image_dir: str | Path, project_dir: str | Path, options: RunOpti
         database_path = tmp / "database.db"
         features, contents, group = _features(image_dir, database_path, options, rng=rng, progress=progress)
         warnings = list(features.warnings) + group.warnings
-        decision = run_scene_type(contents, options.scene, rng=rng, image_ids=list(group.image_ids))
+        decision = run_scene_type(contents, options.scene, rng=rng, image_ids=list(group.image_ids),
+                                  workers=options.features.num_threads)
         logger.info("scene type: %s (%s)", decision.scene, decision.reason)
         if decision.scene == "rotation":
             raise DegenerateConfigurationError(f"pure rotation: {decision.reason}")

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..io.database import DatabaseContents
-from ..projective.two_view import PLANAR_MARGIN, pair_geometry
+from ..projective.two_view import PLANAR_MARGIN, pair_geometries
 
 SCENE_TYPES = ("planar", "general")
 COLMAP_PLANAR_CONFIGS = ("PLANAR", "PANORAMIC", "PLANAR_OR_PANORAMIC")
@@ -98,28 +98,31 @@ class SceneTypeDecision:
         }
 
 
-def pair_evidence(x1: np.ndarray, x2: np.ndarray, names: tuple[str, str], colmap_config: str,
-                  options: SceneTypeOptions, *, rng: np.random.Generator) -> PairEvidence | None:
-    """F and H by RANSAC on one pair's matches (pixels, (N,2)), their GRIC and the pair's kind
-    (:func:`selfcal_cli.projective.two_view.pair_geometry`, the test the projective stage applies too).
+def pair_evidence(pairs: list[tuple[np.ndarray, np.ndarray]], names: list[tuple[str, str]], colmap_configs: list[str],
+                  options: SceneTypeOptions, *, rng: np.random.Generator, workers: int = 1) -> list[PairEvidence | None]:
+    """F and H by RANSAC on each pair's matches (pixels, (N,2) each), their GRIC and the pair's kind
+    (:func:`selfcal_cli.projective.two_view.pair_geometry`, the test the projective stage applies too), on up to
+    ``workers`` processes.
 
-    None when F or H cannot be fitted (too few points).
+    None for a pair whose F or H cannot be fitted (too few points).
     """
-    g = pair_geometry(x1, x2, max_error_px=options.max_error_px, seed=int(rng.integers(0, 2**31 - 1)),
-                      max_points=options.max_points_per_pair, min_sigma_px=options.min_sigma_px,
-                      lambda3=options.gric_lambda3, rotation_tolerance=options.rotation_tolerance,
-                      degenerate_margin_per_point=options.degenerate_margin_per_point,
-                      planar_margin=options.planar_margin)
-    if g is None:
-        return None
-    return PairEvidence(image1=names[0], image2=names[1], num_matches=len(x1), colmap_config=colmap_config,
-                        H_F_inlier_ratio=g.H_F_inlier_ratio, sigma_px=g.sigma_px, gric_F=g.gric_F, gric_H=g.gric_H,
-                        H_rotation_like=g.rotation_like, kind=g.kind)
+    seeds = [int(rng.integers(0, 2**31 - 1)) for _ in pairs]
+    geometries = pair_geometries(pairs, seeds, workers=workers, max_error_px=options.max_error_px,
+                                 max_points=options.max_points_per_pair, min_sigma_px=options.min_sigma_px,
+                                 lambda3=options.gric_lambda3, rotation_tolerance=options.rotation_tolerance,
+                                 degenerate_margin_per_point=options.degenerate_margin_per_point,
+                                 planar_margin=options.planar_margin)
+    return [None if g is None else
+            PairEvidence(image1=n[0], image2=n[1], num_matches=len(x1), colmap_config=config,
+                         H_F_inlier_ratio=g.H_F_inlier_ratio, sigma_px=g.sigma_px, gric_F=g.gric_F, gric_H=g.gric_H,
+                         H_rotation_like=g.rotation_like, kind=g.kind)
+            for g, n, config, (x1, _) in zip(geometries, names, colmap_configs, pairs)]
 
 
 def run_scene_type(contents: DatabaseContents, options: SceneTypeOptions = SceneTypeOptions(), *,
-                   rng: np.random.Generator, image_ids: list[int] | None = None) -> SceneTypeDecision:
-    """Decide planar against general from the best-matched pairs among ``image_ids`` (default: all).
+                   rng: np.random.Generator, image_ids: list[int] | None = None, workers: int = 1) -> SceneTypeDecision:
+    """Decide planar against general from the best-matched pairs among ``image_ids`` (default: all),
+    fitting the pairs on up to ``workers`` processes.
 
     Raises
     ------
@@ -133,13 +136,12 @@ def run_scene_type(contents: DatabaseContents, options: SceneTypeOptions = Scene
     geometries = [g for g in contents.two_view_geometries if g.image_id1 in keep and g.image_id2 in keep
                   and len(g.matches) >= options.min_matches]
     geometries.sort(key=lambda g: -len(g.matches))
-    pairs = []
-    for g in geometries[:options.max_pairs]:
-        kp1, kp2 = contents.keypoints[g.image_id1], contents.keypoints[g.image_id2]
-        names = (contents.images[g.image_id1].name, contents.images[g.image_id2].name)
-        ev = pair_evidence(kp1[g.matches[:, 0]], kp2[g.matches[:, 1]], names, g.config, options, rng=rng)
-        if ev is not None:
-            pairs.append(ev)
+    examined = geometries[:options.max_pairs]
+    matches = [(contents.keypoints[g.image_id1][g.matches[:, 0]], contents.keypoints[g.image_id2][g.matches[:, 1]])
+               for g in examined]
+    names = [(contents.images[g.image_id1].name, contents.images[g.image_id2].name) for g in examined]
+    evidence = pair_evidence(matches, names, [g.config for g in examined], options, rng=rng, workers=workers)
+    pairs = [ev for ev in evidence if ev is not None]
     counts = {kind: sum(p.kind == kind for p in pairs) for kind in ("planar", "general", "no_parallax")}
     parallax = counts["planar"] + counts["general"]
     share = counts["planar"] / parallax if parallax else float("nan")

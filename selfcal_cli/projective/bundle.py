@@ -114,14 +114,18 @@ def gauge_fixing_basis(P_g: np.ndarray) -> np.ndarray:
 
 
 def _problem(obs: Observations, V: int, N: int, fixed_views, gauge_view: int | None = None) -> BundleProblem:
+    """The bundle problem of observations sorted by view (each view's rows are one slice)."""
     view, point = np.asarray(obs.view), np.asarray(obs.point)
+    if np.any(np.diff(view) < 0):
+        raise ValueError("the observations must be sorted by view")
 
     def camera_basis(v: int, p: np.ndarray) -> np.ndarray:
         return gauge_fixing_basis(p) if v == gauge_view else orthonormal_complement(p)
-    order = np.argsort(view, kind="stable")
-    by_view = np.split(order, np.searchsorted(view[order], np.arange(1, V)))
+    bounds = np.searchsorted(view, np.arange(V + 1))
+    by_view = [slice(bounds[v], bounds[v + 1]) for v in range(V)]
     fixed = set(fixed_views)
     moving = [v for v in range(V) if v not in fixed]
+    moving_set = set(moving)
 
     def residuals(state):
         P, X = state
@@ -130,18 +134,22 @@ def _problem(obs: Observations, V: int, N: int, fixed_views, gauge_view: int | N
     def linearize(state):
         P, X = state
         Pm = P.reshape(-1, 3, 4)
+        M = len(view)
         Xp = X[point]
-        x_h = np.einsum("mij,mj->mi", Pm[view], Xp)
+        x_h, DP = np.empty((M, 3)), np.empty((M, 2, 4))
+        for v, rows in enumerate(by_view):  # GEMMs per view (its rows are one slice)
+            x_h[rows] = Xp[rows] @ Pm[v].T
         w = x_h[:, 2]
-        D = np.zeros((len(w), 2, 3))  # ∂(u/w, v/w)/∂(u, v, w)
+        D = np.zeros((M, 2, 3))  # ∂(u/w, v/w)/∂(u, v, w)
         D[:, 0, 0] = D[:, 1, 1] = 1.0 / w
         D[:, :, 2] = -x_h[:, :2] / w[:, None] ** 2
-        J_P = (D[:, :, :, None] * Xp[:, None, None, :]).reshape(-1, 2, 12)  # ∂/∂vec(P), row-major
-        B_X = sphere_tangent_bases(X)  # (N,4,3)
-        J_frame = np.zeros((len(w), 2, 11))
-        for v in moving:  # one GEMM per view with its basis (12,11); fixed views' columns stay zero
-            J_frame[by_view[v]] = J_P[by_view[v]] @ camera_basis(v, P[v])
-        J_point = (D @ Pm[view]) @ B_X[point]
+        J_frame = np.zeros((M, 2, 11))
+        for v, rows in enumerate(by_view):
+            DP[rows] = D[rows] @ Pm[v]
+            if v in moving_set:  # ∂/∂vec(P) (row-major) times the view's basis (12,11); fixed views stay zero
+                J_P = (D[rows, :, :, None] * Xp[rows, None, None, :]).reshape(-1, 12)
+                J_frame[rows] = (J_P @ camera_basis(v, P[v])).reshape(-1, 2, 11)
+        J_point = DP @ sphere_tangent_bases(X)[point]
         return Linearization(x_h[:, :2] / w[:, None] - obs.x, J_frame, None, J_point)
 
     def retract(state, d_frame, d_shared, d_point):
@@ -214,7 +222,10 @@ def run_projective_bundle_adjustment(
         loss=options.loss,
         loss_scale=options.loss_scale_px / s,
     )
-    res = solve_bundle(_problem(obs, V, N, fixed_views, gauge_view), state0, sopt, callback=callback)
+    # By view: each view's Jacobian rows and normal-equation sums are then slices, not gathers.
+    order = np.argsort(obs.view, kind="stable")
+    by_view = Observations(obs.view[order], obs.point[order], obs.x[order])
+    res = solve_bundle(_problem(by_view, V, N, fixed_views, gauge_view), state0, sopt, callback=callback)
     P_out = res.state[0].reshape(V, 3, 4) * p_norm[:, None, None]
     P_out[list(fixed_views)] = P[list(fixed_views)]
     X_out = res.state[1] * x_norm[:, None]

@@ -24,7 +24,7 @@ from scipy.sparse.csgraph import connected_components
 
 from ..errors import DegenerateConfigurationError, NotEnoughViewsError
 from ..scene import Observations
-from .two_view import PairGeometry, pair_geometry, quasi_euclidean_pair
+from .two_view import PairGeometry, pair_geometries, quasi_euclidean_pair
 
 __all__ = ["InitialPair", "covisibility", "tested_pairs", "check_degenerate", "choose_initial_pair"]
 
@@ -63,8 +63,9 @@ def _common(obs: Observations, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
     return obs.x[ia[ka]], obs.x[ib[kb]]
 
 
-def tested_pairs(obs: Observations, C: np.ndarray, options, rng) -> list[tuple]:
-    """F and H of the best-matched pairs inside the largest group of well-matched views."""
+def tested_pairs(obs: Observations, C: np.ndarray, options, rng, *, workers: int = 1) -> list[tuple]:
+    """F and H of the best-matched pairs inside the largest group of well-matched views (the pairs' fits
+    on up to ``workers`` processes)."""
     V = len(C)
     strong = C >= 2 * options.min_resection_points
     _, label = connected_components(csr_matrix(strong), directed=False)
@@ -73,16 +74,13 @@ def tested_pairs(obs: Observations, C: np.ndarray, options, rng) -> list[tuple]:
     inside = np.outer(label == main, label == main)
     iu = np.triu_indices(V, 1)
     counts = np.where(inside, C, 0)[iu]
-    tested = []
-    for k in np.argsort(-counts, kind="stable")[: options.num_pairs_tested]:
-        if counts[k] < 2 * options.min_resection_points:
-            break
-        a, b = int(iu[0][k]), int(iu[1][k])
-        x1, x2 = _common(obs, a, b)
-        geometry = pair_geometry(x1, x2, max_error_px=options.max_reprojection_error_px,
-                                 seed=int(rng.integers(0, 2**31 - 1)))
-        if geometry is not None:
-            tested.append((a, b, geometry, x1, x2))
+    best = [k for k in np.argsort(-counts, kind="stable")[: options.num_pairs_tested]
+            if counts[k] >= 2 * options.min_resection_points]
+    views = [(int(iu[0][k]), int(iu[1][k])) for k in best]
+    matches = [_common(obs, a, b) for a, b in views]
+    seeds = [int(rng.integers(0, 2**31 - 1)) for _ in views]
+    geometries = pair_geometries(matches, seeds, workers=workers, max_error_px=options.max_reprojection_error_px)
+    tested = [(a, b, g, x1, x2) for (a, b), g, (x1, x2) in zip(views, geometries, matches) if g is not None]
     if not tested:
         raise NotEnoughViewsError(
             "no pair of images shares enough matched points to start a reconstruction; "

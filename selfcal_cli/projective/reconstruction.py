@@ -68,6 +68,12 @@ class ProjectiveOptions:
     registration: RegistrationOptions = field(default_factory=RegistrationOptions)
     max_points_per_image: int | None = 2500  # grid cap on the tracks used (None: all)
     local_ba_views: int = 6  # a new view and its best-connected registered neighbours
+    # The final refinement's global BAs, at most, stopping early when a round of rejection, completion and
+    # triangulation changes less than this share of the observations (COLMAP's 0.0005). On real tracks a
+    # round keeps changing ~1 % (observations near the threshold go in and out), and a third BA moved
+    # nothing the metric stages, which adjust every point again, would keep.
+    max_final_refinements: int = 2
+    final_refinement_change: float = 0.0005
     local_ba_iterations: int = 25
     ba_growth: float = 1.3  # global BA when the model grew by this factor
     intermediate_ba_iterations: int = 50
@@ -329,6 +335,7 @@ def run_projective_reconstruction(
     *,
     rng: np.random.Generator,
     progress: Callable[[int, int], None] | None = None,
+    workers: int = 1,
 ) -> ProjectiveResult:
     """Hartley §10 step 1: register views one by one in a projective frame.
 
@@ -336,6 +343,7 @@ def run_projective_reconstruction(
     ----------
     obs : observations of the tracks, pixels (COLMAP convention).
     progress : called as ``progress(num_registered, num_views)``.
+    workers : processes for the tested pairs' F and H (:mod:`selfcal_cli.parallel`).
 
     Raises
     ------
@@ -346,11 +354,11 @@ def run_projective_reconstruction(
     """
     start = time.perf_counter()
     C = covisibility(obs, num_views, num_tracks)
-    tested = tested_pairs(obs, C, options, rng)
+    tested = tested_pairs(obs, C, options, rng, workers=workers)
     distortion = _distortion(tested, width, height, options)
     if distortion.model.lam != 0.0:  # the pinhole stages see undistorted points; the pairs are fitted again
         obs = Observations(obs.view, obs.point, distortion.model.undistort(obs.x), obs.keypoint)
-        tested = tested_pairs(obs, C, options, rng)
+        tested = tested_pairs(obs, C, options, rng, workers=workers)
     check_degenerate(tested, options)
     focal = _focal(tested, width, height, options)
     T = image_normalization(width, height, focal.focal)
@@ -407,13 +415,16 @@ def run_projective_reconstruction(
         if progress:
             progress(int(state.registered.sum()), num_views)
 
-    # Final refinement: BA, take back what the model now explains, re-triangulate, BA again.
-    for _ in range(2):
+    # Final refinement, as COLMAP's global refinement: BA, reject, take back what the model now explains,
+    # re-triangulate; again while that changes more than a small share of the observations.
+    for k in range(options.max_final_refinements):
         before = counters.rejected
         _bundle(state, options, scale, counters, final=True)
-        if _complete_tracks(state) + _triangulate_new(state, max_err_n) == 0 and counters.rejected == before:
+        if k == options.max_final_refinements - 1:
             break
-    _bundle(state, options, scale, counters, final=True)
+        changed = counters.rejected - before + _complete_tracks(state) + _triangulate_new(state, max_err_n)
+        if changed <= options.final_refinement_change * state.usable().sum():
+            break
 
     reasons = {}
     for v in np.flatnonzero(~state.registered):

@@ -14,6 +14,7 @@ import pycolmap
 from ..geometry.homogeneous import null_space_vector, orthonormal_complement, skew_matrix, to_homogeneous
 from ..geometry.sampson import sampson_distance_sq_F, sampson_distance_sq_H, sampson_residuals_H
 from ..optim.lm import DampingOptions, damped_iteration
+from ..parallel import parallel_map
 
 
 def ransac_options(max_error_px: float, seed: int, *, confidence: float | None = None,
@@ -163,6 +164,19 @@ def pair_geometry(x1: np.ndarray, x2: np.ndarray, *, max_error_px: float, seed: 
     return PairGeometry(F, H, f_inl, sample, sigma, gF, gH, ratio, rotation, kind)
 
 
+def _pair_geometry_task(task: tuple) -> PairGeometry | None:
+    x1, x2, kwargs = task
+    return pair_geometry(x1, x2, **kwargs)
+
+
+def pair_geometries(matches: list[tuple[np.ndarray, np.ndarray]], seeds: list[int], *, workers: int = 1,
+                    **kwargs) -> list[PairGeometry | None]:
+    """:func:`pair_geometry` of every pair ``(x1, x2)`` with its RANSAC seed, on up to ``workers`` processes
+    (:func:`selfcal_cli.parallel.parallel_map`: the same list for any number)."""
+    tasks = [(x1, x2, {**kwargs, "seed": int(seed)}) for (x1, x2), seed in zip(matches, seeds, strict=True)]
+    return parallel_map(_pair_geometry_task, tasks, workers=workers)
+
+
 def nearest_essential(E: np.ndarray) -> np.ndarray:
     """The closest essential matrix (two equal singular values, one zero) in Frobenius norm, unit norm."""
     U, S, Vt = np.linalg.svd(E)
@@ -229,18 +243,23 @@ def quasi_euclidean_pair(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> tuple
 
 
 def refine_homography_sampson(H: np.ndarray, x1: np.ndarray, x2: np.ndarray, *, max_iterations: int = 30,
-                              step_tolerance: float = 1e-12, fd_step: float = 1e-6) -> np.ndarray:
+                              step_tolerance: float = 1e-12, function_tolerance: float = 1e-9,
+                              initial_lambda: float = 1e-6, fd_step: float = 1e-6) -> np.ndarray:
     """Minimise the Sampson error of H (3,3) over correspondences x1, x2 (N,2).
 
     Levenberg-Marquardt (the shared damped loop
     :func:`selfcal_cli.optim.lm.damped_iteration`) on the unit sphere of h
     (8 tangent directions from a Householder basis), Jacobian by central
-    differences evaluated as one batch. Returns H with unit Frobenius norm.
+    differences evaluated as one batch. It starts at a RANSAC estimate, so
+    near-Gauss-Newton steps (``initial_lambda``) are safe from the first
+    iteration, and it stops once a step lowers the cost by less than
+    ``function_tolerance`` of itself: GRIC compares costs of hundreds, to
+    well under one unit. Returns H with unit Frobenius norm.
     """
     h = np.asarray(H, float).ravel()
     h = h / np.linalg.norm(h)
     r = sampson_residuals_H(h, x1, x2)
-    cost, lam = float(r @ r), 1e-3
+    cost, lam = float(r @ r), float(initial_lambda)
     # A trial is still made at the first λ above 1e10, the last one tried.
     damping = DampingOptions(lambda_factor=10.0, max_lambda=1e11)
     for _ in range(max_iterations):
@@ -261,7 +280,8 @@ def refine_homography_sampson(H: np.ndarray, x1: np.ndarray, x2: np.ndarray, *, 
         trial = damped_iteration(try_step, cost, lam, damping, accept_equal=True)
         if trial.termination is not None:
             break
+        decrease = cost - trial.cost
         (h, r), cost, lam = trial.payload, trial.cost, max(trial.lam / 10.0, 1e-12)
-        if trial.step < step_tolerance:
+        if trial.step < step_tolerance or decrease <= function_tolerance * (cost + decrease):
             break
     return h.reshape(3, 3)

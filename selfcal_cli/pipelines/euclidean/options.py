@@ -68,6 +68,9 @@ class EuclideanOptions:
     model_selection_min_views: int = 6
     model_selection_folds: int = 5
     model_selection_max_points: int = 3000
+    # Processes for the independent fits (the pairs' F and H, the candidate models and their folds;
+    # selfcal_cli/parallel.py); -1: every core. The result is the same for any number.
+    workers: int = 1
     pixel_model_confidence: float = 0.99  # square pixels and zero skew kept below this chi-square quantile (2 dof) ...
     # ... or below BIC's penalty 2 ln(2M) of the 2 extra parameters, whichever is larger
 

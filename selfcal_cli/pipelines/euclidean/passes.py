@@ -195,10 +195,12 @@ def _written_model(full: MetricBAResult, model: PixelModel | None, constraints: 
         scene = with_database_pixels(full.scene, db)
         starts = radial_starts(full.scene.intrinsics, division)
     if options.camera_model == "auto" and len(full.scene.R) >= options.model_selection_min_views:
+        t0 = time.perf_counter()
         selection = cross_validate_models(scene, constraints.candidates(options), constraints.metric_ba(options),
                                           rng=rng, num_folds=options.model_selection_folds,
-                                          max_points=options.model_selection_max_points, starts=starts)
-        stages["camera_model_selection"] = {**selection.figures(), "seconds": sum(x.seconds for x in selection.scores)}
+                                          max_points=options.model_selection_max_points, starts=starts,
+                                          workers=options.workers)
+        stages["camera_model_selection"] = {**selection.figures(), "seconds": time.perf_counter() - t0}
         chosen = selection.scores[selection.chosen]
         jackknife = _lens_model_trade_off(selection, scene, one_axis, options, stages["camera_model_selection"],
                                           warnings)
@@ -378,7 +380,8 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
     final = run_final_ba(written, camera_model, constraints.metric_ba(options))
     if jackknife is None and len(final.scene.R) >= options.model_selection_min_views:
         jackknife = jackknife_of(final.scene, constraints.metric_ba(options), rng=rng,
-                                 num_folds=options.model_selection_folds, max_points=options.model_selection_max_points)
+                                 num_folds=options.model_selection_folds, max_points=options.model_selection_max_points,
+                                 workers=options.workers)
     stages["final_ba"] = stage_figures(
         camera_model=camera_model, rms_reprojection_error_px_initial=final.rms_reprojection_error_px_initial,
         rms_reprojection_error_px=final.rms_reprojection_error_px, iterations=final.iterations,

@@ -77,6 +77,7 @@ def run_projective(db: DatabaseContents, tracks: Tracks, width: int, height: int
         proj = run_projective_reconstruction(
             obs, len(tracks.image_ids), tracks.num_tracks, width, height, options.projective, rng=rng,
             progress=(lambda k, n: progress("registering views", k, n)) if progress else None,
+            workers=options.workers,
         )
     except (NotEnoughViewsError, DegenerateConfigurationError) as exc:
         raise type(exc)(f"{exc} ({input_summary(tracks)})") from None
@@ -118,7 +119,8 @@ def run_other_components(tracks: Tracks, taken: np.ndarray, width: int, height: 
     while len(others) < options.max_other_components and (~taken).sum() >= MIN_VIEWS:
         rest = obs.subset(~taken[obs.view])
         try:
-            proj = run_projective_reconstruction(rest, len(taken), num_tracks, width, height, options.projective, rng=rng)
+            proj = run_projective_reconstruction(rest, len(taken), num_tracks, width, height, options.projective, rng=rng,
+                                                 workers=options.workers)
         except (NotEnoughViewsError, DegenerateConfigurationError, EstimationError) as exc:
             logger.info("no further group of views: %s", exc)
             break

@@ -1,0 +1,81 @@
+"""Independent fits on several cores: a process pool forked from the caller, or the caller alone.
+
+The pipeline is one Python thread, and its bundle adjustments are numpy
+batches too small to spread over cores; what parallelises is the work made
+of independent fits: the F and H of many image pairs, the candidate camera
+models and their folds. ``parallel_map`` runs such a list on up to
+``workers`` forked processes (``-1``: every core this process may use) and
+returns exactly what the serial loop returns, in order: the tasks draw no
+random numbers of their own (their seeds are drawn by the caller first).
+
+It runs serially when one worker is asked for, when there are fewer than two
+tasks, inside a daemonic process (a Dask worker, which may not fork
+children), and where ``fork`` is not available; a pool that breaks (a worker
+killed, e.g. out of memory) is retried serially. Each worker keeps BLAS to
+one thread, so two workers do not fight over two cores.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from typing import TypeVar
+
+__all__ = ["available_cores", "resolve_workers", "parallel_map"]
+
+logger = logging.getLogger("selfcal")
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+def available_cores() -> int:
+    """Cores this process may run on (its CPU affinity where the OS tells it)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def resolve_workers(workers: int, num_tasks: int) -> int:
+    """Processes to use for ``num_tasks`` tasks: ``workers`` (0 or less: every core, COLMAP's convention for
+    ``num_threads``), at most one per task, and 1 where this process cannot fork workers.
+
+    >>> resolve_workers(1, 10), resolve_workers(4, 1), resolve_workers(3, 2) <= 2
+    (1, 1, True)
+    """
+    n = available_cores() if workers <= 0 else int(workers)
+    n = min(n, num_tasks)
+    if n <= 1 or multiprocessing.current_process().daemon or "fork" not in multiprocessing.get_all_start_methods():
+        return 1
+    return n
+
+
+def _one_blas_thread() -> None:
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - a dependency
+        return
+    threadpool_limits(limits=1)
+
+
+def parallel_map(fn: Callable[[T], R], tasks: Sequence[T], *, workers: int = 1) -> list[R]:
+    """``[fn(t) for t in tasks]``, on up to ``workers`` forked processes (``fn`` a module-level function).
+
+    An exception raised by ``fn`` is raised here, as the serial loop would.
+    """
+    tasks = list(tasks)
+    n = resolve_workers(workers, len(tasks))
+    if n == 1:
+        return [fn(t) for t in tasks]
+    try:
+        with ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("fork"),
+                                 initializer=_one_blas_thread) as pool:
+            # One chunk per worker and round: the tasks here take tens of milliseconds to seconds.
+            return list(pool.map(fn, tasks, chunksize=max(1, len(tasks) // (4 * n))))
+    except BrokenProcessPool as exc:
+        logger.warning("a worker process died (%s); running the %d tasks in this process", exc, len(tasks))
+        return [fn(t) for t in tasks]

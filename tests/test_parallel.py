@@ -1,0 +1,95 @@
+"""selfcal_cli.parallel: the forked pool returns what the serial loop returns, and falls back to it."""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+
+import numpy as np
+import pytest
+
+from selfcal_cli.metric.bundle import MetricBAOptions
+from selfcal_cli.metric.model_selection import cross_validate_models
+from selfcal_cli.parallel import parallel_map, resolve_workers
+from selfcal_cli.projective.two_view import pair_geometries
+from test_metric_bundle import make_scene
+
+PARENT = os.getpid()
+
+
+def _square_and_pid(x: int) -> tuple[int, int]:
+    return x * x, os.getpid()
+
+
+def _fails_on_three(x: int) -> int:
+    if x == 3:
+        raise ValueError("three")
+    return x
+
+
+def _dies_in_a_worker(x: int) -> int:
+    if os.getpid() != PARENT:
+        os._exit(1)  # a worker killed (e.g. by the OOM killer): the pool breaks
+    return -x
+
+
+def _workers_inside(queue) -> None:
+    queue.put(resolve_workers(4, 10))
+
+
+class TestParallelMap:
+    def test_same_results_in_order_on_other_processes(self):
+        out = parallel_map(_square_and_pid, range(20), workers=2)
+        assert [v for v, _ in out] == [x * x for x in range(20)]
+        assert {pid for _, pid in out} - {PARENT}, "no task ran in a worker process"
+
+    def test_serial_when_one_worker_or_one_task(self):
+        assert {pid for _, pid in parallel_map(_square_and_pid, range(5), workers=1)} == {PARENT}
+        assert {pid for _, pid in parallel_map(_square_and_pid, [7], workers=4)} == {PARENT}
+        assert resolve_workers(0, 10) == resolve_workers(-1, 10) >= 1  # COLMAP's convention: <= 0 is every core
+
+    def test_a_task_error_is_raised(self):
+        with pytest.raises(ValueError, match="three"):
+            parallel_map(_fails_on_three, range(6), workers=2)
+
+    def test_a_dead_worker_falls_back_to_serial(self):
+        assert parallel_map(_dies_in_a_worker, range(6), workers=2) == [-x for x in range(6)]
+
+    def test_no_children_inside_a_daemonic_process(self):
+        # A Dask worker is daemonic and may not fork: the map runs serially there.
+        queue = multiprocessing.get_context("fork").Queue()
+        p = multiprocessing.get_context("fork").Process(target=_workers_inside, args=(queue,), daemon=True)
+        p.start()
+        p.join(30)
+        assert queue.get(timeout=5) == 1
+
+
+class TestSameFitsOnAnyNumberOfWorkers:
+    def test_pair_geometries(self):
+        rng = np.random.default_rng(3)
+        pairs = []
+        for _ in range(4):
+            x1 = rng.uniform(0, 1000, (120, 2))
+            H = np.array([[1.0, 0.02, 5.0], [-0.01, 1.0, 3.0], [1e-5, 0.0, 1.0]])
+            y = np.c_[x1, np.ones(len(x1))] @ H.T
+            x2 = y[:, :2] / y[:, 2:] + rng.uniform(-30, 30, (len(x1), 1)) * [1.0, 0.0]  # parallax along x
+            pairs.append((x1, x2 + 0.3 * rng.standard_normal(x2.shape)))
+        seeds = [11, 12, 13, 14]
+        serial = pair_geometries(pairs, seeds, workers=1, max_error_px=4.0)
+        forked = pair_geometries(pairs, seeds, workers=2, max_error_px=4.0)
+        for a, b in zip(serial, forked):
+            assert a.kind == b.kind
+            np.testing.assert_allclose(a.F, b.F, rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose([a.gric_F, a.gric_H], [b.gric_F, b.gric_H], rtol=1e-9)
+
+    def test_camera_model_selection(self):
+        scene = make_scene(np.random.default_rng(8), 8, 150, 0.5, model="PINHOLE", params=[900.0, 880.0, 500.0, 400.0])
+        options = MetricBAOptions(function_tolerance=1e-10)
+        models = ["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL"]
+        a = cross_validate_models(scene, models, options, rng=np.random.default_rng(1), num_folds=4, workers=1)
+        b = cross_validate_models(scene, models, options, rng=np.random.default_rng(1), num_folds=4, workers=2)
+        assert a.model == b.model == "PINHOLE"  # fx/fy = 1.023: the held-out views ask for two focal lengths
+        for sa, sb in zip(a.scores, b.scores):
+            np.testing.assert_allclose(sa.per_view, sb.per_view, rtol=1e-8)
+            np.testing.assert_allclose(sa.fold_params, sb.fold_params, rtol=1e-8)
+            np.testing.assert_allclose(sa.fit.scene.intrinsics.params, sb.fit.scene.intrinsics.params, rtol=1e-10)
