@@ -14,6 +14,7 @@ from selfcal_cli.metric.bundle import (
     MetricBAOptions,
     linearized_refinement,
     metric_residuals,
+    refine_poses,
     run_metric_bundle_adjustment,
 )
 from selfcal_cli.geometry.camera_models import (
@@ -286,3 +287,20 @@ class TestGroupsOfViews:
         fixed = _gauge_mask(scene, MetricBAOptions())
         assert fixed[:5].sum() == 7 and fixed[5:].sum() == 7
         assert fixed[:5].all(axis=1).sum() == 1 and fixed[5:].all(axis=1).sum() == 1
+
+
+class TestRefinePoses:
+    def test_recovers_perturbed_poses_and_keeps_a_view_without_observations(self):
+        """Each pose alone, K and points fixed; a held-out view that sees none of the points stays put
+        (the 8-view temple subset every 6th view: a singular 6x6 system, a traceback before)."""
+        scene = make_scene(np.random.default_rng(41), 6, 120, 0.0, model="SIMPLE_PINHOLE")
+        moved = perturb(np.random.default_rng(42), scene, k_rel=0.0)
+        moved = dataclasses.replace(moved, X=scene.X)
+        obs = scene.observations
+        keep = obs.view != 5  # view 5 loses every observation
+        blind = dataclasses.replace(moved, observations=Observations(obs.view[keep], obs.point[keep], obs.x[keep]))
+        out = refine_poses(blind, max_iterations=20)
+        np.testing.assert_allclose(out.R[:5], scene.R[:5], atol=1e-8)
+        np.testing.assert_allclose(out.t[:5], scene.t[:5], atol=1e-8)
+        np.testing.assert_array_equal(out.R[5], moved.R[5])
+        np.testing.assert_array_equal(out.t[5], moved.t[5])

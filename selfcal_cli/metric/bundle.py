@@ -331,7 +331,9 @@ def refine_poses(scene: MetricScene, *, max_iterations: int = 10, huber_px: floa
         Jtr = np.zeros((V, 6))
         np.add.at(JtJ, obs.view, w[:, None, None] * np.einsum("mki,mkj->mij", J, J))
         np.add.at(Jtr, obs.view, w[:, None] * np.einsum("mki,mk->mi", J, r))
-        JtJ += 1e-9 * np.trace(JtJ, axis1=1, axis2=2)[:, None, None] * np.eye(6)
+        trace = np.trace(JtJ, axis1=1, axis2=2)
+        # A view left with no observations (a held-out view that sees none of the trained points) stays put.
+        JtJ += (1e-9 * trace + (trace == 0))[:, None, None] * np.eye(6)
         d = -np.linalg.solve(JtJ, Jtr[:, :, None])[:, :, 0]
         state = problem.retract(state, d, np.zeros(len(state[0])), np.zeros_like(state[3]))
         if np.max(np.abs(d)) < 1e-10:
