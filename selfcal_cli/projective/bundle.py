@@ -119,8 +119,12 @@ def _problem(obs: Observations, V: int, N: int, fixed_views, gauge_view: int | N
     if np.any(np.diff(view) < 0):
         raise ValueError("the observations must be sorted by view")
 
-    def camera_basis(v: int, p: np.ndarray) -> np.ndarray:
-        return gauge_fixing_basis(p) if v == gauge_view else orthonormal_complement(p)
+    def camera_bases(P: np.ndarray) -> np.ndarray:
+        """Tangent bases (V,12,11) of every camera at once; the gauge view's spans its gauge first."""
+        B = sphere_tangent_bases(P)
+        if gauge_view is not None:
+            B[gauge_view] = gauge_fixing_basis(P[gauge_view])
+        return B
     bounds = np.searchsorted(view, np.arange(V + 1))
     by_view = [slice(bounds[v], bounds[v + 1]) for v in range(V)]
     fixed = set(fixed_views)
@@ -144,19 +148,19 @@ def _problem(obs: Observations, V: int, N: int, fixed_views, gauge_view: int | N
         D[:, 0, 0] = D[:, 1, 1] = 1.0 / w
         D[:, :, 2] = -x_h[:, :2] / w[:, None] ** 2
         J_frame = np.zeros((M, 2, 11))
+        bases = camera_bases(P)
         for v, rows in enumerate(by_view):
             DP[rows] = D[rows] @ Pm[v]
             if v in moving_set:  # ∂/∂vec(P) (row-major) times the view's basis (12,11); fixed views stay zero
                 J_P = (D[rows, :, :, None] * Xp[rows, None, None, :]).reshape(-1, 12)
-                J_frame[rows] = (J_P @ camera_basis(v, P[v])).reshape(-1, 2, 11)
+                J_frame[rows] = (J_P @ bases[v]).reshape(-1, 2, 11)
         J_point = DP @ sphere_tangent_bases(X)[point]
         return Linearization(x_h[:, :2] / w[:, None] - obs.x, J_frame, None, J_point)
 
     def retract(state, d_frame, d_shared, d_point):
         P, X = state
         P_new = P.copy()
-        for v in moving:
-            P_new[v] = P[v] + camera_basis(v, P[v]) @ d_frame[v]
+        P_new[moving] = P[moving] + np.einsum("vij,vj->vi", camera_bases(P)[moving], d_frame[moving])
         X_new = X + np.einsum("nij,nj->ni", sphere_tangent_bases(X), d_point)
         return (
             P_new / np.linalg.norm(P_new, axis=1, keepdims=True),
