@@ -110,6 +110,20 @@ class TestOutputs:
         for name in ("cameras.bin", "images.bin", "points3D.bin"):
             assert _sha(tmp_path / "again" / "sparse" / "0" / name) == _sha(root / "out" / "sparse" / "0" / name), name
 
+    def test_same_camera_on_one_or_two_cores(self, euclidean_run, tmp_path):
+        """--num-threads only spreads independent fits (pairs, candidate models, folds) over processes."""
+        _, db, *_ = euclidean_run
+        cameras = []
+        for n in ("1", "2"):
+            out = tmp_path / f"threads{n}"
+            result = _run("-q", "euclidean", "--database", str(db), "--output", str(out), "--num-threads", n)
+            assert result.exit_code == 0, result.output
+            report = json.loads((out / "report.json").read_text())
+            cameras.append((report["camera_model"], report["calibration"]))
+        assert cameras[0][0] == cameras[1][0]
+        for key, value in cameras[0][1].items():
+            assert cameras[1][1][key] == pytest.approx(value, rel=1e-9, abs=1e-9), key
+
 
 class TestColmap38Database:
     def test_colmap38_database_runs_and_stays_identical(self, tmp_path, colmap_binary):

@@ -163,20 +163,17 @@ class _Calibrated:
     seconds: float
 
 
-def _calibrate_views(decision: SceneTypeDecision, database_path: Path, contents: DatabaseContents,
-                     group: CameraGroup, options: RunOptions, warnings: list[str], *, rng: np.random.Generator,
-                     progress: Progress | None) -> _Calibrated:
-    """The calibration views of ``options.scale`` and the pipeline of ``decision`` on them."""
+def _calibrate_views(decision: SceneTypeDecision, plan: ScalePlan, selection: ViewSelection, database_path: Path,
+                     contents: DatabaseContents, options: RunOptions, warnings: list[str], *,
+                     rng: np.random.Generator, progress: Progress | None) -> _Calibrated:
+    """The pipeline of ``decision`` on the calibration views ``selection``."""
     t0 = time.perf_counter()
-    plan = plan_scale(options.scale, len(group.image_ids))
-    selection = run_view_selection(contents, group, plan, options.scale.selection)
-    warnings += subset_warnings(selection, plan)
     with calibration_database(database_path, contents, selection) as (path, subset):
         used, scene, inner = _calibrate_with_fallback(decision, path, subset, options, warnings, rng=rng,
                                                       progress=progress)
     if not selection.is_all and "database" in inner:
         inner["database"] = str(database_path)  # not the temporary database of the calibration views
-    return _Calibrated(used, scene, inner, selection, plan, time.perf_counter() - t0 - selection.seconds)
+    return _Calibrated(used, scene, inner, selection, plan, time.perf_counter() - t0)
 
 
 def _models(cal: _Calibrated, tmp: Path, image_dir: Path, contents: DatabaseContents, group: CameraGroup,
@@ -244,12 +241,16 @@ def run_project(image_dir: str | Path, project_dir: str | Path, options: RunOpti
         database_path = tmp / "database.db"
         features, contents, group = _features(image_dir, database_path, options, rng=rng, progress=progress)
         warnings = list(features.warnings) + group.warnings
-        decision = run_scene_type(contents, options.scene, rng=rng, image_ids=list(group.image_ids),
+        plan = plan_scale(options.scale, len(group.image_ids))
+        selection = run_view_selection(contents, group, plan, options.scale.selection)
+        warnings += subset_warnings(selection, plan)
+        # The scene type of the views that calibrate (all of them, or the subset: the pairs among them).
+        decision = run_scene_type(contents, options.scene, rng=rng, image_ids=list(selection.image_ids),
                                   workers=options.features.num_threads)
         logger.info("scene type: %s (%s)", decision.scene, decision.reason)
         if decision.scene == "rotation":
             raise DegenerateConfigurationError(f"pure rotation: {decision.reason}")
-        cal = _calibrate_views(decision, database_path, contents, group, options, warnings, rng=rng,
+        cal = _calibrate_views(decision, plan, selection, database_path, contents, options, warnings, rng=rng,
                                progress=progress)
         inner = cal.inner
         warnings += inner.get("warnings", [])

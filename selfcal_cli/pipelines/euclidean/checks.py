@@ -8,7 +8,7 @@ from ...errors import EstimationError
 from ...metric.bundle import MetricBAResult
 from .options import EuclideanOptions
 
-__all__ = ["check_plausible", "check_consistent", "plausibility_warnings", "outside_image", "principal_point_undetermined"]
+__all__ = ["check_plausible", "check_consistent", "consistency_limit", "plausibility_warnings", "outside_image", "principal_point_undetermined"]
 
 
 def check_plausible(K: np.ndarray, width: int, height: int, options: EuclideanOptions) -> None:
@@ -28,6 +28,12 @@ def check_plausible(K: np.ndarray, width: int, height: int, options: EuclideanOp
         )
 
 
+def consistency_limit(projective_rms_px: float, options: EuclideanOptions) -> float:
+    """The metric RMS (per image point) above which :func:`check_consistent` calls the calibration a false minimum."""
+    return max(options.max_metric_to_projective_rms * projective_rms_px,
+               projective_rms_px + options.min_metric_rms_excess_px)
+
+
 def check_consistent(metric_rms_px: float, projective_rms_px: float, options: EuclideanOptions) -> None:
     """Raise EstimationError when the metric model explains the tracks far worse than the projective one.
 
@@ -41,9 +47,7 @@ def check_consistent(metric_rms_px: float, projective_rms_px: float, options: Eu
     the projective BA lets them drift: entry-P10 cropped with 1200 tracks a
     view); no K written from it would be a calibration.
     """
-    limit = max(options.max_metric_to_projective_rms * projective_rms_px,
-                projective_rms_px + options.min_metric_rms_excess_px)
-    if metric_rms_px > limit:
+    if metric_rms_px > consistency_limit(projective_rms_px, options):
         raise EstimationError(
             f"the calibration ended in a false minimum: the metric reconstruction reprojects at {metric_rms_px:.2f} px "
             f"where the projective one fits the same tracks at {projective_rms_px:.2f} px (Euclidean cameras with one "

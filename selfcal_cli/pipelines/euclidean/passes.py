@@ -34,10 +34,12 @@ from ...tracks import Tracks
 from ..degeneracy import rotation_axis_spread
 from ..stages import stage_figures
 from .densify import densify
-from .checks import check_consistent, check_plausible, plausibility_warnings, principal_point_undetermined
+from .checks import (check_consistent, check_plausible, consistency_limit, plausibility_warnings,
+                     principal_point_undetermined)
 from .metric import PixelModel, fit_pixel_model, metric_ba_figures, principal_point_probe, run_final_ba
 from .options import SQUARE_PIXEL_MODELS, Constraints, EuclideanOptions
 from .quasi_affine import Component
+from .repair import repair_inconsistent_views
 from .upgrade import initial_scene, main_candidates, one_axis_before_refinement, run_upgrade, upgrade_K
 
 __all__ = ["Prepared", "Escalation", "Calibrated", "PassResult", "run_pass", "run_passes"]
@@ -326,6 +328,39 @@ def radial_starts(intr: Intrinsics, division: DivisionModel) -> dict[str, Intrin
     return out
 
 
+def _final_ba_figures(final: MetricBAResult, camera_model: str) -> dict:
+    return stage_figures(
+        camera_model=camera_model, rms_reprojection_error_px_initial=final.rms_reprojection_error_px_initial,
+        rms_reprojection_error_px=final.rms_reprojection_error_px, iterations=final.iterations,
+        params=final.scene.intrinsics.params, std=final.intrinsics_std, seconds=final.seconds,
+    )
+
+
+def _repaired_views(full: MetricBAResult | None, prep: Prepared, constraints: Constraints, options: EuclideanOptions,
+                    stages: dict, warnings: list) -> MetricScene | None:
+    """The metric scene with the views that the shared K cannot explain registered again with it (repair.py),
+    when the metric BA fails the consistency check and the repair passes it; else None."""
+    limit = consistency_limit(float(np.sqrt(2.0) * prep.main.proj.rms_px), options)
+    if full is None or full.rms_reprojection_error_px <= limit:
+        return None
+    t0 = time.perf_counter()
+    repair = repair_inconsistent_views(full, limit, constraints.metric_ba(options),
+                                       max_error_px=options.projective.max_reprojection_error_px)
+    if repair is None:
+        return None
+    stages["view_repair"] = stage_figures(
+        views=list(repair.views), view_rms_px=list(repair.view_rms_px), others_rms_px=repair.others_rms_px,
+        rms_reprojection_error_px_before=full.rms_reprojection_error_px,
+        rms_reprojection_error_px=repair.result.rms_reprojection_error_px,
+        num_observations_dropped=repair.num_observations_dropped, seconds=time.perf_counter() - t0)
+    warnings.append(
+        f"one K could not explain {len(repair.views)} view(s) of the projective reconstruction ({', '.join(repair.views)}: "
+        f"{', '.join(f'{r:.1f}' for r in repair.view_rms_px)} px; views that see little but one plane let it drift); "
+        f"they were registered again with the calibrated camera (metric RMS {full.rms_reprojection_error_px:.2f} -> "
+        f"{repair.result.rms_reprojection_error_px:.2f} px)")
+    return repair.result.scene
+
+
 def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions, candidates: dict, *,
              rng: np.random.Generator, warm: MetricScene | None = None) -> PassResult:
     """§7-§8 and §5 under one constraint set; ``candidates`` caches the scored planes across passes.
@@ -365,6 +400,9 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
                           options, candidates, stages, warnings, rng=rng)
 
     full, model, escalation = _pixel_model(scene, constraints, options, stages, warm)
+    repaired = _repaired_views(full, prep, constraints, options, stages, warnings)
+    if repaired is not None:  # the pixel-model choice again, on views one K explains
+        full, model, escalation = _pixel_model(repaired, constraints, options, stages, warm)
     if escalation is not None:
         return escalate(escalation)
     K_full = model.K_full if model else full.scene.intrinsics.K
@@ -382,11 +420,7 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
         jackknife = jackknife_of(final.scene, constraints.metric_ba(options), rng=rng,
                                  num_folds=options.model_selection_folds, max_points=options.model_selection_max_points,
                                  workers=options.workers)
-    stages["final_ba"] = stage_figures(
-        camera_model=camera_model, rms_reprojection_error_px_initial=final.rms_reprojection_error_px_initial,
-        rms_reprojection_error_px=final.rms_reprojection_error_px, iterations=final.iterations,
-        params=final.scene.intrinsics.params, std=final.intrinsics_std, seconds=final.seconds,
-    )
+    stages["final_ba"] = _final_ba_figures(final, camera_model)
     spread = rotation_axis_spread(final.scene.R, view_components(final.scene.observations, len(final.scene.R)))
     if spread is not None and spread < options.single_axis_threshold_deg and not square:
         return escalate(_single_axis(spread, K_full, constraints))
