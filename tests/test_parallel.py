@@ -93,3 +93,20 @@ class TestSameFitsOnAnyNumberOfWorkers:
             np.testing.assert_allclose(sa.per_view, sb.per_view, rtol=1e-8)
             np.testing.assert_allclose(sa.fold_params, sb.fold_params, rtol=1e-8)
             np.testing.assert_allclose(sa.fit.scene.intrinsics.params, sb.fit.scene.intrinsics.params, rtol=1e-10)
+
+
+def test_same_seed_same_calibration_in_one_process():
+    """Two runs with one --seed in one process (as the batch and the tests do) agree to the last bit on two cores.
+
+    The registration's calibrated RANSAC was unseeded: it drew from pycolmap's per-thread generator, which
+    the pairs' seeded fits had left in the same state only while they ran in this process."""
+    from pathlib import Path
+
+    from selfcal_cli.pipelines.euclidean import EuclideanOptions, run_euclidean
+
+    sample = Path(__file__).resolve().parents[1] / "sample_projects" / "hartley_table2" / "database.db"
+    runs = [run_euclidean(sample, EuclideanOptions(workers=w), rng=np.random.default_rng(0)).report["calibration"]
+            for w in (2, 2, 1)]
+    assert runs[0] == runs[1]
+    for key, value in runs[0].items():
+        assert runs[2][key] == pytest.approx(value, rel=1e-9, abs=1e-9), key

@@ -100,8 +100,12 @@ def refine_camera(P: np.ndarray, X_h: np.ndarray, x: np.ndarray, *, max_iteratio
 
 
 def _calibrated_candidate(X_h: np.ndarray, x_px: np.ndarray, T: np.ndarray, width: int, height: int,
-                          max_error_px: float) -> np.ndarray | None:
-    """P4Pf under K₀ = T⁻¹ (focal estimated, then refined) on the finite points; P in normalised coordinates."""
+                          max_error_px: float, seed: int) -> np.ndarray | None:
+    """P4Pf under K₀ = T⁻¹ (focal estimated, then refined) on the finite points; P in normalised coordinates.
+
+    ``seed`` seeds pycolmap's RANSAC: unseeded, it draws from a per-thread generator whose state is whatever
+    the last pycolmap call left (the same ``--seed`` gave other last bits once the pairs were fitted in
+    worker processes)."""
     finite = np.abs(X_h[:, 3]) > 1e-6 * np.linalg.norm(X_h, axis=1)
     if finite.sum() < MIN_SAMPLE_SIZE:
         return None
@@ -112,6 +116,7 @@ def _calibrated_candidate(X_h: np.ndarray, x_px: np.ndarray, T: np.ndarray, widt
     estimation = pycolmap.AbsolutePoseEstimationOptions()
     estimation.estimate_focal_length = True
     estimation.ransac.max_error = float(max_error_px)
+    estimation.ransac.random_seed = int(seed)
     refinement = pycolmap.AbsolutePoseRefinementOptions()
     refinement.refine_focal_length = True
     refinement.refine_extra_params = False
@@ -148,7 +153,8 @@ def register_view(X_h: np.ndarray, x_n: np.ndarray, x_px: np.ndarray, T: np.ndar
     if dlt.P is not None:
         candidates["dlt"] = dlt.P
     if options.use_calibrated:
-        P = _calibrated_candidate(X_h, x_px, T, width, height, options.calibrated_error_factor * options.max_error_px)
+        P = _calibrated_candidate(X_h, x_px, T, width, height, options.calibrated_error_factor * options.max_error_px,
+                                  seed=int(rng.integers(0, 2**31 - 1)))
         if P is not None:
             candidates["calibrated"] = P
     best, counts = None, {}
