@@ -74,9 +74,8 @@ class TestSameFitsOnAnyNumberOfWorkers:
             y = np.c_[x1, np.ones(len(x1))] @ H.T
             x2 = y[:, :2] / y[:, 2:] + rng.uniform(-30, 30, (len(x1), 1)) * [1.0, 0.0]  # parallax along x
             pairs.append((x1, x2 + 0.3 * rng.standard_normal(x2.shape)))
-        seeds = [11, 12, 13, 14]
-        serial = pair_geometries(pairs, seeds, workers=1, max_error_px=4.0)
-        forked = pair_geometries(pairs, seeds, workers=2, max_error_px=4.0)
+        serial = pair_geometries(pairs, rng=np.random.default_rng(11), workers=1, max_error_px=4.0)
+        forked = pair_geometries(pairs, rng=np.random.default_rng(11), workers=2, max_error_px=4.0)
         for a, b in zip(serial, forked):
             assert a.kind == b.kind
             np.testing.assert_allclose(a.F, b.F, rtol=1e-9, atol=1e-12)

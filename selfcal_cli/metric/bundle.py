@@ -29,7 +29,7 @@ from ..geometry.camera import rms_reprojection_error_px
 from ..geometry.camera_models import params_names, project_normalized_jacobians
 from ..geometry.rotation import rotation_from_axis_angle
 from ..optim.schur import BundleProblem, Linearization, SchurOptions, gauss_newton_step, solve_bundle
-from ..scene import Intrinsics, MetricScene, Observations, view_components
+from ..scene import Intrinsics, MetricScene, view_components
 from .priors import CalibrationPriors, prior_residuals
 
 __all__ = [
@@ -147,13 +147,6 @@ def _problem(scene: MetricScene, fixed_frame, fixed_shared, prior=None) -> Bundl
                          fixed_frame=fixed_frame, fixed_shared=fixed_shared, shared_prior=prior)
 
 
-def _sorted_by_view(scene: MetricScene) -> MetricScene:
-    """The scene with its observations sorted by view: the engine's per-view sums are then slices, not gathers."""
-    obs = scene.observations
-    order = np.argsort(obs.view, kind="stable")
-    return dataclasses.replace(scene, observations=Observations(obs.view[order], obs.point[order], obs.x[order]))
-
-
 def _gauge_mask(scene: MetricScene, options: MetricBAOptions) -> np.ndarray:
     """Frame parameters held fixed: one pose and one scale coordinate in every connected group of views."""
     V = len(scene.R)
@@ -222,7 +215,9 @@ def run_metric_bundle_adjustment(
     noise = robust_noise_px(r0)
     prior = _shared_prior(scene, options.priors, noise)
     gauge = _gauge_mask(scene, options)
-    by_view = _sorted_by_view(scene)  # the residuals returned below keep the scene's own order
+    # Observations by view: the engine's per-view sums are then slices, not gathers (the residuals
+    # returned below keep the scene's own order).
+    by_view = dataclasses.replace(scene, observations=obs.subset(np.argsort(obs.view, kind="stable")))
     res = solve_bundle(_problem(by_view, gauge, fixed_shared, prior), state0, sopt, callback=callback)
     if prior is not None:
         # σ̂ came from the start, whose residuals can be twice the converged ones (Δ2 after §7):

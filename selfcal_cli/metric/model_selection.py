@@ -262,9 +262,9 @@ def cross_validate_models(scene: MetricScene, models: list[str], ba_options: Met
     width, height = scene.intrinsics.width, scene.intrinsics.height
     fit_options = replace(ba_options, max_iterations=fit_iterations, initial_lambda=WARM_START_LAMBDA,
                           function_tolerance=max(ba_options.function_tolerance, TRAINING_TOLERANCE))
-    starts = [replace(scene, intrinsics=(starts or {}).get(m) or intrinsics_from_K(scene.intrinsics.K, m, width, height))
-              for m in models]
-    fits = parallel_map(_candidate_fit, [(start, fit_options) for start in starts], workers=workers)
+    initial = [replace(scene, intrinsics=(starts or {}).get(m) or intrinsics_from_K(scene.intrinsics.K, m, width, height))
+               for m in models]
+    fits = parallel_map(_candidate_fit, [(start, fit_options) for start in initial], workers=workers)
     scale = loss_scale_sigmas * np.sqrt(2.0) * robust_noise_px(fits[0][0].residuals_px)
     training = replace(ba_options, max_iterations=training_iterations)
     tasks = [_fold_tasks(fit.scene, folds, training, scale, pose_iterations, TRAINING_TOLERANCE) for fit, _ in fits]

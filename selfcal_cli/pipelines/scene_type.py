@@ -106,8 +106,7 @@ def pair_evidence(pairs: list[tuple[np.ndarray, np.ndarray]], names: list[tuple[
 
     None for a pair whose F or H cannot be fitted (too few points).
     """
-    seeds = [int(rng.integers(0, 2**31 - 1)) for _ in pairs]
-    geometries = pair_geometries(pairs, seeds, workers=workers, max_error_px=options.max_error_px,
+    geometries = pair_geometries(pairs, rng=rng, workers=workers, max_error_px=options.max_error_px,
                                  max_points=options.max_points_per_pair, min_sigma_px=options.min_sigma_px,
                                  lambda3=options.gric_lambda3, rotation_tolerance=options.rotation_tolerance,
                                  degenerate_margin_per_point=options.degenerate_margin_per_point,

@@ -227,8 +227,7 @@ def run_projective_bundle_adjustment(
         loss_scale=options.loss_scale_px / s,
     )
     # By view: each view's Jacobian rows and normal-equation sums are then slices, not gathers.
-    order = np.argsort(obs.view, kind="stable")
-    by_view = Observations(obs.view[order], obs.point[order], obs.x[order])
+    by_view = obs.subset(np.argsort(obs.view, kind="stable"))
     res = solve_bundle(_problem(by_view, V, N, fixed_views, gauge_view), state0, sopt, callback=callback)
     P_out = res.state[0].reshape(V, 3, 4) * p_norm[:, None, None]
     P_out[list(fixed_views)] = P[list(fixed_views)]

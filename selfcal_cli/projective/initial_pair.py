@@ -78,8 +78,7 @@ def tested_pairs(obs: Observations, C: np.ndarray, options, rng, *, workers: int
             if counts[k] >= 2 * options.min_resection_points]
     views = [(int(iu[0][k]), int(iu[1][k])) for k in best]
     matches = [_common(obs, a, b) for a, b in views]
-    seeds = [int(rng.integers(0, 2**31 - 1)) for _ in views]
-    geometries = pair_geometries(matches, seeds, workers=workers, max_error_px=options.max_reprojection_error_px)
+    geometries = pair_geometries(matches, rng=rng, workers=workers, max_error_px=options.max_reprojection_error_px)
     tested = [(a, b, g, x1, x2) for (a, b), g, (x1, x2) in zip(views, geometries, matches) if g is not None]
     if not tested:
         raise NotEnoughViewsError(

@@ -169,11 +169,12 @@ def _pair_geometry_task(task: tuple) -> PairGeometry | None:
     return pair_geometry(x1, x2, **kwargs)
 
 
-def pair_geometries(matches: list[tuple[np.ndarray, np.ndarray]], seeds: list[int], *, workers: int = 1,
+def pair_geometries(matches: list[tuple[np.ndarray, np.ndarray]], *, rng: np.random.Generator, workers: int = 1,
                     **kwargs) -> list[PairGeometry | None]:
-    """:func:`pair_geometry` of every pair ``(x1, x2)`` with its RANSAC seed, on up to ``workers`` processes
-    (:func:`selfcal_cli.parallel.parallel_map`: the same list for any number)."""
-    tasks = [(x1, x2, {**kwargs, "seed": int(seed)}) for (x1, x2), seed in zip(matches, seeds, strict=True)]
+    """:func:`pair_geometry` of every pair ``(x1, x2)``, on up to ``workers`` processes
+    (:func:`selfcal_cli.parallel.parallel_map`: the same list for any number). The RANSAC seeds are drawn
+    from ``rng`` here, one a pair in order, before any fit runs."""
+    tasks = [(x1, x2, {**kwargs, "seed": int(rng.integers(0, 2**31 - 1))}) for x1, x2 in matches]
     return parallel_map(_pair_geometry_task, tasks, workers=workers)
 
 

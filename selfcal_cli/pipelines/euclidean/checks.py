@@ -8,7 +8,8 @@ from ...errors import EstimationError
 from ...metric.bundle import MetricBAResult
 from .options import EuclideanOptions
 
-__all__ = ["check_plausible", "check_consistent", "consistency_limit", "plausibility_warnings", "outside_image", "principal_point_undetermined"]
+__all__ = ["check_plausible", "check_consistent", "consistency_limit", "plausibility_warnings", "outside_image",
+           "principal_point_undetermined"]
 
 
 def check_plausible(K: np.ndarray, width: int, height: int, options: EuclideanOptions) -> None:
