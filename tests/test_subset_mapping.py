@@ -4,11 +4,12 @@ Fast: the view selection on view graphs whose answer is known (a path, an
 orbit, two components), the subset database against the in-memory subset,
 the defaults, and bad input (one line each; an unknown mapper is click's).
 Slow: a simulated 40-view path through ``selfcal euclidean
---calibration-views 12 --mapper incremental`` (and ``global``, and
-``selfcal``): every image in sparse/0, K within a noise-derived band,
-the 12 views in the report, the camera held fixed, COLMAP 3.8 reads the
-model. Real data: the temple's 47 views through ``selfcal run
---calibration-views 8 --mapper incremental``.
+--calibration-views 12 --mapper incremental`` (and ``global`` with
+``--mapper-intrinsics fixed``, and ``selfcal``): every image in sparse/0,
+K within a noise-derived band, the 12 views in the report, the camera
+refined over all images (or held fixed), COLMAP 3.8 reads the model. Real
+data: the temple's 47 views through ``selfcal run --calibration-views 8
+--mapper incremental``.
 """
 
 from __future__ import annotations
@@ -233,10 +234,10 @@ def path40(tmp_path_factory) -> Path:
     return root / "sim"
 
 
-def _mapped(path40: Path, out: Path, mapper: str, views: str = "12") -> dict:
+def _mapped(path40: Path, out: Path, mapper: str, views: str = "12", *extra: str) -> dict:
     before = _sha(path40 / "database.db")
     result = _run("-q", "euclidean", "--database", str(path40 / "database.db"), "--output", str(out),
-                  "--calibration-views", views, "--mapper", mapper)
+                  "--calibration-views", views, "--mapper", mapper, *extra)
     assert result.exit_code == 0, result.output
     assert _sha(path40 / "database.db") == before  # the input database is only read
     return json.loads((out / "report.json").read_text())
@@ -256,7 +257,7 @@ class TestMappedPath:
         truth = json.loads((path40 / "ground_truth.json").read_text())
         assert rec.num_reg_images() == len(truth["images"]) == 40
         assert report["num_registered_images"] == 40 and report["num_models"] == 1
-        assert report["mapper"] == {"name": "incremental", "intrinsics": "fixed", "num_images": 40,
+        assert report["mapper"] == {"name": "incremental", "intrinsics": "refined", "num_images": 40,
                                     "num_registered_images": 40, "seconds": report["stages"]["mapping"]["seconds"]}
 
     def test_K_within_the_noise_band(self, path40, incremental40):
@@ -284,13 +285,24 @@ class TestMappedPath:
         assert list(report["stages"]) == ["view_selection", "calibration", "mapping", "outputs"]
         assert all(v["seconds"] >= 0 for v in report["stages"].values()) and report["peak_rss_mb"] > 50
 
-    def test_camera_fixed_at_the_calibration(self, incremental40):
+    def test_camera_refined_over_all_images(self, path40, incremental40):
+        """The written camera is the refinement's, in sparse/0 and the database; closer to the truth than the
+        12 views' (40 views of 1 px noise against 12), and the report keeps both."""
         out, report = incremental40
         (camera,) = pycolmap.Reconstruction(str(out / "sparse" / "0")).cameras.values()
-        expected = [report["camera_params"][k] for k in report["camera_params"]]
-        np.testing.assert_allclose(camera.params, expected, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(camera.params, list(report["camera_params"].values()), rtol=0, atol=1e-9)
+        refinement = report["stages"]["mapping"]["intrinsics_refinement"]
+        np.testing.assert_allclose(camera.params, list(refinement["after"].values()), rtol=0, atol=1e-9)
         inner = report["calibration_report"]
-        np.testing.assert_allclose(camera.params, list(inner["camera_params"].values()), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(list(refinement["before"].values()), list(inner["camera_params"].values()),
+                                   rtol=0, atol=1e-9)
+        assert refinement["refined"] == ["fx", "fy", "cx", "cy"] and refinement["num_images"] == 40
+        assert report["calibration_std_method"].startswith("the parameters refined over all images")
+        for key in ("fx", "fy", "cx", "cy"):
+            assert report["calibration_std"][key] == refinement["std"][key] < inner["calibration_std"][key]
+        truth = json.loads((path40 / "ground_truth.json").read_text())["calibration"]
+        error = lambda c: np.hypot(c["fx"] - truth["fx"], c["fy"] - truth["fy"])  # noqa: E731
+        assert error(report["calibration"]) < error(inner["calibration"])
         db = read_database(out / "database.db")
         assert all(cam.prior_focal_length for cam in db.cameras.values())
         np.testing.assert_allclose(db.cameras[1].params, camera.params)
@@ -313,13 +325,18 @@ class TestMappedPath:
         proc = run_colmap(colmap_binary, "model_analyzer", "--path", str(out / "sparse" / "0"))
         assert "Registered images: 40" in proc.stdout + proc.stderr
 
-    def test_global_mapper(self, path40, incremental40, tmp_path):
+    def test_global_mapper_with_the_calibration_fixed(self, path40, incremental40, tmp_path):
         _, incremental = incremental40
-        report = _mapped(path40, tmp_path / "out", "global")
+        report = _mapped(path40, tmp_path / "out", "global", "12", "--mapper-intrinsics", "fixed")
         assert report["mapper"]["name"] == "global" and report["num_registered_images"] == 40
-        assert report["calibration"] == incremental["calibration"]  # the same calibration (same seed), held fixed
+        assert report["mapper"]["intrinsics"] == "fixed" and "intrinsics_refinement" not in report["stages"]["mapping"]
+        # The same calibration (same seed), held fixed to the end, in sparse/0 and the database.
+        assert report["calibration"] == incremental["calibration_report"]["calibration"]
         (camera,) = pycolmap.Reconstruction(str(tmp_path / "out" / "sparse" / "0")).cameras.values()
         np.testing.assert_allclose(camera.params, list(report["camera_params"].values()), atol=1e-9)
+        np.testing.assert_allclose(camera.params, list(incremental["calibration_report"]["camera_params"].values()),
+                                   atol=1e-9)
+        np.testing.assert_allclose(read_database(tmp_path / "out" / "database.db").cameras[1].params, camera.params)
 
     def test_selfcal_mapper_keeps_only_the_calibration_views(self, path40, tmp_path):
         report = _mapped(path40, tmp_path / "out", "selfcal")
@@ -334,13 +351,13 @@ class TestMappedPath:
 @pytest.mark.real_data
 @pytest.mark.skipif(not (TEMPLE / "templeR0047.png").is_file(), reason="templeRing data not found")
 def test_temple_47_calibrated_on_8_views_mapped_by_colmap(tmp_path, colmap_binary):
-    """Every image in sparse/0 from 8 calibration views, and f within 2 %.
+    """Every image in sparse/0 from 8 calibration views, and f within 1 % (the issue's target).
 
-    The issue's target is 1 %. It is not met reliably. The view graph picks
-    views 12, 32, 34, 37, 38, 39, 44 and 46, six of them on one arc of the
-    ring. From those the estimate runs about 0.8 % low (f 1515.6 and 1504.8
-    on two databases of the same views, which COLMAP's threaded matching
-    makes differ, against 1520.4 / 1525.9), with a reported std of 5 px.
+    The view graph picks views 12, 32, 34, 37, 38, 39, 44 and 46, six of
+    them on one arc of the ring. From those alone f runs 0.4-1.2 % off
+    (1502.9 and 1515.6 on two databases, which COLMAP's threaded matching
+    makes differ, against 1520.4 / 1525.9), with a reported std of 5 px;
+    the refinement over all 47 images gave 0.2 %.
     """
     images = tmp_path / "images"
     images.mkdir()
@@ -355,10 +372,10 @@ def test_temple_47_calibrated_on_8_views_mapped_by_colmap(tmp_path, colmap_binar
     assert report["calibration_views"]["num_views"] == 8 and len(report["calibration_views"]["images"]) == 8
     assert report["calibration_report"]["num_registered_images"] <= 8
     c = report["calibration"]
-    assert abs(c["fx"] / TEMPLE_K["fx"] - 1) < 0.02 and abs(c["fy"] / TEMPLE_K["fy"] - 1) < 0.02, c
+    assert abs(c["fx"] / TEMPLE_K["fx"] - 1) < 0.01 and abs(c["fy"] / TEMPLE_K["fy"] - 1) < 0.01, c
     assert report["stages"]["mapping"]["num_registered_images"] == 47
     assert report["peak_rss_mb"] > 0 and report["seconds"] > 0
-    assert report["mapper"]["name"] == "incremental" and report["mapper"]["intrinsics"] == "fixed"
+    assert report["mapper"]["name"] == "incremental" and report["mapper"]["intrinsics"] == "refined"
     assert missing_contract_keys(report) == [] and report["command"] == "run"
     import re
 

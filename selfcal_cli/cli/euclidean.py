@@ -76,7 +76,7 @@ def mapped_summary_lines(report: dict) -> list[str]:
 @text_option
 @click.pass_context
 def euclidean(ctx, database, output, image_path, camera_model, num_threads, prior, no_priors, calibration_views, mapper,
-              seed, overwrite, text):
+              mapper_intrinsics, seed, overwrite, text):
     """Self-calibrate a general 3-D scene from a COLMAP database (Hartley 1994).
 
     Projective reconstruction, cheiral inequalities, metric upgrade and a
@@ -84,13 +84,14 @@ def euclidean(ctx, database, output, image_path, camera_model, num_threads, prio
     modified. With --calibration-views N only N views calibrate; with
     --mapper incremental or global COLMAP maps every image with that
     calibration fixed, from OUTPUT/database.db (a copy of the database
-    holding the calibrated camera).
+    holding the calibrated camera), and one bundle adjustment over all
+    images then refines the camera (--mapper-intrinsics).
     """
     from ..pipelines.euclidean import EuclideanOptions
     from ..pipelines.mapped_euclidean import run_euclidean_database
 
     options = EuclideanOptions(camera_model=camera_model, priors=priors_from_cli(prior, no_priors), workers=num_threads)
-    scale = scale_from_cli(calibration_views, mapper, num_threads=num_threads,
+    scale = scale_from_cli(calibration_views, mapper, mapper_intrinsics=mapper_intrinsics, num_threads=num_threads,
                            colmap_log=verbosity_from_context(ctx) >= 1)
     progress = StageProgress(progress_enabled(ctx))
     try:

@@ -96,12 +96,19 @@ class CalibrationViewsType(click.ParamType):
 
 
 def scale_options(f):
-    """``--calibration-views`` and ``--mapper`` (issue 11: calibrate on a subset, map everything)."""
+    """``--calibration-views``, ``--mapper`` and ``--mapper-intrinsics`` (issue 11: calibrate on a subset, map
+    everything)."""
+    f = click.option(
+        "--mapper-intrinsics", type=click.Choice(["refined", "fixed"]), default="refined", show_default=True,
+        help="With a COLMAP mapper: the calibration is held fixed while it registers the images; refined: one "
+             "bundle adjustment over all images then refines the focal length, the lens model and (where the "
+             "images determine it) the principal point; fixed: the calibration views' camera is kept.")(f)
     f = click.option(
         "--mapper", type=click.Choice(["auto", "selfcal", "incremental", "global"]), default="auto",
         show_default=True,
         help="Who builds the final sparse/0 of all images: selfcal's own reconstruction (only the calibration views), "
-             "or COLMAP's incremental or global (GLOMAP) mapper with the calibration held fixed. auto: selfcal when "
+             "or COLMAP's incremental or global (GLOMAP) mapper with the calibration held fixed (see "
+             "--mapper-intrinsics). auto: selfcal when "
              "every view calibrates, incremental otherwise.")(f)
     return click.option(
         "--calibration-views", type=CalibrationViewsType(), default="auto", show_default=True,
@@ -109,12 +116,14 @@ def scale_options(f):
              "auto (all up to 100 images, 30 above).")(f)
 
 
-def scale_from_cli(calibration_views, mapper, *, num_threads: int = -1, colmap_log: bool = False):
+def scale_from_cli(calibration_views, mapper, *, mapper_intrinsics: str = "refined", num_threads: int = -1,
+                   colmap_log: bool = False):
     """ScaleOptions from the CLI (InputError, one line, for a number below 3)."""
     from ..pipelines.mapping import MapperOptions
     from ..pipelines.subset_mapping import ScaleOptions, check_scale_options
 
     options = ScaleOptions(calibration_views=calibration_views, mapper=mapper,
-                           mapping=MapperOptions(num_threads=num_threads, colmap_log=colmap_log))
+                           mapping=MapperOptions(num_threads=num_threads, colmap_log=colmap_log,
+                                                 refine_intrinsics=mapper_intrinsics == "refined"))
     check_scale_options(options)
     return options

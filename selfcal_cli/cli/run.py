@@ -40,7 +40,7 @@ def run_options(f):
 
 def build_run_options(*, matcher, max_image_size, camera_model, scene, num_threads, no_preview, text, overwrite,
                       colmap_log: bool, seed: int | None = None, prior: tuple[str, ...] = (), no_priors: bool = False,
-                      calibration_views="auto", mapper="auto"):
+                      calibration_views="auto", mapper="auto", mapper_intrinsics="refined"):
     from ..features.extract_match import FeatureOptions
     from ..pipelines.run import RunOptions
     from ..pipelines.scene_type import SceneTypeOptions
@@ -51,7 +51,8 @@ def build_run_options(*, matcher, max_image_size, camera_model, scene, num_threa
     return RunOptions(features=features, scene=SceneTypeOptions(override=None if scene == "auto" else scene),
                       camera_model=camera_model, preview=not no_preview, text=text, overwrite=overwrite,
                       seed=seed, priors=priors_from_cli(prior, no_priors),
-                      scale=scale_from_cli(calibration_views, mapper, num_threads=num_threads, colmap_log=colmap_log))
+                      scale=scale_from_cli(calibration_views, mapper, mapper_intrinsics=mapper_intrinsics,
+                                           num_threads=num_threads, colmap_log=colmap_log))
 
 
 def _views_line(report: dict) -> str:
@@ -99,7 +100,7 @@ def summary_lines(report: dict) -> list[str]:
 @text_option
 @click.pass_context
 def run(ctx, image_dir, project_dir, matcher, max_image_size, camera_model, scene, num_threads, no_preview, prior,
-        no_priors, calibration_views, mapper, seed, overwrite, text):
+        no_priors, calibration_views, mapper, mapper_intrinsics, seed, overwrite, text):
     """Calibrate the camera of a folder of photos and write a COLMAP project.
 
     \b
@@ -114,14 +115,16 @@ def run(ctx, image_dir, project_dir, matcher, max_image_size, camera_model, scen
     images are never modified. Up to 100 images every view calibrates and
     selfcal writes the model; above, 30 views calibrate (--calibration-views)
     and COLMAP's incremental mapper maps every image with that calibration
-    fixed (--mapper).
+    fixed (--mapper), which one bundle adjustment over all of them then
+    refines (--mapper-intrinsics).
     """
     from ..pipelines.run import run_project
 
     options = build_run_options(matcher=matcher, max_image_size=max_image_size, camera_model=camera_model,
                                 scene=scene, num_threads=num_threads, no_preview=no_preview, text=text,
                                 overwrite=overwrite, colmap_log=verbosity_from_context(ctx) >= 1, seed=seed,
-                                prior=prior, no_priors=no_priors, calibration_views=calibration_views, mapper=mapper)
+                                prior=prior, no_priors=no_priors, calibration_views=calibration_views, mapper=mapper,
+                                mapper_intrinsics=mapper_intrinsics)
     progress = StageProgress(progress_enabled(ctx))
     try:
         outcome = run_project(image_dir, project_dir, options, rng=np.random.default_rng(seed), progress=progress)

@@ -14,6 +14,7 @@
 - ``view_selection``: the calibration views (``select_calibration_views``)
 - ``subset_mapping``: ``--calibration-views`` / ``--mapper`` (``ScaleOptions``, ``plan_scale``)
 - ``mapping``: COLMAP's mappers with the calibration fixed (``run_colmap_mapper``, ``write_mapped_outputs``)
+- ``intrinsics_refinement``: the camera refined over all mapped images (``refine_intrinsics``)
 - ``mapped_euclidean``: ``selfcal euclidean --calibration-views N --mapper M`` (``run_euclidean_database``)
 
 Import from the module; this file imports nothing, so that ``selfcal --help`` stays fast.

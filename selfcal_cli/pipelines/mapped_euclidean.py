@@ -14,7 +14,9 @@ Otherwise:
 4. with ``--mapper incremental|global``: ``OUTPUT/database.db``, a copy of
    the database whose calibrated cameras hold the calibration (prior flag
    on), then COLMAP's mapper of every image of the camera group with the
-   calibration fixed (:mod:`.mapping`): ``OUTPUT/sparse/*`` are its models,
+   calibration fixed, and the camera refined over all of them unless
+   ``--mapper-intrinsics fixed`` (:mod:`.mapping`, :mod:`.intrinsics_refinement`;
+   the database then holds the refined camera): ``OUTPUT/sparse/*`` are its models,
    ``report.json`` has the contract keys of those models, the same three
    keys and Hartley's report of the calibration in ``calibration_report``.
 """
@@ -104,16 +106,18 @@ def run_euclidean_database(database_path: Path, output: Path, options, scale: Sc
         write_calibrated_cameras(project_db, list(group.camera_ids), outcome.scene.intrinsics)
         names = [db.images[i].name for i in group.image_ids]
         mapping = run_colmap_mapper(plan.mapper, project_db, names, scale.mapping, rng=rng, progress=progress)
+        if mapping.refinement is not None and mapping.refinement.refined:  # the database holds the written camera
+            write_calibrated_cameras(project_db, list(group.camera_ids), mapping.scenes[0].intrinsics)
         t_out = time.perf_counter()
         written = write_mapped_outputs(tmp, mapping, database=db, text=text, image_path=image_path)
         stages.update(mapping=mapping.figures(), outputs={"seconds": time.perf_counter() - t_out})
         report = mapped_report(inner, written, command="euclidean", stages=stages,
-                               warnings=warnings + list(mapping.warnings), seed=seed)
+                               warnings=warnings + list(mapping.warnings), seed=seed, refinement=mapping.refinement)
         report.update(database=str(database_path), output_database=str(output / "database.db"),
                       calibration_views=views, calibration_report=inner,
                       mapper=mapper_report(plan.mapper, num_images=mapping.num_images,
                                            num_registered_images=report["num_registered_images"],
-                                           seconds=mapping.seconds))
+                                           seconds=mapping.seconds, intrinsics=mapping.intrinsics))
         finish_report(report, written)
         report["seconds"] = time.perf_counter() - t0
         report["peak_rss_mb"] = peak_rss_mb()

@@ -1,14 +1,18 @@
-"""COLMAP's mappers build the final model of every image, with selfcal's calibration held fixed (issue 11).
+"""COLMAP's mappers build the final model of every image from selfcal's calibration (issue 11).
 
 ``--mapper incremental`` runs ``pycolmap.incremental_mapping``, ``--mapper
 global`` runs ``pycolmap.global_mapping`` (GLOMAP), on a database whose
 cameras hold the calibration (``io/project_db.write_calibrated_cameras``,
-prior flag on). The intrinsics are **fixed**, not refined from the
-calibration as a prior: ``ba_refine_focal_length``,
-``ba_refine_principal_point`` and ``ba_refine_extra_params`` are off
-(incremental), and the global mapper's bundle adjustment has
-``refine_focal_length``, ``refine_principal_point`` and
-``refine_extra_params`` off. Only the images of the calibrated camera
+prior flag on). While the mapper registers the images the intrinsics are
+**fixed**: ``ba_refine_focal_length``, ``ba_refine_principal_point`` and
+``ba_refine_extra_params`` are off (incremental), and the global mapper's
+bundle adjustment has ``refine_focal_length``, ``refine_principal_point``
+and ``refine_extra_params`` off, so that a focal length refined on the
+first few images cannot drift and derail the others. Then, by default
+(``--mapper-intrinsics refined``), one bundle adjustment over all the
+registered images refines the calibration
+(:mod:`.intrinsics_refinement`); with ``fixed`` the calibration views'
+camera is written as it is. Only the images of the calibrated camera
 group are mapped (``image_names``), so no other camera is refined or left
 at COLMAP's guess. The mapper reads the database and does not change its
 tables (pycolmap rewrites the SQLite header when it opens the file).
@@ -33,6 +37,7 @@ from ..geometry.camera import rms_reprojection_error_px
 from ..io.database import DatabaseContents
 from ..metric.bundle import metric_residuals
 from ..scene import Intrinsics, MetricScene, Observations
+from .intrinsics_refinement import IntrinsicsRefinement, refine_intrinsics
 from .outputs import WrittenModels, write_model_outputs
 from .stages import StageResult, stage_figures
 
@@ -41,16 +46,18 @@ __all__ = ["MAPPERS", "COLMAP_MAPPERS", "MapperOptions", "MappingStage", "run_co
 
 MAPPERS = ("selfcal", "incremental", "global")
 COLMAP_MAPPERS = ("incremental", "global")
-INTRINSICS_FIXED = "fixed"  # what the report says: the mapper's bundle adjustments keep the calibration
+INTRINSICS_FIXED = "fixed"  # what the report says: the written camera is the calibration views'
+INTRINSICS_REFINED = "refined"  # ... refined over all images after the mapper (intrinsics_refinement)
 
 
 @dataclass(frozen=True, kw_only=True)
 class MapperOptions:
-    """COLMAP's defaults but the fixed intrinsics, the seed and the threads."""
+    """COLMAP's defaults but the fixed intrinsics, the seed and the threads; the refinement after it."""
 
     num_threads: int = -1
     min_num_matches: int = 15  # verified inliers for a pair to count (COLMAP's default)
     colmap_log: bool = False
+    refine_intrinsics: bool = True  # --mapper-intrinsics refined
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -60,16 +67,23 @@ class MappingStage(StageResult):
     mapper: str
     scenes: tuple[MetricScene, ...]
     num_images: int  # images given to the mapper
+    refinement: IntrinsicsRefinement | None = None  # None: the calibration held fixed to the end
     warnings: tuple[str, ...] = field(default_factory=tuple)
+
+    @property
+    def intrinsics(self) -> str:
+        return INTRINSICS_REFINED if self.refinement is not None and self.refinement.refined else INTRINSICS_FIXED
 
     @property
     def num_registered_images(self) -> int:
         return len({int(i) for s in self.scenes for i in s.image_ids})
 
     def figures(self) -> dict:
-        return stage_figures(mapper=self.mapper, intrinsics=INTRINSICS_FIXED, num_images=self.num_images,
+        return stage_figures(mapper=self.mapper, intrinsics=self.intrinsics, num_images=self.num_images,
                              num_registered_images=self.num_registered_images, num_models=len(self.scenes),
-                             registered_per_model=[len(s.image_ids) for s in self.scenes], seconds=self.seconds)
+                             registered_per_model=[len(s.image_ids) for s in self.scenes],
+                             intrinsics_refinement=self.refinement.figures() if self.refinement else None,
+                             seconds=self.seconds)
 
 
 def _incremental_options(names: Sequence[str], options: MapperOptions, seed: int):
@@ -145,7 +159,8 @@ def merge_scenes(scenes: Sequence[MetricScene]) -> MetricScene:
 
 def run_colmap_mapper(mapper: str, database_path: Path, image_names: Sequence[str], options: MapperOptions, *,
                       rng: np.random.Generator, progress=None) -> MappingStage:
-    """``pycolmap.incremental_mapping`` or ``global_mapping`` of ``image_names`` with the database's cameras fixed.
+    """``pycolmap.incremental_mapping`` or ``global_mapping`` of ``image_names`` with the database's cameras fixed,
+    then (``options.refine_intrinsics``) the camera refined over all of them.
 
     Raises
     ------
@@ -170,19 +185,23 @@ def run_colmap_mapper(mapper: str, database_path: Path, image_names: Sequence[st
         else:
             recs = pycolmap.global_mapping(database_path, tmp, tmp, _global_options(image_names, options, seed))
         recs = sorted(recs.values(), key=lambda r: (-r.num_reg_images(), -r.num_points3D()))
-        scenes = tuple(scene_from_reconstruction(r) for r in recs if r.num_reg_images() > 0 and r.num_points3D() > 0)
+        recs = [r for r in recs if r.num_reg_images() > 0 and r.num_points3D() > 0]
+        if not recs:
+            raise EstimationError(f"COLMAP's {mapper} mapper registered none of the {len(image_names)} images with the "
+                                  "calibrated camera; try --mapper selfcal or another --mapper")
+        refinement = None
+        if options.refine_intrinsics:
+            refinement = refine_intrinsics(recs, num_threads=options.num_threads)
+        scenes = tuple(scene_from_reconstruction(r) for r in recs)
     if progress:
         progress(f"mapping ({mapper})", 1, 1)
-    if not scenes:
-        raise EstimationError(f"COLMAP's {mapper} mapper registered none of the {len(image_names)} images with the "
-                              "calibrated camera; try --mapper selfcal or another --mapper")
     stage = MappingStage(mapper=mapper, scenes=scenes, num_images=len(image_names), seconds=0.0)
-    warnings = []
+    warnings = list(refinement.warnings) if refinement else []
     if stage.num_registered_images < len(image_names):
         warnings.append(f"COLMAP's {mapper} mapper registered {stage.num_registered_images} of the "
                         f"{len(image_names)} images" + (f" in {len(scenes)} models" if len(scenes) > 1 else ""))
-    return MappingStage(mapper=mapper, scenes=scenes, num_images=len(image_names), warnings=tuple(warnings),
-                        seconds=time.perf_counter() - t0)
+    return MappingStage(mapper=mapper, scenes=scenes, num_images=len(image_names), refinement=refinement,
+                        warnings=tuple(warnings), seconds=time.perf_counter() - t0)
 
 
 def write_mapped_outputs(folder: Path, mapping: MappingStage, *, database: DatabaseContents, text: bool,

@@ -194,8 +194,20 @@ def _models(cal: _Calibrated, tmp: Path, image_dir: Path, contents: DatabaseCont
                               colmap_log=options.features.colmap_log)
     mapping = run_colmap_mapper(cal.plan.mapper, database_path, [contents.images[i].name for i in group.image_ids],
                                 mapping_options, rng=rng, progress=progress)
+    if mapping.refinement is not None and mapping.refinement.refined:  # the database holds the written camera
+        updated = write_calibrated_cameras(database_path, sorted(cameras | set(group.camera_ids)),
+                                           mapping.scenes[0].intrinsics)
     return write_mapped_outputs(tmp, mapping, database=contents, text=options.text, image_path=image_dir), updated, \
         mapping
+
+
+def _mapper_figures(cal: _Calibrated, mapping, written: WrittenModels) -> dict:
+    """``report["mapper"]`` of selfcal's own models (``mapping`` None) or of COLMAP's mapper's."""
+    registered = len({int(i) for s in written.scenes for i in s.image_ids})
+    if mapping is None:
+        return mapper_report("selfcal", num_images=len(cal.selection.image_ids), num_registered_images=registered)
+    return mapper_report(cal.plan.mapper, num_images=mapping.num_images, num_registered_images=registered,
+                         seconds=mapping.seconds, intrinsics=mapping.intrinsics)
 
 
 def _preview(scene0: MetricScene, tmp: Path, options: RunOptions, warnings: list[str]):
@@ -281,12 +293,9 @@ def run_project(image_dir: str | Path, project_dir: str | Path, options: RunOpti
                              features=features, updated=updated, stages=stages, warnings=warnings, options=options)
         if mapping is not None:
             report.update(mapped_report(inner, written, command="run", stages=stages, warnings=report["warnings"],
-                                        seed=options.seed))
-        registered = len({int(i) for s in written.scenes for i in s.image_ids})
+                                        seed=options.seed, refinement=mapping.refinement))
         report.update(calibration_views=calibration_views_report(cal.selection, options.scale.calibration_views),
-                      mapper=mapper_report(cal.plan.mapper, num_registered_images=registered,
-                                           num_images=mapping.num_images if mapping else len(cal.selection.image_ids),
-                                           seconds=mapping.seconds if mapping else None))
+                      mapper=_mapper_figures(cal, mapping, written))
         finish_report(report, written)
         report["seconds"] = time.perf_counter() - t0
         report["peak_rss_mb"] = peak_rss_mb()

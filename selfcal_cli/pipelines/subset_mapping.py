@@ -38,7 +38,7 @@ from ..errors import InputError
 from ..geometry.camera_models import params_names
 from ..io.database import DatabaseContents
 from .camera_group import CameraGroup, subset_database
-from .mapping import COLMAP_MAPPERS, INTRINSICS_FIXED, MAPPERS, MapperOptions
+from .mapping import MAPPERS, MapperOptions
 from .outputs import WrittenModels
 from .report import CONTRACT_KEYS
 from .view_selection import (MIN_CALIBRATION_VIEWS, SELECTION_RULE, ViewSelection, ViewSelectionOptions,
@@ -157,23 +157,32 @@ def calibration_views_report(selection: ViewSelection, requested) -> dict:
             "strong_pair_matches": selection.strong_pair_matches, "images": sorted(selection.image_names)}
 
 
-def mapper_report(mapper: str, *, num_images: int, num_registered_images: int, seconds: float | None = None) -> dict:
-    """``report["mapper"]``: who built the written models, with which intrinsics, how many images it was given
+def mapper_report(mapper: str, *, num_images: int, num_registered_images: int, seconds: float | None = None,
+                  intrinsics: str = "selfcal") -> dict:
+    """``report["mapper"]``: who built the written models, with which intrinsics (``selfcal``, or a COLMAP
+    mapper's ``fixed`` / ``refined``: :attr:`.mapping.MappingStage.intrinsics`), how many images it was given
     and registered (over all models), and its seconds (selfcal's mapping is part of its calibration: null)."""
-    return {"name": mapper, "intrinsics": INTRINSICS_FIXED if mapper in COLMAP_MAPPERS else "selfcal",
+    return {"name": mapper, "intrinsics": intrinsics,
             "num_images": int(num_images), "num_registered_images": int(num_registered_images), "seconds": seconds}
 
 
 def mapped_report(inner: dict, written: WrittenModels, *, command: str, stages: dict, warnings: list[str],
-                  seed: int | None) -> dict:
-    """The contract keys of models a COLMAP mapper built with the calibration of ``inner`` (the pipeline's report)."""
+                  seed: int | None, refinement=None) -> dict:
+    """The contract keys of models a COLMAP mapper built from the calibration of ``inner`` (the pipeline's report);
+    with ``refinement`` (:class:`.intrinsics_refinement.IntrinsicsRefinement`) the written camera's calibration."""
+    from .intrinsics_refinement import STD_METHOD
     from .mapping import model_figures
+    from .report import calibration_of
 
     report = {key: inner.get(key) for key in CONTRACT_KEYS}
     intr = written.scenes[0].intrinsics
     report.update(model_figures(written))
     report.update(command=command, stages=stages, warnings=warnings, seed=seed,
                   camera_params=dict(zip(params_names(intr.model), (float(p) for p in intr.params))))
+    if refinement is not None and refinement.refined:
+        report["calibration"] = calibration_of(intr.K)
+        report["calibration_std"] = refinement.calibration_std(inner["calibration_std"])
+        report["calibration_std_method"] = STD_METHOD
     return report
 
 
