@@ -13,7 +13,8 @@ from ``os.wait4``; wall time of the whole process, imports included):
 
 1. ``selfcal``: ``selfcal euclidean --calibration-views 30 --mapper
    incremental`` (Hartley on 30 views of the view graph, then
-   ``pycolmap.incremental_mapping`` of every image with that calibration fixed);
+   ``pycolmap.incremental_mapping`` of every image with that calibration fixed,
+   then refined over all of them: ``--mapper-intrinsics refined``, the default);
 2. ``incremental``: ``pycolmap.incremental_mapping`` alone (default options but
    the seed), on a copy of the database;
 3. ``view_graph``: ``pycolmap.calibrate_view_graph`` + ``pycolmap.global_mapping``
@@ -47,7 +48,7 @@ from common import (  # noqa: E402
 )
 
 METHODS = ("selfcal", "incremental", "view_graph")
-METHOD_NAMES = {"selfcal": "selfcal 30 views + incremental (K fixed)", "incremental": "COLMAP incremental_mapping",
+METHOD_NAMES = {"selfcal": "selfcal 30 views + incremental (K refined)", "incremental": "COLMAP incremental_mapping",
                 "view_graph": "COLMAP calibrate_view_graph + global_mapping"}
 TRUTH_ARGS = ("--fx", "1000", "--fy", "1000", "--skew", "0", "--cx", "510", "--cy", "395")
 CALIBRATION_VIEWS = 30
