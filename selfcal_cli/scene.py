@@ -16,7 +16,8 @@ import numpy as np
 
 from .geometry.camera_models import Intrinsics
 
-__all__ = ["Intrinsics", "MetricScene", "Observations", "split_scene", "subscene", "view_components"]
+__all__ = ["Intrinsics", "MetricScene", "Observations", "in_front_of_cameras", "split_scene", "subscene",
+           "view_components"]
 
 
 @dataclass(frozen=True)
@@ -112,3 +113,27 @@ def subscene(scene: MetricScene, views: np.ndarray, points: np.ndarray, keep: np
         np.asarray(scene.image_ids)[views], [scene.image_names[v] for v in views] if scene.image_names else [],
         None if scene.colors is None else scene.colors[points],
     )
+
+
+def in_front_of_cameras(scene: MetricScene) -> tuple[MetricScene, int, int]:
+    """The scene without its observations of points behind their camera, nor the points they leave with fewer
+    than two; and the numbers of observations and points dropped.
+
+    A least-squares BA sees only pixels, and a point and its mirror through
+    a camera centre project alike: a far point whose noise put it beyond
+    infinity can end behind one camera with a small residual. COLMAP counts
+    such an observation's error as infinite (the depth must exceed machine
+    epsilon, as here) and its mapper never leaves one in a model.
+    """
+    obs = scene.observations
+    depth = np.einsum("mj,mj->m", scene.R[obs.view, 2], scene.X[obs.point]) + scene.t[obs.view, 2]
+    behind = ~(depth >= np.finfo(float).eps)  # NaN too
+    if not behind.any():
+        return scene, 0, 0
+    N = len(scene.X)
+    before = np.bincount(obs.point, minlength=N)
+    after = np.bincount(obs.point[~behind], minlength=N)
+    lost = (after < before) & (after < 2)
+    keep = ~behind & ~lost[obs.point]
+    points = np.flatnonzero(~lost)
+    return subscene(scene, np.arange(len(scene.R)), points, keep), int((~keep).sum()), int(lost.sum())

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from dataclasses import replace
 
 import numpy as np
 import pycolmap
@@ -12,7 +13,7 @@ from conftest import run_colmap
 from selfcal_cli.errors import InputError
 from selfcal_cli.io.database import read_database
 from selfcal_cli.io.model import colmap_camera_params, read_model, write_model
-from selfcal_cli.scene import Intrinsics
+from selfcal_cli.scene import Intrinsics, in_front_of_cameras
 from selfcal_cli.simulate.database_writer import write_simulated_database
 from selfcal_cli.simulate.general import GeneralSceneOptions, make_general_scene
 
@@ -165,3 +166,49 @@ class TestColmap38:
         for name in ("cameras.bin", "images.bin", "points3D.bin"):
             assert (tmp_path / "m" / name).stat().st_size == (tmp_path / "bin" / name).stat().st_size, name
         _check_against_scene(read_model(tmp_path / "bin"), scene, tol=1e-12)
+
+
+class TestPointsBehindCameras:
+    """A far point that the noise put beyond infinity can end behind a camera with a small residual; COLMAP counts
+    its error as infinite (a mean reprojection error of 1e149), so no model is written with one."""
+
+    @staticmethod
+    def _mirrored(ms, j):
+        # The point's mirror through the centre of its first view's camera: the same pixel there, behind it.
+        v = int(ms.observations.view[ms.observations.point == j][0])
+        centre = -ms.R[v].T @ ms.t[v]
+        X = ms.X.copy()
+        X[j] = 2.0 * centre - X[j]
+        return replace(ms, X=X)
+
+    def test_dropped_with_a_warning(self, tmp_path, scene):
+        from selfcal_cli.pipelines.outputs import finish_report, write_model_outputs
+
+        ms = scene.metric_scene()
+        j = 0  # seen in two views only: left with one, it goes
+        of_j = np.flatnonzero(ms.observations.point == j)
+        ms = replace(ms, observations=ms.observations.subset(~np.isin(np.arange(len(ms.observations)), of_j[2:])))
+        obs = ms.observations
+        bad = self._mirrored(ms, j)
+        written = write_model_outputs(tmp_path, bad, database=None, text=False)
+        assert (written.num_observations_dropped, written.num_points_dropped) == (2, 1)
+        assert any("behind their camera" in w for w in written.warnings)
+        rec = read_model(tmp_path / "sparse" / "0")
+        assert rec.num_points3D() == len(ms.X) - 1
+        assert min(np.linalg.norm(p.xyz - bad.X[j]) for p in rec.points3D.values()) > 1e-6
+        assert rec.compute_mean_reprojection_error() < 1e-6  # finite: the rest is exact
+        report = finish_report({"num_points": len(ms.X), "num_observations": len(obs)}, written)
+        assert (report["num_points"], report["num_observations"]) == (rec.num_points3D(), len(obs) - 2)
+
+    def test_the_others_keep_their_views(self, scene):
+        ms = scene.metric_scene()
+        obs = ms.observations
+        j = int(np.flatnonzero(np.bincount(obs.point) >= 4)[0])
+        bad = self._mirrored(ms, j)
+        depth = np.einsum("mj,mj->m", bad.R[obs.view, 2], bad.X[obs.point]) + bad.t[obs.view, 2]
+        behind = int((depth[obs.point == j] <= 0).sum())
+        kept, num_obs, num_points = in_front_of_cameras(bad)
+        left = int((obs.point == j).sum()) - behind
+        assert 1 <= behind and num_points == (left < 2) and num_obs == (behind if left >= 2 else behind + left)
+        assert len(kept.R) == len(ms.R) and len(kept.observations) == len(obs) - num_obs
+        assert in_front_of_cameras(ms)[1:] == (0, 0)  # a clean scene is returned as it is

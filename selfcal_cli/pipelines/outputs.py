@@ -21,7 +21,7 @@ from ..io.model import write_models
 from ..io.output import staged_output_dir
 from ..io.ply import sample_colors, write_ply
 from ..io.report import write_report
-from ..scene import MetricScene
+from ..scene import MetricScene, in_front_of_cameras
 
 __all__ = ["WrittenModels", "colmap_mean_reprojection_error_px", "write_model_outputs", "finish_report",
            "write_outputs", "REPORT_NAME"]
@@ -36,6 +36,8 @@ class WrittenModels:
     scenes: tuple[MetricScene, ...]
     mean_reprojection_error_px: float  # COLMAP's, of sparse/0
     warnings: tuple[str, ...]  # e.g. images that could not be read for the colours
+    num_observations_dropped: int = 0  # behind their camera (and of the points they left with one)
+    num_points_dropped: int = 0
 
     @property
     def folders(self) -> list[str]:
@@ -53,24 +55,36 @@ def write_model_outputs(folder: Path, scene: MetricScene, *, database: DatabaseC
                         image_path: Path | None = None) -> WrittenModels:
     """``folder/sparse/<k>`` (one model per connected group of views) and ``folder/points.ply`` (sparse/0's points).
 
+    Observations of points behind their camera are left out
+    (:func:`~selfcal_cli.scene.in_front_of_cameras`), with a warning.
     With ``image_path`` the points take the mean colour of the pixels they
     are seen at; otherwise they keep ``scene.colors`` (grey in the PLY if None).
     ``database``: the database the scene's image ids and keypoint indices refer to.
     """
     folder = Path(folder)
     warnings: list[str] = []
+    scene, num_observations, num_points = in_front_of_cameras(scene)
+    if num_observations:
+        warnings.append(f"{num_observations} observations of points behind their camera and {num_points} points "
+                        "they left with fewer than two observations were not written (far points that the noise "
+                        "put beyond infinity)")
     if image_path is not None:
         colors, warnings = sample_colors(image_path, scene)
         scene = replace(scene, colors=colors)
     scenes = write_models(scene, folder / "sparse", text=text, database=database)
     write_ply(folder / "points.ply", scenes[0].X, scenes[0].colors)
     mean = colmap_mean_reprojection_error_px(folder / "sparse" / "0")
-    return WrittenModels(tuple(scenes), mean, tuple(warnings))
+    return WrittenModels(tuple(scenes), mean, tuple(warnings), num_observations, num_points)
 
 
 def finish_report(report: dict, written: WrittenModels) -> dict:
-    """Fill the contract keys that depend on the written models (``num_models``, ``mean_reprojection_error_px``)."""
+    """Fill the contract keys that depend on the written models (``num_models``, ``mean_reprojection_error_px``;
+    ``num_points`` and ``num_observations`` less what was not written)."""
     report["num_models"] = len(written.scenes)
+    for key, dropped in (("num_points", written.num_points_dropped),
+                         ("num_observations", written.num_observations_dropped)):
+        if key in report:  # the counts of what was written
+            report[key] -= dropped
     report["mean_reprojection_error_px"] = written.mean_reprojection_error_px
     report["warnings"] = list(report.get("warnings", [])) + list(written.warnings)
     return report
