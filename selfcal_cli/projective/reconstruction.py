@@ -81,11 +81,12 @@ class ProjectiveOptions:
     # registrations: Ceres' default tolerance (1e-6) and Huber's loss.
     intermediate_ba_function_tolerance: float = 1e-6
     robust_loss_scale_px: float = 2.0
-    # Steps that lower the cost by less than 1e-10 of itself change nothing the
-    # noise resolves; the default 1e-12 lets LM crawl along weak directions.
-    # Every BA here starts near a minimum (the last BA's, one new view): λ
-    # starts at Gauss–Newton and the gain ratio raises it when a step fails.
-    ba: ProjectiveBAOptions = field(default_factory=lambda: ProjectiveBAOptions(function_tolerance=1e-10,
+    # The final BAs stop at Ceres' default tolerance too: the projective frame only
+    # starts the upgrade, and the metric BAs adjust every camera and point again
+    # (K the same to 1e-11 on temple 47 and entry-P10 with 1e-10 here, at half the
+    # iterations). Every BA here starts near a minimum (the last BA's, one new
+    # view): λ starts at Gauss–Newton and the gain ratio raises it when a step fails.
+    ba: ProjectiveBAOptions = field(default_factory=lambda: ProjectiveBAOptions(function_tolerance=1e-6,
                                                                                 initial_lambda=1e-8))
 
 

@@ -79,9 +79,16 @@ def outside_image(K: np.ndarray, width: int, height: int) -> bool:
     return not (0 <= K[0, 2] <= width and 0 <= K[1, 2] <= height)
 
 
-def principal_point_undetermined(final: MetricBAResult, width: int, height: int, options: EuclideanOptions) -> bool:
-    """Principal point outside the image or with a std above a share of its size."""
+def principal_point_undetermined(final: MetricBAResult, width: int, height: int, options: EuclideanOptions,
+                                 std: dict | None = None) -> bool:
+    """Principal point outside the image or with a std above a share of its size.
+
+    ``std`` (default: the BA's) should be the larger of the BA's, noise only,
+    and the jackknife's over folds of views: near a critical motion the first
+    can be small at a false minimum (templeRing 1-16, one axis, a RADIAL lens:
+    cx 5 ± 11 px from the BA, ± 140 px over the folds, f 539 px for a true 1523).
+    """
     K = final.scene.intrinsics.K
-    std = final.intrinsics_std
+    std = final.intrinsics_std if std is None else std
     limit = options.max_principal_point_std * max(width, height)
     return outside_image(K, width, height) or std.get("cx", 0.0) > limit or std.get("cy", 0.0) > limit

@@ -424,14 +424,16 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
     spread = rotation_axis_spread(final.scene.R, view_components(final.scene.observations, len(final.scene.R)))
     if spread is not None and spread < options.single_axis_threshold_deg and not square:
         return escalate(_single_axis(spread, K_full, constraints))
-    if square and not centred and principal_point_undetermined(final, width, height, options):
-        return escalate(_principal_point(final.scene.intrinsics.K, final.intrinsics_std, constraints, full.scene))
+    std = {k: max(final.intrinsics_std.get(k, 0.0), (jackknife or {}).get(k, 0.0))  # see checks.py
+           for k in {*final.intrinsics_std, *(jackknife or {})}}
+    if square and not centred and principal_point_undetermined(final, width, height, options, std):
+        return escalate(_principal_point(final.scene.intrinsics.K, std, constraints, full.scene))
     K_final = final.scene.intrinsics.K
     check_plausible(K_final, width, height, options)
     # The metric BA of the chosen pixel model, skew included: the written
     # COLMAP model may not hold skew (warned above), which is no false minimum.
     check_consistent(full.rms_reprojection_error_px, float(np.sqrt(2.0) * main.proj.rms_px), options)
-    warnings += plausibility_warnings(K_final, K_full, final.intrinsics_std, options)
+    warnings += plausibility_warnings(K_final, K_full, std, options)
     calibrated = Calibrated(final, full.scene, K_upgrade, K_full, std_full, model, camera_model, spread, jackknife or {})
     return PassResult(constraints, stages, tuple(warnings), calibrated=calibrated)
 
