@@ -66,7 +66,10 @@ class ProjectiveOptions:
     estimate_distortion: bool = True
     distortion_pairs: int = 10  # the best-matched general pairs that estimate λ
     registration: RegistrationOptions = field(default_factory=RegistrationOptions)
-    max_points_per_image: int | None = 2500  # grid cap on the tracks used (None: all)
+    # Grid cap on the tracks used (None: all). The metric stages take back the others (densify) before
+    # the final BA; 1000 against 2500: K within its std on the seven real sets, the calibration
+    # 15-25 % faster (temple 47: 6.8 k -> 3.7 k tracks).
+    max_points_per_image: int | None = 1000
     local_ba_views: int = 6  # a new view and its best-connected registered neighbours
     # The final refinement's global BAs, at most, stopping early when a round of rejection, completion and
     # triangulation changes less than this share of the observations (COLMAP's 0.0005). On real tracks a
