@@ -69,12 +69,13 @@ class PairStructure:
         c, p = HW.shape[1], HW.shape[2]
         out = np.zeros((len(self.rows), c, c))
         n = len(self.first)
-        HT = np.ascontiguousarray(np.swapaxes(HW, 1, 2))  # (M,p,c): a gather of its rows is already (pairs·p, c)
+        # (M, p·c): a gather of its rows is already (pairs·p, c); np.take of whole rows beats fancy indexing
+        HT = np.ascontiguousarray(np.swapaxes(HW, 1, 2)).reshape(len(HW), p * c)
         for q0 in range(0, n, max_pairs):
             q1 = min(q0 + max_pairs, n)
             # rows (pair, k) of the transposed blocks: Σ_q Σ_k a_qk b_qkᵀ = A_gᵀ B_g
-            A = HT[self.first[q0:q1]].reshape(-1, c)
-            B = HT[self.second[q0:q1]].reshape(-1, c)
+            A = np.take(HT, self.first[q0:q1], axis=0).reshape(-1, c)
+            B = np.take(HT, self.second[q0:q1], axis=0).reshape(-1, c)
             g0 = int(np.searchsorted(self.bounds, q0, side="right")) - 1
             g1 = int(np.searchsorted(self.bounds, q1, side="left"))
             for g in range(g0, g1):

@@ -8,8 +8,8 @@ from ...errors import EstimationError
 from ...metric.bundle import MetricBAResult
 from .options import EuclideanOptions
 
-__all__ = ["check_plausible", "check_consistent", "consistency_limit", "plausibility_warnings", "outside_image",
-           "principal_point_undetermined"]
+__all__ = ["calibration_spread", "check_plausible", "check_consistent", "consistency_limit", "plausibility_warnings",
+           "outside_image", "principal_point_undetermined"]
 
 
 def check_plausible(K: np.ndarray, width: int, height: int, options: EuclideanOptions) -> None:
@@ -92,3 +92,17 @@ def principal_point_undetermined(final: MetricBAResult, width: int, height: int,
     std = final.intrinsics_std if std is None else std
     limit = options.max_principal_point_std * max(width, height)
     return outside_image(K, width, height) or std.get("cx", 0.0) > limit or std.get("cy", 0.0) > limit
+
+
+def calibration_spread(final: MetricBAResult, jackknife: dict | None, trade_off: dict) -> dict:
+    """Per parameter, the larger of the final BA's std (noise only) and the jackknife's over folds of views.
+
+    Where the lens-model trade-off (``trade_off``, the report's
+    ``lens_model_trade_off``) widened the jackknife std to the gap between
+    lens models, the BA's alone: that value is kept on purpose, with the
+    priors, because fixing the principal point at the centre instead would
+    bias f (the VGG house: fx 751 px where the supplied cameras say 594-666).
+    """
+    widened = trade_off.get("gaps_px", {})
+    jack = {k: v for k, v in (jackknife or {}).items() if k not in widened}
+    return {k: max(final.intrinsics_std.get(k, 0.0), jack.get(k, 0.0)) for k in {*final.intrinsics_std, *jack}}

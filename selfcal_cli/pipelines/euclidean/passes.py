@@ -34,8 +34,8 @@ from ...tracks import Tracks
 from ..degeneracy import rotation_axis_spread
 from ..stages import stage_figures
 from .densify import densify
-from .checks import (check_consistent, check_plausible, consistency_limit, plausibility_warnings,
-                     principal_point_undetermined)
+from .checks import (calibration_spread, check_consistent, check_plausible, consistency_limit,
+                     plausibility_warnings, principal_point_undetermined)
 from .metric import PixelModel, fit_pixel_model, metric_ba_figures, principal_point_probe, run_final_ba
 from .options import SQUARE_PIXEL_MODELS, Constraints, EuclideanOptions
 from .quasi_affine import Component
@@ -424,8 +424,8 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
     spread = rotation_axis_spread(final.scene.R, view_components(final.scene.observations, len(final.scene.R)))
     if spread is not None and spread < options.single_axis_threshold_deg and not square:
         return escalate(_single_axis(spread, K_full, constraints))
-    std = {k: max(final.intrinsics_std.get(k, 0.0), (jackknife or {}).get(k, 0.0))  # see checks.py
-           for k in {*final.intrinsics_std, *(jackknife or {})}}
+    std = calibration_spread(final, jackknife,
+                             stages.get("camera_model_selection", {}).get("lens_model_trade_off", {}))
     if square and not centred and principal_point_undetermined(final, width, height, options, std):
         return escalate(_principal_point(final.scene.intrinsics.K, std, constraints, full.scene))
     K_final = final.scene.intrinsics.K
