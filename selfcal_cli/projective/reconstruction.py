@@ -67,7 +67,7 @@ class ProjectiveOptions:
     distortion_pairs: int = 10  # the best-matched general pairs that estimate λ
     registration: RegistrationOptions = field(default_factory=RegistrationOptions)
     # Grid cap on the tracks used (None: all). The metric stages take back the others (densify) before
-    # the final BA; 1000 against 2500: K within its std on the seven real sets, the calibration
+    # the final BA; 1000 against 2500: K within its std on the real sets of docs/real.md, the calibration
     # 15-25 % faster (temple 47: 6.8 k -> 3.7 k tracks).
     max_points_per_image: int | None = 1000
     local_ba_views: int = 6  # a new view and its best-connected registered neighbours
