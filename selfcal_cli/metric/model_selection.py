@@ -23,6 +23,14 @@ image corners by pixels wins by orders of magnitude more).
 Calibration needs a few thousand well-spread points, not all of them: the
 candidates are fitted to at most ``max_points`` of the scene's points
 (drawn at random), which keeps the 5 x (1 + folds) bundle adjustments cheap.
+
+Every candidate holds the simplest one (SIMPLE_PINHOLE) as a special case,
+and a nested model predicts held-out views by less than it gains on the
+views it was fitted to (temple 47, OPENCV: 0.19 % held out against 0.29 %
+in sample). So with ``screen`` a candidate whose all-view fit lowers the
+same Cauchy loss by less than half of ``min_relative_gain`` cannot be
+chosen, and its folds are not fitted: it is reported as screened out. The
+simplest candidate's folds are always fitted (they give the jackknife std).
 """
 
 from __future__ import annotations
@@ -62,10 +70,12 @@ class ModelScore:
     seconds: float
     fold_params: np.ndarray
     fold_sizes: np.ndarray  # (G,) views left out by each fold
+    in_sample_gain: float = 0.0  # 1 - its all-view fit's Cauchy loss over the simplest candidate's
+    screened: bool = False  # not cross-validated: the in-sample gain cannot reach the required one
 
     @property
     def loss(self) -> float:
-        return float(np.nanmean(self.per_view))
+        return float(np.nanmean(self.per_view)) if np.isfinite(self.per_view).any() else float("nan")
 
     def jackknife_std(self) -> dict[str, float]:
         """Delete-d jackknife std of each parameter over the folds of views (Shao & Wu 1989).
@@ -127,7 +137,8 @@ class ModelSelection:
             rows.append({"model": s.model, "held_out_loss_px2": s.loss, "minus_best": s.loss - best.loss,
                          "standard_error": _paired_standard_error(s, best), "params": s.fit.scene.intrinsics.params,
                          "jackknife_std": s.jackknife_std(),
-                         "rms_reprojection_error_px": s.fit.rms_reprojection_error_px, "seconds": s.seconds})
+                         "rms_reprojection_error_px": s.fit.rms_reprojection_error_px,
+                         "in_sample_gain": s.in_sample_gain, "screened": s.screened, "seconds": s.seconds})
         return {"rule": f"{self.num_folds}-fold cross-validation over views, Cauchy loss (scale "
                         f"{self.loss_scale_px:.3g} px) of each held-out view after refining its pose alone; the "
                         f"simplest model unless the best beats it by {self.margin_se:g} standard errors of the "
@@ -245,7 +256,7 @@ def cross_validate_models(scene: MetricScene, models: list[str], ba_options: Met
                           rng: np.random.Generator, num_folds: int = 5, max_points: int = 3000,
                           fit_iterations: int = 50, training_iterations: int = 10, pose_iterations: int = 8,
                           loss_scale_sigmas: float = 3.0, margin_se: float = 2.0,
-                          min_relative_gain: float = 0.01, starts: dict | None = None,
+                          min_relative_gain: float = 0.01, starts: dict | None = None, screen: bool = False,
                           workers: int = 1) -> ModelSelection:
     """Fit every candidate (simplest first) to all views, cross-validate it over views, pick one (module docstring).
 
@@ -253,6 +264,9 @@ def cross_validate_models(scene: MetricScene, models: list[str], ba_options: Met
     start at that K with zero distortion, or at ``starts[model]`` (an
     Intrinsics, e.g. a lens distortion estimated earlier). The Cauchy scale is
     ``loss_scale_sigmas`` times the per-point noise of the first candidate's fit.
+    ``screen``: no folds for the candidates whose in-sample gain is below
+    half of ``min_relative_gain`` (module docstring; the caller leaves it off
+    where the rivals' spreads are needed, under one-axis motion).
     The candidates' fits, then all their fold fits, run on up to ``workers``
     processes (:func:`selfcal_cli.parallel.parallel_map`); the selection is the same for any number.
     """
@@ -266,18 +280,38 @@ def cross_validate_models(scene: MetricScene, models: list[str], ba_options: Met
                for m in models]
     fits = parallel_map(_candidate_fit, [(start, fit_options) for start in initial], workers=workers)
     scale = loss_scale_sigmas * np.sqrt(2.0) * robust_noise_px(fits[0][0].residuals_px)
+    gains = _in_sample_gains([fit for fit, _ in fits], scale)
+    tested = [k for k in range(len(fits)) if k == 0 or not screen or gains[k] >= min_relative_gain / 2]
     training = replace(ba_options, max_iterations=training_iterations)
-    tasks = [_fold_tasks(fit.scene, folds, training, scale, pose_iterations, TRAINING_TOLERANCE) for fit, _ in fits]
-    results = parallel_map(_fold_fit, [t for per_model in tasks for t in per_model], workers=workers)
+    tasks = [t for k in tested for t in _fold_tasks(fits[k][0].scene, folds, training, scale, pose_iterations,
+                                                    TRAINING_TOLERANCE)]
+    results = parallel_map(_fold_fit, tasks, workers=workers)
+    G, sizes = len(folds), np.array([len(f) for f in folds])
     scores = []
     for k, (model, (fit, fit_seconds)) in enumerate(zip(models, fits)):
-        per_view, fold_params, fold_seconds = _gather_folds(fit.scene, folds, results[k * len(folds):(k + 1) * len(folds)])
-        scores.append(ModelScore(model, fit, per_view, fit_seconds + fold_seconds, fold_params,
-                                 np.array([len(f) for f in folds])))
-    losses = np.array([s.loss for s in scores])
-    best = int(np.nanargmin(losses))
-    chosen = best
-    for k, s in enumerate(scores[:best]):  # simplest first: the first the best does not clearly beat
+        if k in tested:
+            i = tested.index(k)
+            per_view, fold_params, fold_seconds = _gather_folds(fit.scene, folds, results[i * G:(i + 1) * G])
+        else:
+            per_view, fold_params, fold_seconds = np.full(V, np.nan), np.full((G, len(fit.scene.intrinsics.params)),
+                                                                             np.nan), 0.0
+        scores.append(ModelScore(model, fit, per_view, fit_seconds + fold_seconds, fold_params, sizes,
+                                 float(gains[k]), k not in tested))
+    best, chosen = _choice(scores, margin_se, min_relative_gain)
+    return ModelSelection(chosen, tuple(scores), best, float(scale), len(folds), margin_se, min_relative_gain)
+
+
+def _in_sample_gains(fits: list[MetricBAResult], scale: float) -> np.ndarray:
+    """1 − (Cauchy loss of each all-view fit) / (that of the first, the simplest): the same loss as held out."""
+    losses = np.array([np.sum(scale**2 * np.log1p(np.einsum("mk,mk->m", f.residuals_px, f.residuals_px) / scale**2))
+                       for f in fits])
+    return 1.0 - losses / max(losses[0], 1e-300)
+
+
+def _choice(scores: list[ModelScore], margin_se: float, min_relative_gain: float) -> tuple[int, int]:
+    """(best, chosen): the lowest held-out loss, and the first (simplest) candidate it does not clearly beat."""
+    best = int(np.nanargmin(np.array([s.loss for s in scores])))
+    for k, s in enumerate(scores[:best]):
         d = s.per_view - scores[best].per_view
         ok = np.isfinite(d)
         if ok.sum() < 2:
@@ -285,9 +319,8 @@ def cross_validate_models(scene: MetricScene, models: list[str], ba_options: Met
         within_noise = d[ok].mean() <= margin_se * np.std(d[ok], ddof=1) / np.sqrt(ok.sum())
         negligible = d[ok].mean() <= min_relative_gain * np.nanmean(scores[best].per_view[ok])
         if within_noise or negligible:
-            chosen = k
-            break
-    return ModelSelection(chosen, tuple(scores), best, float(scale), len(folds), margin_se, min_relative_gain)
+            return best, k
+    return best, best
 
 
 def jackknife_of(scene: MetricScene, ba_options: MetricBAOptions, *, rng: np.random.Generator, num_folds: int = 5,

@@ -198,10 +198,13 @@ def _written_model(full: MetricBAResult, model: PixelModel | None, constraints: 
         starts = radial_starts(full.scene.intrinsics, division)
     if options.camera_model == "auto" and len(full.scene.R) >= options.model_selection_min_views:
         t0 = time.perf_counter()
+        # Under one-axis motion the lens-model trade-off needs every candidate's folds: no screening.
+        spread = rotation_axis_spread(scene.R, view_components(scene.observations, len(scene.R)))
+        general = not one_axis and (spread is None or spread >= options.single_axis_threshold_deg)
         selection = cross_validate_models(scene, constraints.candidates(options), constraints.metric_ba(options),
                                           rng=rng, num_folds=options.model_selection_folds,
                                           max_points=options.model_selection_max_points, starts=starts,
-                                          workers=options.workers)
+                                          screen=general, workers=options.workers)
         stages["camera_model_selection"] = {**selection.figures(), "seconds": time.perf_counter() - t0}
         chosen = selection.scores[selection.chosen]
         jackknife = _lens_model_trade_off(selection, scene, one_axis, options, stages["camera_model_selection"],

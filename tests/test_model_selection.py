@@ -1,0 +1,43 @@
+"""The camera-model choice's screening: candidates that cannot win are not cross-validated, and the choice stays."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from selfcal_cli.metric.bundle import MetricBAOptions
+from selfcal_cli.metric.model_selection import cross_validate_models
+from test_metric_bundle import make_scene
+
+MODELS = ["SIMPLE_PINHOLE", "SIMPLE_RADIAL", "PINHOLE", "OPENCV"]
+OPTIONS = MetricBAOptions(function_tolerance=1e-10)
+
+
+def _select(scene, screen):
+    return cross_validate_models(scene, MODELS, OPTIONS, rng=np.random.default_rng(3), num_folds=4, screen=screen)
+
+
+class TestScreening:
+    def test_pinhole_camera_same_choice_fewer_fits(self):
+        scene = make_scene(np.random.default_rng(5), 10, 200, 0.5, model="SIMPLE_PINHOLE")
+        full, screened = _select(scene, False), _select(scene, True)
+        assert full.model == screened.model == "SIMPLE_PINHOLE"
+        simplest = full.scores[0]
+        for s in full.scores[1:]:
+            held_out_gain = 1.0 - s.loss / simplest.loss
+            # What the screening rests on: a nested model gains less on held-out views than in sample.
+            assert held_out_gain <= s.in_sample_gain + 1e-3, (s.model, held_out_gain, s.in_sample_gain)
+        assert [s.screened for s in screened.scores] == [False, True, True, True]
+        assert all(np.isnan(s.per_view).all() and s.jackknife_std() == {} for s in screened.scores[1:])
+        # The simplest candidate's folds are the same fits: the same jackknife std.
+        np.testing.assert_allclose(screened.scores[0].fold_params, simplest.fold_params, rtol=1e-12)
+        assert screened.scores[0].jackknife_std() == simplest.jackknife_std()
+        assert screened.figures()["candidates"][1]["held_out_loss_px2"] != screened.figures()["candidates"][1][
+            "held_out_loss_px2"]  # NaN: null in report.json
+
+    def test_lens_distortion_is_never_screened_out(self):
+        scene = make_scene(np.random.default_rng(6), 10, 200, 0.5, model="SIMPLE_RADIAL")
+        screened = _select(scene, True)
+        by_model = {s.model: s for s in screened.scores}
+        assert not by_model["SIMPLE_RADIAL"].screened and by_model["SIMPLE_RADIAL"].in_sample_gain > 0.5
+        assert screened.model == "SIMPLE_RADIAL"
+        assert by_model["PINHOLE"].screened  # no aspect in the camera: nothing to gain
