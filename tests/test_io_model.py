@@ -190,9 +190,11 @@ class TestPointsBehindCameras:
         ms = replace(ms, observations=ms.observations.subset(~np.isin(np.arange(len(ms.observations)), of_j[2:])))
         obs = ms.observations
         bad = self._mirrored(ms, j)
-        written = write_model_outputs(tmp_path, bad, database=None, text=False)
+        (tmp_path / "images").mkdir()  # no image there: the colour warnings join, not replace, this one
+        written = write_model_outputs(tmp_path, bad, database=None, text=False, image_path=tmp_path / "images")
         assert (written.num_observations_dropped, written.num_points_dropped) == (2, 1)
         assert any("behind their camera" in w for w in written.warnings)
+        assert any("not found or unreadable" in w for w in written.warnings)
         rec = read_model(tmp_path / "sparse" / "0")
         assert rec.num_points3D() == len(ms.X) - 1
         assert min(np.linalg.norm(p.xyz - bad.X[j]) for p in rec.points3D.values()) > 1e-6

@@ -69,8 +69,8 @@ def write_model_outputs(folder: Path, scene: MetricScene, *, database: DatabaseC
                         "they left with fewer than two observations were not written (far points that the noise "
                         "put beyond infinity)")
     if image_path is not None:
-        colors, warnings = sample_colors(image_path, scene)
-        scene = replace(scene, colors=colors)
+        colors, unread = sample_colors(image_path, scene)
+        scene, warnings = replace(scene, colors=colors), warnings + unread
     scenes = write_models(scene, folder / "sparse", text=text, database=database)
     write_ply(folder / "points.ply", scenes[0].X, scenes[0].colors)
     mean = colmap_mean_reprojection_error_px(folder / "sparse" / "0")

@@ -86,7 +86,7 @@ class ProjectiveOptions:
     robust_loss_scale_px: float = 2.0
     # The final BAs stop at Ceres' default tolerance too: the projective frame only
     # starts the upgrade, and the metric BAs adjust every camera and point again
-    # (K the same to 1e-11 on temple 47 and entry-P10 with 1e-10 here, at half the
+    # (K as with 1e-10 to 1e-11 on temple 47 and entry-P10, at a third of the final
     # iterations). Every BA here starts near a minimum (the last BA's, one new
     # view): λ starts at Gauss–Newton and the gain ratio raises it when a step fails.
     ba: ProjectiveBAOptions = field(default_factory=lambda: ProjectiveBAOptions(function_tolerance=1e-6,
