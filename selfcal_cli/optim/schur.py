@@ -22,8 +22,9 @@ points): the pairs are enumerated once per problem, grouped by the pair of
 views they couple, and each group's sum is one GEMM. S is dense for up to
 ``dense_limit`` unknowns (Cholesky), block-sparse beyond (sparse LU), so a
 long sequence of views costs what its view graph costs. λ follows
-Nielsen's gain-ratio rule by default (one solve per iteration where Hartley's
-×10 / ÷10 spends two in projective BA's long valleys); ``damping="hartley"`` restores the paper's.
+Nielsen's gain-ratio rule by default (one solve per iteration where
+Hartley's ×10 / ÷10 spends two in the long valleys of projective BA);
+``damping="hartley"`` restores the paper's schedule.
 """
 
 from __future__ import annotations
@@ -216,7 +217,6 @@ class _Engine:
         self.by_view = None if np.all(np.diff(self.view) >= 0) else np.argsort(self.view, kind="stable")
         self.view_bounds = np.searchsorted(np.sort(self.view), np.arange(V + 1))
         self.w = np.ones(M) if pr.weights is None else np.asarray(pr.weights, float)
-        self._loss_args = (options.loss, options.loss_scale)
         ff = np.zeros((V, self.c), bool) if pr.fixed_frame is None else np.asarray(pr.fixed_frame, bool)
         fs = np.zeros(self.s, bool) if pr.fixed_shared is None else np.asarray(pr.fixed_shared, bool)
         self.free_frame, self.free_shared = ~ff, ~fs
@@ -263,9 +263,9 @@ class _Engine:
     def normal_blocks(self, lin: Linearization, state=None) -> dict:
         """Undamped blocks of N = Jᵀ Ω J and g = Jᵀ Ω r, with the prior's at ``state``."""
         r, A, B = np.asarray(lin.residuals, float), lin.J_frame * self.free_frame[self.view][:, None, :], lin.J_point
-        unit = self.opt.loss == "squared" and self.pr.weights is None  # Ω = I: no weighted copies
-        om = 1.0 if unit else (self.w * _loss(self.w * np.einsum("mk,mk->m", r, r), *self._loss_args)[1])[:, None, None]
-        Aw, Bw = (A, B) if unit else (om * A, om * B)
+        _, drho = _loss(self.w * np.einsum("mk,mk->m", r, r), self.opt.loss, self.opt.loss_scale)
+        om = (self.w * drho)[:, None, None]
+        Aw, Bw = om * A, om * B
         M, c, p, s = len(r), self.c, self.p, self.s
         BwT = np.swapaxes(Bw, 1, 2)
         blk = {
