@@ -46,6 +46,20 @@ def test_weighted_eight_point_is_exact_on_exact_matches():
     assert np.sqrt(sampson_distance_sq_F(fundamental_weighted(x1, x2), x1, x2).max()) < 1e-6
 
 
+def test_batched_eight_point_is_the_fit_of_each_set():
+    """One batch of weighted fits (the λ grid's) gives each set's own F."""
+    rng = np.random.default_rng(4)
+    sets = [p for p in _pairs(rng, -0.05, 0.5, num_pairs=4, n=400)]
+    n = min(len(a) for a, _ in sets)
+    x1 = np.stack([a[:n] for a, _ in sets])
+    x2 = np.stack([b[:n] for _, b in sets])
+    w = rng.uniform(0.1, 1.0, x1.shape[:2])
+    batch = fundamental_weighted(x1, x2, w)
+    for k in range(len(sets)):
+        one = fundamental_weighted(x1[k], x2[k], w[k])
+        assert np.allclose(batch[k] * np.sign(batch[k].ravel() @ one.ravel()), one, atol=1e-12)
+
+
 @pytest.mark.parametrize("k1", [-0.12, -0.05])
 def test_estimate_finds_the_distortion(k1):
     """λ ≈ k1 (f/s)² to first order; the undistorted matches are epipolar again."""

@@ -160,3 +160,30 @@ def test_parallax_survives_the_planar_margin(n):
         g = pair_geometry(*_random_pose_views(rng, X, 0.5), max_error_px=4.0, seed=trial)
         general += g is not None and g.kind == "general"
     assert general >= 58
+
+
+@pytest.mark.parametrize("planar", [False, True])
+def test_refit_from_earlier_inliers_matches_a_fresh_fit(planar):
+    """After a small change of coordinates (a lens undistortion), the refit from the earlier fit's inliers finds the
+    same kind, the same outliers and an F as good as a new RANSAC search does (the projective stage's second pass)."""
+    from selfcal_cli.geometry.sampson import sampson_distance_sq_F
+    from selfcal_cli.projective.distortion import DivisionModel
+    from selfcal_cli.projective.two_view import pair_geometry
+
+    rng = np.random.default_rng(7 + planar)
+    n = 300
+    X = rng.normal(size=(n, 3)) * [1.0, 1.0, 0.0 if planar else 1.0]
+    x1, x2 = _random_pose_views(rng, X, 0.5)
+    wrong = rng.choice(n, 40, replace=False)
+    x2[wrong] = rng.uniform(0, [640, 480], (40, 2))
+    lens = DivisionModel(0.03, (320.0, 240.0), 560.0)  # to first order the inverse of λ = -0.03: a barrel lens
+    first = pair_geometry(lens.undistort(x1), lens.undistort(x2), max_error_px=4.0, seed=1)
+    u1, u2 = x1, x2  # the pinhole coordinates that the undistortion recovers
+    fresh = pair_geometry(u1, u2, max_error_px=4.0, seed=2)
+    refit = pair_geometry(u1, u2, max_error_px=4.0, seed=2, earlier=first)
+    assert refit.kind == fresh.kind == ("planar" if planar else "general")
+    assert not refit.F_inliers[wrong].any() and not refit.H_inliers[wrong].any()
+    assert np.mean(refit.F_inliers == fresh.F_inliers) > 0.98
+    inl = fresh.F_inliers & refit.F_inliers
+    rms = [np.sqrt(np.mean(sampson_distance_sq_F(g.F, u1[inl], u2[inl]))) for g in (fresh, refit)]
+    assert rms[1] < 1.05 * rms[0]

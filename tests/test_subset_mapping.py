@@ -243,10 +243,28 @@ def _mapped(path40: Path, out: Path, mapper: str, views: str = "12", *extra: str
     return json.loads((out / "report.json").read_text())
 
 
+SEEDS: list[dict] = []  # what incremental40's mapper was given to start from
+
+
+def _recording_incremental_mapping(real):
+    """pycolmap.incremental_mapping that first records the model at ``input_path`` (its images and points)."""
+    def mapping(database_path, image_path, output_path, options, input_path="", **kwargs):
+        seed = {"input_path": str(input_path)}
+        if input_path:
+            rec = pycolmap.Reconstruction(str(input_path))
+            seed.update(names={im.name for im in rec.images.values()}, num_points=rec.num_points3D(),
+                        points2D={im.name: len(im.points2D) for im in rec.images.values()})
+        SEEDS.append(seed)
+        return real(database_path, image_path, output_path, options, input_path=input_path, **kwargs)
+    return mapping
+
+
 @pytest.fixture(scope="module")
 def incremental40(path40, tmp_path_factory):
     out = tmp_path_factory.mktemp("incremental40") / "out"
-    return out, _mapped(path40, out, "incremental")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(pycolmap, "incremental_mapping", _recording_incremental_mapping(pycolmap.incremental_mapping))
+        return out, _mapped(path40, out, "incremental")
 
 
 @pytest.mark.slow
@@ -259,6 +277,20 @@ class TestMappedPath:
         assert report["num_registered_images"] == 40 and report["num_models"] == 1
         assert report["mapper"] == {"name": "incremental", "intrinsics": "refined", "num_images": 40,
                                     "num_registered_images": 40, "seconds": report["stages"]["mapping"]["seconds"]}
+
+    def test_mapper_continues_from_the_calibration_views(self, path40, incremental40):
+        """COLMAP's mapper starts from selfcal's model of the 12 calibration views, each image linked to all of its
+        database keypoints (what COLMAP needs to continue a model), and registers the other 28 around it."""
+        from selfcal_cli.io.database import read_database
+
+        _, report = incremental40
+        (seed,) = SEEDS
+        assert seed["input_path"] and seed["names"] == set(report["calibration_views"]["images"])
+        assert seed["num_points"] > 100 and report["stages"]["mapping"]["num_seed_images"] == 12
+        db = read_database(path40 / "database.db")
+        keypoints = {db.images[i].name: len(db.keypoints[i]) for i in db.images}
+        assert seed["points2D"] == {name: keypoints[name] for name in seed["names"]}
+        assert report["num_registered_images"] == 40
 
     def test_K_within_the_noise_band(self, path40, incremental40):
         """Within 4 reported standard deviations (they scale with the 1 px noise) and 1.5 % of the truth.

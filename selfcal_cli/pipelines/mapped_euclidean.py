@@ -105,7 +105,8 @@ def run_euclidean_database(database_path: Path, output: Path, options, scale: Sc
         project_db = copy_database(database_path, tmp / "database.db")
         write_calibrated_cameras(project_db, list(group.camera_ids), outcome.scene.intrinsics)
         names = [db.images[i].name for i in group.image_ids]
-        mapping = run_colmap_mapper(plan.mapper, project_db, names, scale.mapping, rng=rng, progress=progress)
+        mapping = run_colmap_mapper(plan.mapper, project_db, names, scale.mapping, rng=rng, progress=progress,
+                                    seed=outcome.scene, seed_database=db)
         if mapping.refinement is not None and mapping.refinement.refined:  # the database holds the written camera
             write_calibrated_cameras(project_db, list(group.camera_ids), mapping.scenes[0].intrinsics)
         t_out = time.perf_counter()

@@ -193,7 +193,7 @@ def _models(cal: _Calibrated, tmp: Path, image_dir: Path, contents: DatabaseCont
     mapping_options = replace(options.scale.mapping, num_threads=options.features.num_threads,
                               colmap_log=options.features.colmap_log)
     mapping = run_colmap_mapper(cal.plan.mapper, database_path, [contents.images[i].name for i in group.image_ids],
-                                mapping_options, rng=rng, progress=progress)
+                                mapping_options, rng=rng, progress=progress, seed=cal.scene, seed_database=contents)
     if mapping.refinement is not None and mapping.refinement.refined:  # the database holds the written camera
         updated = write_calibrated_cameras(database_path, sorted(cameras | set(group.camera_ids)),
                                            mapping.scenes[0].intrinsics)

@@ -52,33 +52,59 @@ class DivisionModel:
         return cls(0.0, (width / 2.0, height / 2.0), (width + height) / 2.0)
 
 
+def _normalisations(x: np.ndarray) -> np.ndarray:
+    """Hartley's normalising similarities (..., 3, 3) of point sets x (..., N, 2): centroid 0, mean distance √2."""
+    m = x.mean(axis=-2)
+    s = np.sqrt(2.0) / np.maximum(np.linalg.norm(x - m[..., None, :], axis=-1).mean(axis=-1), 1e-12)
+    T = np.zeros(x.shape[:-2] + (3, 3))
+    T[..., 0, 0] = T[..., 1, 1] = s
+    T[..., :2, 2] = -s[..., None] * m
+    T[..., 2, 2] = 1.0
+    return T
+
+
 def fundamental_weighted(x1: np.ndarray, x2: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
-    """F (3,3), rank 2, unit norm, of ``x2ᵀ F x1 = 0`` by the weighted normalised 8-point algorithm (H&Z 11.1)."""
+    """F (3,3), rank 2, unit norm, of ``x2ᵀ F x1 = 0`` by the weighted normalised 8-point algorithm (H&Z 11.1).
+
+    Batched: x1, x2 (..., N, 2) and weights (..., N) give F (..., 3, 3), one fit per leading index.
+    """
     x1, x2 = np.asarray(x1, float), np.asarray(x2, float)
-    w = np.ones(len(x1)) if weights is None else np.asarray(weights, float)
-
-    def normalisation(x):
-        m = x.mean(axis=0)
-        s = np.sqrt(2.0) / max(np.mean(np.linalg.norm(x - m, axis=1)), 1e-12)
-        return np.array([[s, 0.0, -s * m[0]], [0.0, s, -s * m[1]], [0.0, 0.0, 1.0]])
-
-    T1, T2 = normalisation(x1), normalisation(x2)
-    a, b = to_homogeneous(x1) @ T1.T, to_homogeneous(x2) @ T2.T
-    A = (b[:, :, None] * a[:, None, :]).reshape(-1, 9) * np.sqrt(w)[:, None]
-    F = np.linalg.eigh(A.T @ A)[1][:, 0].reshape(3, 3)
+    w = np.ones(x1.shape[:-1]) if weights is None else np.asarray(weights, float)
+    T1, T2 = _normalisations(x1), _normalisations(x2)
+    a = x1 @ np.swapaxes(T1[..., :, :2], -1, -2) + T1[..., None, :, 2]
+    b = x2 @ np.swapaxes(T2[..., :, :2], -1, -2) + T2[..., None, :, 2]
+    A = (b[..., :, :, None] * a[..., :, None, :]).reshape(x1.shape[:-1] + (9,))
+    F = np.linalg.eigh(np.swapaxes(A, -1, -2) @ (A * w[..., None]))[1][..., :, 0].reshape(x1.shape[:-2] + (3, 3))
     U, S, Vt = np.linalg.svd(F)
-    F = T2.T @ (U @ np.diag([S[0], S[1], 0.0]) @ Vt) @ T1
-    return F / np.linalg.norm(F)
+    S[..., 2] = 0.0
+    F = np.swapaxes(T2, -1, -2) @ (U * S[..., None, :]) @ Vt @ T1
+    return F / np.linalg.norm(F, axis=(-2, -1), keepdims=True)
 
 
-def _pair_cost(x1: np.ndarray, x2: np.ndarray, scale_px: float, iterations: int = 4) -> float:
-    """Σ Cauchy(Sampson²) of the best F of one pair by IRLS (scale ``scale_px``)."""
-    w = np.ones(len(x1))
+def _sampson_sq_batch(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """Squared Sampson distances (..., N) of x1, x2 (..., N, 2) to F (..., 3, 3) (H&Z eq. 11.9)."""
+    Fa = x1 @ np.swapaxes(F[..., :, :2], -1, -2) + F[..., None, :, 2]  # F x1_h
+    Ftb = x2 @ F[..., :2, :] + F[..., None, 2, :]  # Fᵀ x2_h
+    num = (np.sum(x2 * Fa[..., :2], axis=-1) + Fa[..., 2]) ** 2
+    den = Fa[..., 0] ** 2 + Fa[..., 1] ** 2 + Ftb[..., 0] ** 2 + Ftb[..., 1] ** 2
+    return num / np.maximum(den, np.finfo(float).tiny)
+
+
+def _pair_costs(x1: np.ndarray, x2: np.ndarray, scale_px: float, iterations: int = 4) -> np.ndarray:
+    """Σ Cauchy(Sampson²) (...,) of the best F of each pair x1, x2 (..., N, 2) by IRLS (scale ``scale_px``)."""
+    w = np.ones(x1.shape[:-1])
     c2 = scale_px**2
     for _ in range(iterations):
-        e2 = sampson_distance_sq_F(fundamental_weighted(x1, x2, w), x1, x2)
+        e2 = _sampson_sq_batch(fundamental_weighted(x1, x2, w), x1, x2)
         w = 1.0 / (1.0 + e2 / c2)
-    return float(np.sum(c2 * np.log1p(e2 / c2)))
+    return np.sum(c2 * np.log1p(e2 / c2), axis=-1)
+
+
+def _undistort_batch(model: DivisionModel, lams: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """x (N,2) undistorted by the division model at every λ of ``lams`` (L,): (L, N, 2)."""
+    d = np.asarray(x, float) - np.asarray(model.centre)
+    r2 = np.sum(d * d, axis=1) / model.scale**2
+    return np.asarray(model.centre) + d / (1.0 + np.multiply.outer(lams, r2))[..., None]
 
 
 @dataclass(frozen=True)
@@ -117,11 +143,14 @@ def estimate_division_model(pairs: list[tuple[np.ndarray, np.ndarray]], width: i
     grid = np.linspace(-0.5, 0.3, 41) if grid is None else np.asarray(grid, float)
     grid = np.union1d(grid, [0.0])
 
-    def total(lam: float) -> float:
-        model = DivisionModel(lam, none.centre, none.scale)
-        return sum(_pair_cost(model.undistort(a), model.undistort(b), loss_scale_px) for a, b in pairs)
+    def totals(lams: np.ndarray) -> np.ndarray:  # every λ of a pair in one batch of fits
+        return sum(_pair_costs(_undistort_batch(none, lams, a), _undistort_batch(none, lams, b), loss_scale_px)
+                   for a, b in pairs)
 
-    costs = np.array([total(lam) for lam in grid])
+    def total(lam: float) -> float:
+        return float(totals(np.array([lam]))[0])
+
+    costs = totals(grid)
     k = int(np.argmin(costs))
     lam = float(grid[k])
     cost0 = float(costs[np.flatnonzero(grid == 0.0)[0]])

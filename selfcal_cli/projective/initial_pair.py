@@ -16,6 +16,7 @@ is only nominal, so the angle asked is lower).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -79,12 +80,27 @@ def tested_pairs(obs: Observations, C: np.ndarray, options, rng, *, workers: int
     views = [(int(iu[0][k]), int(iu[1][k])) for k in best]
     matches = [_common(obs, a, b) for a, b in views]
     geometries = pair_geometries(matches, rng=rng, workers=workers, max_error_px=options.max_reprojection_error_px)
-    tested = [(a, b, g, x1, x2) for (a, b), g, (x1, x2) in zip(views, geometries, matches) if g is not None]
+    return _fitted([(a, b, g, x1, x2) for (a, b), g, (x1, x2) in zip(views, geometries, matches)])
+
+
+def _fitted(tested: list[tuple]) -> list[tuple]:
+    """The pairs whose F and H could be fitted; none is an error."""
+    tested = [t for t in tested if t[2] is not None]
     if not tested:
         raise NotEnoughViewsError(
             "no pair of images shares enough matched points to start a reconstruction; "
             "match more features (e.g. COLMAP exhaustive_matcher) or add overlapping views")
     return tested
+
+
+def refit_tested_pairs(tested: list[tuple], undistort: Callable[[np.ndarray], np.ndarray], options, rng, *,
+                       workers: int = 1) -> list[tuple]:
+    """The tested pairs after a change of coordinates (the lens undistortion): each pair's F and H fitted again
+    from its earlier inliers (:func:`.two_view.pair_geometry`'s ``earlier``), not by a new search."""
+    matches = [(undistort(x1), undistort(x2)) for _, _, _, x1, x2 in tested]
+    geometries = pair_geometries(matches, rng=rng, workers=workers, max_error_px=options.max_reprojection_error_px,
+                                 earlier=[g for _, _, g, _, _ in tested])
+    return _fitted([(a, b, g, x1, x2) for (a, b, _, _, _), g, (x1, x2) in zip(tested, geometries, matches)])
 
 
 def check_degenerate(tested: list[tuple], options) -> None:

@@ -37,7 +37,8 @@ from .resection import MIN_SAMPLE_SIZE
 from .signs import fix_signs
 from .track_selection import select_tracks
 from .triangulation import reprojection_errors, triangulate_dlt
-from .initial_pair import InitialPair, check_degenerate, choose_initial_pair, covisibility, tested_pairs
+from .initial_pair import (InitialPair, check_degenerate, choose_initial_pair, covisibility, refit_tested_pairs,
+                           tested_pairs)
 
 
 def image_normalization(width: int, height: int, focal: float | None = None) -> np.ndarray:
@@ -362,7 +363,7 @@ def run_projective_reconstruction(
     distortion = _distortion(tested, width, height, options)
     if distortion.model.lam != 0.0:  # the pinhole stages see undistorted points; the pairs are fitted again
         obs = Observations(obs.view, obs.point, distortion.model.undistort(obs.x), obs.keypoint)
-        tested = tested_pairs(obs, C, options, rng, workers=workers)
+        tested = refit_tested_pairs(tested, distortion.model.undistort, options, rng, workers=workers)
     check_degenerate(tested, options)
     focal = _focal(tested, width, height, options)
     T = image_normalization(width, height, focal.focal)

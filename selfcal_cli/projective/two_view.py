@@ -81,13 +81,15 @@ class PairGeometry:
     parallax) or "no_parallax" (H is conjugate to a rotation and wins, or
     loses only by what a degenerate F gains from its free epipole: a pure
     rotation or a near-duplicate view). ``F_inliers`` is over the (evenly
-    subsampled) correspondences that were fitted, ``sample`` their indices.
+    subsampled) correspondences that were fitted, ``sample`` their indices;
+    ``H_inliers`` likewise for H.
     """
 
     F: np.ndarray
     H: np.ndarray
     F_inliers: np.ndarray
     sample: np.ndarray
+    H_inliers: np.ndarray
     sigma_px: float
     gric_F: float
     gric_H: float
@@ -118,9 +120,16 @@ def is_rotation_like(H: np.ndarray, *, tolerance: float = 0.02) -> bool:
 PLANAR_MARGIN = 55.0
 
 
+# Trials of a refit (RANSAC on the inliers of an earlier fit of the same pair): nearly every sample is
+# all-inlier, so RANSAC's own stopping rule ends it after a few; these are a margin against a degenerate one.
+REFIT_TRIALS = 20
+REFIT_ROUNDS = 4  # fits at most, each on the inliers of the one before
+
+
 def pair_geometry(x1: np.ndarray, x2: np.ndarray, *, max_error_px: float, seed: int, max_points: int = 500,
                   min_sigma_px: float = 0.25, lambda3: float = 2.0, rotation_tolerance: float = 0.02,
-                  degenerate_margin_per_point: float = 0.7, planar_margin: float = PLANAR_MARGIN) -> PairGeometry | None:
+                  degenerate_margin_per_point: float = 0.7, planar_margin: float = PLANAR_MARGIN,
+                  earlier: PairGeometry | None = None) -> PairGeometry | None:
     """F and H by LO-RANSAC on a pair's matches (pixels, (N,2)), Torr's GRIC of each and the pair's kind.
 
     At most ``max_points`` evenly spaced matches are used (a statistic, not
@@ -131,6 +140,9 @@ def pair_geometry(x1: np.ndarray, x2: np.ndarray, *, max_error_px: float, seed: 
     within ``degenerate_margin_per_point`` of F counts as "no_parallax". The same degeneracy on a
     plane lets F win by up to ``planar_margin`` in total (see PLANAR_MARGIN): F must win by more
     for the pair to count as "general". None when F or H cannot be fitted.
+
+    ``earlier``: a fit of the same matches before a small change of coordinates (the lens undistortion):
+    F and H are fitted again on its inliers only (:data:`REFIT_TRIALS`), and every match is scored as above.
     """
     x1, x2 = np.asarray(x1, float), np.asarray(x2, float)
     sample = np.arange(len(x1))
@@ -139,29 +151,64 @@ def pair_geometry(x1: np.ndarray, x2: np.ndarray, *, max_error_px: float, seed: 
     a, b = x1[sample], x2[sample]
     if len(a) < 8:
         return None
-    ransac = ransac_options(max_error_px, seed)
-    f = pycolmap.estimate_fundamental_matrix(a, b, ransac)
-    h = pycolmap.estimate_homography_matrix(a, b, ransac)
-    if f is None or h is None:
+    F, H = _fit_F_and_H(a, b, max_error_px, seed, earlier)
+    if F is None or H is None:
         return None
-    F, H = np.asarray(f["F"]), np.asarray(h["H"])
-    # pycolmap refines F by its Sampson error but not H: refine H the same way
-    # on its inliers, or GRIC compares a polished F with a rough H.
-    h_inl = sampson_distance_sq_H(H, a, b) < max_error_px ** 2
-    if h_inl.sum() >= 8:
-        H = refine_homography_sampson(H, a[h_inl], b[h_inl])
     eF, eH = sampson_distance_sq_F(F, a, b), sampson_distance_sq_H(H, a, b)
-    f_inl = eF < max_error_px ** 2
+    f_inl, h_inl = eF < max_error_px ** 2, eH < max_error_px ** 2
     sigma = max(min_sigma_px, float(np.sqrt(np.median(eF[f_inl]) / CHI2_1_MEDIAN)) if f_inl.any() else 1.0)
     gF = gric(eF, sigma, d=3, k=7, lambda3=lambda3)
     gH = gric(eH, sigma, d=2, k=8, lambda3=lambda3)
-    ratio = float((f_inl & (eH < max_error_px ** 2)).sum() / max(int(f_inl.sum()), 1))
+    ratio = float((f_inl & h_inl).sum() / max(int(f_inl.sum()), 1))
     rotation = is_rotation_like(H, tolerance=rotation_tolerance)
     if rotation and gH - gF < degenerate_margin_per_point * len(a):
         kind = "no_parallax"
     else:
         kind = "general" if gH - gF > planar_margin else "planar"
-    return PairGeometry(F, H, f_inl, sample, sigma, gF, gH, ratio, rotation, kind)
+    return PairGeometry(F, H, f_inl, sample, h_inl, sigma, gF, gH, ratio, rotation, kind)
+
+
+def _fit_F_and_H(a: np.ndarray, b: np.ndarray, max_error_px: float, seed: int,
+                 earlier: PairGeometry | None) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """pycolmap's LO-RANSAC F and H of the matches a, b (or, with ``earlier``, of its inliers), H refined."""
+    if (earlier is None or len(earlier.F_inliers) != len(a) or earlier.F_inliers.sum() < 8
+            or earlier.H_inliers.sum() < 8):
+        ransac = ransac_options(max_error_px, seed)
+        return _fit(pycolmap.estimate_fundamental_matrix, "F", a, b, ransac), _fit_H(a, b, ransac, max_error_px)
+    # The earlier inliers are those of the old coordinates: matches that the change brings in (the image
+    # corners, after an undistortion) join the next fit, until the inliers stop changing.
+    ransac = ransac_options(max_error_px, seed, min_num_trials=REFIT_TRIALS)
+    F, F_in = None, earlier.F_inliers
+    for _ in range(REFIT_ROUNDS):
+        F = _fit(pycolmap.estimate_fundamental_matrix, "F", a[F_in], b[F_in], ransac)
+        if F is None:
+            break
+        grown = sampson_distance_sq_F(F, a, b) < max_error_px ** 2
+        if np.array_equal(grown, F_in) or grown.sum() < 8:
+            break
+        F_in = grown
+    H_in = earlier.H_inliers
+    return F, _fit_H(a[H_in], b[H_in], ransac, max_error_px, a, b)
+
+
+def _fit(estimator, key: str, a: np.ndarray, b: np.ndarray, ransac) -> np.ndarray | None:
+    found = estimator(a, b, ransac)
+    return None if found is None else np.asarray(found[key])
+
+
+def _fit_H(a: np.ndarray, b: np.ndarray, ransac, max_error_px: float, all_a: np.ndarray | None = None,
+           all_b: np.ndarray | None = None) -> np.ndarray | None:
+    """H by LO-RANSAC on a, b, then refined by its Sampson error on its inliers among all_a, all_b (default a, b)."""
+    H = _fit(pycolmap.estimate_homography_matrix, "H", a, b, ransac)
+    if H is None:
+        return None
+    all_a, all_b = (a, b) if all_a is None else (all_a, all_b)
+    # pycolmap refines F by its Sampson error but not H: refine H the same way
+    # on its inliers, or GRIC compares a polished F with a rough H.
+    h_inl = sampson_distance_sq_H(H, all_a, all_b) < max_error_px ** 2
+    if h_inl.sum() >= 8:
+        H = refine_homography_sampson(H, all_a[h_inl], all_b[h_inl])
+    return H
 
 
 def _pair_geometry_task(task: tuple) -> PairGeometry | None:
@@ -170,11 +217,13 @@ def _pair_geometry_task(task: tuple) -> PairGeometry | None:
 
 
 def pair_geometries(matches: list[tuple[np.ndarray, np.ndarray]], *, rng: np.random.Generator, workers: int = 1,
-                    **kwargs) -> list[PairGeometry | None]:
-    """:func:`pair_geometry` of every pair ``(x1, x2)``, on up to ``workers`` processes
-    (:func:`selfcal_cli.parallel.parallel_map`: the same list for any number). The RANSAC seeds are drawn
-    from ``rng`` here, one a pair in order, before any fit runs."""
-    tasks = [(x1, x2, {**kwargs, "seed": int(rng.integers(0, 2**31 - 1))}) for x1, x2 in matches]
+                    earlier: list[PairGeometry] | None = None, **kwargs) -> list[PairGeometry | None]:
+    """:func:`pair_geometry` of every pair ``(x1, x2)`` (refits of ``earlier[k]`` when given), on up to
+    ``workers`` processes (:func:`selfcal_cli.parallel.parallel_map`: the same list for any number). The RANSAC
+    seeds are drawn from ``rng`` here, one a pair in order, before any fit runs."""
+    earlier = [None] * len(matches) if earlier is None else earlier
+    tasks = [(x1, x2, {**kwargs, "seed": int(rng.integers(0, 2**31 - 1)), "earlier": g})
+             for (x1, x2), g in zip(matches, earlier)]
     return parallel_map(_pair_geometry_task, tasks, workers=workers)
 
 

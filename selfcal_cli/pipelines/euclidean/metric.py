@@ -11,7 +11,6 @@ import time
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.stats import chi2
 
 from ...geometry.camera_models import intrinsics_from_K
 from ...metric.bundle import MetricBAOptions, MetricBAResult, linearized_refinement, run_metric_bundle_adjustment
@@ -88,9 +87,11 @@ def fit_pixel_model(scene: MetricScene, ba_options: MetricBAOptions, options: Eu
     # true fx/fy) is "significant", yet the fx of the full fit was then 3σ
     # and 5.7 % off while square pixels were 0.3 % off.
     n = 2 * sq.num_observations
-    threshold = max(float(chi2.ppf(options.pixel_model_confidence, df=2)), 2.0 * np.log(n))
+    # χ²₂'s quantile in closed form, -2 ln(1 - p): scipy.stats alone takes 0.3 s to import
+    quantile = float(-2.0 * np.log1p(-options.pixel_model_confidence))
+    threshold = max(quantile, 2.0 * np.log(n))
     figures = {"test": "score", "score": float(score), "threshold": threshold,
-               "chi2_quantile": float(chi2.ppf(options.pixel_model_confidence, df=2)), "bic_penalty": 2.0 * np.log(n),
+               "chi2_quantile": quantile, "bic_penalty": 2.0 * np.log(n),
                "rms_reprojection_error_px_square": sq.rms_reprojection_error_px, "seconds": time.perf_counter() - t}
     if score < threshold:
         K_lin = Intrinsics("FULL_K", w, h, lin.params).K
