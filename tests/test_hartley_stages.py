@@ -11,7 +11,7 @@ import pytest
 
 from selfcal_cli.geometry.alignment import umeyama
 from selfcal_cli.geometry.camera import K_from_params, P_from_KRt
-from selfcal_cli.metric.from_affine import calibration_from_plane, upper_cholesky
+from selfcal_cli.metric.from_affine import calibration_from_plane, calibrations_from_planes, upper_cholesky
 from selfcal_cli.metric.search import PlaneSearchOptions
 from selfcal_cli.geometry.rotation import rotation_from_axis_angle
 from selfcal_cli.metric.stage import run_metric_upgrade
@@ -75,6 +75,24 @@ class TestCalibrationFromPlane:
         # The Euclidean plane at infinity (0,0,0,1) in this frame is G_inv^T e4 = e4.
         K, _ = calibration_from_plane(Pn, np.zeros(3), reference_view=0)
         np.testing.assert_allclose(K, sc.K / sc.K[2, 2], rtol=1e-9)
+
+    def test_batch_is_each_plane_alone(self, table2_scene):
+        """The cheiral-region search's batch: each plane's K as calibration_from_plane gives it, NaN where C is
+        not positive definite (random planes give both)."""
+        sc = table2_scene
+        P = np.array([P_from_KRt(sc.K, R, t) for R, t in zip(sc.R, sc.t)])
+        G_inv = np.eye(4)
+        G_inv[:3] = P[0]
+        Pn = P @ np.linalg.inv(G_inv)
+        vs = np.vstack([np.zeros(3), np.random.default_rng(5).normal(0, 2e-3, (40, 3))])
+        batch = calibrations_from_planes(Pn, vs, reference_view=0)
+        alone = [calibration_from_plane(Pn, v, reference_view=0)[0] for v in vs]
+        assert 0 < sum(K is None for K in alone) < len(vs)
+        for K, Kb in zip(alone, batch):
+            if K is None:
+                assert np.all(np.isnan(Kb))
+            else:
+                np.testing.assert_allclose(Kb, K, rtol=1e-9, atol=1e-9)
 
 
 class TestCheirality:

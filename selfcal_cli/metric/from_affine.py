@@ -87,3 +87,26 @@ def calibration_from_plane(P: np.ndarray, v: np.ndarray, *, reference_view: int)
     B = infinite_homographies(P[others], v)
     C, ratio = diac_from_homographies(B)
     return upper_cholesky(C), ratio
+
+
+def calibrations_from_planes(P: np.ndarray, vs: np.ndarray, *, reference_view: int) -> np.ndarray:
+    """:func:`calibration_from_plane` of every plane vector of ``vs`` (k,3) in one batch: K (k,3,3), NaN where C
+    is not positive definite (the cheiral-region search scores hundreds of candidate planes)."""
+    others = np.arange(len(P)) != reference_view
+    Po, vs = np.asarray(P, float)[others], np.asarray(vs, float)
+    B = Po[None, :, :, :3] - Po[None, :, :, 3:] * vs[:, None, None, :]  # (k, V-1, 3, 3)
+    B = B / np.cbrt(np.linalg.det(B))[..., None, None]
+    kron = np.einsum("cnij,cnkl->cnikjl", B, B).reshape(len(vs), -1, 9, 9)
+    A = ((kron - np.eye(9)) @ _DUP).reshape(len(vs), -1, 6)
+    c = np.linalg.svd(A, full_matrices=False)[2][:, -1]  # (k, 6): the least-squares C of each plane
+    C = np.zeros((len(vs), 3, 3))
+    for k, (i, j) in enumerate(_SYM_INDEX):
+        C[:, i, j] = C[:, j, i] = c[:, k]
+    C *= np.where(np.trace(C, axis1=1, axis2=2) < 0, -1.0, 1.0)[:, None, None]
+    K = np.full((len(vs), 3, 3), np.nan)
+    finite = np.all(np.isfinite(C), axis=(1, 2))
+    for n in np.flatnonzero(finite):  # 3x3 Cholesky is cheap; its own test of positive definiteness decides
+        factor = upper_cholesky(C[n])
+        if factor is not None:
+            K[n] = factor
+    return K

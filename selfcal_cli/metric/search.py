@@ -15,7 +15,7 @@ import numpy as np
 from ..errors import EstimationError
 from ..quasi_affine.cheiral import sample_cheiral_region
 from ..quasi_affine.stage import CentredRegion
-from .from_affine import calibration_from_plane
+from .from_affine import calibrations_from_planes
 from .priors import CalibrationPriors
 from .upgrade import UpgradePrior, UpgradeResult, pack, plane_for_calibration, refine_upgrade, upgrade_residuals
 
@@ -71,16 +71,14 @@ def score_plane_candidates(
     others = np.arange(len(P)) != reference_view
     for region in regions:
         samples = sample_cheiral_region(region.inequalities, options.num_samples, rng=rng)
-        candidates = np.vstack([region.u_max_margin[None], samples])
-        for u in candidates:
-            v = region.to_projective(u)
-            num_candidates += 1
-            K, _ = calibration_from_plane(P, v, reference_view=reference_view)
-            if K is None or not np.all(np.isfinite(K)):
-                continue
-            num_pd += 1
-            cost = float(np.sum(upgrade_residuals(pack(K, v), P[others]) ** 2))
-            scored.append((cost, region.det_sign, K, v))
+        vs = np.array([region.to_projective(u) for u in np.vstack([region.u_max_margin[None], samples])])
+        Ks = calibrations_from_planes(P, vs, reference_view=reference_view)
+        num_candidates += len(vs)
+        good = np.flatnonzero(np.all(np.isfinite(Ks), axis=(1, 2)))
+        num_pd += len(good)
+        if len(good):
+            costs = np.sum(upgrade_residuals(np.array([pack(Ks[n], vs[n]) for n in good]), P[others]) ** 2, axis=1)
+            scored += [(float(cost), region.det_sign, Ks[n], vs[n]) for cost, n in zip(costs, good)]
     if not scored:
         raise EstimationError(
             "no plane at infinity in the cheiral region gives a positive-definite K K^T; the views may not "
