@@ -32,7 +32,6 @@ from __future__ import annotations
 import contextlib
 import time
 from dataclasses import dataclass, replace
-from typing import Any, Callable
 
 import numpy as np
 import scipy.sparse
@@ -43,142 +42,13 @@ except ImportError:  # pragma: no cover - optional
     threadpool_limits = None
 
 from .lm import damped_iteration, gain_ratio_iteration
+from .problem import BundleProblem, Linearization, SchurIteration, SchurOptions, SchurResult
 from .reduced_system import PairStructure, assemble, free_inverse, inverse_sqrt, solve_free
 
 __all__ = [
     "Linearization", "BundleProblem", "SchurOptions", "SchurIteration", "SchurResult", "GaussNewtonStep",
     "solve_bundle", "gauss_newton_step",
 ]
-
-
-@dataclass(frozen=True)
-class Linearization:
-    """Residuals (M,2) and Jacobian blocks J_frame (M,2,c), J_shared (M,2,s) or None, J_point (M,2,p)."""
-
-    residuals: np.ndarray
-    J_frame: np.ndarray
-    J_shared: np.ndarray | None
-    J_point: np.ndarray
-
-
-@dataclass(frozen=True)
-class BundleProblem:
-    """The structure of a bundle problem and its callbacks.
-
-    Attributes
-    ----------
-    view, point : (M,) int observation indices.
-    num_views, num_points, frame_size, shared_size, point_size : V, N, c, s, p.
-    residuals : ``state -> (M,2)`` residuals, predicted − observed.
-    linearize : ``state -> Linearization`` at that state.
-    retract : ``(state, d_frame (V,c), d_shared (s,), d_point (N,p)) -> state``.
-    weights : (M,) non-negative per-observation weights, or None.
-    fixed_frame : (V,c) bool mask of frame parameters held fixed, or None.
-    fixed_shared : (s,) bool mask of shared parameters held fixed, or None.
-    shared_prior : ``state -> (r (q,), J (q,s))``, residuals of a prior on the shared block in
-        the residuals' units (their squares join the cost: a MAP estimate) and their Jacobian, or None.
-    """
-
-    view: np.ndarray
-    point: np.ndarray
-    num_views: int
-    num_points: int
-    frame_size: int
-    shared_size: int
-    point_size: int
-    residuals: Callable[[Any], np.ndarray]
-    linearize: Callable[[Any], Linearization]
-    retract: Callable[[Any, np.ndarray, np.ndarray, np.ndarray], Any]
-    weights: np.ndarray | None = None
-    fixed_frame: np.ndarray | None = None
-    fixed_shared: np.ndarray | None = None
-    shared_prior: Callable[[Any], tuple[np.ndarray, np.ndarray]] | None = None
-
-
-@dataclass(frozen=True, kw_only=True)
-class SchurOptions:
-    """Options of :func:`solve_bundle`.
-
-    ``loss`` is "squared", "huber" or "cauchy" with ``loss_scale`` in residual
-    units (applied through IRLS weights). ``function_tolerance`` stops when an
-    accepted step lowers the cost by less than that fraction;
-    ``min_increment`` stops when the full increment norm falls below it.
-    ``min_diagonal`` floors N_ii in the damping term (see ``optim.lm``).
-    ``damping`` is "gain_ratio" (Nielsen's λ update from the ratio of the
-    actual to the predicted decrease, :func:`optim.lm.gain_ratio_iteration`)
-    or "hartley" (÷ / × ``lambda_factor``, Hartley §4.2).
-    ``max_pairs_per_chunk`` bounds the observation pairs whose c×c products
-    are formed at once (memory: ~530 bytes a pair for c = 11, p = 3); chunks
-    that stay in the cache between the gather and the GEMM halve the time.
-    ``dense_limit``: reduced systems with at most this many unknowns are
-    dense (Cholesky) when they have at most ``dense_always`` unknowns or at
-    least ``min_dense_fill`` of their view-pair blocks filled; the others
-    are sparse (SuperLU), and their covariance is computed for the shared
-    block only.
-    ``covariance_rcond`` is the relative eigenvalue threshold (after Jacobi
-    scaling) below which directions of a dense reduced system count as gauge
-    freedom in the covariance. ``blas_threads`` limits BLAS/LAPACK threads
-    during the solve when threadpoolctl is installed (None leaves them
-    alone): the reduced systems are a few hundred wide, where threaded
-    LAPACK loses badly to contention on a busy machine.
-    """
-
-    max_iterations: int = 50
-    initial_lambda: float = 1e-3
-    lambda_factor: float = 10.0
-    max_lambda: float = 1e16
-    damping: str = "gain_ratio"
-    function_tolerance: float = 1e-12
-    min_increment: float = 1e-12
-    min_diagonal: float = 1e-12
-    loss: str = "squared"
-    loss_scale: float = 1.0
-    max_pairs_per_chunk: int = 8192
-    dense_limit: int = 2500
-    dense_always: int = 600  # at most this many unknowns: dense whatever the fill
-    min_dense_fill: float = 0.3  # between the two, dense when this share of the view-pair blocks is non-zero
-    blas_threads: int | None = 1
-    compute_covariance: bool = False
-    covariance_rcond: float = 1e-10
-
-
-@dataclass(frozen=True)
-class SchurIteration:
-    """What the per-iteration callback receives."""
-
-    iteration: int
-    cost: float
-    lam: float
-    step_norm: float
-    trials: int
-
-
-@dataclass(frozen=True)
-class SchurResult:
-    """Result of :func:`solve_bundle`.
-
-    ``covariance_shared`` (s,s) is the shared block of ``σ² S⁺`` with S the
-    undamped reduced system at the solution and ``σ² = cost / (2M − dof)``
-    (zeros on fixed parameters); ``covariance`` (V*c+s, V*c+s) covers the
-    frame parameters (row-major by view) and the shared block, for dense
-    reduced systems only (None otherwise). ``dof`` is the number of free
-    parameters less the detected gauge rank deficiency.
-    """
-
-    state: Any
-    cost: float
-    initial_cost: float
-    iterations: int
-    termination: str
-    cost_history: tuple[float, ...]
-    final_lambda: float
-    seconds: float
-    num_observations: int
-    covariance: np.ndarray | None = None
-    covariance_shared: np.ndarray | None = None
-    sigma2: float | None = None
-    dof: int | None = None
-    rank_deficiency: int | None = None
 
 
 def _loss(s: np.ndarray, kind: str, scale: float) -> tuple[np.ndarray, np.ndarray]:
@@ -211,21 +81,27 @@ class _Engine:
         self.D = V * self.c + self.s
         self.view = np.asarray(pr.view, dtype=np.int64)
         self.point = np.asarray(pr.point, dtype=np.int64)
-        ones = np.ones(M)
-        self.Pv = scipy.sparse.csr_matrix((ones, (self.view, np.arange(M))), shape=(V, M))
-        self.Pp = scipy.sparse.csr_matrix((ones, (self.point, np.arange(M))), shape=(N, M))
-        self.by_view = None if np.all(np.diff(self.view) >= 0) else np.argsort(self.view, kind="stable")
-        self.view_bounds = np.searchsorted(np.sort(self.view), np.arange(V + 1))
+        self.Pp = scipy.sparse.csr_matrix((np.ones(M), (self.point, np.arange(M))), shape=(N, M))
         self.w = np.ones(M) if pr.weights is None else np.asarray(pr.weights, float)
         ff = np.zeros((V, self.c), bool) if pr.fixed_frame is None else np.asarray(pr.fixed_frame, bool)
         fs = np.zeros(self.s, bool) if pr.fixed_shared is None else np.asarray(pr.fixed_shared, bool)
         self.free_frame, self.free_shared = ~ff, ~fs
         self.free = np.concatenate([self.free_frame.ravel(), self.free_shared])
-        # Pairs only among views with a free parameter: a local BA's fixed ring adds none to S.
+        # The frame blocks (U, W, the pairs of S) come from the observations of views with a free
+        # parameter only: a local BA's fixed ring, most of its observations, constrains the points alone.
         self.moving = self.free_frame.any(axis=1)
         kept = np.flatnonzero(self.moving[self.view])
-        by_point = kept[np.argsort(self.point[kept], kind="stable")]
-        pairs = PairStructure.build(self.view[by_point], np.searchsorted(self.point[by_point], np.arange(0, N + 1)), V)
+        self.kept = None if len(kept) == M else kept
+        self.kept_view, self.kept_point = self.view[kept], self.point[kept]
+        Mk = len(kept)
+        self.Pv = scipy.sparse.csr_matrix((np.ones(Mk), (self.kept_view, np.arange(Mk))), shape=(V, Mk))
+        self.Pp_kept = self.Pp if self.kept is None else scipy.sparse.csr_matrix(
+            (np.ones(Mk), (self.kept_point, np.arange(Mk))), shape=(N, Mk))
+        self.by_view = None if np.all(np.diff(self.kept_view) >= 0) else np.argsort(self.kept_view, kind="stable")
+        self.view_bounds = np.searchsorted(np.sort(self.kept_view), np.arange(V + 1))
+        by_point = np.argsort(self.kept_point, kind="stable")  # positions among the kept observations
+        pairs = PairStructure.build(self.kept_view[by_point],
+                                    np.searchsorted(self.kept_point[by_point], np.arange(0, N + 1)), V)
         self.pairs = replace(pairs, first=by_point[pairs.first], second=by_point[pairs.second])
         # Dense Cholesky for small or well-filled systems; SuperLU when the view graph is sparse
         # (a long path: few view pairs share points), where the dense D×D solve would dominate.
@@ -234,8 +110,12 @@ class _Engine:
         unknowns = int(self.free.sum())
         self.dense = unknowns <= options.dense_limit and (unknowns <= options.dense_always or fill >= options.min_dense_fill)
 
+    def _kept(self, a: np.ndarray) -> np.ndarray:
+        """The rows of ``a`` (M, ...) that are observations of moving views."""
+        return a if self.kept is None else a[self.kept]
+
     def _per_view(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        """(V,a,b) sums over each view's observations of ``left_mᵀ right_m`` for (M,k,a) and (M,k,b):
+        """(V,a,b) sums over each view's kept observations of ``left_mᵀ right_m`` for (Mk,k,a) and (Mk,k,b):
         one GEMM per view, several times faster than M small products and a sparse sum."""
         if self.by_view is not None:
             left, right = left[self.by_view], right[self.by_view]
@@ -262,23 +142,24 @@ class _Engine:
 
     def normal_blocks(self, lin: Linearization, state=None) -> dict:
         """Undamped blocks of N = Jᵀ Ω J and g = Jᵀ Ω r, with the prior's at ``state``."""
-        r, A, B = np.asarray(lin.residuals, float), lin.J_frame * self.free_frame[self.view][:, None, :], lin.J_point
+        r, B = np.asarray(lin.residuals, float), lin.J_point
+        A = self._kept(lin.J_frame) * self.free_frame[self.kept_view][:, None, :]
         _, drho = _loss(self.w * np.einsum("mk,mk->m", r, r), self.opt.loss, self.opt.loss_scale)
         om = (self.w * drho)[:, None, None]
-        Aw, Bw = om * A, om * B
+        Aw, Bw = self._kept(om) * A, om * B
         M, c, p, s = len(r), self.c, self.p, self.s
         BwT = np.swapaxes(Bw, 1, 2)
         blk = {
             "U": self._per_view(Aw, A),
             "Vb": (self.Pp @ (BwT @ B).reshape(M, p * p)).reshape(-1, p, p),
-            "W": np.swapaxes(Aw, 1, 2) @ B,
-            "gc": self._per_view(Aw, r[:, :, None])[:, :, 0],
+            "W": np.swapaxes(Aw, 1, 2) @ self._kept(B),  # (Mk,c,p), the kept observations'
+            "gc": self._per_view(Aw, self._kept(r)[:, :, None])[:, :, 0],
             "gp": self.Pp @ (BwT @ r[:, :, None])[:, :, 0],
         }
         if s:
             C = lin.J_shared * self.free_shared[None, None, :]
             Cw = om * C
-            blk["Ucs"] = self._per_view(Aw, C)
+            blk["Ucs"] = self._per_view(Aw, self._kept(C))
             blk["Uss"] = Cw.reshape(-1, s).T @ C.reshape(-1, s)
             blk["Sj"] = (self.Pp @ (np.swapaxes(Cw, 1, 2) @ B).reshape(M, s * p)).reshape(-1, s, p)
             blk["gs"] = Cw.reshape(-1, s).T @ r.ravel()
@@ -299,8 +180,8 @@ class _Engine:
         Vinv = F @ np.swapaxes(F, 1, 2)
         y = np.einsum("nij,nj->ni", Vinv, blk["gp"])  # V′⁻¹ g_p
         b = -np.concatenate([blk["gc"].ravel(), blk["gs"] if s else np.zeros(0)])
-        b[: V * c] += (self.Pv @ (blk["W"] @ y[self.point][:, :, None])[:, :, 0]).ravel()
-        HW = blk["W"] @ F[self.point]  # (M,c,p): W_m F_j
+        b[: V * c] += (self.Pv @ (blk["W"] @ y[self.kept_point][:, :, None])[:, :, 0]).ravel()
+        HW = blk["W"] @ F[self.kept_point]  # (Mk,c,p): W_m F_j
         # Frame-frame blocks: U on the diagonal, minus Σ_j W_ij V′_j⁻¹ W_kjᵀ per view pair.
         blocks = -self.pairs.blocks(HW, self.opt.max_pairs_per_chunk)
         rows, cols = self.pairs.rows, self.pairs.cols
@@ -308,7 +189,8 @@ class _Engine:
         blocks[diagonal] += blk["U"][rows[diagonal]]
         if s:
             HS = blk["Sj"] @ F  # (N,s,p)
-            Scs = blk["Ucs"] - (self.Pv @ (HW @ np.swapaxes(HS[self.point], 1, 2)).reshape(-1, c * s)).reshape(-1, c, s)
+            Scs = blk["Ucs"] - (self.Pv @ (HW @ np.swapaxes(HS[self.kept_point], 1, 2)).reshape(-1, c * s)
+                                ).reshape(-1, c, s)
             Sss = blk["Uss"] - np.einsum("nip,njp->ij", HS, HS)
             b[V * c:] += np.einsum("nij,nj->i", blk["Sj"], y)
         # Hartley's N′_ii = (1 + λ) N_ii: the damping scales the diagonal of U, not of S.
@@ -325,7 +207,7 @@ class _Engine:
         S, b, Vinv = self.reduced_system(blk, lam)
         dc = self._solve_frames(S, b, damped=lam > 0)
         d_frame, d_shared = dc[: self.V * self.c].reshape(self.V, self.c), dc[self.V * self.c:]
-        rhs = -blk["gp"] - self.Pp @ (d_frame[self.view][:, None, :] @ blk["W"])[:, 0, :]
+        rhs = -blk["gp"] - self.Pp_kept @ (d_frame[self.kept_view][:, None, :] @ blk["W"])[:, 0, :]
         if self.s:
             rhs -= np.einsum("nij,i->nj", blk["Sj"], d_shared)
         d_point = np.einsum("nij,nj->ni", Vinv, rhs)

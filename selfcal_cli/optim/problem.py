@@ -1,0 +1,141 @@
+"""The bundle problem that :mod:`.schur`'s Schur-complement LM solves: its structure and callbacks, the
+solver's options and what it returns (the types; the engine is in :mod:`.schur`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+__all__ = ["Linearization", "BundleProblem", "SchurOptions", "SchurIteration", "SchurResult"]
+
+
+@dataclass(frozen=True)
+class Linearization:
+    """Residuals (M,2) and Jacobian blocks J_frame (M,2,c), J_shared (M,2,s) or None, J_point (M,2,p)."""
+
+    residuals: np.ndarray
+    J_frame: np.ndarray
+    J_shared: np.ndarray | None
+    J_point: np.ndarray
+
+
+@dataclass(frozen=True)
+class BundleProblem:
+    """The structure of a bundle problem and its callbacks.
+
+    Attributes
+    ----------
+    view, point : (M,) int observation indices.
+    num_views, num_points, frame_size, shared_size, point_size : V, N, c, s, p.
+    residuals : ``state -> (M,2)`` residuals, predicted − observed.
+    linearize : ``state -> Linearization`` at that state.
+    retract : ``(state, d_frame (V,c), d_shared (s,), d_point (N,p)) -> state``.
+    weights : (M,) non-negative per-observation weights, or None.
+    fixed_frame : (V,c) bool mask of frame parameters held fixed, or None.
+    fixed_shared : (s,) bool mask of shared parameters held fixed, or None.
+    shared_prior : ``state -> (r (q,), J (q,s))``, residuals of a prior on the shared block in
+        the residuals' units (their squares join the cost: a MAP estimate) and their Jacobian, or None.
+    """
+
+    view: np.ndarray
+    point: np.ndarray
+    num_views: int
+    num_points: int
+    frame_size: int
+    shared_size: int
+    point_size: int
+    residuals: Callable[[Any], np.ndarray]
+    linearize: Callable[[Any], Linearization]
+    retract: Callable[[Any, np.ndarray, np.ndarray, np.ndarray], Any]
+    weights: np.ndarray | None = None
+    fixed_frame: np.ndarray | None = None
+    fixed_shared: np.ndarray | None = None
+    shared_prior: Callable[[Any], tuple[np.ndarray, np.ndarray]] | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class SchurOptions:
+    """Options of :func:`solve_bundle`.
+
+    ``loss`` is "squared", "huber" or "cauchy" with ``loss_scale`` in residual
+    units (applied through IRLS weights). ``function_tolerance`` stops when an
+    accepted step lowers the cost by less than that fraction;
+    ``min_increment`` stops when the full increment norm falls below it.
+    ``min_diagonal`` floors N_ii in the damping term (see ``optim.lm``).
+    ``damping`` is "gain_ratio" (Nielsen's λ update from the ratio of the
+    actual to the predicted decrease, :func:`optim.lm.gain_ratio_iteration`)
+    or "hartley" (÷ / × ``lambda_factor``, Hartley §4.2).
+    ``max_pairs_per_chunk`` bounds the observation pairs whose c×c products
+    are formed at once (memory: ~530 bytes a pair for c = 11, p = 3); chunks
+    that stay in the cache between the gather and the GEMM halve the time.
+    ``dense_limit``: reduced systems with at most this many unknowns are
+    dense (Cholesky) when they have at most ``dense_always`` unknowns or at
+    least ``min_dense_fill`` of their view-pair blocks filled; the others
+    are sparse (SuperLU), and their covariance is computed for the shared
+    block only.
+    ``covariance_rcond`` is the relative eigenvalue threshold (after Jacobi
+    scaling) below which directions of a dense reduced system count as gauge
+    freedom in the covariance. ``blas_threads`` limits BLAS/LAPACK threads
+    during the solve when threadpoolctl is installed (None leaves them
+    alone): the reduced systems are a few hundred wide, where threaded
+    LAPACK loses badly to contention on a busy machine.
+    """
+
+    max_iterations: int = 50
+    initial_lambda: float = 1e-3
+    lambda_factor: float = 10.0
+    max_lambda: float = 1e16
+    damping: str = "gain_ratio"
+    function_tolerance: float = 1e-12
+    min_increment: float = 1e-12
+    min_diagonal: float = 1e-12
+    loss: str = "squared"
+    loss_scale: float = 1.0
+    max_pairs_per_chunk: int = 8192
+    dense_limit: int = 2500
+    dense_always: int = 600  # at most this many unknowns: dense whatever the fill
+    min_dense_fill: float = 0.3  # between the two, dense when this share of the view-pair blocks is non-zero
+    blas_threads: int | None = 1
+    compute_covariance: bool = False
+    covariance_rcond: float = 1e-10
+
+
+@dataclass(frozen=True)
+class SchurIteration:
+    """What the per-iteration callback receives."""
+
+    iteration: int
+    cost: float
+    lam: float
+    step_norm: float
+    trials: int
+
+
+@dataclass(frozen=True)
+class SchurResult:
+    """Result of :func:`solve_bundle`.
+
+    ``covariance_shared`` (s,s) is the shared block of ``σ² S⁺`` with S the
+    undamped reduced system at the solution and ``σ² = cost / (2M − dof)``
+    (zeros on fixed parameters); ``covariance`` (V*c+s, V*c+s) covers the
+    frame parameters (row-major by view) and the shared block, for dense
+    reduced systems only (None otherwise). ``dof`` is the number of free
+    parameters less the detected gauge rank deficiency.
+    """
+
+    state: Any
+    cost: float
+    initial_cost: float
+    iterations: int
+    termination: str
+    cost_history: tuple[float, ...]
+    final_lambda: float
+    seconds: float
+    num_observations: int
+    covariance: np.ndarray | None = None
+    covariance_shared: np.ndarray | None = None
+    sigma2: float | None = None
+    dof: int | None = None
+    rank_deficiency: int | None = None
