@@ -8,6 +8,10 @@ models and their folds. ``parallel_map`` runs such a list on up to
 returns exactly what the serial loop returns, in order: the tasks draw no
 random numbers of their own (their seeds are drawn by the caller first).
 
+:class:`Background` runs one task in a forked process while the caller goes on
+with other work (the scene-type decision beside the calibration it is
+about), or, where that cannot be, in the caller when its result is asked for.
+
 It runs serially when one worker is asked for, when there are fewer than two
 tasks, inside a daemonic process (a Dask worker, which may not fork
 children), and where ``fork`` is not available; a pool that breaks (a worker
@@ -25,7 +29,7 @@ from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import TypeVar
 
-__all__ = ["available_cores", "resolve_workers", "parallel_map"]
+__all__ = ["available_cores", "resolve_workers", "parallel_map", "Background"]
 
 logger = logging.getLogger("selfcal")
 T = TypeVar("T")
@@ -79,3 +83,38 @@ def parallel_map(fn: Callable[[T], R], tasks: Sequence[T], *, workers: int = 1) 
     except BrokenProcessPool as exc:
         logger.warning("a worker process died (%s); running the %d tasks in this process", exc, len(tasks))
         return [fn(t) for t in tasks]
+
+
+class Background:
+    """``fn(*args)`` in one forked process from now on, its result (or exception) at :meth:`result`.
+
+    With ``workers`` 1, inside a daemonic process or without ``fork`` (:func:`resolve_workers`), ``fn`` runs in
+    the caller at :meth:`result` instead, as the serial program would; a worker that dies is retried so too.
+    """
+
+    def __init__(self, fn: Callable[..., R], *args, workers: int = -1):
+        self._fn, self._args, self._pool, self._future = fn, args, None, None
+        if resolve_workers(workers, 2) > 1:
+            self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork"),
+                                             initializer=_one_blas_thread)
+            self._future = self._pool.submit(fn, *args)
+
+    @property
+    def concurrent(self) -> bool:
+        return self._future is not None
+
+    def result(self) -> R:
+        if self._future is None:
+            return self._fn(*self._args)
+        try:
+            return self._future.result()
+        except BrokenProcessPool as exc:
+            logger.warning("a worker process died (%s); running its task in this process", exc)
+            return self._fn(*self._args)
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        """Stop waiting for the task (a caller that failed first): the process is not left behind."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)

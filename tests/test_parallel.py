@@ -10,7 +10,7 @@ import pytest
 
 from selfcal_cli.metric.bundle import MetricBAOptions
 from selfcal_cli.metric.model_selection import cross_validate_models
-from selfcal_cli.parallel import parallel_map, resolve_workers
+from selfcal_cli.parallel import Background, parallel_map, resolve_workers
 from selfcal_cli.projective.two_view import pair_geometries
 from test_metric_bundle import make_scene
 
@@ -92,6 +92,26 @@ class TestSameFitsOnAnyNumberOfWorkers:
             np.testing.assert_allclose(sa.per_view, sb.per_view, rtol=1e-8)
             np.testing.assert_allclose(sa.fold_params, sb.fold_params, rtol=1e-8)
             np.testing.assert_allclose(sa.fit.scene.intrinsics.params, sb.fit.scene.intrinsics.params, rtol=1e-10)
+
+
+class TestBackground:
+    def test_runs_in_another_process_while_the_caller_works(self):
+        job = Background(_square_and_pid, 6, workers=2)
+        assert job.concurrent
+        value, pid = job.result()
+        assert value == 36 and pid != PARENT
+
+    def test_in_the_caller_with_one_worker(self):
+        job = Background(_square_and_pid, 6, workers=1)
+        assert not job.concurrent and job.result() == (36, PARENT)
+
+    def test_its_error_is_raised_at_result(self):
+        job = Background(_fails_on_three, 3, workers=2)
+        with pytest.raises(ValueError, match="three"):
+            job.result()
+
+    def test_a_dead_worker_runs_the_task_in_the_caller(self):
+        assert Background(_dies_in_a_worker, 4, workers=2).result() == -4
 
 
 def test_same_seed_same_calibration_in_one_process():

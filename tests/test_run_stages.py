@@ -186,3 +186,62 @@ def test_preview_renders(tmp_path):
     blue = (image[:, :, 0] > 150) & (image[:, :, 2] < 100)
     red = (image[:, :, 2] > 150) & (image[:, :, 0] < 100)
     assert blue.sum() > 100 and red.sum() > 20
+
+
+def _views_of(contents):
+    from selfcal_cli.pipelines.camera_group import choose_camera_group
+    from selfcal_cli.pipelines.subset_mapping import ScaleOptions, plan_scale, run_view_selection
+
+    group = choose_camera_group(contents)
+    plan = plan_scale(ScaleOptions(), len(group.image_ids))
+    return plan, run_view_selection(contents, group, plan, ScaleOptions().selection)
+
+
+def _calibrated_views(workers: int, monkeypatch=None):
+    from pathlib import Path
+
+    from selfcal_cli.pipelines import run as run_module
+
+    sample = Path(__file__).resolve().parents[1] / "sample_projects" / "hartley_table2" / "database.db"
+    contents = read_database(sample)
+    plan, selection = _views_of(contents)
+    options = run_module.RunOptions(features=FeatureOptions(num_threads=workers))
+    return run_module._calibrate_views(plan, selection, sample, contents, options, [], rng=np.random.default_rng(0),
+                                       progress=None)
+
+
+def test_decision_beside_the_calibration_gives_the_serial_result():
+    """On two cores the scene type is decided in a forked process while Hartley's pipeline runs: the decision
+    and the calibration are those of one core, where the decision comes first."""
+    (d2, c2), (d1, c1) = _calibrated_views(2), _calibrated_views(1)
+    assert d2.scene == d1.scene == "general" and c2.used == c1.used == "general"
+    assert d2.counts == d1.counts
+    for key, value in c1.inner["calibration"].items():
+        assert c2.inner["calibration"][key] == pytest.approx(value, rel=1e-9, abs=1e-9), key
+
+
+def test_a_planar_decision_discards_the_general_run(monkeypatch):
+    """When the pairs say "planar", Triggs' pipeline calibrates even though Hartley's already ran beside the
+    decision (its result is not used, its failure not reported)."""
+    from dataclasses import replace
+
+    from selfcal_cli.pipelines import run as run_module
+    from selfcal_cli.pipelines.scene_type import run_scene_type
+
+    def planar_decision(*args, **kwargs):
+        return replace(run_scene_type(*args, **kwargs), scene="planar", reason="said so by the test")
+
+    calls = []
+    real = run_module._calibrate
+
+    def recording(kind, *args, **kwargs):
+        calls.append(kind)
+        if kind == "planar":
+            return "planar scene", {"calibration": {}}
+        return real(kind, *args, **kwargs)
+
+    monkeypatch.setattr(run_module, "run_scene_type", planar_decision)  # inherited by the forked decision
+    monkeypatch.setattr(run_module, "_calibrate", recording)
+    decision, cal = _calibrated_views(2)
+    assert decision.scene == "planar" and cal.used == "planar" and cal.scene == "planar scene"
+    assert calls == ["general", "planar"]

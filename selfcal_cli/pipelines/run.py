@@ -26,11 +26,12 @@ from typing import Callable
 
 import numpy as np
 
-from ..errors import DegenerateConfigurationError, InputError, NotEnoughViewsError
+from ..errors import DegenerateConfigurationError, InputError, NotEnoughViewsError, SelfcalError
 from ..features.extract_match import FeatureOptions, FeatureResult, list_image_files, run_features
 from ..io.database import DatabaseContents, read_database
 from ..io.output import check_output_available, staged_output_dir
 from ..metric.priors import CalibrationPriors
+from ..parallel import Background, resolve_workers
 from ..scene import MetricScene
 from .camera_group import CameraGroup, choose_camera_group
 from .outputs import REPORT_NAME, WrittenModels, finish_report, write_model_outputs
@@ -96,14 +97,35 @@ def _calibrate(scene_type: str, database_path: Path, contents: DatabaseContents,
     return outcome.scene, outcome.report
 
 
+class _Attempt:
+    """What a call gave: its value, or the selfcal error it raised (raised again by :meth:`get`)."""
+
+    def __init__(self, fn: Callable[[], tuple]):
+        try:
+            self.value, self.error = fn(), None
+        except SelfcalError as exc:
+            self.value, self.error = None, exc
+
+    def get(self) -> tuple:
+        if self.error is not None:
+            raise self.error
+        return self.value
+
+
 def _calibrate_with_fallback(decision: SceneTypeDecision, database_path: Path, contents: DatabaseContents,
                              options: RunOptions, warnings: list[str], *, rng: np.random.Generator,
-                             progress: Progress | None) -> tuple[str, MetricScene, dict]:
+                             progress: Progress | None, general: _Attempt | None = None) -> tuple[str, MetricScene, dict]:
     """Run the decided pipeline; when the decision came from the evidence and the pipeline finds the
-    scene degenerate for it (a plane for Hartley, no plane for Triggs), run the other one."""
+    scene degenerate for it (a plane for Hartley, no plane for Triggs), run the other one. ``general``:
+    Hartley's pipeline already run on these views (beside the decision), used instead of running it again."""
+    def calibrate(kind: str) -> tuple[MetricScene, dict]:
+        if kind == "general" and general is not None:
+            return general.get()
+        return _calibrate(kind, database_path, contents, options, rng=rng, progress=progress)
+
     first = decision.scene
     try:
-        return (first, *_calibrate(first, database_path, contents, options, rng=rng, progress=progress))
+        return (first, *calibrate(first))
     except DegenerateConfigurationError as exc:
         if decision.source == "override":
             raise
@@ -113,7 +135,7 @@ def _calibrate_with_fallback(decision: SceneTypeDecision, database_path: Path, c
         message = f"the {first} pipeline found the scene degenerate ({exc}); used the {other} pipeline instead"
         logger.info(message)
         warnings.append(message)
-        return (other, *_calibrate(other, database_path, contents, options, rng=rng, progress=progress))
+        return (other, *calibrate(other))
 
 
 def _stage_seconds(report: dict) -> dict:
@@ -163,17 +185,49 @@ class _Calibrated:
     seconds: float
 
 
-def _calibrate_views(decision: SceneTypeDecision, plan: ScalePlan, selection: ViewSelection, database_path: Path,
-                     contents: DatabaseContents, options: RunOptions, warnings: list[str], *,
-                     rng: np.random.Generator, progress: Progress | None) -> _Calibrated:
-    """The pipeline of ``decision`` on the calibration views ``selection``."""
+def _scene_type_task(contents: DatabaseContents, options: SceneTypeOptions, seed: int, image_ids: list[int],
+                     workers: int) -> SceneTypeDecision:
+    return run_scene_type(contents, options, rng=np.random.default_rng(seed), image_ids=image_ids, workers=workers)
+
+
+def _decided(job: Background) -> SceneTypeDecision:
+    decision = job.result()
+    logger.info("scene type: %s (%s)", decision.scene, decision.reason)
+    if decision.scene == "rotation":
+        raise DegenerateConfigurationError(f"pure rotation: {decision.reason}")
+    return decision
+
+
+def _calibrate_views(plan: ScalePlan, selection: ViewSelection, database_path: Path, contents: DatabaseContents,
+                     options: RunOptions, warnings: list[str], *, rng: np.random.Generator,
+                     progress: Progress | None) -> tuple[SceneTypeDecision, _Calibrated]:
+    """The scene type of the calibration views ``selection`` (the pairs among them) and its pipeline on them.
+
+    On more than one core the decision is made in a forked process while Hartley's pipeline already runs on
+    the views here (most scenes are general; on a plane it stops at its own planar test, within a second or
+    so): its result is kept when the decision is "general", and the decided pipeline runs otherwise. Both
+    draw from their own generator, so one core or two give the same calibration.
+    """
+    seed = int(rng.integers(0, 2**31 - 1))
+    ids, workers = list(selection.image_ids), options.features.num_threads
+    beside = resolve_workers(workers, 2) > 1 and options.scene.override != "planar"
+    # Beside Hartley's pipeline the decision fits its pairs in its one process; alone, on every core (at result()).
+    job = Background(_scene_type_task, contents, options.scene, seed, ids, 1 if beside else workers,
+                     workers=workers if beside else 1)
     t0 = time.perf_counter()
     with calibration_database(database_path, contents, selection) as (path, subset):
+        try:
+            general = None
+            if beside:
+                general = _Attempt(lambda: _calibrate("general", path, subset, options, rng=rng, progress=progress))
+            decision = _decided(job)
+        finally:
+            job.close()
         used, scene, inner = _calibrate_with_fallback(decision, path, subset, options, warnings, rng=rng,
-                                                      progress=progress)
+                                                      progress=progress, general=general)
     if not selection.is_all and "database" in inner:
         inner["database"] = str(database_path)  # not the temporary database of the calibration views
-    return _Calibrated(used, scene, inner, selection, plan, time.perf_counter() - t0)
+    return decision, _Calibrated(used, scene, inner, selection, plan, time.perf_counter() - t0)
 
 
 def _models(cal: _Calibrated, tmp: Path, image_dir: Path, contents: DatabaseContents, group: CameraGroup,
@@ -256,14 +310,8 @@ def run_project(image_dir: str | Path, project_dir: str | Path, options: RunOpti
         plan = plan_scale(options.scale, len(group.image_ids))
         selection = run_view_selection(contents, group, plan, options.scale.selection)
         warnings += subset_warnings(selection, plan)
-        # The scene type of the views that calibrate (all of them, or the subset: the pairs among them).
-        decision = run_scene_type(contents, options.scene, rng=rng, image_ids=list(selection.image_ids),
-                                  workers=options.features.num_threads)
-        logger.info("scene type: %s (%s)", decision.scene, decision.reason)
-        if decision.scene == "rotation":
-            raise DegenerateConfigurationError(f"pure rotation: {decision.reason}")
-        cal = _calibrate_views(decision, plan, selection, database_path, contents, options, warnings, rng=rng,
-                               progress=progress)
+        decision, cal = _calibrate_views(plan, selection, database_path, contents, options, warnings, rng=rng,
+                                         progress=progress)
         inner = cal.inner
         warnings += inner.get("warnings", [])
         inner["seed"] = options.seed
