@@ -245,3 +245,25 @@ def test_a_planar_decision_discards_the_general_run(monkeypatch):
     decision, cal = _calibrated_views(2)
     assert decision.scene == "planar" and cal.used == "planar" and cal.scene == "planar scene"
     assert calls == ["general", "planar"]
+
+
+def test_a_failure_of_the_general_run_does_not_stop_a_planar_decision(monkeypatch):
+    """Hartley's pipeline meets planar scenes only beside the decision: whatever it raises there (here a
+    LinAlgError) is dropped when the decision is planar."""
+    from dataclasses import replace
+
+    from selfcal_cli.pipelines import run as run_module
+    from selfcal_cli.pipelines.scene_type import run_scene_type
+
+    def calibrate(kind, *args, **kwargs):
+        if kind == "general":
+            raise np.linalg.LinAlgError("singular matrix")
+        return "planar scene", {"calibration": {}}
+
+    monkeypatch.setattr(run_module, "run_scene_type",
+                        lambda *a, **k: replace(run_scene_type(*a, **k), scene="planar", reason="the test"))
+    monkeypatch.setattr(run_module, "_calibrate", calibrate)
+    assert _calibrated_views(2)[1].used == "planar"
+    monkeypatch.setattr(run_module, "run_scene_type", run_scene_type)  # a general decision needs that result
+    with pytest.raises(np.linalg.LinAlgError, match="singular"):
+        _calibrated_views(2)

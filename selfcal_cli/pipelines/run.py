@@ -26,7 +26,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..errors import DegenerateConfigurationError, InputError, NotEnoughViewsError, SelfcalError
+from ..errors import DegenerateConfigurationError, InputError, NotEnoughViewsError
 from ..features.extract_match import FeatureOptions, FeatureResult, list_image_files, run_features
 from ..io.database import DatabaseContents, read_database
 from ..io.output import check_output_available, staged_output_dir
@@ -98,12 +98,15 @@ def _calibrate(scene_type: str, database_path: Path, contents: DatabaseContents,
 
 
 class _Attempt:
-    """What a call gave: its value, or the selfcal error it raised (raised again by :meth:`get`)."""
+    """What a call gave: its value, or the exception it raised (raised again by :meth:`get`, only if asked for).
+
+    Any exception, not only selfcal's: Hartley's pipeline now also runs on scenes that the decision then calls
+    planar, where it never ran before, and whatever it meets there must not stop Triggs' pipeline."""
 
     def __init__(self, fn: Callable[[], tuple]):
         try:
             self.value, self.error = fn(), None
-        except SelfcalError as exc:
+        except Exception as exc:  # kept, and raised at get() only if the general result is used
             self.value, self.error = None, exc
 
     def get(self) -> tuple:
