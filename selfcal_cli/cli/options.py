@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import threading
 
 import click
 
@@ -44,27 +43,24 @@ class StageProgress:
     def __init__(self, enabled: bool):
         self.enabled = enabled and click.get_text_stream("stderr").isatty()
         self.bar, self.label, self.done = None, None, 0
-        # Feature extraction reports from a polling thread (features.extract_match): keep the bar and
-        # ``done`` consistent should a call ever overlap one from the main thread.
-        self._lock = threading.RLock()
 
     def __call__(self, label: str, k: int, n: int) -> None:
+        # Not locked: feature extraction reports from a polling thread, but joins it before the main thread
+        # reports again (features/extract_match.py), so two calls never overlap.
         if not self.enabled:
             return
-        with self._lock:
-            if label != self.label:
-                self.close()
-                self.bar = click.progressbar(length=max(n, 1), label=label, file=click.get_text_stream("stderr"))
-                self.bar.__enter__()
-                self.label, self.done = label, 0
-            self.bar.update(k - self.done)
-            self.done = k
+        if label != self.label:
+            self.close()
+            self.bar = click.progressbar(length=max(n, 1), label=label, file=click.get_text_stream("stderr"))
+            self.bar.__enter__()
+            self.label, self.done = label, 0
+        self.bar.update(k - self.done)
+        self.done = k
 
     def close(self) -> None:
-        with self._lock:
-            if self.bar is not None:
-                self.bar.__exit__(None, None, None)
-                self.bar, self.label = None, None
+        if self.bar is not None:
+            self.bar.__exit__(None, None, None)
+            self.bar, self.label = None, None
 
 
 PRIOR_HELP = ("A prior on the calibration, NAME=SIGMA (repeatable): aspect (of log(fx/fy), default 0.02), skew "

@@ -42,18 +42,18 @@ def hartley_normalization(x: np.ndarray) -> np.ndarray:
 
     Parameters
     ----------
-    x : (N, d) inhomogeneous points.
+    x : (N, d) inhomogeneous points, or a batch (..., N, d) of point sets (then T is (..., d+1, d+1)).
     """
     x = np.asarray(x, dtype=float)
-    if x.ndim != 2:
-        raise ValueError(f"{x.shape=} but expected (N,d).")
-    d = x.shape[1]
-    centroid = x.mean(axis=0)
-    mean_dist = np.linalg.norm(x - centroid, axis=1).mean()
-    scale = np.sqrt(d) / max(mean_dist, np.finfo(float).tiny)
-    T = np.eye(d + 1)
-    T[:d, :d] *= scale
-    T[:d, d] = -scale * centroid
+    if x.ndim < 2:
+        raise ValueError(f"{x.shape=} but expected (N,d) or (...,N,d).")
+    d = x.shape[-1]
+    centroid = x.mean(axis=-2)
+    mean_dist = np.linalg.norm(x - centroid[..., None, :], axis=-1).mean(axis=-1)
+    scale = np.sqrt(d) / np.maximum(mean_dist, np.finfo(float).tiny)
+    T = np.broadcast_to(np.eye(d + 1), x.shape[:-2] + (d + 1, d + 1)).copy()
+    T[..., :d, :d] *= scale[..., None, None]
+    T[..., :d, d] = -scale[..., None] * centroid
     return T
 
 

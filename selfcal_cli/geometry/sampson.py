@@ -23,14 +23,17 @@ __all__ = ["sampson_distance_sq_F", "sampson_residuals_H", "sampson_distance_sq_
 def sampson_distance_sq_F(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
     """Squared Sampson distances (N,) of correspondences x1, x2 (N,2) to F (3,3) (H&Z eq. 11.9).
 
+    Batched: F (..., 3, 3) with x1, x2 (..., N, 2) give (..., N), one F per point set (the division-model
+    search scores every λ of a pair at once).
+
     >>> F = np.array([[0.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # a pure x-translation: y2 = y1
     >>> sampson_distance_sq_F(F, np.array([[0.0, 0.0]]), np.array([[5.0, 2.0]])).tolist()
     [2.0]
     """
     a, b = to_homogeneous(x1), to_homogeneous(x2)
-    Fa, Ftb = a @ F.T, b @ F
-    num = np.einsum("ij,ij->i", b, Fa) ** 2
-    den = Fa[:, 0] ** 2 + Fa[:, 1] ** 2 + Ftb[:, 0] ** 2 + Ftb[:, 1] ** 2
+    Fa, Ftb = a @ np.swapaxes(F, -1, -2), b @ F
+    num = np.sum(b * Fa, axis=-1) ** 2
+    den = Fa[..., 0] ** 2 + Fa[..., 1] ** 2 + Ftb[..., 0] ** 2 + Ftb[..., 1] ** 2
     return num / np.maximum(den, np.finfo(float).tiny)
 
 

@@ -28,31 +28,30 @@ _DUP = _duplication_matrix()
 
 
 def infinite_homographies(P: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """B_i (V,3,3) = alpha_i (A_i - m_i v^T), scaled to det B_i = 1."""
-    P = np.asarray(P, float)
-    B = P[:, :, :3] - P[:, :, 3:] * np.asarray(v, float)[None, None, :]
-    det = np.linalg.det(B)
-    return B / np.cbrt(det)[:, None, None]
+    """B_i (V,3,3) = alpha_i (A_i - m_i v^T), scaled to det B_i = 1; for a batch of planes v (k,3), (k,V,3,3)."""
+    P, v = np.asarray(P, float), np.asarray(v, float)
+    B = P[..., :3] - P[..., 3:] * v[..., None, None, :]
+    return B / np.cbrt(np.linalg.det(B))[..., None, None]
 
 
-def diac_from_homographies(B: np.ndarray) -> tuple[np.ndarray, float]:
+def diac_from_homographies(B: np.ndarray) -> tuple[np.ndarray, float | np.ndarray]:
     """Least-squares C (3,3) of ``B_i C B_i^T = C`` over all views (eq. 6).
 
     Returns C (sign chosen so that trace C > 0) and the ratio of the two
     smallest singular values of the stacked system (small = well determined).
+    For a batch B (k,V,3,3): C (k,3,3) and the ratios (k,).
     """
     B = np.asarray(B, float)
-    kron = np.einsum("nij,nkl->nikjl", B, B).reshape(len(B), 9, 9)
-    A = (kron - np.eye(9)[None]) @ _DUP  # (V,9,6)
-    A = A.reshape(-1, 6)
+    kron = np.einsum("...nij,...nkl->...nikjl", B, B).reshape(B.shape[:-2] + (9, 9))
+    A = ((kron - np.eye(9)) @ _DUP).reshape(B.shape[:-3] + (-1, 6))  # (..., 9V, 6)
     _, S, Vt = np.linalg.svd(A, full_matrices=False)
-    c = Vt[-1]
-    C = np.zeros((3, 3))
+    c = Vt[..., -1, :]
+    C = np.zeros(B.shape[:-3] + (3, 3))
     for k, (i, j) in enumerate(_SYM_INDEX):
-        C[i, j] = C[j, i] = c[k]
-    if np.trace(C) < 0:
-        C = -C
-    return C, float(S[-1] / max(S[-2], np.finfo(float).tiny))
+        C[..., i, j] = C[..., j, i] = c[..., k]
+    C = C * np.where(np.trace(C, axis1=-2, axis2=-1) < 0, -1.0, 1.0)[..., None, None]
+    ratio = S[..., -1] / np.maximum(S[..., -2], np.finfo(float).tiny)
+    return C, (float(ratio) if B.ndim == 3 else ratio)
 
 
 def upper_cholesky(C: np.ndarray) -> np.ndarray | None:
@@ -93,19 +92,9 @@ def calibrations_from_planes(P: np.ndarray, vs: np.ndarray, *, reference_view: i
     """:func:`calibration_from_plane` of every plane vector of ``vs`` (k,3) in one batch: K (k,3,3), NaN where C
     is not positive definite (the cheiral-region search scores hundreds of candidate planes)."""
     others = np.arange(len(P)) != reference_view
-    Po, vs = np.asarray(P, float)[others], np.asarray(vs, float)
-    B = Po[None, :, :, :3] - Po[None, :, :, 3:] * vs[:, None, None, :]  # (k, V-1, 3, 3)
-    B = B / np.cbrt(np.linalg.det(B))[..., None, None]
-    kron = np.einsum("cnij,cnkl->cnikjl", B, B).reshape(len(vs), -1, 9, 9)
-    A = ((kron - np.eye(9)) @ _DUP).reshape(len(vs), -1, 6)
-    c = np.linalg.svd(A, full_matrices=False)[2][:, -1]  # (k, 6): the least-squares C of each plane
-    C = np.zeros((len(vs), 3, 3))
-    for k, (i, j) in enumerate(_SYM_INDEX):
-        C[:, i, j] = C[:, j, i] = c[:, k]
-    C *= np.where(np.trace(C, axis1=1, axis2=2) < 0, -1.0, 1.0)[:, None, None]
-    K = np.full((len(vs), 3, 3), np.nan)
-    finite = np.all(np.isfinite(C), axis=(1, 2))
-    for n in np.flatnonzero(finite):  # 3x3 Cholesky is cheap; its own test of positive definiteness decides
+    C, _ = diac_from_homographies(infinite_homographies(np.asarray(P, float)[others], vs))
+    K = np.full(C.shape, np.nan)
+    for n in np.flatnonzero(np.all(np.isfinite(C), axis=(1, 2))):  # 3x3 Cholesky: its own PD test decides
         factor = upper_cholesky(C[n])
         if factor is not None:
             K[n] = factor

@@ -21,8 +21,9 @@ The incremental mapper starts from selfcal's metric reconstruction of the
 calibration views (``seed``, passed as ``input_path`` as ``colmap mapper
 --input_path`` takes it), not from a pair of its own choosing: those views
 are already registered and triangulated under the calibration, so COLMAP
-only adds the others (entry-P10 at half size, 8 of 10 views seeded: 1.9 s
-of mapping instead of 4.5 s). COLMAP's bundle adjustments refine the seed's
+only adds the others (entry-P10 at half size, 8 of 10 views seeded: the
+mapper 1.9 s instead of 4.5 s, 2.5 s with the refinement after it).
+COLMAP's bundle adjustments refine the seed's
 poses and points with the rest.
 
 The reconstructions come back as :class:`~selfcal_cli.scene.MetricScene`

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry.homogeneous import to_homogeneous
+from ..geometry.homogeneous import hartley_normalization
 from ..geometry.sampson import sampson_distance_sq_F
 
 __all__ = ["DivisionModel", "DistortionEstimate", "estimate_division_model", "fundamental_weighted",
@@ -52,17 +52,6 @@ class DivisionModel:
         return cls(0.0, (width / 2.0, height / 2.0), (width + height) / 2.0)
 
 
-def _normalisations(x: np.ndarray) -> np.ndarray:
-    """Hartley's normalising similarities (..., 3, 3) of point sets x (..., N, 2): centroid 0, mean distance √2."""
-    m = x.mean(axis=-2)
-    s = np.sqrt(2.0) / np.maximum(np.linalg.norm(x - m[..., None, :], axis=-1).mean(axis=-1), 1e-12)
-    T = np.zeros(x.shape[:-2] + (3, 3))
-    T[..., 0, 0] = T[..., 1, 1] = s
-    T[..., :2, 2] = -s[..., None] * m
-    T[..., 2, 2] = 1.0
-    return T
-
-
 def fundamental_weighted(x1: np.ndarray, x2: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
     """F (3,3), rank 2, unit norm, of ``x2ᵀ F x1 = 0`` by the weighted normalised 8-point algorithm (H&Z 11.1).
 
@@ -70,7 +59,7 @@ def fundamental_weighted(x1: np.ndarray, x2: np.ndarray, weights: np.ndarray | N
     """
     x1, x2 = np.asarray(x1, float), np.asarray(x2, float)
     w = np.ones(x1.shape[:-1]) if weights is None else np.asarray(weights, float)
-    T1, T2 = _normalisations(x1), _normalisations(x2)
+    T1, T2 = hartley_normalization(x1), hartley_normalization(x2)
     a = x1 @ np.swapaxes(T1[..., :, :2], -1, -2) + T1[..., None, :, 2]
     b = x2 @ np.swapaxes(T2[..., :, :2], -1, -2) + T2[..., None, :, 2]
     A = (b[..., :, :, None] * a[..., :, None, :]).reshape(x1.shape[:-1] + (9,))
@@ -81,21 +70,12 @@ def fundamental_weighted(x1: np.ndarray, x2: np.ndarray, weights: np.ndarray | N
     return F / np.linalg.norm(F, axis=(-2, -1), keepdims=True)
 
 
-def _sampson_sq_batch(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """Squared Sampson distances (..., N) of x1, x2 (..., N, 2) to F (..., 3, 3) (H&Z eq. 11.9)."""
-    Fa = x1 @ np.swapaxes(F[..., :, :2], -1, -2) + F[..., None, :, 2]  # F x1_h
-    Ftb = x2 @ F[..., :2, :] + F[..., None, 2, :]  # Fᵀ x2_h
-    num = (np.sum(x2 * Fa[..., :2], axis=-1) + Fa[..., 2]) ** 2
-    den = Fa[..., 0] ** 2 + Fa[..., 1] ** 2 + Ftb[..., 0] ** 2 + Ftb[..., 1] ** 2
-    return num / np.maximum(den, np.finfo(float).tiny)
-
-
 def _pair_costs(x1: np.ndarray, x2: np.ndarray, scale_px: float, iterations: int = 4) -> np.ndarray:
     """Σ Cauchy(Sampson²) (...,) of the best F of each pair x1, x2 (..., N, 2) by IRLS (scale ``scale_px``)."""
     w = np.ones(x1.shape[:-1])
     c2 = scale_px**2
     for _ in range(iterations):
-        e2 = _sampson_sq_batch(fundamental_weighted(x1, x2, w), x1, x2)
+        e2 = sampson_distance_sq_F(fundamental_weighted(x1, x2, w), x1, x2)
         w = 1.0 / (1.0 + e2 / c2)
     return np.sum(c2 * np.log1p(e2 / c2), axis=-1)
 
