@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import sqlite3
 import sys
-import threading
 from contextlib import closing
 
 import cv2
@@ -12,7 +11,6 @@ import numpy as np
 import pytest
 
 from selfcal_cli.errors import InputError, NotEnoughViewsError
-from selfcal_cli.features import extract_match
 from selfcal_cli.features.extract_match import FeatureOptions, run_features, scan_images
 from selfcal_cli.io.database import read_database
 from selfcal_cli.io.project_db import write_calibrated_cameras
@@ -48,62 +46,20 @@ def test_features_one_camera_per_size_group(tmp_path):
         cv2.imwrite(str(images / f"s{i}.png"), cv2.imread(str(TEMPLE / "templeR0001.png"))[:100, :100])
     (images / "broken.png").write_bytes(b"no")
     source = {p.name: p.read_bytes() for p in images.iterdir()}
-    result = run_features(images, tmp_path / "database.db", FeatureOptions(max_image_size=320),
+    result = run_features(images, tmp_path / "database.db", FeatureOptions(max_image_size=320, chunk_size=3),
                           rng=np.random.default_rng(0), progress=None)
     assert [(g.width, g.height, len(g.names)) for g in result.groups] == [(320, 240, 4)]
     assert [(g.width, g.height) for g in result.skipped_groups] == [(100, 100)]
     assert result.unreadable == ("broken.png",)
     assert any("100x100" in w for w in result.warnings) and any("broken.png" in w for w in result.warnings)
     db = read_database(tmp_path / "database.db")
-    assert len(db.cameras) == 1 and {img.camera_id for img in db.images.values()} == {1}
+    assert len(db.cameras) == 1 and {img.camera_id for img in db.images.values()} == {1}  # 2 chunks, 1 camera
     cam = db.cameras[1]
     assert (cam.width, cam.height) == (320, 240) and cam.params[0] == pytest.approx(1.2 * 320)
     assert result.num_verified_pairs == db.num_verified_pairs == 6 and result.matcher == "exhaustive"
     kp = np.concatenate(list(db.keypoints.values()))
     assert kp.min() >= 0 and kp[:, 0].max() <= 320 and kp[:, 1].max() <= 240
     assert {p.name: p.read_bytes() for p in images.iterdir()} == source
-
-
-@requires_temple
-def test_features_progress_moves_during_one_call_per_group(tmp_path, monkeypatch):
-    """One extract_features call per size group; the polling thread reports keypoint rows while it runs.
-
-    The wrapper holds each call open (after COLMAP wrote everything) until a
-    report has come from outside the main thread, so the test does not depend
-    on how fast SIFT is; without the poller no such report ever arrives.
-    """
-    import pycolmap
-
-    images = tmp_path / "images"
-    images.mkdir()
-    for i in range(1, 5):
-        cv2.imwrite(str(images / f"t{i}.png"), cv2.imread(str(TEMPLE / f"templeR{i:04d}.png"))[::2, ::2])
-    for i in range(5, 8):
-        cv2.imwrite(str(images / f"c{i}.png"), cv2.imread(str(TEMPLE / f"templeR{i:04d}.png"))[100:300, 200:400])
-    calls, polled = [], threading.Event()
-
-    def record(label, k, n):
-        calls.append((label, k, n))
-        if label == "extracting features" and threading.current_thread() is not threading.main_thread():
-            polled.set()
-
-    real, in_flight = pycolmap.extract_features, []
-
-    def counting(*args, **kwargs):
-        polled.clear()  # the previous group's poller has been joined: what sets it now is this call's
-        real(*args, **kwargs)
-        in_flight.append(polled.wait(timeout=10.0))  # the poller has reported before this call returns
-
-    monkeypatch.setattr(pycolmap, "extract_features", counting)
-    monkeypatch.setattr(extract_match, "POLL_SECONDS", 0.05)
-    result = run_features(images, tmp_path / "database.db", FeatureOptions(max_image_size=320),
-                          rng=np.random.default_rng(0), progress=record)
-    assert [(g.width, g.height, len(g.names)) for g in result.groups] == [(320, 240, 4), (200, 200, 3)]
-    assert in_flight == [True, True]  # one call per group, each reported on by the poller
-    done = [(k, n) for label, k, n in calls if label == "extracting features"]
-    assert done[-1] == (7, 7) and all(n == 7 for _, n in done)
-    assert [k for k, _ in done] == sorted(k for k, _ in done) and (4, 7) in done
-    assert [g.camera_id for g in result.groups] == [1, 2]
 
 
 def test_features_refuse(tmp_path):
@@ -197,7 +153,7 @@ def _views_of(contents):
     return plan, run_view_selection(contents, group, plan, ScaleOptions().selection)
 
 
-def _calibrated_views(workers: int, monkeypatch=None):
+def _calibrated_views(workers: int):
     from pathlib import Path
 
     from selfcal_cli.pipelines import run as run_module

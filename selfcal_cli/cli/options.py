@@ -45,8 +45,6 @@ class StageProgress:
         self.bar, self.label, self.done = None, None, 0
 
     def __call__(self, label: str, k: int, n: int) -> None:
-        # Not locked: feature extraction reports from a polling thread, but joins it before the main thread
-        # reports again (features/extract_match.py), so two calls never overlap.
         if not self.enabled:
             return
         if label != self.label:

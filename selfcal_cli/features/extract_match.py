@@ -18,16 +18,17 @@ in the database are in COLMAP's pixel convention (centre of the top-left
 pixel at (0.5, 0.5)), also with ``max_image_size`` (COLMAP rescales them to
 the full image).
 
-pycolmap offers no per-image callbacks, so during extraction (one
-``extract_features`` call per size group) a background thread counts the
-keypoint rows COLMAP's writer has committed to the database; matching
-reports progress per stage.
+pycolmap offers no per-image callbacks, so progress is reported per chunk
+of images during extraction and per stage during matching. The database is
+not polled while COLMAP writes it: pycolmap links its own SQLite, and a
+connection of Python's sqlite3 opened and closed on the same file in the
+same process releases COLMAP's POSIX locks (two SQLite libraries in one
+process): a batch run that did so read "database disk image is malformed".
 """
 
 from __future__ import annotations
 
 import sqlite3
-import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import closing, contextmanager
@@ -42,8 +43,6 @@ from ..io.database import size_group_key
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".webp")
 MATCHERS = ("auto", "exhaustive", "sequential")
 Progress = Callable[[str, int, int], None]
-POLL_SECONDS = 0.5  # extraction progress: how often the database's keypoint rows are counted
-POLL_BUSY_TIMEOUT = 0.1  # s a poll waits on COLMAP's write lock before trying at the next tick
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -58,6 +57,7 @@ class FeatureOptions:
     max_num_features: int = 8192
     camera_model: str = "SIMPLE_RADIAL"  # camera written at extraction (COLMAP's default prior f = 1.2 max(w, h))
     min_group_size: int = 3  # images of one size needed for a camera group (self-calibration needs 3 views)
+    chunk_size: int = 8  # images per extraction call: the progress granularity
     num_threads: int = -1  # -1: all cores
     colmap_log: bool = False  # let COLMAP's glog output through (the CLI's -v)
 
@@ -171,68 +171,31 @@ def _max_camera_id(database_path: Path) -> int:
     return int(row[0]) if row and row[0] is not None else 0
 
 
-def _keypoint_rows(database_path: Path, *, timeout: float = 5.0) -> int:
-    """Rows of the keypoints table, through a read-only connection (sqlite3.Error while COLMAP creates it)."""
-    uri = f"{database_path.resolve().as_uri()}?mode=ro"
-    with closing(sqlite3.connect(uri, uri=True, timeout=timeout)) as conn:
-        return int(conn.execute("SELECT count(*) FROM keypoints").fetchone()[0])
-
-
-def _poll_extraction(database_path: Path, baseline: int, group_size: int, done: int, total: int,
-                     progress: Progress, stop: threading.Event) -> None:
-    """Report ``done`` + this group's keypoint rows (all rows past ``baseline``) until ``stop`` is set.
-
-    COLMAP's writer commits one image at a time, so the count moves while
-    ``extract_features`` runs. Groups are extracted one after another, so
-    the rows past ``baseline`` are this group's: no ``IN`` list of its names,
-    which for a large group would pass old SQLite builds' 999-parameter limit.
-    The database may not exist yet or be locked by that writer: a failed
-    count is simply retried at the next tick.
-    """
-    last = 0
-    while not stop.wait(POLL_SECONDS):
-        try:
-            count = min(group_size, _keypoint_rows(database_path, timeout=POLL_BUSY_TIMEOUT) - baseline)
-        except sqlite3.Error:
-            continue
-        if count > last:
-            last = count
-            progress("extracting features", done + count, total)
-
-
 def _extract_group(database_path: Path, image_dir: Path, group: ImageGroup, options: FeatureOptions,
                    done: int, total: int, progress: Progress | None) -> tuple[ImageGroup, int]:
-    """Extract one size group in one call (one pipeline fill and drain), all images on one new camera."""
+    """Extract one size group in chunks, all images on one new camera."""
     import pycolmap
 
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = int(options.max_image_size)
     extraction.num_threads = int(options.num_threads)
     extraction.sift.max_num_features = int(options.max_num_features)
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = options.camera_model
-    exists = database_path.exists()
-    before = _max_camera_id(database_path) if exists else 0
-    baseline = _keypoint_rows(database_path) if exists else 0
-    stop = threading.Event()
-    poller = None
-    if progress:
-        poller = threading.Thread(target=_poll_extraction, name="selfcal-extraction-progress", daemon=True,
-                                  args=(database_path, baseline, len(group.names), done, total, progress, stop))
-        poller.start()
-    try:
-        pycolmap.extract_features(database_path, image_dir, image_names=list(group.names),
-                                  camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
-                                  extraction_options=extraction, device=pycolmap.Device.cpu)
-    finally:
-        stop.set()
-        if poller is not None:
-            poller.join()  # before the main thread reports again: the two never call ``progress`` at once
-    after = _max_camera_id(database_path)
-    camera_id = after if after > before else None
-    done += len(group.names)
-    if progress:
-        progress("extracting features", done, total)
+    camera_id = None
+    names = list(group.names)
+    for start in range(0, len(names), max(1, options.chunk_size)):
+        chunk = names[start:start + max(1, options.chunk_size)]
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = options.camera_model
+        if camera_id is not None:
+            reader.existing_camera_id = camera_id
+        before = _max_camera_id(database_path) if database_path.exists() else 0
+        pycolmap.extract_features(database_path, image_dir, image_names=chunk, camera_mode=pycolmap.CameraMode.SINGLE,
+                                  reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
+        if camera_id is None and _max_camera_id(database_path) > before:
+            camera_id = _max_camera_id(database_path)
+        done += len(chunk)
+        if progress:
+            progress("extracting features", done, total)
     return ImageGroup(group.width, group.height, group.names, camera_id), done
 
 
