@@ -10,7 +10,7 @@ import pytest
 from selfcal_cli.geometry.rotation import rotation_from_axis_angle
 from selfcal_cli.io.database import CameraRecord, DatabaseContents, ImageRecord, TwoViewGeometryRecord
 from selfcal_cli.geometry.sampson import sampson_distance_sq_F as sampson_sq_F, sampson_distance_sq_H as sampson_sq_H
-from selfcal_cli.pipelines.scene_type import SceneTypeOptions, run_scene_type
+from selfcal_cli.pipelines.scene_type import SceneTypeOptions, run_scene_type, wilson_interval
 from selfcal_cli.projective.two_view import gric
 
 K = np.array([[800.0, 0.0, 320.0], [0.0, 800.0, 240.0], [0.0, 0.0, 1.0]])
@@ -111,11 +111,34 @@ class TestDecision:
         report = d.report()
         assert report["evidence"]["counts"]["general"] == 6
 
+    def test_examination_stops_once_the_share_is_settled(self):
+        """All pairs general: Wilson's upper bound of the planar share (0 of n, z 2.58) is z^2 / (n + z^2), 0.77
+        after 2 pairs, 0.62 after 4, 0.53 after 6 < 0.6: rounds of 2 stop after the third."""
+        rng = np.random.default_rng(3)
+        X = rng.uniform(-1, 1, (200, 3))
+        contents = _contents(X, _orbit(6, 5.0), 0.5, rng)
+        d = run_scene_type(contents, SceneTypeOptions(round_pairs=2), rng=rng)
+        assert d.scene == "general" and d.num_pairs == 6 and d.num_candidate_pairs == 15
+        assert d.report()["evidence"]["num_candidate_pairs"] == 15
+        whole = run_scene_type(contents, SceneTypeOptions(round_pairs=2, confidence_z=10.0), rng=rng)
+        assert whole.scene == "general" and whole.num_pairs == 15  # never settled: every pair examined
+
     def test_subset_of_images(self):
         rng = np.random.default_rng(7)
         X = rng.uniform(-1, 1, (100, 3))
         d = run_scene_type(_contents(X, _orbit(5, 5.0), 0.5, rng), rng=rng, image_ids=[1, 2, 3])
         assert d.num_pairs == 3
+
+
+@pytest.mark.parametrize("k,n", [(0, 30), (3, 30), (18, 30), (30, 30), (1, 2)])
+def test_wilson_interval_solves_the_score_equation(k, n):
+    """Each bound p solves (k/n - p)^2 = z^2 p (1 - p) / n (the score test's boundary), and holds k / n."""
+    z = 2.58
+    low, high = wilson_interval(k, n, z)
+    for p in (low, high):
+        assert (k / n - p) ** 2 == pytest.approx(z * z * p * (1 - p) / n, abs=1e-12)
+    assert 0.0 <= low <= k / n <= high <= 1.0
+    assert wilson_interval(0, 0, z) == (0.0, 1.0)
 
 
 def _random_pose_views(rng, X: np.ndarray, noise_px: float) -> tuple[np.ndarray, np.ndarray]:

@@ -36,7 +36,7 @@ def test_scan_groups_by_size_and_skips_unreadable(tmp_path):
 
 
 @requires_temple
-def test_features_one_camera_per_size_group(tmp_path):
+def test_features_one_camera_per_size_group(tmp_path, capfd):
     """Four temple views and two of another size: the pair of small ones is reported and skipped."""
     images = tmp_path / "images"
     images.mkdir()
@@ -46,14 +46,19 @@ def test_features_one_camera_per_size_group(tmp_path):
         cv2.imwrite(str(images / f"s{i}.png"), cv2.imread(str(TEMPLE / "templeR0001.png"))[:100, :100])
     (images / "broken.png").write_bytes(b"no")
     source = {p.name: p.read_bytes() for p in images.iterdir()}
-    result = run_features(images, tmp_path / "database.db", FeatureOptions(max_image_size=320, chunk_size=3),
-                          rng=np.random.default_rng(0), progress=None)
+    calls = []
+    result = run_features(images, tmp_path / "database.db", FeatureOptions(max_image_size=320),
+                          rng=np.random.default_rng(0), progress=lambda *a: calls.append(a))
+    # One extraction call, its progress image by image from COLMAP's log; no COLMAP INFO line reached stderr.
+    assert [c for c in calls if c[0] == "extracting features"] == [("extracting features", k, 4) for k in
+                                                                    (1, 2, 3, 4, 4)]
+    assert "Processed file" not in capfd.readouterr().err
     assert [(g.width, g.height, len(g.names)) for g in result.groups] == [(320, 240, 4)]
     assert [(g.width, g.height) for g in result.skipped_groups] == [(100, 100)]
     assert result.unreadable == ("broken.png",)
     assert any("100x100" in w for w in result.warnings) and any("broken.png" in w for w in result.warnings)
     db = read_database(tmp_path / "database.db")
-    assert len(db.cameras) == 1 and {img.camera_id for img in db.images.values()} == {1}  # 2 chunks, 1 camera
+    assert len(db.cameras) == 1 and {img.camera_id for img in db.images.values()} == {1}
     cam = db.cameras[1]
     assert (cam.width, cam.height) == (320, 240) and cam.params[0] == pytest.approx(1.2 * 320)
     assert result.num_verified_pairs == db.num_verified_pairs == 6 and result.matcher == "exhaustive"

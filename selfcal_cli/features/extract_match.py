@@ -18,9 +18,10 @@ in the database are in COLMAP's pixel convention (centre of the top-left
 pixel at (0.5, 0.5)), also with ``max_image_size`` (COLMAP rescales them to
 the full image).
 
-pycolmap offers no per-image callbacks, so progress is reported per chunk
-of images during extraction and per stage during matching. The database is
-not polled while COLMAP writes it: pycolmap links its own SQLite, and a
+pycolmap offers no per-image callbacks: extraction is one call per size
+group, and its per-image progress comes from COLMAP's own log lines
+(:mod:`.colmap_output`); matching reports per stage. The database is not
+polled while COLMAP writes it: pycolmap links its own SQLite, and a
 connection of Python's sqlite3 opened and closed on the same file in the
 same process releases COLMAP's POSIX locks (two SQLite libraries in one
 process): a batch run that did so read "database disk image is malformed".
@@ -39,6 +40,7 @@ import numpy as np
 
 from ..errors import InputError, NotEnoughViewsError
 from ..io.database import size_group_key
+from .colmap_output import colmap_lines, processed_file_count
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".webp")
 MATCHERS = ("auto", "exhaustive", "sequential")
@@ -57,7 +59,6 @@ class FeatureOptions:
     max_num_features: int = 8192
     camera_model: str = "SIMPLE_RADIAL"  # camera written at extraction (COLMAP's default prior f = 1.2 max(w, h))
     min_group_size: int = 3  # images of one size needed for a camera group (self-calibration needs 3 views)
-    chunk_size: int = 8  # images per extraction call: the progress granularity
     num_threads: int = -1  # -1: all cores
     colmap_log: bool = False  # let COLMAP's glog output through (the CLI's -v)
 
@@ -173,30 +174,31 @@ def _max_camera_id(database_path: Path) -> int:
 
 def _extract_group(database_path: Path, image_dir: Path, group: ImageGroup, options: FeatureOptions,
                    done: int, total: int, progress: Progress | None) -> tuple[ImageGroup, int]:
-    """Extract one size group in chunks, all images on one new camera."""
+    """Extract one size group in one call, all images on one new camera (per-image progress from COLMAP's log)."""
     import pycolmap
 
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = int(options.max_image_size)
     extraction.num_threads = int(options.num_threads)
     extraction.sift.max_num_features = int(options.max_num_features)
-    camera_id = None
-    names = list(group.names)
-    for start in range(0, len(names), max(1, options.chunk_size)):
-        chunk = names[start:start + max(1, options.chunk_size)]
-        reader = pycolmap.ImageReaderOptions()
-        reader.camera_model = options.camera_model
-        if camera_id is not None:
-            reader.existing_camera_id = camera_id
-        before = _max_camera_id(database_path) if database_path.exists() else 0
-        pycolmap.extract_features(database_path, image_dir, image_names=chunk, camera_mode=pycolmap.CameraMode.SINGLE,
-                                  reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
-        if camera_id is None and _max_camera_id(database_path) > before:
-            camera_id = _max_camera_id(database_path)
-        done += len(chunk)
-        if progress:
-            progress("extracting features", done, total)
-    return ImageGroup(group.width, group.height, group.names, camera_id), done
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = options.camera_model
+
+    def on_line(line: str) -> None:
+        count = processed_file_count(line)
+        if count is not None and progress:
+            progress("extracting features", done + count, total)
+
+    before = _max_camera_id(database_path) if database_path.exists() else 0
+    with colmap_lines(on_line, verbose=options.colmap_log):
+        pycolmap.extract_features(database_path, image_dir, image_names=list(group.names),
+                                  camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                                  extraction_options=extraction, device=pycolmap.Device.cpu)
+    camera_id = _max_camera_id(database_path)
+    done += len(group.names)
+    if progress:
+        progress("extracting features", done, total)
+    return ImageGroup(group.width, group.height, group.names, camera_id if camera_id > before else None), done
 
 
 def _database_counts(database_path: Path) -> tuple[dict[str, int], int, int]:

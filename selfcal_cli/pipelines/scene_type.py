@@ -20,7 +20,13 @@ and e the Sampson distance to the model's variety. A pair is
 - *general*: F wins.
 
 The scene is planar when the planar pairs are at least ``planar_share`` of
-the pairs with parallax, and "rotation" when no pair has parallax. COLMAP's
+the pairs with parallax, and "rotation" when no pair has parallax. The pairs
+are examined best-matched first, ``round_pairs`` at a time, and the
+examination stops once the share is settled: when the Wilson score interval
+(at ``confidence_z`` standard errors) of the planar share among the pairs
+with parallax so far lies wholly on one side of ``planar_share``. A scene
+whose pairs all say the same thing is decided on its first round; one near
+the threshold, or without parallax, has every pair examined. COLMAP's
 own two-view configurations (PLANAR, PANORAMIC, PLANAR_OR_PANORAMIC against
 CALIBRATED/UNCALIBRATED, i.e. its H/F inlier ratio test) and the H/F
 inlier ratio are reported beside it as further evidence.
@@ -43,7 +49,9 @@ COLMAP_PLANAR_CONFIGS = ("PLANAR", "PANORAMIC", "PLANAR_OR_PANORAMIC")
 @dataclass(frozen=True, kw_only=True)
 class SceneTypeOptions:
     override: str | None = None  # "planar" or "general": skip the decision (the evidence is still reported)
-    max_pairs: int = 150  # the best-matched pairs examined
+    max_pairs: int = 150  # the best-matched pairs examined at most
+    round_pairs: int = 30  # pairs fitted per round of the sequential examination
+    confidence_z: float = 2.58  # the Wilson interval that settles the share (two-sided 99 %)
     min_matches: int = 15  # a pair with fewer verified matches is not examined
     max_points_per_pair: int = 500  # evenly spaced matches per pair (a statistic, not a fit)
     max_error_px: float = 4.0  # RANSAC threshold of the F and H fits (COLMAP's default)
@@ -79,6 +87,7 @@ class SceneTypeDecision:
     planar_share: float  # planar / (planar + general) pairs; nan when none has parallax
     num_pairs: int
     counts: dict[str, int]
+    num_candidate_pairs: int  # pairs among the views with enough matches (num_pairs of them examined)
     colmap_planar_share: float  # share of examined pairs COLMAP classed PLANAR / PANORAMIC / PLANAR_OR_PANORAMIC
     median_H_F_inlier_ratio: float
     pairs: tuple[PairEvidence, ...] = field(default_factory=tuple)
@@ -89,7 +98,8 @@ class SceneTypeDecision:
             "scene": self.scene, "source": self.source, "reason": self.reason,
             "evidence": {
                 "criterion": "GRIC (Torr 1997) of F against H per pair; H pairs conjugate to a rotation have no parallax",
-                "planar_share": self.planar_share, "num_pairs": self.num_pairs, "counts": self.counts,
+                "planar_share": self.planar_share, "num_pairs": self.num_pairs,
+                "num_candidate_pairs": self.num_candidate_pairs, "counts": self.counts,
                 "colmap_planar_share": self.colmap_planar_share,
                 "median_H_F_inlier_ratio": self.median_H_F_inlier_ratio,
                 "pairs": [vars(p) for p in self.pairs],
@@ -118,6 +128,39 @@ def pair_evidence(pairs: list[tuple[np.ndarray, np.ndarray]], names: list[tuple[
             for g, n, config, (x1, _) in zip(geometries, names, colmap_configs, pairs)]
 
 
+def wilson_interval(k: int, n: int, z: float) -> tuple[float, float]:
+    """Wilson's score interval of a proportion k / n at ``z`` standard errors ((0, 1) when n is 0)."""
+    if n == 0:
+        return 0.0, 1.0
+    p, z2 = k / n, z * z
+    centre, half = (p + z2 / (2 * n)) / (1 + z2 / n), z * np.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
+    return float(centre - half), float(centre + half)
+
+
+def _settled(pairs: list[PairEvidence], options: SceneTypeOptions) -> bool:
+    """Whether the planar share among the pairs with parallax is clearly on one side of the threshold."""
+    planar = sum(p.kind == "planar" for p in pairs)
+    parallax = planar + sum(p.kind == "general" for p in pairs)
+    low, high = wilson_interval(planar, parallax, options.confidence_z)
+    return parallax > 0 and (high < options.planar_share or low >= options.planar_share)
+
+
+def _examine(contents: DatabaseContents, candidates: list, options: SceneTypeOptions, *, rng: np.random.Generator,
+             workers: int) -> list[PairEvidence]:
+    """The evidence of the candidate pairs (best-matched first), in rounds until the share is settled."""
+    pairs: list[PairEvidence] = []
+    for start in range(0, len(candidates), max(1, options.round_pairs)):
+        examined = candidates[start:start + max(1, options.round_pairs)]
+        matches = [(contents.keypoints[g.image_id1][g.matches[:, 0]], contents.keypoints[g.image_id2][g.matches[:, 1]])
+                   for g in examined]
+        names = [(contents.images[g.image_id1].name, contents.images[g.image_id2].name) for g in examined]
+        evidence = pair_evidence(matches, names, [g.config for g in examined], options, rng=rng, workers=workers)
+        pairs += [ev for ev in evidence if ev is not None]
+        if _settled(pairs, options):
+            break
+    return pairs
+
+
 def run_scene_type(contents: DatabaseContents, options: SceneTypeOptions = SceneTypeOptions(), *,
                    rng: np.random.Generator, image_ids: list[int] | None = None, workers: int = 1) -> SceneTypeDecision:
     """Decide planar against general from the best-matched pairs among ``image_ids`` (default: all),
@@ -135,12 +178,8 @@ def run_scene_type(contents: DatabaseContents, options: SceneTypeOptions = Scene
     geometries = [g for g in contents.two_view_geometries if g.image_id1 in keep and g.image_id2 in keep
                   and len(g.matches) >= options.min_matches]
     geometries.sort(key=lambda g: -len(g.matches))
-    examined = geometries[:options.max_pairs]
-    matches = [(contents.keypoints[g.image_id1][g.matches[:, 0]], contents.keypoints[g.image_id2][g.matches[:, 1]])
-               for g in examined]
-    names = [(contents.images[g.image_id1].name, contents.images[g.image_id2].name) for g in examined]
-    evidence = pair_evidence(matches, names, [g.config for g in examined], options, rng=rng, workers=workers)
-    pairs = [ev for ev in evidence if ev is not None]
+    candidates = geometries[:options.max_pairs]
+    pairs = _examine(contents, candidates, options, rng=rng, workers=workers)
     counts = {kind: sum(p.kind == kind for p in pairs) for kind in ("planar", "general", "no_parallax")}
     parallax = counts["planar"] + counts["general"]
     share = counts["planar"] / parallax if parallax else float("nan")
@@ -163,6 +202,6 @@ def run_scene_type(contents: DatabaseContents, options: SceneTypeOptions = Scene
         reason = f"--scene {options.override} given (the evidence says {scene}: {reason})"
         scene, source = options.override, "override"
     return SceneTypeDecision(scene=scene, source=source, reason=reason, planar_share=share, num_pairs=len(pairs),
-                             counts=counts, colmap_planar_share=colmap_share, median_H_F_inlier_ratio=median_ratio,
+                             counts=counts, num_candidate_pairs=len(geometries), colmap_planar_share=colmap_share, median_H_F_inlier_ratio=median_ratio,
                              pairs=tuple(pairs), seconds=time.perf_counter() - t0)
 

@@ -1,0 +1,41 @@
+"""COLMAP's log lines read while pycolmap runs: the callback sees each, the user only what should be shown."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from selfcal_cli.features.colmap_output import colmap_lines, processed_file_count
+
+INFO = b"I20261221 20:50:13.413977 139880594142912 feature_extraction.cc:270] Processed file [3/47]\n"
+WARNING = b"W20261221 20:50:13.500000 139880594142912 database.cc:12] a warning\n"
+ERROR = b"E20261221 20:50:13.600000 139880594142912 database.cc:13] an error\n"
+
+
+def test_processed_file_count():
+    assert processed_file_count(INFO.decode()) == 3
+    assert processed_file_count("I20261221 20:50:13.4 1 feature_extraction.cc:273]   Name: a.png") is None
+
+
+@pytest.mark.parametrize("verbose", [False, True])
+def test_lines_reach_the_callback_and_only_shown_ones_the_user(capfd, verbose):
+    seen = []
+    with colmap_lines(seen.append, verbose=verbose):
+        os.write(2, INFO[:30])  # a line in two writes
+        os.write(2, INFO[30:] + WARNING + ERROR)
+        os.write(2, b"\rextracting features  [##   ]  2/5")  # a progress bar's redraw: no newline
+        os.write(2, b"plain text\n")
+    err = capfd.readouterr().err
+    assert seen == [line.decode().rstrip("\n") for line in (INFO, WARNING, ERROR)]
+    assert ERROR.decode() in err and "\rextracting features  [##   ]  2/5" in err and "plain text\n" in err
+    assert ("Processed file [3/47]" in err) == verbose and (WARNING.decode() in err) == verbose  # as colmap_logging
+    assert os.write(2, b"") == 0  # fd 2 is usable again
+
+
+def test_the_block_restores_stderr_after_an_exception(capfd):
+    with pytest.raises(RuntimeError):
+        with colmap_lines(lambda line: None, verbose=False):
+            raise RuntimeError("boom")
+    os.write(2, b"after\n")
+    assert "after" in capfd.readouterr().err
