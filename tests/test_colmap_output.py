@@ -39,3 +39,14 @@ def test_the_block_restores_stderr_after_an_exception(capfd):
             raise RuntimeError("boom")
     os.write(2, b"after\n")
     assert "after" in capfd.readouterr().err
+
+
+def test_a_second_block_meanwhile_leaves_fd_2_alone(capfd):
+    """Another thread's block (here, nested) must not take fd 2 over: its lines stay with the first."""
+    outer, inner = [], []
+    with colmap_lines(outer.append, verbose=False):
+        with colmap_lines(inner.append, verbose=False):
+            os.write(2, INFO)
+        os.write(2, ERROR)
+    assert inner == [] and outer == [INFO.decode().rstrip("\n"), ERROR.decode().rstrip("\n")]
+    assert ERROR.decode() in capfd.readouterr().err

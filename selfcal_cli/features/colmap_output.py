@@ -28,6 +28,8 @@ __all__ = ["colmap_lines", "processed_file_count"]
 
 GLOG_LINE = re.compile(r"^[IWEF]\d{8} ")  # glog's prefix: severity, date, time, thread, file:line]
 PROCESSED_FILE = re.compile(r"Processed file \[(\d+)/(\d+)\]")
+# fd 2 is the process's: while one block holds it, another (a second thread's) runs without reading the log.
+_FD2 = threading.Lock()
 
 
 def processed_file_count(line: str) -> int | None:
@@ -67,7 +69,20 @@ def _dispatch(chunks: queue.Queue, out_fd: int, on_line: Callable[[str], None], 
 @contextmanager
 def colmap_lines(on_line: Callable[[str], None], *, verbose: bool) -> Iterator[None]:
     """Within the block, every glog line COLMAP writes goes to ``on_line`` (from another thread); the user
-    sees COLMAP's errors, all of its lines with ``verbose``, and any other text written to fd 2."""
+    sees COLMAP's errors, all of its lines with ``verbose``, and any other text written to fd 2. Inside another
+    thread's block, nothing is redirected and ``on_line`` is not called."""
+    if not _FD2.acquire(blocking=False):
+        yield
+        return
+    try:
+        with _redirected(on_line, verbose):
+            yield
+    finally:
+        _FD2.release()
+
+
+@contextmanager
+def _redirected(on_line: Callable[[str], None], verbose: bool) -> Iterator[None]:
     import pycolmap
 
     old_level, old_also = pycolmap.logging.minloglevel, pycolmap.logging.alsologtostderr
