@@ -1,4 +1,5 @@
-"""The camera-model choice's screening: candidates that cannot win are not cross-validated, and the choice stays."""
+"""The camera-model choice's screening: candidates that cannot win are not cross-validated (most not even fitted:
+the score test at the simplest fit), and the choice stays."""
 
 from __future__ import annotations
 
@@ -27,6 +28,15 @@ class TestScreening:
             # What the screening rests on: a nested model gains less on held-out views than in sample.
             assert held_out_gain <= s.in_sample_gain + 1e-3, (s.model, held_out_gain, s.in_sample_gain)
         assert [s.screened for s in screened.scores] == [False, True, True, True]
+        # Screened by the score test at the simplest fit, unfitted: one Gauss-Newton step lands on the fit's
+        # camera (to a small fraction of its 0.3-0.5 px std here), and the gain it predicts is at least half of
+        # the fitted one (the margin of SCORE_TEST_MARGIN rests on that ratio).
+        assert [s.gain_from for s in screened.scores] == ["fit", "score_test", "score_test", "score_test"]
+        for fitted, tested in zip(full.scores[1:], screened.scores[1:]):
+            np.testing.assert_allclose(tested.fit.scene.intrinsics.params, fitted.fit.scene.intrinsics.params,
+                                       atol=0.05)
+            assert tested.fit.iterations == 0 and tested.fit.termination == "score_test"
+            assert 0 < fitted.in_sample_gain <= 2 * tested.in_sample_gain, (fitted.model, tested.in_sample_gain)
         assert all(np.isnan(s.per_view).all() and s.jackknife_std() == {} for s in screened.scores[1:])
         # The simplest candidate's folds are the same fits: the same jackknife std.
         np.testing.assert_allclose(screened.scores[0].fold_params, simplest.fold_params, rtol=1e-12)
@@ -39,5 +49,6 @@ class TestScreening:
         screened = _select(scene, True)
         by_model = {s.model: s for s in screened.scores}
         assert not by_model["SIMPLE_RADIAL"].screened and by_model["SIMPLE_RADIAL"].in_sample_gain > 0.5
+        assert by_model["SIMPLE_RADIAL"].gain_from == "fit"  # its score test predicts far more: fitted
         assert screened.model == "SIMPLE_RADIAL"
         assert by_model["PINHOLE"].screened  # no aspect in the camera: nothing to gain

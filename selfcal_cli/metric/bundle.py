@@ -86,6 +86,7 @@ class MetricBAResult:
     intrinsics_covariance: np.ndarray | None = None  # (k,k) posterior covariance of the params (σ²-scaled)
     prior_cost: float = 0.0  # Σ of the whitened prior residuals² at the solution (0 without priors)
     noise_px: float | None = None  # the per-coordinate noise σ̂ the prior residuals are scaled by
+    predicted_gain: float | None = None  # not fitted: the relative decrease one Gauss–Newton step predicts
 
 
 def metric_residuals(intr: Intrinsics, R: np.ndarray, t: np.ndarray, X: np.ndarray, obs) -> np.ndarray:

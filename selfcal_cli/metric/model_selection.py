@@ -31,6 +31,18 @@ in sample). So with ``screen`` a candidate whose all-view fit lowers the
 same Cauchy loss by less than half of ``min_relative_gain`` cannot be
 chosen, and its folds are not fitted: it is reported as screened out. The
 simplest candidate's folds are always fitted (they give the jackknife std).
+
+Most candidates are screened out without an all-view fit either: at the
+simplest candidate's optimum, one Gauss–Newton solve of the richer model
+(:func:`selfcal_cli.metric.bundle.linearized_refinement`) predicts the
+decrease of the squared cost its fit would reach (Rao's score statistic),
+and a candidate predicted below a quarter of ``min_relative_gain`` is
+screened on that prediction (``gain_from`` "score_test"). On the real sets of
+docs/real.md the Cauchy gain of the fitted candidates was at most 1.2 times
+that prediction (temple, temple cropped, entry-P10 at half size and with
+k1), so this margin of 2 cannot screen out a candidate the fit would keep;
+the others are fitted as before. A candidate that starts away from the
+simplest one's K (a lens distortion estimated earlier) is always fitted.
 """
 
 from __future__ import annotations
@@ -43,8 +55,8 @@ import numpy as np
 from ..geometry.camera_models import intrinsics_from_K, params_names
 from ..parallel import parallel_map
 from ..scene import MetricScene, Observations, subscene
-from .bundle import MetricBAOptions, MetricBAResult, metric_residuals, refine_poses, robust_noise_px, \
-    run_metric_bundle_adjustment
+from .bundle import MetricBAOptions, MetricBAResult, linearized_refinement, metric_residuals, refine_poses, \
+    robust_noise_px, run_metric_bundle_adjustment
 
 __all__ = ["ModelScore", "ModelSelection", "cross_validate_models", "fold_fits", "view_folds", "jackknife_of"]
 
@@ -57,6 +69,9 @@ TRAINING_TOLERANCE = 1e-6
 # steps are safe from the first iteration, and λ = 1e-3 would damp the focal
 # length (a weak direction) for half a dozen iterations.
 WARM_START_LAMBDA = 1e-6
+# A candidate whose score test predicts less than min_relative_gain / SCORE_TEST_MARGIN is screened unfitted (the
+# in-sample threshold is min_relative_gain / 2; the Cauchy gain was at most 1.2x the prediction, module docstring).
+SCORE_TEST_MARGIN = 4.0
 
 
 @dataclass(frozen=True)
@@ -72,7 +87,7 @@ class ModelScore:
     fold_sizes: np.ndarray  # (G,) views left out by each fold
     in_sample_gain: float = 0.0  # 1 - its all-view fit's Cauchy loss over the simplest candidate's
     screened: bool = False  # not cross-validated: the in-sample gain cannot reach the required one
-
+    gain_from: str = "fit"  # "score_test": the gain predicted at the simplest fit, ``fit`` that one step
     @property
     def loss(self) -> float:
         return float(np.nanmean(self.per_view)) if np.isfinite(self.per_view).any() else float("nan")
@@ -138,7 +153,8 @@ class ModelSelection:
                          "standard_error": _paired_standard_error(s, best), "params": s.fit.scene.intrinsics.params,
                          "jackknife_std": s.jackknife_std(),
                          "rms_reprojection_error_px": s.fit.rms_reprojection_error_px,
-                         "in_sample_gain": s.in_sample_gain, "screened": s.screened, "seconds": s.seconds})
+                         "in_sample_gain": s.in_sample_gain, "in_sample_gain_from": s.gain_from,
+                         "screened": s.screened, "seconds": s.seconds})
         return {"rule": f"{self.num_folds}-fold cross-validation over views, Cauchy loss (scale "
                         f"{self.loss_scale_px:.3g} px) of each held-out view after refining its pose alone; the "
                         f"simplest model unless the best beats it by {self.margin_se:g} standard errors of the "
@@ -278,9 +294,11 @@ def cross_validate_models(scene: MetricScene, models: list[str], ba_options: Met
                           function_tolerance=max(ba_options.function_tolerance, TRAINING_TOLERANCE))
     initial = [replace(scene, intrinsics=(starts or {}).get(m) or intrinsics_from_K(scene.intrinsics.K, m, width, height))
                for m in models]
-    fits = parallel_map(_candidate_fit, [(start, fit_options) for start in initial], workers=workers)
+    fits, from_score = _candidate_fits(initial, models, fit_options, min_relative_gain / SCORE_TEST_MARGIN,
+                                       untested=set(starts or {}) if screen else set(models), workers=workers)
     scale = loss_scale_sigmas * np.sqrt(2.0) * robust_noise_px(fits[0][0].residuals_px)
     gains = _in_sample_gains([fit for fit, _ in fits], scale)
+    gains[from_score] = [fits[k][0].predicted_gain for k in from_score]
     tested = [k for k in range(len(fits)) if k == 0 or not screen or gains[k] >= min_relative_gain / 2]
     training = replace(ba_options, max_iterations=training_iterations)
     tasks = [t for k in tested for t in _fold_tasks(fits[k][0].scene, folds, training, scale, pose_iterations,
@@ -296,9 +314,44 @@ def cross_validate_models(scene: MetricScene, models: list[str], ba_options: Met
             per_view, fold_params, fold_seconds = np.full(V, np.nan), np.full((G, len(fit.scene.intrinsics.params)),
                                                                              np.nan), 0.0
         scores.append(ModelScore(model, fit, per_view, fit_seconds + fold_seconds, fold_params, sizes,
-                                 float(gains[k]), k not in tested))
+                                 float(gains[k]), k not in tested, "score_test" if k in from_score else "fit"))
     best, chosen = _choice(scores, margin_se, min_relative_gain)
     return ModelSelection(chosen, tuple(scores), best, float(scale), len(folds), margin_se, min_relative_gain)
+
+
+def _score_tested(simplest: MetricBAResult, model: str, options: MetricBAOptions) -> MetricBAResult:
+    """The simplest candidate's fit seen as ``model`` (its K, no distortion), with one Gauss–Newton step's
+    params and its predicted relative decrease of the cost (``predicted_gain``): a candidate judged unfitted."""
+    intr = simplest.scene.intrinsics
+    nested = intrinsics_from_K(intr.K, model, intr.width, intr.height)
+    lin = linearized_refinement(replace(simplest.scene, intrinsics=nested), options)
+    intrinsics = replace(nested, params=lin.params)
+    return replace(simplest, scene=replace(simplest.scene, intrinsics=intrinsics), iterations=0,
+                   termination="score_test", intrinsics_std=lin.intrinsics_std, intrinsics_covariance=None,
+                   predicted_gain=lin.decrease / max(lin.cost, 1e-300))
+
+
+def _candidate_fits(initial: list[MetricScene], models: list[str], options: MetricBAOptions, min_gain: float, *,
+                    untested: set[str], workers: int) -> tuple[list[tuple[MetricBAResult, float]], list[int]]:
+    """Each candidate's all-view fit and its seconds, but the candidates (not in ``untested``) whose score test
+    at the simplest one's fit predicts less than ``min_gain``: those keep :func:`_score_tested`'s result (their
+    indices are returned too)."""
+    t0 = time.perf_counter()
+    simplest = run_metric_bundle_adjustment(initial[0], options)
+    fits: list = [(simplest, time.perf_counter() - t0)] + [None] * (len(models) - 1)
+    from_score = []
+    for k in range(1, len(models)):
+        if models[k] in untested:
+            continue
+        t0 = time.perf_counter()
+        tested = _score_tested(simplest, models[k], options)
+        if tested.predicted_gain < min_gain:
+            fits[k] = (tested, time.perf_counter() - t0)
+            from_score.append(k)
+    rest = [k for k in range(1, len(models)) if fits[k] is None]
+    for k, fit in zip(rest, parallel_map(_candidate_fit, [(initial[k], options) for k in rest], workers=workers)):
+        fits[k] = fit
+    return fits, from_score
 
 
 def _in_sample_gains(fits: list[MetricBAResult], scale: float) -> np.ndarray:
