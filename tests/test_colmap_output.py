@@ -50,3 +50,13 @@ def test_a_second_block_meanwhile_leaves_fd_2_alone(capfd):
         os.write(2, ERROR)
     assert inner == [] and outer == [INFO.decode().rstrip("\n"), ERROR.decode().rstrip("\n")]
     assert ERROR.decode() in capfd.readouterr().err
+
+
+def test_a_failing_callback_is_raised_after_the_block_and_the_rest_still_shown(capfd):
+    def on_line(line):
+        raise ValueError("progress broke")
+
+    with pytest.raises(ValueError, match="progress broke"):
+        with colmap_lines(on_line, verbose=False):
+            os.write(2, INFO + ERROR)
+    assert ERROR.decode() in capfd.readouterr().err

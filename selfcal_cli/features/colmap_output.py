@@ -45,8 +45,17 @@ def _drain(fd: int, chunks: queue.Queue) -> None:
     chunks.put(None)
 
 
-def _dispatch(chunks: queue.Queue, out_fd: int, on_line: Callable[[str], None], verbose: bool) -> None:
-    """glog lines to ``on_line`` (and to ``out_fd`` when shown); other text straight to ``out_fd``."""
+def _show(fd: int, data: bytes) -> None:
+    try:
+        os.write(fd, data)
+    except OSError:  # the user's stderr is gone (a closed pipe): nothing to show it on
+        pass
+
+
+def _dispatch(chunks: queue.Queue, out_fd: int, on_line: Callable[[str], None], verbose: bool,
+              errors: list[BaseException]) -> None:
+    """glog lines to ``on_line`` (and to ``out_fd`` when shown); other text straight to ``out_fd``. The first
+    exception ``on_line`` raises is kept in ``errors`` (raised again by the block), and showing goes on."""
     pending = b""
     while (data := chunks.get()) is not None:
         pending += data
@@ -54,16 +63,19 @@ def _dispatch(chunks: queue.Queue, out_fd: int, on_line: Callable[[str], None], 
         for raw in lines:
             line = raw.decode("utf-8", "replace")
             glog = GLOG_LINE.match(line) is not None
-            if glog:
-                on_line(line)
+            if glog and not errors:
+                try:
+                    on_line(line)
+                except Exception as exc:  # noqa: BLE001 - raised again in the caller's thread
+                    errors.append(exc)
             if not glog or verbose or line[0] in "EF":
-                os.write(out_fd, raw + b"\n")
+                _show(out_fd, raw + b"\n")
         # A partial line that cannot be the start of a glog line (a progress bar's redraw) is shown now.
         if pending and not re.match(rb"^[IWEF]\d{0,8}$|^[IWEF]\d{8} ", pending[:10]):
-            os.write(out_fd, pending)
+            _show(out_fd, pending)
             pending = b""
     if pending:
-        os.write(out_fd, pending)
+        _show(out_fd, pending)
 
 
 @contextmanager
@@ -90,8 +102,10 @@ def _redirected(on_line: Callable[[str], None], verbose: bool) -> Iterator[None]
     saved = os.dup(2)
     read_end, write_end = os.pipe()
     chunks: queue.Queue = queue.Queue()
+    errors: list[BaseException] = []
     drain = threading.Thread(target=_drain, args=(read_end, chunks), daemon=True)
-    dispatch = threading.Thread(target=_dispatch, args=(chunks, saved, on_line, verbose), daemon=True)
+    dispatch = threading.Thread(target=_dispatch, args=(chunks, saved, on_line, verbose, errors),
+                                daemon=True)
     os.dup2(write_end, 2)
     os.close(write_end)
     drain.start()
@@ -107,3 +121,5 @@ def _redirected(on_line: Callable[[str], None], verbose: bool) -> Iterator[None]
         dispatch.join()
         os.close(read_end)
         os.close(saved)
+    if errors:
+        raise errors[0]
