@@ -124,6 +124,9 @@ PLANAR_MARGIN = 55.0
 # all-inlier, so RANSAC's own stopping rule ends it after a few; these are a margin against a degenerate one.
 REFIT_TRIALS = 20
 REFIT_ROUNDS = 4  # fits at most, each on the inliers of the one before
+# F's search ends by RANSAC's own stopping rule after 100 trials at least, as in COLMAP's two-view verification
+# (TwoViewGeometryOptions; 4.6x faster on 40 real pairs); H keeps pycolmap's floor of 1000 (see ransac_options).
+F_MIN_TRIALS = 100
 
 
 def pair_geometry(x1: np.ndarray, x2: np.ndarray, *, max_error_px: float, seed: int, max_points: int = 500,
@@ -173,8 +176,9 @@ def _fit_F_and_H(a: np.ndarray, b: np.ndarray, max_error_px: float, seed: int,
     """pycolmap's LO-RANSAC F and H of the matches a, b (or, with ``earlier``, of its inliers), H refined."""
     if (earlier is None or len(earlier.F_inliers) != len(a) or earlier.F_inliers.sum() < 8
             or earlier.H_inliers.sum() < 8):
-        ransac = ransac_options(max_error_px, seed)
-        return _fit(pycolmap.estimate_fundamental_matrix, "F", a, b, ransac), _fit_H(a, b, ransac, max_error_px)
+        F = _fit(pycolmap.estimate_fundamental_matrix, "F", a, b,
+                 ransac_options(max_error_px, seed, min_num_trials=F_MIN_TRIALS))
+        return F, _fit_H(a, b, ransac_options(max_error_px, seed), max_error_px)
     # The earlier inliers are those of the old coordinates: matches that the change brings in (the image
     # corners, after an undistortion) join the next fit, until the inliers stop changing.
     ransac = ransac_options(max_error_px, seed, min_num_trials=REFIT_TRIALS)
