@@ -1,4 +1,5 @@
-"""Typed errors. The CLI turns each into one line and a non-zero exit.
+"""Typed errors. The CLI turns each into one line and a non-zero exit (docs/run.md, "Exit codes";
+the machine's own failures, exit 5, are caught in cli/main.py).
 
 Every message names the problem and, where there is one, the fix.
 """

@@ -269,3 +269,25 @@ def test_temple_first_16_views_every_group_calibrated(tmp_path, colmap_binary):
         seen |= {image.name for image in rec.images.values()}
         run_colmap(colmap_binary, "model_analyzer", "--path", str(tmp_path / "p" / "sparse" / str(k)))
     assert seen == {f"templeR{i:04d}.png" for i in range(1, 17)}
+
+
+@pytest.mark.parametrize("error, line", [
+    (OSError(28, "No space left on device", "/full/disk/points.ply"), "Error: No space left on device: /full/disk/points.ply"),
+    (sqlite3.DatabaseError("database disk image is malformed"),
+     "Error: SQLite: database disk image is malformed; the database is damaged, or another program wrote it meanwhile"),
+    (MemoryError(), "Error: out of memory; lower --max-image-size"),
+])
+def test_machine_failures_are_one_line_with_exit_code_5(tmp_path, monkeypatch, error, line):
+    """A full disk, a damaged SQLite file, no memory: one line, exit 5, no traceback (it is there with -v)."""
+    from selfcal_cli.pipelines import run as run_module
+
+    def fail(*args, **kwargs):
+        raise error
+
+    monkeypatch.setattr(run_module, "run_project", fail)
+    images = tmp_path / "images"
+    images.mkdir()
+    result = CliRunner().invoke(cli, ["run", str(images), str(tmp_path / "project")])
+    assert result.exit_code == 5, result.output
+    assert result.output.startswith(line) and "Traceback" not in result.output
+    assert len(result.output.strip().splitlines()) == 1

@@ -1,9 +1,14 @@
 """The `selfcal` command group. Commands are thin: they parse options, call
 one pipeline function and print its summary. Errors of the user's input
-arrive as SelfcalError and leave as one line with a non-zero exit."""
+arrive as SelfcalError and leave as one line with a non-zero exit; so do the
+machine's own failures (a full disk, a damaged SQLite file, no memory left),
+with exit code 5 and the traceback at ``-v``. Anything else is a bug and
+keeps its traceback."""
 
 from __future__ import annotations
 
+import logging
+import sqlite3
 import sys
 
 import click
@@ -13,8 +18,23 @@ from ..errors import SelfcalError
 from .options import configure_logging
 
 
+ENVIRONMENT_EXIT_CODE = 5
+logger = logging.getLogger("selfcal")
+
+
+def environment_error_line(exc: BaseException) -> str:
+    """One line for a failure of the machine rather than of the input or of selfcal."""
+    if isinstance(exc, MemoryError):
+        return ("out of memory; lower --max-image-size, calibrate on fewer views (--calibration-views) or run "
+                "fewer jobs at once")
+    if isinstance(exc, sqlite3.DatabaseError):
+        return f"SQLite: {exc}; the database is damaged, or another program wrote it meanwhile"
+    where = f": {exc.filename}" if getattr(exc, "filename", None) else ""
+    return f"{exc.strerror or exc}{where}" if isinstance(exc, OSError) else str(exc)
+
+
 class SelfcalGroup(click.Group):
-    """A group whose commands report SelfcalError as one line, no traceback."""
+    """A group whose commands report SelfcalError, and the machine's failures, as one line, no traceback."""
 
     def invoke(self, ctx: click.Context):
         try:
@@ -22,6 +42,10 @@ class SelfcalGroup(click.Group):
         except SelfcalError as exc:
             click.echo(f"Error: {exc}", err=True)
             sys.exit(exc.exit_code)
+        except (OSError, sqlite3.DatabaseError, MemoryError) as exc:
+            logger.debug("the traceback of the error below", exc_info=True)
+            click.echo(f"Error: {environment_error_line(exc)}", err=True)
+            sys.exit(ENVIRONMENT_EXIT_CODE)
 
 
 @click.group(cls=SelfcalGroup, context_settings={"help_option_names": ["-h", "--help"]})
