@@ -222,8 +222,8 @@ def batch(ctx, root, jobs, projects, timeout, scheduler, connect_timeout, matche
         where = f"on the Dask cluster at {scheduler} ({workers} workers now)"
         results = run_on_cluster(client, todo, run_args, timeout=timeout)
     echo(ctx, f"{len(datasets)} datasets under {root}: {len(todo)} to run, {len(outcomes)} already done; {where}")
-    show_bar = progress_enabled(ctx) and click.get_text_stream("stderr").isatty()
-    with click.progressbar(length=len(todo), label="datasets", file=click.get_text_stream("stderr"),
+    show_bar = progress_enabled(ctx) and sys.stderr.isatty()
+    with click.progressbar(length=len(todo), label="datasets", file=sys.stderr,
                            hidden=not show_bar) as bar:
         for d, o in results:
             outcomes[d.name] = o

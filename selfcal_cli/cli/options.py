@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import sys
 
 import click
 
@@ -41,7 +42,7 @@ class StageProgress:
     """One click progress bar per stage (features, matching, registration), on a terminal only."""
 
     def __init__(self, enabled: bool):
-        self.enabled = enabled and click.get_text_stream("stderr").isatty()
+        self.enabled = enabled and sys.stderr.isatty()
         self.bar, self.label, self.done = None, None, 0
 
     def __call__(self, label: str, k: int, n: int) -> None:
@@ -49,7 +50,7 @@ class StageProgress:
             return
         if label != self.label:
             self.close()
-            self.bar = click.progressbar(length=max(n, 1), label=label, file=click.get_text_stream("stderr"))
+            self.bar = click.progressbar(length=max(n, 1), label=label, file=sys.stderr)
             self.bar.__enter__()
             self.label, self.done = label, 0
         self.bar.update(k - self.done)
