@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import threading
 
 import pytest
 
@@ -60,3 +61,35 @@ def test_a_failing_callback_is_raised_after_the_block_and_the_rest_still_shown(c
         with colmap_lines(on_line, verbose=False):
             os.write(2, INFO + ERROR)
     assert ERROR.decode() in capfd.readouterr().err
+
+
+def test_progress_bars_still_draw_while_fd_2_is_a_pipe(monkeypatch, capfd):
+    """A bar created inside the block (the first extraction image) must not hide itself because fd 2 is then a
+    pipe: it draws through the pipe to the terminal, and closes at 100 % so that the next line starts clean."""
+    import io
+    import stat
+    import sys
+
+    from selfcal_cli.cli.options import StageProgress
+
+    class Terminal(io.StringIO):
+        def isatty(self):  # as sys.stderr on a terminal answers: False while fd 2 is the block's pipe
+            return not stat.S_ISFIFO(os.fstat(2).st_mode)
+
+    term = Terminal()
+    monkeypatch.setattr(sys, "stderr", term)
+    progress, both = StageProgress(True), threading.Event()
+
+    def on_line(line):
+        count = processed_file_count(line)
+        progress("extracting features", count, 2)
+        if count == 2:
+            both.set()
+
+    with colmap_lines(on_line, verbose=False):
+        os.write(2, INFO.replace(b"[3/47]", b"[1/2]"))
+        os.write(2, INFO.replace(b"[3/47]", b"[2/2]"))
+        assert both.wait(10)  # the bar drew while fd 2 was still the pipe
+    assert "extracting features" in term.getvalue() and "100%" in term.getvalue()
+    assert progress.bar is None  # closed at 2 of 2
+    assert "Processed file" not in capfd.readouterr().err

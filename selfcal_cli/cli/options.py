@@ -38,11 +38,27 @@ def progress_enabled(ctx: click.Context) -> bool:
     return verbosity_from_context(ctx) >= 0
 
 
+class TerminalStream:
+    """A stream that was a terminal when the command started, as click's progress bar must keep seeing it:
+    while COLMAP extracts features, fd 2 is a pipe whose reader forwards the bar's redraws to the terminal
+    (features/colmap_output.py), and a bar created then would otherwise hide itself."""
+
+    def __init__(self, stream):
+        self._stream = stream
+
+    def isatty(self) -> bool:
+        return True
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
 class StageProgress:
     """One click progress bar per stage (features, matching, registration), on a terminal only."""
 
     def __init__(self, enabled: bool):
         self.enabled = enabled and sys.stderr.isatty()
+        self.stream = TerminalStream(sys.stderr)
         self.bar, self.label, self.done = None, None, 0
 
     def __call__(self, label: str, k: int, n: int) -> None:
@@ -50,11 +66,13 @@ class StageProgress:
             return
         if label != self.label:
             self.close()
-            self.bar = click.progressbar(length=max(n, 1), label=label, file=sys.stderr)
+            self.bar = click.progressbar(length=max(n, 1), label=label, file=self.stream)
             self.bar.__enter__()
             self.label, self.done = label, 0
         self.bar.update(k - self.done)
         self.done = k
+        if k >= n:  # done: the next message starts on a line of its own
+            self.close()
 
     def close(self) -> None:
         if self.bar is not None:
