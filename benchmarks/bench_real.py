@@ -26,7 +26,14 @@ the raw figures to <tmp>/selfcal_benchmarks/real.json and, with ``--docs``,
 the block between ``<!-- real:begin -->`` and ``<!-- real:end -->`` of
 docs/real.md. A method that fails on a set is a row with its error.
 
+The machine's speed drifts (by half within minutes on a shared host), so one
+run's ratio is not better than about ±0.1: ``--repeat N`` runs every set N
+times, its methods in the same order each time, and when a set appears more
+than once (repeats, or several saved runs) a last table gives each method's
+ratios to COLMAP incremental and their median.
+
     python benchmarks/bench_real.py [--sets temple16 entry_half ...] [--methods selfcal colmap] [--seed 0] [--docs]
+    python benchmarks/bench_real.py --sets temple47 entry_half --methods selfcal incremental --repeat 3
     python benchmarks/bench_real.py --from-results RUN1.json [RUN2.json ...] [--docs]   # tables of saved runs
 """
 
@@ -390,7 +397,25 @@ def tables(results: list[dict]) -> str:
               "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for res in results:
         lines += [result_row(res, m, res["rows"][m]) for m in METHODS if m in res["rows"]]
-    return "\n".join(lines)
+    return "\n".join(lines + ratio_summary(results))
+
+
+def ratio_summary(results: list[dict]) -> list[str]:
+    """Per set seen more than once and method: the ratios to COLMAP incremental of each run, and their median."""
+    runs: dict[str, dict[str, list[float]]] = {}
+    for res in results:
+        for m in METHODS:
+            ratio = res["rows"].get(m, {}).get("ratio_to_colmap_incremental")
+            if ratio is not None and m != "incremental":
+                runs.setdefault(res["set"], {}).setdefault(m, []).append(float(ratio))
+    rows = [(name, m, r) for name, by_method in runs.items() for m, r in by_method.items()
+            if sum(res["set"] == name for res in results) > 1]
+    if not rows:
+        return []
+    lines = ["", "| set | method | x COLMAP incr., each run | median |", "|---|---|---|---|"]
+    lines += [f"| {name} | {METHOD_NAMES[m]} | {' · '.join(f'{x:.2f}' for x in r)} | {np.median(r):.2f} |"
+              for name, m, r in rows]
+    return lines
 
 
 def run_conditions(args, methods: list[str]) -> str:
@@ -402,7 +427,7 @@ def run_conditions(args, methods: list[str]) -> str:
                            capture_output=True, text=True).stdout.strip()
     return (f"Run of {datetime.date.today().isoformat()}: selfcal {commit}{' (uncommitted edits)' if dirty else ''}, "
             f"pycolmap {pycolmap.__version__}, {os.cpu_count()} cores, seed {args.seed}, sets {', '.join(args.sets)}, "
-            f"methods {', '.join(methods)}.")
+            f"methods {', '.join(methods)}{f', {args.repeat} times each' if args.repeat > 1 else ''}.")
 
 
 def main() -> None:
@@ -411,6 +436,7 @@ def main() -> None:
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=[*METHODS, "colmap"],
                         help="colmap: both COLMAP chains")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--repeat", type=int, default=1, help="run every set this many times (medians at the end)")
     parser.add_argument("--docs", action="store_true", help="rewrite the real block of docs/real.md")
     parser.add_argument("--from-results", type=Path, nargs="+", default=None, metavar="FILE.json",
                         help="re-write the tables from saved runs (their sets in order) instead of running")
@@ -426,8 +452,9 @@ def main() -> None:
         results = []
         with tempfile.TemporaryDirectory(prefix="bench_real_") as tmp:
             for name in args.sets:
-                results.append(bench_set(SETS[name], methods, args.seed, Path(tmp) / name))
-                print(result_rows_summary(results[-1]), flush=True)
+                for k in range(max(1, args.repeat)):
+                    results.append(bench_set(SETS[name], methods, args.seed, Path(tmp) / f"{name}_{k}"))
+                    print(result_rows_summary(results[-1]), flush=True)
         conditions = run_conditions(args, methods)
         print(f"raw figures: {save_results('real', {'conditions': conditions, 'sets': results})}")
     text = f"{conditions}\n\n{tables(results)}"
