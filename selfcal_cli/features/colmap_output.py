@@ -22,7 +22,7 @@ import re
 import sys
 import threading
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 
 __all__ = ["colmap_lines", "processed_file_count"]
 
@@ -115,7 +115,8 @@ def _redirected(on_line: Callable[[str], None], verbose: bool) -> Iterator[None]
         yield
     finally:
         pycolmap.logging.minloglevel, pycolmap.logging.alsologtostderr = old_level, old_also
-        sys.stderr.flush()
+        with suppress(OSError, ValueError):  # a closed or broken sys.stderr must not keep fd 2 on the pipe
+            sys.stderr.flush()
         os.dup2(saved, 2)  # closes the pipe's last write end: the drain sees its end
         drain.join()
         dispatch.join()

@@ -40,8 +40,8 @@ and a candidate predicted below a quarter of ``min_relative_gain`` is
 screened on that prediction (``gain_from`` "score_test"). On the real sets of
 docs/real.md the Cauchy gain of the fitted candidates was at most 1.2 times
 that prediction (temple, temple cropped, entry-P10 at half size and with
-k1), so this margin of 2 cannot screen out a candidate the fit would keep;
-the others are fitted as before. A candidate that starts away from the
+k1), so with this margin of 2 none of them would have been screened
+wrongly; the others are fitted as before. A candidate that starts away from the
 simplest one's K (a lens distortion estimated earlier) is always fitted.
 """
 
@@ -69,9 +69,9 @@ TRAINING_TOLERANCE = 1e-6
 # steps are safe from the first iteration, and λ = 1e-3 would damp the focal
 # length (a weak direction) for half a dozen iterations.
 WARM_START_LAMBDA = 1e-6
-# A candidate whose score test predicts less than min_relative_gain / SCORE_TEST_MARGIN is screened unfitted (the
-# in-sample threshold is min_relative_gain / 2; the Cauchy gain was at most 1.2x the prediction, module docstring).
-SCORE_TEST_MARGIN = 4.0
+# A candidate whose score test predicts less than this share of min_relative_gain is screened unfitted: half the
+# in-sample threshold (min_relative_gain / 2), where the fitted Cauchy gain was at most 1.2x the prediction.
+SCORE_TEST_SHARE = 0.25
 
 
 @dataclass(frozen=True)
@@ -87,7 +87,7 @@ class ModelScore:
     fold_sizes: np.ndarray  # (G,) views left out by each fold
     in_sample_gain: float = 0.0  # 1 - its all-view fit's Cauchy loss over the simplest candidate's
     screened: bool = False  # not cross-validated: the in-sample gain cannot reach the required one
-    gain_from: str = "fit"  # "score_test": the gain predicted at the simplest fit, ``fit`` that one step
+    gain_from: str = "fit"  # or "score_test": unfitted, the gain one Gauss–Newton step predicts (``fit``: that step)
     @property
     def loss(self) -> float:
         return float(np.nanmean(self.per_view)) if np.isfinite(self.per_view).any() else float("nan")
@@ -294,7 +294,7 @@ def cross_validate_models(scene: MetricScene, models: list[str], ba_options: Met
                           function_tolerance=max(ba_options.function_tolerance, TRAINING_TOLERANCE))
     initial = [replace(scene, intrinsics=(starts or {}).get(m) or intrinsics_from_K(scene.intrinsics.K, m, width, height))
                for m in models]
-    fits, from_score = _candidate_fits(initial, models, fit_options, min_relative_gain / SCORE_TEST_MARGIN,
+    fits, from_score = _candidate_fits(initial, models, fit_options, min_relative_gain * SCORE_TEST_SHARE,
                                        untested=set(starts or {}) if screen else set(models), workers=workers)
     scale = loss_scale_sigmas * np.sqrt(2.0) * robust_noise_px(fits[0][0].residuals_px)
     gains = _in_sample_gains([fit for fit, _ in fits], scale)

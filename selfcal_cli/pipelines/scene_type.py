@@ -202,6 +202,7 @@ def run_scene_type(contents: DatabaseContents, options: SceneTypeOptions = Scene
         reason = f"--scene {options.override} given (the evidence says {scene}: {reason})"
         scene, source = options.override, "override"
     return SceneTypeDecision(scene=scene, source=source, reason=reason, planar_share=share, num_pairs=len(pairs),
-                             counts=counts, num_candidate_pairs=len(geometries), colmap_planar_share=colmap_share, median_H_F_inlier_ratio=median_ratio,
+                             counts=counts, num_candidate_pairs=len(geometries), colmap_planar_share=colmap_share,
+                             median_H_F_inlier_ratio=median_ratio,
                              pairs=tuple(pairs), seconds=time.perf_counter() - t0)
 
