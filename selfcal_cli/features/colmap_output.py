@@ -27,6 +27,7 @@ from contextlib import contextmanager, suppress
 __all__ = ["colmap_lines", "processed_file_count"]
 
 GLOG_LINE = re.compile(r"^[IWEF]\d{8} ")  # glog's prefix: severity, date, time, thread, file:line]
+GLOG_START = re.compile(rb"^[IWEF]\d{0,8}$|^[IWEF]\d{8} ")  # what a glog line's first bytes can be
 PROCESSED_FILE = re.compile(r"Processed file \[(\d+)/(\d+)\]")
 # fd 2 is the process's: while one block holds it, another (a second thread's) runs without reading the log.
 _FD2 = threading.Lock()
@@ -71,7 +72,7 @@ def _dispatch(chunks: queue.Queue, out_fd: int, on_line: Callable[[str], None], 
             if not glog or verbose or line[0] in "EF":
                 _show(out_fd, raw + b"\n")
         # A partial line that cannot be the start of a glog line (a progress bar's redraw) is shown now.
-        if pending and not re.match(rb"^[IWEF]\d{0,8}$|^[IWEF]\d{8} ", pending[:10]):
+        if pending and not GLOG_START.match(pending[:10]):
             _show(out_fd, pending)
             pending = b""
     if pending:

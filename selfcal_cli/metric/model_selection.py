@@ -335,14 +335,15 @@ def _candidate_fits(initial: list[MetricScene], models: list[str], options: Metr
                     untested: set[str], workers: int) -> tuple[list[tuple[MetricBAResult, float]], list[int]]:
     """Each candidate's all-view fit and its seconds, but the candidates (not in ``untested``) whose score test
     at the simplest one's fit predicts less than ``min_gain``: those keep :func:`_score_tested`'s result (their
-    indices are returned too)."""
+    indices are returned too). With none to test, all are fitted at once, the simplest among them."""
+    testable = [k for k in range(1, len(models)) if models[k] not in untested]
+    if not testable:
+        return parallel_map(_candidate_fit, [(start, options) for start in initial], workers=workers), []
     t0 = time.perf_counter()
     simplest = run_metric_bundle_adjustment(initial[0], options)
     fits: list = [(simplest, time.perf_counter() - t0)] + [None] * (len(models) - 1)
     from_score = []
-    for k in range(1, len(models)):
-        if models[k] in untested:
-            continue
+    for k in testable:
         t0 = time.perf_counter()
         tested = _score_tested(simplest, models[k], options)
         if tested.predicted_gain < min_gain:
