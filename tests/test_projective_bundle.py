@@ -1,5 +1,7 @@
 """Projective bundle adjustment (Hartley §6) on synthetic scenes with known truth."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -144,3 +146,30 @@ class TestProjectiveBA:
         with pytest.raises(ValueError, match="index views"):
             run_projective_bundle_adjustment(np.zeros((2, 3, 4)), np.ones((1, 4)), Observations(
                 np.array([3]), np.zeros(1, int), np.zeros((1, 2))))
+
+
+def test_noise_tolerance_stops_once_steps_are_within_the_noise():
+    """With outliers in Huber's linear zone: the noise tolerance stops once a step lowers the cost by
+    less than τ σ̂² (τ = 1: the step was within one standard deviation, Mahalanobis norm), in fewer
+    than half the iterations to full convergence, and leaves a cost within τ σ̂² of the converged one."""
+    rng = np.random.default_rng(7)
+    P, X, obs, _, _ = make_scene(rng, 8, 150, 1.0, visibility=0.7)
+    bad = rng.random(len(obs)) < 0.05
+    x = obs.x.copy()
+    x[bad] += rng.choice([-1, 1], (bad.sum(), 2)) * rng.uniform(3, 8, (bad.sum(), 2))
+    Pn, Xn, obs_n, px = normalised_projective(P, X, Observations(obs.view, obs.point, x))
+    P0, X0 = perturb(rng, Pn, Xn, 3e-3)
+    base = ProjectiveBAOptions(pixel_scale=px, loss="huber", loss_scale_px=2.0, max_iterations=200,
+                               function_tolerance=0.0, min_increment=0.0, initial_lambda=1e-8)
+    converged = run_projective_bundle_adjustment(P0, X0, obs_n, base)
+    stopped = run_projective_bundle_adjustment(P0, X0, obs_n, replace(base, noise_tolerance=1.0))
+
+    def cost(res):  # Σ ρ(‖r‖²) in px², Huber at 2 px as the solver has it
+        s = np.sum(res.residuals_px**2, axis=1)
+        return float(np.sum(np.where(s <= 4.0, s, 4.0 * np.sqrt(s) - 4.0)))
+
+    M, free = len(obs), 11 * 7 + 3 * 150
+    sigma2 = cost(converged) / (2 * M - free)
+    assert stopped.termination == "small_cost_decrease"
+    assert stopped.iterations < converged.iterations / 2, (stopped.iterations, converged.iterations)
+    assert 0.0 <= cost(stopped) - cost(converged) < sigma2, (cost(stopped) - cost(converged), sigma2)

@@ -62,6 +62,11 @@ class SchurOptions:
     ``loss`` is "squared", "huber" or "cauchy" with ``loss_scale`` in residual
     units (applied through IRLS weights). ``function_tolerance`` stops when an
     accepted step lowers the cost by less than that fraction;
+    ``noise_tolerance`` (0: off) when it lowers the cost by less than that
+    many noise variances σ̂² = cost / (residuals − free parameters): the step
+    was then within √τ of the parameters' standard deviation (Mahalanobis
+    norm of the Gauss–Newton model), a scale-free test that, unlike a
+    fraction of the cost, does not tighten as the problem grows;
     ``min_increment`` stops when the full increment norm falls below it.
     ``min_diagonal`` floors N_ii in the damping term (see ``optim.lm``).
     ``damping`` is "gain_ratio" (Nielsen's λ update from the ratio of the
@@ -89,6 +94,7 @@ class SchurOptions:
     max_lambda: float = 1e16
     damping: str = "gain_ratio"
     function_tolerance: float = 1e-12
+    noise_tolerance: float = 0.0
     min_increment: float = 1e-12
     min_diagonal: float = 1e-12
     loss: str = "squared"

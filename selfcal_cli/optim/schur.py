@@ -317,7 +317,9 @@ def _solve_bundle(problem: BundleProblem, state0, options: SchurOptions, callbac
         raise ValueError(f"{problem.point.shape=} but expected ({M},).")
     eng = _Engine(problem, options)
     state = state0
-    cost = eng.cost(eng.residuals(state), state)
+    r0 = eng.residuals(state)
+    cost = eng.cost(r0, state)
+    redundancy = max(r0.size - int(eng.free.sum()) - eng.N * eng.p, 1)  # of σ̂² in the noise tolerance
     initial_cost, history = cost, [cost]
     lam, nu, termination, it = options.initial_lambda, 2.0, "max_iterations", 0
     if options.damping not in ("gain_ratio", "hartley"):
@@ -356,7 +358,7 @@ def _solve_bundle(problem: BundleProblem, state0, options: SchurOptions, callbac
         if step < options.min_increment:
             termination = "small_increment"
             break
-        if decrease <= options.function_tolerance * (cost + decrease):
+        if decrease <= options.function_tolerance * (cost + decrease) or decrease <= options.noise_tolerance * cost / redundancy:
             termination = "small_cost_decrease"
             break
     cov = cov_shared = sigma2 = dof = deficiency = None

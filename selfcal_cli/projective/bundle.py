@@ -46,6 +46,7 @@ class ProjectiveBAOptions:
 
     max_iterations: int = 100
     function_tolerance: float = 1e-12
+    noise_tolerance: float = 0.0
     min_increment: float = 1e-12
     initial_lambda: float = 1e-3
     loss: str = "squared"
@@ -221,6 +222,7 @@ def run_projective_bundle_adjustment(
     sopt = SchurOptions(
         max_iterations=options.max_iterations,
         function_tolerance=options.function_tolerance,
+        noise_tolerance=options.noise_tolerance,
         min_increment=options.min_increment,
         initial_lambda=options.initial_lambda,
         loss=options.loss,

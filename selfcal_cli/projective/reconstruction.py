@@ -84,6 +84,10 @@ class ProjectiveOptions:
     # While the model grows a BA only keeps it consistent for the next
     # registrations: Ceres' default tolerance (1e-6) and Huber's loss.
     intermediate_ba_function_tolerance: float = 1e-6
+    # ... and when a step lowers the cost by less than this many noise variances: Huber's reweighted steps
+    # creep on real tracks (one point in the loss' linear zone moving a little each iteration, ~2e-6 of the
+    # cost a step), and ran to the iteration cap; 1: a step within one standard deviation (docs/hartley.md).
+    intermediate_ba_noise_tolerance: float = 1.0
     robust_loss_scale_px: float = 2.0
     # The final BAs stop at Ceres' default tolerance too: the projective frame only
     # starts the upgrade, and the metric BAs adjust every camera and point again
@@ -267,13 +271,15 @@ def _bundle(state: _State, options: ProjectiveOptions, scale: float, counters: _
         gauge = None
     if local_views is not None:
         ba = replace(options.ba, max_iterations=options.local_ba_iterations,
-                     function_tolerance=options.intermediate_ba_function_tolerance, loss="huber",
+                     function_tolerance=options.intermediate_ba_function_tolerance,
+                     noise_tolerance=options.intermediate_ba_noise_tolerance, loss="huber",
                      loss_scale_px=options.robust_loss_scale_px)
     elif final:
         ba = options.ba
     else:
         ba = replace(options.ba, max_iterations=options.intermediate_ba_iterations,
-                     function_tolerance=options.intermediate_ba_function_tolerance, loss="huber",
+                     function_tolerance=options.intermediate_ba_function_tolerance,
+                     noise_tolerance=options.intermediate_ba_noise_tolerance, loss="huber",
                      loss_scale_px=options.robust_loss_scale_px)
     result = run_projective_bundle_adjustment(state.P[views], state.X_h[tracks], sub, replace(ba, pixel_scale=1.0 / scale),
                                               fixed_views=tuple(fixed), gauge_view=gauge)
