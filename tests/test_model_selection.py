@@ -28,13 +28,14 @@ class TestScreening:
             # What the screening rests on: a nested model gains less on held-out views than in sample.
             assert held_out_gain <= s.in_sample_gain + 1e-3, (s.model, held_out_gain, s.in_sample_gain)
         assert [s.screened for s in screened.scores] == [False, True, True, True]
-        # Screened by the score test at the simplest fit, unfitted: one Gauss-Newton step lands on the fit's
-        # camera (to a small fraction of its 0.3-0.5 px std here), and the gain it predicts is at least half of
-        # the fitted one (the margin of SCORE_TEST_MARGIN rests on that ratio).
+        # Screened by the score test at the simplest fit, unfitted: one Gauss-Newton step of the Cauchy loss
+        # lands on the (squared-loss) fit's camera to a fraction of its std (the two optima differ by less),
+        # and the gain it predicts is at least half of the fitted one (SCORE_TEST_SHARE's margin).
         assert [s.gain_from for s in screened.scores] == ["fit", "score_test", "score_test", "score_test"]
         for fitted, tested in zip(full.scores[1:], screened.scores[1:]):
-            np.testing.assert_allclose(tested.fit.scene.intrinsics.params, fitted.fit.scene.intrinsics.params,
-                                       atol=0.05)
+            std = np.array([fitted.fit.intrinsics_std[n] for n in fitted.fit.intrinsics_std])
+            d = tested.fit.scene.intrinsics.params - fitted.fit.scene.intrinsics.params
+            assert np.all(np.abs(d) <= 0.25 * std), (fitted.model, d / std)
             assert tested.fit.iterations == 0 and tested.fit.termination == "score_test"
             assert 0 < fitted.in_sample_gain <= 2 * tested.in_sample_gain, (fitted.model, tested.in_sample_gain)
         assert all(np.isnan(s.per_view).all() and s.jackknife_std() == {} for s in screened.scores[1:])

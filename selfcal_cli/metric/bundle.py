@@ -278,12 +278,15 @@ class LinearizedRefinement:
     intrinsics_covariance: np.ndarray | None = None  # (k,k), σ²-scaled
 
 
-def linearized_refinement(scene: MetricScene, options: MetricBAOptions = MetricBAOptions()) -> LinearizedRefinement:
+def linearized_refinement(scene: MetricScene, options: MetricBAOptions = MetricBAOptions(), *,
+                          cauchy_scale_px: float | None = None) -> LinearizedRefinement:
     """Linearise the metric BA of ``scene`` once (e.g. a richer camera model at a constrained optimum).
 
     At the optimum of a constrained model, ``decrease / σ²`` is Rao's score
     statistic for the released parameters: asymptotically the likelihood
     ratio, without iterating the richer model (slow along flat valleys).
+    ``cauchy_scale_px``: the step of Cauchy's loss at that scale instead
+    (IRLS weights at ``scene``; cost and decrease in the loss' units).
     """
     names, fixed_shared = _fixed_intrinsics(scene, options)
     gauge = _gauge_mask(scene, options)
@@ -291,7 +294,8 @@ def linearized_refinement(scene: MetricScene, options: MetricBAOptions = MetricB
              np.asarray(scene.X, float))
     noise = robust_noise_px(metric_residuals(scene.intrinsics, *state[1:], scene.observations))
     problem = _problem(scene, gauge, fixed_shared, _shared_prior(scene, options.priors, noise))
-    step = gauss_newton_step(problem, state, SchurOptions())
+    robust = {} if cauchy_scale_px is None else {"loss": "cauchy", "loss_scale": cauchy_scale_px}
+    step = gauss_newton_step(problem, state, SchurOptions(**robust))
     M = len(scene.observations)
     dof = int((~gauge).sum() + (~fixed_shared).sum() + 3 * len(scene.X))
     sigma2 = max(step.cost - step.decrease, 0.0) / max(2 * M - dof, 1)

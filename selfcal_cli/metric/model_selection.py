@@ -35,14 +35,19 @@ simplest candidate's folds are always fitted (they give the jackknife std).
 Most candidates are screened out without an all-view fit either: at the
 simplest candidate's optimum, one Gauss–Newton solve of the richer model
 (:func:`selfcal_cli.metric.bundle.linearized_refinement`) predicts the
-decrease of the squared cost its fit would reach (Rao's score statistic),
-and a candidate predicted below a quarter of ``min_relative_gain`` is
-screened on that prediction (``gain_from`` "score_test"). On the real sets of
-docs/real.md the Cauchy gain of the fitted candidates was at most 1.2 times
-that prediction (temple, temple cropped, entry-P10 at half size and with
-k1), so with this margin of 2 none of them would have been screened
-wrongly; the others are fitted as before. A candidate that starts away from the
-simplest one's K (a lens distortion estimated earlier) is always fitted.
+decrease of the Cauchy loss the fits are compared by (a score test of that
+loss: IRLS weights at the simplest fit, minus the same step without the
+added parameters, since the squared-loss optimum is not Cauchy's), and a
+candidate predicted below a quarter of ``min_relative_gain`` is screened on
+that prediction (``gain_from`` "score_test"). On six real databases
+(temple, temple cropped, entry-P10 at full and half size, cropped and with
+k1) the fitted gain of every candidate that gained 0.1 % or more was 1.2-1.6
+times the prediction, and never more than 0.11 % above it; to be screened
+wrongly a candidate would need twice that ratio and more than twice that gap.
+(The squared loss' prediction, used before, ran 1.3-4 times above the fitted
+Cauchy gain, and sent candidates that then gained nothing to all-view fits.)
+A candidate that starts away from the simplest one's K (a lens distortion
+estimated earlier) is always fitted, beside the simplest one.
 """
 
 from __future__ import annotations
@@ -70,7 +75,7 @@ TRAINING_TOLERANCE = 1e-6
 # length (a weak direction) for half a dozen iterations.
 WARM_START_LAMBDA = 1e-6
 # A candidate whose score test predicts less than this share of min_relative_gain is screened unfitted: half the
-# in-sample threshold (min_relative_gain / 2), where the fitted Cauchy gain was at most 1.2x the prediction.
+# in-sample threshold (min_relative_gain / 2), where the fitted Cauchy gain was at most 1.6x the prediction.
 SCORE_TEST_SHARE = 0.25
 
 
@@ -295,8 +300,9 @@ def cross_validate_models(scene: MetricScene, models: list[str], ba_options: Met
     initial = [replace(scene, intrinsics=(starts or {}).get(m) or intrinsics_from_K(scene.intrinsics.K, m, width, height))
                for m in models]
     fits, from_score = _candidate_fits(initial, models, fit_options, min_relative_gain * SCORE_TEST_SHARE,
-                                       untested=set(starts or {}) if screen else set(models), workers=workers)
-    scale = loss_scale_sigmas * np.sqrt(2.0) * robust_noise_px(fits[0][0].residuals_px)
+                                       loss_scale_sigmas, untested=set(starts or {}) if screen else set(models),
+                                       workers=workers)
+    scale = _cauchy_scale(fits[0][0], loss_scale_sigmas)
     gains = _in_sample_gains([fit for fit, _ in fits], scale)
     gains[from_score] = [fits[k][0].predicted_gain for k in from_score]
     tested = [k for k in range(len(fits)) if k == 0 or not screen or gains[k] >= min_relative_gain / 2]
@@ -319,33 +325,52 @@ def cross_validate_models(scene: MetricScene, models: list[str], ba_options: Met
     return ModelSelection(chosen, tuple(scores), best, float(scale), len(folds), margin_se, min_relative_gain)
 
 
-def _score_tested(simplest: MetricBAResult, model: str, options: MetricBAOptions) -> MetricBAResult:
+def _cauchy_scale(simplest: MetricBAResult, sigmas: float) -> float:
+    """The Cauchy scale of the in-sample and held-out losses: ``sigmas`` times the simplest fit's point noise."""
+    return sigmas * np.sqrt(2.0) * robust_noise_px(simplest.residuals_px)
+
+
+def _cauchy_loss(residuals_px: np.ndarray, scale: float) -> float:
+    return float(np.sum(scale**2 * np.log1p(np.einsum("mk,mk->m", residuals_px, residuals_px) / scale**2)))
+
+
+def _score_tested(simplest: MetricBAResult, model: str, options: MetricBAOptions, scale: float,
+                  base_decrease: float) -> MetricBAResult:
     """The simplest candidate's fit seen as ``model`` (its K, no distortion), with one Gauss–Newton step's
-    params and its predicted relative decrease of the cost (``predicted_gain``): a candidate judged unfitted."""
+    params and the gain the added parameters promise (``predicted_gain``): the step's decrease of the Cauchy
+    loss that :func:`_in_sample_gains` compares fits by, minus ``base_decrease`` (the same step without
+    them: the squared-loss optimum is not Cauchy's), over that loss. A candidate judged unfitted."""
     intr = simplest.scene.intrinsics
     nested = intrinsics_from_K(intr.K, model, intr.width, intr.height)
-    lin = linearized_refinement(replace(simplest.scene, intrinsics=nested), options)
+    lin = linearized_refinement(replace(simplest.scene, intrinsics=nested), options, cauchy_scale_px=scale)
     intrinsics = replace(nested, params=lin.params)
+    gain = (lin.decrease - base_decrease) / max(lin.cost, 1e-300)
     return replace(simplest, scene=replace(simplest.scene, intrinsics=intrinsics), iterations=0,
                    termination="score_test", intrinsics_std=lin.intrinsics_std, intrinsics_covariance=None,
-                   predicted_gain=lin.decrease / max(lin.cost, 1e-300))
+                   predicted_gain=gain)
 
 
-def _candidate_fits(initial: list[MetricScene], models: list[str], options: MetricBAOptions, min_gain: float, *,
-                    untested: set[str], workers: int) -> tuple[list[tuple[MetricBAResult, float]], list[int]]:
+def _candidate_fits(initial: list[MetricScene], models: list[str], options: MetricBAOptions, min_gain: float,
+                    loss_scale_sigmas: float, *, untested: set[str],
+                    workers: int) -> tuple[list[tuple[MetricBAResult, float]], list[int]]:
     """Each candidate's all-view fit and its seconds, but the candidates (not in ``untested``) whose score test
     at the simplest one's fit predicts less than ``min_gain``: those keep :func:`_score_tested`'s result (their
-    indices are returned too). With none to test, all are fitted at once, the simplest among them."""
+    indices are returned too). The untested ones are fitted at once with the simplest (all of them when none
+    is to be tested), the others after the score tests."""
     testable = [k for k in range(1, len(models)) if models[k] not in untested]
     if not testable:
         return parallel_map(_candidate_fit, [(start, options) for start in initial], workers=workers), []
-    t0 = time.perf_counter()
-    simplest = run_metric_bundle_adjustment(initial[0], options)
-    fits: list = [(simplest, time.perf_counter() - t0)] + [None] * (len(models) - 1)
-    from_score = []
+    # The untested candidates do not wait for the simplest one's fit: they are fitted beside it.
+    first = [0] + [k for k in range(1, len(models)) if k not in testable]
+    fits: list = [None] * len(models)
+    for k, fit in zip(first, parallel_map(_candidate_fit, [(initial[k], options) for k in first], workers=workers)):
+        fits[k] = fit
+    simplest = fits[0][0]
+    scale, from_score = _cauchy_scale(simplest, loss_scale_sigmas), []
+    base = linearized_refinement(simplest.scene, options, cauchy_scale_px=scale).decrease
     for k in testable:
         t0 = time.perf_counter()
-        tested = _score_tested(simplest, models[k], options)
+        tested = _score_tested(simplest, models[k], options, scale, base)
         if tested.predicted_gain < min_gain:
             fits[k] = (tested, time.perf_counter() - t0)
             from_score.append(k)
@@ -357,8 +382,7 @@ def _candidate_fits(initial: list[MetricScene], models: list[str], options: Metr
 
 def _in_sample_gains(fits: list[MetricBAResult], scale: float) -> np.ndarray:
     """1 − (Cauchy loss of each all-view fit) / (that of the first, the simplest): the same loss as held out."""
-    losses = np.array([np.sum(scale**2 * np.log1p(np.einsum("mk,mk->m", f.residuals_px, f.residuals_px) / scale**2))
-                       for f in fits])
+    losses = np.array([_cauchy_loss(f.residuals_px, scale) for f in fits])
     return 1.0 - losses / max(losses[0], 1e-300)
 
 
