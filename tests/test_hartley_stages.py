@@ -12,6 +12,7 @@ import pytest
 from selfcal_cli.geometry.alignment import umeyama
 from selfcal_cli.geometry.camera import K_from_params, P_from_KRt
 from selfcal_cli.metric.from_affine import calibration_from_plane, calibrations_from_planes, upper_cholesky
+from selfcal_cli.metric.priors import CalibrationPriors
 from selfcal_cli.metric.search import PlaneSearchOptions
 from selfcal_cli.geometry.rotation import rotation_from_axis_angle
 from selfcal_cli.metric.stage import run_metric_upgrade
@@ -186,6 +187,19 @@ class TestNoiseFree:
 
 
 class TestNoisy:
+    def test_plane_search_is_the_same_on_two_processes(self):
+        """The grid seeds, the σ5 refinement and the MAP refinements are independent LMs: two worker
+        processes give the serial search's K and plane exactly."""
+        sc = make_general_scene(GeneralSceneOptions(num_views=8, num_points=100, noise_px=1.0),
+                                rng=np.random.default_rng(4))
+        _, _, proj, qa, _ = _pipeline(sc, 4)
+        size = max(sc.width, sc.height) * proj.T[0, 0]
+        ups = [run_metric_upgrade(qa, PlaneSearchOptions(priors=CalibrationPriors(), workers=w),
+                                  rng=np.random.default_rng(5), image_size=size) for w in (1, 2)]
+        np.testing.assert_array_equal(ups[0].K, ups[1].K)
+        np.testing.assert_array_equal(ups[0].v, ups[1].v)
+        assert ups[0].num_refined == ups[1].num_refined == PlaneSearchOptions().num_refined + 4
+
     @pytest.mark.parametrize("seed", [0, 1])
     def test_table2_one_pixel(self, seed):
         """Before the final BA: focal within 1% and Delta_1 ~ 2e-3 at 1 px (Hartley Table 2 after step 4)."""

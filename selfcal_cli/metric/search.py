@@ -9,10 +9,12 @@ refined by the 8-parameter LM of §7.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
 from ..errors import EstimationError
+from ..parallel import parallel_map
 from ..quasi_affine.cheiral import sample_cheiral_region
 from ..quasi_affine.stage import CentredRegion
 from .from_affine import calibrations_from_planes
@@ -32,6 +34,7 @@ class PlaneSearchOptions:
     focal_grid: int = 14
     focal_grid_range: tuple[float, float] = (0.3, 10.0)
     num_grid_refined: int = 4  # the best guess-and-check seeds refined beside the cheiral-region candidates
+    workers: int = 1  # processes for the grid seeds' and the refinements' independent LMs (parallel.py)
 
 
 @dataclass(frozen=True)
@@ -88,21 +91,17 @@ def score_plane_candidates(
     return PlaneCandidates(tuple(scored), num_candidates, num_pd)
 
 
-def _grid_seeds(P: np.ndarray, candidates: PlaneCandidates, *, reference_view: int, size: float,
-                options: PlaneSearchOptions) -> list[tuple[float, np.ndarray, np.ndarray]]:
-    """(cost (5), K, v) of the best guess-and-check seeds: K on a focal grid, v fitted with it held (§7)."""
-    v0 = candidates.scored[0][3]
-    seeds = []
-    for f in size * np.geomspace(*options.focal_grid_range, options.focal_grid):
-        K = np.diag([f, f, 1.0])
-        try:
-            v, cost = plane_for_calibration(P, K, v0, reference_view=reference_view)
-        except np.linalg.LinAlgError:
-            continue
-        if np.all(np.isfinite(v)):
-            seeds.append((cost, K, v))
-    seeds.sort(key=lambda s: s[0])
-    return seeds[: options.num_grid_refined]
+def _call(task: partial):
+    """One independent LM of the search (a task of :func:`parallel_map`); None where it met a singular system."""
+    try:
+        return task()
+    except np.linalg.LinAlgError:
+        return None
+
+
+def _grid_calibrations(size: float, options: PlaneSearchOptions) -> list[np.ndarray]:
+    """The guess-and-check seeds' K: square pixels, a centred principal point, f on a geometric grid."""
+    return [np.diag([f, f, 1.0]) for f in size * np.geomspace(*options.focal_grid_range, options.focal_grid)]
 
 
 def search_plane_at_infinity(
@@ -131,38 +130,36 @@ def search_plane_at_infinity(
 
     With priors, σ5 (one residual's noise) comes from Hartley's refinement
     of the best candidate, then every candidate (and the best guess-and-check
-    seeds) is refined with the priors and the lowest MAP cost wins.
+    seeds) is refined with the priors and the lowest MAP cost wins. These
+    LMs are independent: they run on ``options.workers`` processes, with
+    the same result for any number.
     """
     if candidates is None:
         candidates = score_plane_candidates(P, regions, reference_view=reference_view, options=options, rng=rng)
     starts = [(K, v, det_sign) for _, det_sign, K, v in candidates.scored[: options.num_refined]]
     use_priors = options.priors is not None and options.priors.enabled and image_size is not None
-    if image_size is not None and options.focal_grid > 0:
-        det_sign = candidates.scored[0][1]
-        starts += [(K, v, det_sign) for _, K, v in _grid_seeds(P, candidates, reference_view=reference_view,
-                                                                size=image_size, options=options)]
+    constraint = {"square_pixels": options.square_pixels, "centred": options.centred_principal_point}
+    best = candidates.scored[0]
+    # First batch: the grid seeds' planes (v fitted with K held, §7, from the best candidate's v) and, with
+    # priors, the ML refinement that sets σ5: independent LMs.
+    grid = _grid_calibrations(image_size, options) if image_size is not None and options.focal_grid > 0 else []
+    tasks = [partial(plane_for_calibration, P, K, best[3], reference_view=reference_view) for K in grid]
+    if use_priors:
+        tasks.append(partial(refine_upgrade, P, best[2], best[3], reference_view=reference_view, **constraint))
+    done = parallel_map(_call, tasks, workers=options.workers)
     prior = None
     if use_priors:
+        ml = done.pop()
         dof = max(6 * (len(P) - 1) - 8, 1)
-        best = candidates.scored[0]
-        try:
-            ml = refine_upgrade(P, best[2], best[3], reference_view=reference_view, square_pixels=options.square_pixels,
-                                centred=options.centred_principal_point)
-            sigma5 = float(np.sqrt(max(ml.cost, 1e-30) / dof))
-        except np.linalg.LinAlgError:
-            sigma5 = float(np.sqrt(max(best[0], 1e-30) / dof))
+        sigma5 = float(np.sqrt(max(ml.cost if ml is not None else best[0], 1e-30) / dof))
         prior = UpgradePrior(options.priors, image_size, sigma5, tuple(prior_centre))
-    refined = []
-    for K, v, det_sign in starts:
-        try:
-            res = refine_upgrade(
-                P, K, v, reference_view=reference_view, square_pixels=options.square_pixels,
-                centred=options.centred_principal_point, prior=prior,
-            )
-        except np.linalg.LinAlgError:
-            continue
-        if np.all(np.isfinite(res.K)) and np.all(np.diag(res.K) > 0):
-            refined.append((res, det_sign))
+    seeds = sorted(((fit[1], K, fit[0]) for K, fit in zip(grid, done)
+                    if fit is not None and np.all(np.isfinite(fit[0]))), key=lambda seed: seed[0])
+    starts += [(K, v, best[1]) for _, K, v in seeds[: options.num_grid_refined]]
+    fits = parallel_map(_call, [partial(refine_upgrade, P, K, v, reference_view=reference_view, prior=prior,
+                                        **constraint) for K, v, _ in starts], workers=options.workers)
+    refined = [(res, det_sign) for res, (_, _, det_sign) in zip(fits, starts)
+               if res is not None and np.all(np.isfinite(res.K)) and np.all(np.diag(res.K) > 0)]
     if not refined:
         raise EstimationError("the §7 refinement of K and the plane at infinity diverged from every candidate")
     refined.sort(key=lambda r: r[0].map_cost)

@@ -102,7 +102,8 @@ class Constraints:
     def search(self, options: EuclideanOptions) -> PlaneSearchOptions:
         """The plane search of the §7 refinement under these constraints."""
         return replace(options.search, square_pixels=self.square_pixels,
-                       centred_principal_point=self.centred_principal_point, priors=options.priors)
+                       centred_principal_point=self.centred_principal_point, priors=options.priors,
+                       workers=options.workers)
 
     def camera_model(self, options: EuclideanOptions) -> str:
         """The COLMAP model written under these constraints (one focal length with square pixels);
