@@ -194,7 +194,7 @@ class TestNoisy:
                                 rng=np.random.default_rng(4))
         _, _, proj, qa, _ = _pipeline(sc, 4)
         size = max(sc.width, sc.height) * proj.T[0, 0]
-        ups = [run_metric_upgrade(qa, PlaneSearchOptions(priors=CalibrationPriors(), workers=w),
+        ups = [run_metric_upgrade(qa, PlaneSearchOptions(priors=CalibrationPriors(), workers=w, min_views_parallel=2),
                                   rng=np.random.default_rng(5), image_size=size) for w in (1, 2)]
         np.testing.assert_array_equal(ups[0].K, ups[1].K)
         np.testing.assert_array_equal(ups[0].v, ups[1].v)

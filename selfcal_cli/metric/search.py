@@ -34,7 +34,10 @@ class PlaneSearchOptions:
     focal_grid: int = 14
     focal_grid_range: tuple[float, float] = (0.3, 10.0)
     num_grid_refined: int = 4  # the best guess-and-check seeds refined beside the cheiral-region candidates
-    workers: int = 1  # processes for the grid seeds' and the refinements' independent LMs (parallel.py)
+    workers: int = 1  # processes for the grid seeds' and the refinements' independent LMs (parallel.py) ...
+    # ... from this many views: on 10 views each LM takes a few ms and the pools cost more than they save
+    # (search 0.37-0.40 s alone, 0.43-0.47 s on two processes), on 47 views they save 0.1-0.15 s of 1.0 s.
+    min_views_parallel: int = 20
 
 
 @dataclass(frozen=True)
@@ -131,8 +134,8 @@ def search_plane_at_infinity(
     With priors, σ5 (one residual's noise) comes from Hartley's refinement
     of the best candidate, then every candidate (and the best guess-and-check
     seeds) is refined with the priors and the lowest MAP cost wins. These
-    LMs are independent: they run on ``options.workers`` processes, with
-    the same result for any number.
+    LMs are independent: they run on ``options.workers`` processes (from
+    ``options.min_views_parallel`` views), with the same result for any number.
     """
     if candidates is None:
         candidates = score_plane_candidates(P, regions, reference_view=reference_view, options=options, rng=rng)
@@ -140,13 +143,14 @@ def search_plane_at_infinity(
     use_priors = options.priors is not None and options.priors.enabled and image_size is not None
     constraint = {"square_pixels": options.square_pixels, "centred": options.centred_principal_point}
     best = candidates.scored[0]
+    workers = options.workers if len(P) >= options.min_views_parallel else 1
     # First batch: the grid seeds' planes (v fitted with K held, §7, from the best candidate's v) and, with
     # priors, the ML refinement that sets σ5: independent LMs.
     grid = _grid_calibrations(image_size, options) if image_size is not None and options.focal_grid > 0 else []
     tasks = [partial(plane_for_calibration, P, K, best[3], reference_view=reference_view) for K in grid]
     if use_priors:
         tasks.append(partial(refine_upgrade, P, best[2], best[3], reference_view=reference_view, **constraint))
-    done = parallel_map(_call, tasks, workers=options.workers)
+    done = parallel_map(_call, tasks, workers=workers)
     prior = None
     if use_priors:
         ml = done.pop()
@@ -157,7 +161,7 @@ def search_plane_at_infinity(
                     if fit is not None and np.all(np.isfinite(fit[0]))), key=lambda seed: seed[0])
     starts += [(K, v, best[1]) for _, K, v in seeds[: options.num_grid_refined]]
     fits = parallel_map(_call, [partial(refine_upgrade, P, K, v, reference_view=reference_view, prior=prior,
-                                        **constraint) for K, v, _ in starts], workers=options.workers)
+                                        **constraint) for K, v, _ in starts], workers=workers)
     refined = [(res, det_sign) for res, (_, _, det_sign) in zip(fits, starts)
                if res is not None and np.all(np.isfinite(res.K)) and np.all(np.diag(res.K) > 0)]
     if not refined:
