@@ -387,7 +387,10 @@ def _registered(res: dict, row: dict) -> str:
 
 def tables(results: list[dict]) -> str:
     lines = ["| set | images | size | fx | fy | cx | cy | k1 | how it was made |", "|---|---|---|---|---|---|---|---|---|"]
-    for res in results:
+    first = {}
+    for res in results:  # each set once (repeats, saved runs)
+        first.setdefault(res["set"], res)
+    for res in first.values():
         t = res["truth"]
         lines.append(f"| {res['set']} | {res['num_images']} | {res['image_size'][0]}x{res['image_size'][1]} | "
                      f"{t['fx']:.2f} | {t['fy']:.2f} | {t['cx']:.2f} | {t['cy']:.2f} | {t.get('k1', 0.0):g} | "
