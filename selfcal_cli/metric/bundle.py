@@ -51,7 +51,6 @@ class MetricBAOptions:
 
     max_iterations: int = 100
     function_tolerance: float = 1e-12
-    noise_tolerance: float = 0.0  # stop below this many noise variances of decrease (optim.schur.SchurOptions)
     min_increment: float = 1e-12
     initial_lambda: float = 1e-3
     fixed_intrinsics: tuple[str, ...] = ()
@@ -206,10 +205,10 @@ def run_metric_bundle_adjustment(
     sopt = SchurOptions(
         max_iterations=options.max_iterations,
         function_tolerance=options.function_tolerance,
-        noise_tolerance=options.noise_tolerance,
         min_increment=options.min_increment,
         initial_lambda=options.initial_lambda,
-        loss=options.loss, loss_scale=options.loss_scale_px,
+        loss=options.loss,
+        loss_scale=options.loss_scale_px,
         compute_covariance=options.compute_covariance,
     )
     state0 = (np.asarray(scene.intrinsics.params, float).copy(), R, t, X)

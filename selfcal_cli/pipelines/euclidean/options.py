@@ -32,11 +32,9 @@ class EuclideanOptions:
     # of 40 iterations saved 15 s on the temple but cost accuracy with 3 views.)
     # Every metric BA starts from §7's upgrade or an earlier BA: λ starts small
     # (the gain ratio raises it when a step fails) instead of damping K for
-    # half a dozen iterations. A step that lowers the cost by less than 0.01 noise variances moved every
-    # parameter by at most 0.1 of its std (optim.schur.SchurOptions.noise_tolerance): the last 1-2
-    # iterations of the final BA on the real sets of docs/real.md (1e-3 to 1e-9 variances each).
+    # half a dozen iterations.
     metric_ba: MetricBAOptions = field(default_factory=lambda: MetricBAOptions(function_tolerance=1e-10, max_iterations=100,
-                                                                               initial_lambda=1e-6, noise_tolerance=0.01))
+                                                                               initial_lambda=1e-6))
     skew_significance: float = 3.0  # warn when |skew| exceeds this many standard deviations
     single_axis_threshold_deg: float = 2.0  # rotation axes spread below this: one-axis motion
     candidate_single_axis_threshold_deg: float = 0.5  # the same, before the §7 refinement (its cameras are rougher)
