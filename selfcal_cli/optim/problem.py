@@ -66,7 +66,9 @@ class SchurOptions:
     many noise variances σ̂² = cost / (residuals − free parameters): the step
     was then within √τ of the parameters' standard deviation (Mahalanobis
     norm of the Gauss–Newton model), a scale-free test that, unlike a
-    fraction of the cost, does not tighten as the problem grows;
+    fraction of the cost, does not tighten as the problem grows. The bound is
+    per step: where LM crawls along a valley it leaves the distance to the
+    minimum unbounded, so the BAs that decide K do not use it;
     ``min_increment`` stops when the full increment norm falls below it.
     ``min_diagonal`` floors N_ii in the damping term (see ``optim.lm``).
     ``damping`` is "gain_ratio" (Nielsen's λ update from the ratio of the

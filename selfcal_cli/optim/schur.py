@@ -358,7 +358,8 @@ def _solve_bundle(problem: BundleProblem, state0, options: SchurOptions, callbac
         if step < options.min_increment:
             termination = "small_increment"
             break
-        if decrease <= options.function_tolerance * (cost + decrease) or decrease <= options.noise_tolerance * cost / redundancy:
+        small = decrease <= options.function_tolerance * (cost + decrease)
+        if small or decrease <= options.noise_tolerance * cost / redundancy:
             termination = "small_cost_decrease"
             break
     cov = cov_shared = sigma2 = dof = deficiency = None

@@ -269,18 +269,13 @@ def _bundle(state: _State, options: ProjectiveOptions, scale: float, counters: _
     if not fixed:
         fixed = [int(np.flatnonzero(np.isin(views, local_views))[0])] if local_views is not None else [0]
         gauge = None
-    if local_views is not None:
-        ba = replace(options.ba, max_iterations=options.local_ba_iterations,
-                     function_tolerance=options.intermediate_ba_function_tolerance,
-                     noise_tolerance=options.intermediate_ba_noise_tolerance, loss="huber",
-                     loss_scale_px=options.robust_loss_scale_px)
-    elif final:
+    growth = {"function_tolerance": options.intermediate_ba_function_tolerance, "loss": "huber",
+              "noise_tolerance": options.intermediate_ba_noise_tolerance, "loss_scale_px": options.robust_loss_scale_px}
+    if final and local_views is None:
         ba = options.ba
     else:
-        ba = replace(options.ba, max_iterations=options.intermediate_ba_iterations,
-                     function_tolerance=options.intermediate_ba_function_tolerance,
-                     noise_tolerance=options.intermediate_ba_noise_tolerance, loss="huber",
-                     loss_scale_px=options.robust_loss_scale_px)
+        iterations = options.intermediate_ba_iterations if local_views is None else options.local_ba_iterations
+        ba = replace(options.ba, max_iterations=iterations, **growth)
     result = run_projective_bundle_adjustment(state.P[views], state.X_h[tracks], sub, replace(ba, pixel_scale=1.0 / scale),
                                               fixed_views=tuple(fixed), gauge_view=gauge)
     state.P[views], state.X_h[tracks] = result.P, result.X_h
