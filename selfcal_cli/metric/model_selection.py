@@ -358,16 +358,15 @@ def _candidate_fits(initial: list[MetricScene], models: list[str], options: Metr
     indices are returned too). The untested ones are fitted at once with the simplest (all of them when none
     is to be tested), the others after the score tests."""
     testable = [k for k in range(1, len(models)) if models[k] not in untested]
-    if not testable:
-        return parallel_map(_candidate_fit, [(start, options) for start in initial], workers=workers), []
     # The untested candidates do not wait for the simplest one's fit: they are fitted beside it.
     first = [0] + [k for k in range(1, len(models)) if k not in testable]
     fits: list = [None] * len(models)
     for k, fit in zip(first, parallel_map(_candidate_fit, [(initial[k], options) for k in first], workers=workers)):
         fits[k] = fit
-    simplest = fits[0][0]
-    scale, from_score = _cauchy_scale(simplest, loss_scale_sigmas), []
-    base = linearized_refinement(simplest.scene, options, cauchy_scale_px=scale).decrease
+    simplest, from_score = fits[0][0], []
+    if testable:
+        scale = _cauchy_scale(simplest, loss_scale_sigmas)
+        base = linearized_refinement(simplest.scene, options, cauchy_scale_px=scale).decrease
     for k in testable:
         t0 = time.perf_counter()
         tested = _score_tested(simplest, models[k], options, scale, base)

@@ -142,24 +142,24 @@ def search_plane_at_infinity(
     starts = [(K, v, det_sign) for _, det_sign, K, v in candidates.scored[: options.num_refined]]
     use_priors = options.priors is not None and options.priors.enabled and image_size is not None
     constraint = {"square_pixels": options.square_pixels, "centred": options.centred_principal_point}
-    best = candidates.scored[0]
+    top = candidates.scored[0]  # (cost, det_sign, K, v) of the best-scored candidate
     workers = options.workers if len(P) >= options.min_views_parallel else 1
     # First batch: the grid seeds' planes (v fitted with K held, §7, from the best candidate's v) and, with
     # priors, the ML refinement that sets σ5: independent LMs.
     grid = _grid_calibrations(image_size, options) if image_size is not None and options.focal_grid > 0 else []
-    tasks = [partial(plane_for_calibration, P, K, best[3], reference_view=reference_view) for K in grid]
+    tasks = [partial(plane_for_calibration, P, K, top[3], reference_view=reference_view) for K in grid]
     if use_priors:
-        tasks.append(partial(refine_upgrade, P, best[2], best[3], reference_view=reference_view, **constraint))
+        tasks.append(partial(refine_upgrade, P, top[2], top[3], reference_view=reference_view, **constraint))
     done = parallel_map(_call, tasks, workers=workers)
     prior = None
     if use_priors:
         ml = done.pop()
         dof = max(6 * (len(P) - 1) - 8, 1)
-        sigma5 = float(np.sqrt(max(ml.cost if ml is not None else best[0], 1e-30) / dof))
+        sigma5 = float(np.sqrt(max(ml.cost if ml is not None else top[0], 1e-30) / dof))
         prior = UpgradePrior(options.priors, image_size, sigma5, tuple(prior_centre))
     seeds = sorted(((fit[1], K, fit[0]) for K, fit in zip(grid, done)
                     if fit is not None and np.all(np.isfinite(fit[0]))), key=lambda seed: seed[0])
-    starts += [(K, v, best[1]) for _, K, v in seeds[: options.num_grid_refined]]
+    starts += [(K, v, top[1]) for _, K, v in seeds[: options.num_grid_refined]]
     fits = parallel_map(_call, [partial(refine_upgrade, P, K, v, reference_view=reference_view, prior=prior,
                                         **constraint) for K, v, _ in starts], workers=workers)
     refined = [(res, det_sign) for res, (_, _, det_sign) in zip(fits, starts)
