@@ -98,6 +98,29 @@ class TestWriteModel:
                 x_cam = scene.R[v] @ xyz + scene.t[v]
                 np.testing.assert_allclose(kp, (scene.K @ x_cam)[:2] / x_cam[2], atol=1e-3)  # float32 keypoints
 
+    def test_read_back_as_a_scene(self, tmp_path, scene):
+        """A model read back (as the mapper's are) is the scene written, with the database's keypoints or the
+        model's own points2D."""
+        from selfcal_cli.pipelines.mapping import scene_from_reconstruction
+
+        write_simulated_database(tmp_path / "db.db", scene, outlier_fraction=0.0, rng=np.random.default_rng(0))
+        db = read_database(tmp_path / "db.db")
+        ms = scene.metric_scene()
+        ms = replace(ms, observations=ms.observations.subset(np.arange(len(ms.observations)) % 3 != 1))
+        write_model(ms, tmp_path / "model", database=db)
+        rec = read_model(tmp_path / "model")
+        for keypoints in (db.keypoints, None):
+            back = scene_from_reconstruction(rec, keypoints)
+            order = np.lexsort((ms.observations.point, ms.observations.view))
+            order_back = np.lexsort((back.observations.point, back.observations.view))
+            for name in ("view", "point", "keypoint"):
+                np.testing.assert_array_equal(getattr(back.observations, name)[order_back],
+                                              getattr(ms.observations, name)[order])
+            np.testing.assert_allclose(back.observations.x[order_back], ms.observations.x[order], atol=1e-3)
+            np.testing.assert_allclose(back.X, ms.X, atol=TIGHT)
+            np.testing.assert_allclose(back.R, ms.R, atol=TIGHT)
+            np.testing.assert_array_equal(back.image_ids, ms.image_ids)
+
     def test_bad_scene_shapes(self, tmp_path, scene):
         from dataclasses import replace
 

@@ -105,3 +105,38 @@ class TestSampleColors:
         np.testing.assert_array_equal(colors, [[200, 200, 200]])
         with pytest.raises(InputError, match="not found"):
             sample_colors(tmp_path / "nope", scene)
+
+
+class TestReadImages:
+    def test_in_order_on_threads_with_unreadable_files(self, tmp_path):
+        from selfcal_cli.io.images import read_images
+
+        paths = []
+        for k in range(9):
+            _coded_image(tmp_path / f"{k}.png", blue=10 * k)
+            paths.append(tmp_path / f"{k}.png")
+        (tmp_path / "bad.png").write_bytes(b"not an image")
+        paths[3:3] = [tmp_path / "bad.png", tmp_path / "gone.png"]
+        for workers in (1, 2, 3):
+            read = list(read_images(paths, cv2.IMREAD_COLOR, workers=workers))
+            assert [p for p, _ in read] == paths
+            assert read[3][1] is None and read[4][1] is None
+            blues = [int(image[0, 0, 0]) for p, image in read if image is not None]
+            assert blues == [10 * k for k in range(9)]
+
+    def test_colours_the_same_on_one_thread_or_two(self, tmp_path):
+        names = []
+        for k in range(6):
+            _coded_image(tmp_path / f"{k}.png", blue=30 * k)
+            names.append(f"{k}.png")
+        rng = np.random.default_rng(0)
+        M, N = 200, 40
+        view, point = rng.integers(0, 6, M), rng.integers(0, N, M)  # observations interleaved over the views
+        x = rng.uniform(0, 60, (M, 2))
+        scene = TestSampleColors._scene(None, x.tolist(), view.tolist(), point.tolist(), names)
+        one, _ = sample_colors(tmp_path, scene, workers=1)
+        two, _ = sample_colors(tmp_path, scene, workers=2)
+        np.testing.assert_array_equal(one, two)
+        seen = np.bincount(point, minlength=len(scene.X)) > 0
+        expected_blue = [np.rint(np.mean(30 * view[point == j])) for j in range(len(scene.X)) if seen[j]]
+        np.testing.assert_array_equal(two[seen, 2], expected_blue)

@@ -40,6 +40,7 @@ import numpy as np
 
 from ..errors import InputError, NotEnoughViewsError
 from ..io.database import size_group_key
+from ..io.images import read_images
 from .colmap_output import colmap_lines, processed_file_count
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".webp")
@@ -131,22 +132,18 @@ def list_image_files(image_dir: str | Path) -> list[Path]:
     return files
 
 
-def scan_images(files: list[Path]) -> tuple[dict[tuple[int, int], list[str]], list[str]]:
+def scan_images(files: list[Path], *, workers: int = -1) -> tuple[dict[tuple[int, int], list[str]], list[str]]:
     """Sizes (w, h) -> names of the files OpenCV decodes, and the names of the others.
 
     The EXIF orientation is ignored, as COLMAP ignores it, so that the size
-    is the one COLMAP will see.
+    is the one COLMAP will see. ``workers``: decoding threads (-1: all cores).
     """
     import cv2
 
     groups: dict[tuple[int, int], list[str]] = {}
     unreadable = []
-    for f in files:
-        try:
-            img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)
-        except cv2.error:
-            img = None
-        if img is None or img.size == 0:
+    for f, img in read_images(files, cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION, workers=workers):
+        if img is None:
             unreadable.append(f.name)
             continue
         groups.setdefault((int(img.shape[1]), int(img.shape[0])), []).append(f.name)
@@ -272,7 +269,7 @@ def _match(database_path: Path, matcher: str, options: FeatureOptions, rng: np.r
 def _size_groups(image_dir: Path, options: FeatureOptions):
     """The readable images by size: groups to extract (the calibrated one first), groups too small, unreadable files."""
     files = list_image_files(image_dir)
-    sizes, unreadable = scan_images(files)
+    sizes, unreadable = scan_images(files, workers=options.num_threads)
     warnings = [f"skipped {name}: not a readable image" for name in unreadable]
     readable = sum(len(v) for v in sizes.values())
     if readable < 3:

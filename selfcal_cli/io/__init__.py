@@ -6,6 +6,7 @@ pycolmap or OpenCV):
 - ``database``: ``read_database``, ``DatabaseContents`` (read-only, COLMAP 3.8 and 4.x)
 - ``model``: ``write_model``, ``read_model``, ``build_reconstruction``
 - ``ply``: ``write_ply``, ``read_ply``, ``sample_colors``
+- ``images``: ``read_images`` (OpenCV on threads, in order)
 - ``report``: ``write_report``, ``to_jsonable``, ``read_json``
 - ``output``: ``staged_output_dir``, ``staged_output_file``, ``check_output_available``
 - ``vgg``: ``read_vgg_tracks``, ``corner_files_from_glob``
@@ -27,6 +28,7 @@ _PUBLIC = {
     "write_ply": "ply",
     "read_ply": "ply",
     "sample_colors": "ply",
+    "read_images": "images",
     "write_report": "report",
     "to_jsonable": "report",
     "read_json": "report",

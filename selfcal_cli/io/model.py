@@ -112,16 +112,19 @@ def build_reconstruction(scene: MetricScene, *, database: DatabaseContents | Non
     obs = scene.observations
     colors = scene.colors if scene.colors is not None else np.zeros((len(scene.X), 3), np.uint8)
     order = np.argsort(obs.point, kind="stable")
-    starts = np.searchsorted(obs.point[order], np.arange(len(scene.X) + 1))
-    image_ids = np.asarray(scene.image_ids, dtype=np.int64)
+    starts = np.searchsorted(obs.point[order], np.arange(len(scene.X) + 1)).tolist()
+    # Python ints and attribute assignment: pycolmap's keyword constructors cost ~10 µs a point.
+    track_images = np.asarray(scene.image_ids, dtype=np.int64)[obs.view[order]].tolist()
+    track_points2D = np.asarray(point2D_idx, dtype=np.int64)[order].tolist()
+    X, colors = np.asarray(scene.X, float), np.asarray(colors, np.uint8)
     for j in range(len(scene.X)):
-        rows = order[starts[j] : starts[j + 1]]
-        if len(rows) == 0:
+        if starts[j] == starts[j + 1]:
             continue
         track = pycolmap.Track()
-        for r in rows:
-            track.add_element(int(image_ids[obs.view[r]]), int(point2D_idx[r]))
-        point = pycolmap.Point3D(xyz=np.asarray(scene.X[j], float), track=track, color=np.asarray(colors[j], np.uint8))
+        for image_id, point2D in zip(track_images[starts[j]:starts[j + 1]], track_points2D[starts[j]:starts[j + 1]]):
+            track.add_element(image_id, point2D)
+        point = pycolmap.Point3D()
+        point.xyz, point.track, point.color = X[j], track, colors[j]
         rec.add_point3D_with_id(j + 1, point)  # also links the images' points2D
     rec.update_point_3d_errors()
     return rec

@@ -14,6 +14,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..scene import MetricScene
+from .images import read_images
 
 GREY = np.array([128, 128, 128], dtype=np.uint8)
 
@@ -73,12 +74,12 @@ def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
     return X, colors
 
 
-def sample_colors(image_path: Path, scene: MetricScene) -> tuple[np.ndarray, list[str]]:
+def sample_colors(image_path: Path, scene: MetricScene, *, workers: int = -1) -> tuple[np.ndarray, list[str]]:
     """Colour of every point: the mean RGB of the pixels where it is observed.
 
     Pixel (u, v) in COLMAP's convention lies in the array cell
     ``[floor(v), floor(u)]`` (pixel centres at +0.5). Images are read with
-    OpenCV from ``image_path / image name``.
+    OpenCV from ``image_path / image name``, on ``workers`` threads (-1: all cores).
 
     Returns
     -------
@@ -96,21 +97,22 @@ def sample_colors(image_path: Path, scene: MetricScene) -> tuple[np.ndarray, lis
     count = np.zeros(N)
     warnings = []
     names = scene.image_names or [str(i) for i in scene.image_ids]
-    for v, name in enumerate(names):
-        rows = np.flatnonzero(obs.view == v)
-        if len(rows) == 0:
-            continue
-        file = image_path / name
-        bgr = cv2.imread(str(file), cv2.IMREAD_COLOR) if file.is_file() else None
+    by_view = np.argsort(obs.view, kind="stable")
+    bounds = np.searchsorted(obs.view[by_view], np.arange(len(names) + 1))
+    seen_views = [v for v in range(len(names)) if bounds[v + 1] > bounds[v]]
+    files = [image_path / names[v] for v in seen_views]
+    for v, (_, bgr) in zip(seen_views, read_images(files, cv2.IMREAD_COLOR, workers=workers)):
         if bgr is None:
-            warnings.append(f"image {name} not found or unreadable in {image_path}; its points are coloured from other views or grey")
+            warnings.append(f"image {names[v]} not found or unreadable in {image_path}; its points are coloured from other views or grey")
             continue
+        rows = by_view[bounds[v]:bounds[v + 1]]
         h, w = bgr.shape[:2]
         col = np.clip(np.floor(obs.x[rows, 0]).astype(np.int64), 0, w - 1)
         row = np.clip(np.floor(obs.x[rows, 1]).astype(np.int64), 0, h - 1)
         rgb = bgr[row, col, ::-1].astype(float)
-        np.add.at(total, obs.point[rows], rgb)
-        np.add.at(count, obs.point[rows], 1)
+        for channel in range(3):
+            total[:, channel] += np.bincount(obs.point[rows], weights=rgb[:, channel], minlength=N)
+        count += np.bincount(obs.point[rows], minlength=N)
     colors = np.tile(GREY, (N, 1))
     seen = count > 0
     colors[seen] = np.clip(np.rint(total[seen] / count[seen, None]), 0, 255).astype(np.uint8)

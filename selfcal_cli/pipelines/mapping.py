@@ -24,7 +24,8 @@ are already registered and triangulated under the calibration, so COLMAP
 only adds the others (entry-P10 at half size, 8 of 10 views seeded: the
 mapper 1.9 s instead of 4.5 s, 2.5 s with the refinement after it).
 COLMAP's bundle adjustments refine the seed's
-poses and points with the rest.
+poses and points with the rest; its global ones in COLMAP's two stages
+(``ba_global_ignore_redundant_points3D``).
 
 The reconstructions come back as :class:`~selfcal_cli.scene.MetricScene`
 (database image ids and keypoint indices), so that they are written,
@@ -35,7 +36,7 @@ from __future__ import annotations
 
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -105,6 +106,10 @@ def _incremental_options(names: Sequence[str], options: MapperOptions, seed: int
     o.image_names = list(names)
     o.extract_colors = False  # selfcal colours the points from the images, as for its own models
     o.ba_refine_focal_length = o.ba_refine_principal_point = o.ba_refine_extra_params = False
+    # COLMAP's two-stage global BA: the poses from the points that add coverage, then the other points
+    # alone (every point is still adjusted; the refinement after the mapper adjusts all of them with the
+    # camera). The seeded mapper on temple 47 (39 views to add) took 1.28x as long without it, K the same.
+    o.mapper.ba_global_ignore_redundant_points3D = True
     return o
 
 
@@ -119,8 +124,11 @@ def _global_options(names: Sequence[str], options: MapperOptions, seed: int):
     return o
 
 
-def scene_from_reconstruction(rec) -> MetricScene:
+def scene_from_reconstruction(rec, keypoints: Mapping[int, np.ndarray] | None = None) -> MetricScene:
     """A ``pycolmap.Reconstruction`` with one camera as a scene (database ids, ``point2D_idx`` as keypoints).
+
+    ``keypoints``: image id -> (K,2) keypoints of the database the mapper read (the model's points2D, taken
+    by index instead of one pycolmap object per observation); without it the model's own are read.
 
     Raises
     ------
@@ -132,24 +140,25 @@ def scene_from_reconstruction(rec) -> MetricScene:
     cam = next(iter(rec.cameras.values()))
     intr = Intrinsics(cam.model.name, int(cam.width), int(cam.height), np.asarray(cam.params, float).copy())
     image_ids = np.array(sorted(rec.images), dtype=np.int64)
-    point_ids = np.array(sorted(rec.point3D_ids()), dtype=np.int64)
-    point_index = {int(p): j for j, p in enumerate(point_ids)}
-    R, t, views, points, xs, keypoints = [], [], [], [], [], []
-    for v, image_id in enumerate(image_ids):
-        image = rec.images[int(image_id)]
+    points3D = sorted(rec.points3D.items())
+    point_ids = np.array([p for p, _ in points3D], dtype=np.int64)
+    R, t, views, point3D_ids, xs, indices = [], [], [], [], [], []
+    for v, image_id in enumerate(image_ids.tolist()):
+        image = rec.images[image_id]
         M = np.asarray(image.cam_from_world().matrix(), float)
         R.append(M[:, :3])
         t.append(M[:, 3])
-        for k, p in enumerate(image.points2D):
-            if p.has_point3D():
-                views.append(v)
-                points.append(point_index[int(p.point3D_id)])
-                xs.append(p.xy)
-                keypoints.append(k)
-    X = np.array([rec.points3D[int(p)].xyz for p in point_ids], float).reshape(-1, 3)
-    colors = np.array([rec.points3D[int(p)].color for p in point_ids], np.uint8).reshape(-1, 3)
-    obs = Observations(np.array(views, np.int64), np.array(points, np.int64), np.array(xs, float).reshape(-1, 2),
-                       np.array(keypoints, np.int64))
+        k = np.asarray(image.get_observation_point2D_idxs(), dtype=np.int64)
+        observed = image.get_observation_points2D()  # the same points2D, in the same order
+        point3D_ids.append(np.fromiter((p.point3D_id for p in observed), np.int64, len(k)))
+        xs.append(keypoints[image_id][k] if keypoints is not None else
+                  np.array([p.xy for p in observed], float).reshape(-1, 2))
+        indices.append(k)
+        views.append(np.full(len(k), v, np.int64))
+    X = np.array([p.xyz for _, p in points3D], float).reshape(-1, 3)
+    colors = np.array([p.color for _, p in points3D], np.uint8).reshape(-1, 3)
+    obs = Observations(np.concatenate(views), np.searchsorted(point_ids, np.concatenate(point3D_ids)),
+                       np.concatenate(xs).astype(float), np.concatenate(indices))
     return MetricScene(intr, np.array(R).reshape(-1, 3, 3), np.array(t).reshape(-1, 3), X, obs, image_ids,
                        [rec.images[int(i)].name for i in image_ids], colors)
 
@@ -183,7 +192,8 @@ def run_colmap_mapper(mapper: str, database_path: Path, image_names: Sequence[st
     then (``options.refine_intrinsics``) the camera refined over all of them.
 
     ``seed`` (incremental only; its camera is the database's): selfcal's reconstruction that the incremental
-    mapper continues, with ``seed_database`` the contents it links to (image ids, keypoints).
+    mapper continues, with ``seed_database`` the contents it links to (image ids, keypoints), which are
+    also the keypoints the mapper's models are read back with.
 
     Raises
     ------
@@ -219,7 +229,8 @@ def run_colmap_mapper(mapper: str, database_path: Path, image_names: Sequence[st
         refinement = None
         if options.refine_intrinsics:
             refinement = refine_intrinsics(recs, num_threads=options.num_threads)
-        scenes = tuple(scene_from_reconstruction(r) for r in recs)
+        keypoints = seed_database.keypoints if seed_database is not None else None
+        scenes = tuple(scene_from_reconstruction(r, keypoints) for r in recs)
     if progress:
         progress(f"mapping ({mapper})", 1, 1)
     stage = MappingStage(mapper=mapper, scenes=scenes, num_images=len(image_names), seconds=0.0)

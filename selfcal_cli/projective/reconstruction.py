@@ -412,10 +412,14 @@ def run_projective_reconstruction(
         counters.methods[reg.method] = counters.methods.get(reg.method, 0) + 1
         _triangulate_new(state, max_err_n)
         failed = {}  # new points may rescue views that failed before
-        if state.registered.sum() >= options.ba_growth * last_global:
+        registered = int(state.registered.sum())
+        # A global BA when the model grew by ba_growth; not when the views left cannot grow it by that
+        # again: the final refinement's global BAs follow within them (temple 47: at 45 of 47 views).
+        if registered >= options.ba_growth * last_global and \
+                num_views - registered >= (options.ba_growth - 1.0) * registered:
             _bundle(state, options, scale, counters)
             _complete_tracks(state)
-            last_global = int(state.registered.sum())
+            last_global = registered
         else:
             _bundle(state, options, scale, counters, local_views=_local_views(state, view, C, options.local_ba_views))
         if progress:
