@@ -67,6 +67,81 @@ def test_features_one_camera_per_size_group(tmp_path, capfd):
     assert {p.name: p.read_bytes() for p in images.iterdir()} == source
 
 
+def _table_by_name(path, table: str) -> dict:
+    """``table``'s rows keyed by image name (keypoints, descriptors) or by the pair of names (matches)."""
+    with closing(sqlite3.connect(path)) as conn:
+        names = dict(conn.execute("SELECT image_id, name FROM images"))
+        if table in ("keypoints", "descriptors"):
+            return {names[i]: data for i, data in conn.execute(f"SELECT image_id, data FROM {table}")}
+        out = {}
+        for pair_id, data in conn.execute(f"SELECT pair_id, data FROM {table}"):
+            second = pair_id % 2147483647
+            out[(names[(pair_id - second) // 2147483647], names[second])] = data
+        return out
+
+
+@requires_temple
+def test_image_ids_follow_names_whatever_the_threads(tmp_path):
+    """COLMAP numbers images as its threads finish; the project database numbers them by name, before
+    matching, with their keypoints, descriptors and frames (so the same folder gives the same matches)."""
+    import pycolmap
+
+    from selfcal_cli.io.project_db import number_images_by_name
+
+    images = tmp_path / "images"
+    images.mkdir()
+    for i in range(1, 6):
+        cv2.imwrite(str(images / f"t{i}.png"), cv2.imread(str(TEMPLE / f"templeR{i:04d}.png"))[::2, ::2])
+    db = tmp_path / "extracted.db"
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = 320
+    pycolmap.extract_features(db, images, camera_mode=pycolmap.CameraMode.SINGLE, extraction_options=extraction,
+                              device=pycolmap.Device.cpu)
+    keypoints = _table_by_name(db, "keypoints")
+    # As if the threads had finished in reverse order: image k takes id 6 - k everywhere.
+    with closing(sqlite3.connect(db)) as conn, conn:
+        for table, column in (("images", "image_id"), ("keypoints", "image_id"), ("descriptors", "image_id"),
+                              ("frame_data", "data_id"), ("frame_data", "frame_id"), ("frames", "frame_id")):
+            conn.execute(f"UPDATE {table} SET {column} = {column} + 100")
+            conn.execute(f"UPDATE {table} SET {column} = 106 - {column}")
+    with closing(sqlite3.connect(db)) as conn:
+        assert [n for n, in conn.execute("SELECT name FROM images ORDER BY image_id")] == [f"t{i}.png" for i in range(5, 0, -1)]
+    changed = number_images_by_name(db)
+    assert changed == {5: 1, 4: 2, 2: 4, 1: 5}
+    with closing(sqlite3.connect(db)) as conn:
+        assert conn.execute("SELECT image_id, name FROM images ORDER BY image_id").fetchall() == \
+            [(i, f"t{i}.png") for i in range(1, 6)]
+        assert conn.execute("SELECT frame_id, data_id FROM frame_data ORDER BY frame_id").fetchall() == \
+            [(i, i) for i in range(1, 6)]
+    assert _table_by_name(db, "keypoints") == keypoints
+    assert number_images_by_name(db) == {}
+    database = pycolmap.Database.open(db)  # COLMAP reads it whole
+    assert [(im.image_id, im.name) for im in database.read_all_images()] == [(i, f"t{i}.png") for i in range(1, 6)]
+    assert [[d.id for d in f.data_ids] for f in database.read_all_frames()] == [[i] for i in range(1, 6)]
+    database.close()
+    pycolmap.match_exhaustive(db)
+    with pytest.raises(ValueError, match="before matching"):
+        number_images_by_name(db)
+
+
+@requires_temple
+def test_features_are_reproducible(tmp_path):
+    images = tmp_path / "images"
+    images.mkdir()
+    for i in range(1, 7):
+        cv2.imwrite(str(images / f"t{i}.png"), cv2.imread(str(TEMPLE / f"templeR{i:04d}.png"))[::2, ::2])
+    options = FeatureOptions(max_image_size=320, num_threads=2)
+    for run in ("a", "b"):
+        run_features(images, tmp_path / f"{run}.db", options, rng=np.random.default_rng(0))
+    for table in ("keypoints", "descriptors", "matches", "two_view_geometries"):
+        with closing(sqlite3.connect(tmp_path / "a.db")) as a, closing(sqlite3.connect(tmp_path / "b.db")) as b:
+            query = f"SELECT * FROM {table} ORDER BY 1"
+            assert a.execute(query).fetchall() == b.execute(query).fetchall(), table
+        with closing(sqlite3.connect(tmp_path / "a.db")) as a:
+            assert [n for n, in a.execute("SELECT name FROM images ORDER BY image_id")] == \
+                [f"t{i}.png" for i in range(1, 7)]
+
+
 def test_features_refuse(tmp_path):
     with pytest.raises(InputError, match="matcher"):
         run_features(tmp_path, tmp_path / "db", FeatureOptions(matcher="vocab"), rng=np.random.default_rng(0))

@@ -10,7 +10,10 @@ vocabulary tree: up to ``loop_key_images`` evenly spaced key images (every
 ceil(N / 50)-th in name order) are matched with one another
 (:func:`loop_closure_pairs`, at most 1225 pairs), so an orbit's last views
 meet its first ones. Images are grouped by size, one camera per group (COLMAP's
-``CameraMode.SINGLE`` per group): one camera has one size. A group with too
+``CameraMode.SINGLE`` per group): one camera has one size. The image ids are
+then renumbered in (camera, name) order (``io/project_db``): COLMAP gives
+them in the order its threads finish, and its matcher orders a pair by id,
+so the same folder and ``--seed`` gave other matches. A group with too
 few images for self-calibration is reported and not extracted. Files that
 OpenCV cannot decode are skipped with a warning before COLMAP sees them, so
 COLMAP is only ever given an explicit list of readable images. Keypoints
@@ -41,6 +44,7 @@ import numpy as np
 from ..errors import InputError, NotEnoughViewsError
 from ..io.database import size_group_key
 from ..io.images import read_images
+from ..io.project_db import number_images_by_name
 from .colmap_output import colmap_lines, processed_file_count
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".webp")
@@ -331,6 +335,7 @@ def run_features(image_dir: str | Path, database_path: str | Path, options: Feat
         for group in groups:
             group, done = _extract_group(database_path, image_dir, group, options, done, total, progress)
             extracted.append(group)
+        number_images_by_name(database_path)  # COLMAP numbers them as its threads finish: not reproducible
         extraction_seconds = time.perf_counter() - t1
         keypoints, _, _ = _database_counts(database_path)
         missing = [n for g in extracted for n in g.names if n not in keypoints]

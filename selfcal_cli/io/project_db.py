@@ -1,4 +1,13 @@
-"""Put the calibrated camera into selfcal's own project database.
+"""selfcal's own project database: image ids in name order, and the calibrated camera.
+
+COLMAP's extraction writes each image when its features are done, so on
+several threads the image ids follow the threads' timing: two runs on the
+same folder numbered 0000.jpg and 0001.jpg the other way round, COLMAP's
+matcher (which orders a pair by id) then kept other matches for those pairs,
+and the same ``--seed`` gave another calibration (entry-P10's principal point
+2.8 and 7.2 px from the truth). :func:`number_images_by_name` renumbers
+them, before matching, in (camera, name) order.
+
 
 ``PROJECT_DIR/database.db`` is written by selfcal's feature stage, never a
 user's file, so it is updated here in place with sqlite3: the cameras of
@@ -78,3 +87,54 @@ def write_calibrated_cameras(database_path: str | Path, camera_ids: list[int], i
     # COLMAP 3.8 mapper can carry on from it as well.
     add_colmap38_image_columns(Path(database_path))
     return updated
+
+
+CAMERA_SENSOR = 0  # COLMAP's SensorType::CAMERA (frame_data.sensor_type, pose_priors.corr_sensor_type)
+
+
+def _renumber(conn: sqlite3.Connection, table: str, column: str, mapping: dict[int, int], where: str = "") -> None:
+    """``table.column``: old -> new ids, through ids above every id there is (no key meets another)."""
+    (largest,) = conn.execute(f"SELECT MAX({column}) FROM {table}").fetchone()
+    offset = max(largest or 0, max(mapping.values())) + 1
+    conn.executemany(f"UPDATE {table} SET {column} = ? WHERE {column} = ?{where}",
+                     [(new + offset, old) for old, new in mapping.items()])
+    conn.executemany(f"UPDATE {table} SET {column} = ? WHERE {column} = ?{where}",
+                     [(new, new + offset) for new in mapping.values()])
+
+
+def number_images_by_name(database_path: str | Path) -> dict[int, int]:
+    """Renumber the images of a freshly extracted project database 1..N in (camera id, name) order, with their
+    keypoints, descriptors, frames and pose priors; the frames 1..F in the order of their first image.
+
+    Returns
+    -------
+    The ids that changed, old -> new.
+
+    Raises
+    ------
+    ValueError
+        The database already holds matches (their pair ids would be wrong).
+    """
+    with closing(sqlite3.connect(str(database_path))) as conn:
+        tables = {row[0] for row in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        for table in ("matches", "two_view_geometries"):
+            if table in tables and conn.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0]:
+                raise ValueError(f"{database_path} already has {table}; images are renumbered before matching")
+        rows = conn.execute("SELECT image_id FROM images ORDER BY camera_id, name").fetchall()
+        images = {old: new for new, (old,) in enumerate(rows, start=1) if old != new}
+        if not images:
+            return {}
+        with conn:
+            for table in ("images", "keypoints", "descriptors"):
+                if table in tables:
+                    _renumber(conn, table, "image_id", images)
+            if "frame_data" in tables:
+                _renumber(conn, "frame_data", "data_id", images, f" AND sensor_type = {CAMERA_SENSOR}")
+                first = conn.execute("SELECT frame_id FROM frame_data GROUP BY frame_id ORDER BY MIN(data_id)").fetchall()
+                frames = {old: new for new, (old,) in enumerate(first, start=1) if old != new}
+                if frames:
+                    _renumber(conn, "frames", "frame_id", frames)
+                    _renumber(conn, "frame_data", "frame_id", frames)
+            if "pose_priors" in tables:
+                _renumber(conn, "pose_priors", "corr_data_id", images, f" AND corr_sensor_type = {CAMERA_SENSOR}")
+    return images
