@@ -321,25 +321,34 @@ def run_colmap(images: Path, work: Path, seed: int, methods: list[str]) -> dict[
     return rows
 
 
-def bench_set(real_set: RealSet, methods: list[str], seed: int, work: Path) -> dict:
+def bench_set(real_set: RealSet, methods: list[str], seed: int, work: Path, *, colmap_first: bool = False) -> dict:
+    """Every method on one set, one after the other; ``colmap_first`` runs COLMAP's chains before selfcal's
+    (repeats alternate, so that neither side always meets the cold page cache or the machine's drift first)."""
     images = work / "images"
     images.mkdir(parents=True)
     built = real_set.build(images)
     names = sorted(p.name for p in images.iterdir())
     h, w = cv2.imread(str(images / names[0]), cv2.IMREAD_GRAYSCALE).shape
     result = {"set": real_set.name, "description": real_set.description, "num_images": len(names),
-              "image_size": [w, h], **built, "rows": {}}
-    if "selfcal" in methods:
-        (work / "selfcal").mkdir()
-        result["rows"]["selfcal"] = run_selfcal(images, work / "selfcal", seed)
-    if "selfcal_subset" in methods:
-        (work / "selfcal_subset").mkdir()
-        scale = ScaleOptions(calibration_views=min(SUBSET_VIEWS, len(names)), mapper="incremental")
-        result["rows"]["selfcal_subset"] = run_selfcal(images, work / "selfcal_subset", seed, scale)
-    colmap = [m for m in ("incremental", "view_graph") if m in methods]
-    if colmap:
-        (work / "colmap").mkdir()
-        result["rows"].update(run_colmap(images, work / "colmap", seed, colmap))
+              "image_size": [w, h], **built, "colmap_first": colmap_first, "rows": {}}
+
+    def selfcal_rows() -> None:
+        if "selfcal" in methods:
+            (work / "selfcal").mkdir()
+            result["rows"]["selfcal"] = run_selfcal(images, work / "selfcal", seed)
+        if "selfcal_subset" in methods:
+            (work / "selfcal_subset").mkdir()
+            scale = ScaleOptions(calibration_views=min(SUBSET_VIEWS, len(names)), mapper="incremental")
+            result["rows"]["selfcal_subset"] = run_selfcal(images, work / "selfcal_subset", seed, scale)
+
+    def colmap_rows() -> None:
+        colmap = [m for m in ("incremental", "view_graph") if m in methods]
+        if colmap:
+            (work / "colmap").mkdir()
+            result["rows"].update(run_colmap(images, work / "colmap", seed, colmap))
+
+    for rows in ((colmap_rows, selfcal_rows) if colmap_first else (selfcal_rows, colmap_rows)):
+        rows()
     reference = result["rows"].get("incremental", {}).get("seconds")
     for row in result["rows"].values():
         if row.get("ok"):
@@ -456,7 +465,8 @@ def main() -> None:
         with tempfile.TemporaryDirectory(prefix="bench_real_") as tmp:
             for name in args.sets:
                 for k in range(max(1, args.repeat)):
-                    results.append(bench_set(SETS[name], methods, args.seed, Path(tmp) / f"{name}_{k}"))
+                    results.append(bench_set(SETS[name], methods, args.seed, Path(tmp) / f"{name}_{k}",
+                                             colmap_first=k % 2 == 1))
                     print(result_rows_summary(results[-1]), flush=True)
         conditions = run_conditions(args, methods)
         print(f"raw figures: {save_results('real', {'conditions': conditions, 'sets': results})}")

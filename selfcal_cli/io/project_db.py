@@ -8,7 +8,6 @@ and the same ``--seed`` gave another calibration (entry-P10's principal point
 2.8 and 7.2 px from the truth). :func:`number_images_by_name` renumbers
 them, before matching, in (camera, name) order.
 
-
 ``PROJECT_DIR/database.db`` is written by selfcal's feature stage, never a
 user's file, so it is updated here in place with sqlite3: the cameras of
 the calibrated images get the calibrated model and parameters and
