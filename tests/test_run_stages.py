@@ -98,16 +98,21 @@ def test_image_ids_follow_names_whatever_the_threads(tmp_path):
     pycolmap.extract_features(db, images, camera_mode=pycolmap.CameraMode.SINGLE, extraction_options=extraction,
                               device=pycolmap.Device.cpu)
     keypoints = _table_by_name(db, "keypoints")
-    # As if the threads had finished in reverse order: image k takes id 6 - k everywhere.
+    # As if the threads had finished in reverse order: t<k>.png takes id 6 - k everywhere (and so does its
+    # frame), whatever order this extraction left.
     with closing(sqlite3.connect(db)) as conn, conn:
-        for table, column in (("images", "image_id"), ("keypoints", "image_id"), ("descriptors", "image_id"),
-                              ("frame_data", "data_id"), ("frame_data", "frame_id"), ("frames", "frame_id")):
+        reverse = {old: 6 - int(name[1]) for old, name in conn.execute("SELECT image_id, name FROM images")}
+        frames = dict(conn.execute("SELECT data_id, frame_id FROM frame_data"))
+        for table, column, ids in (("images", "image_id", reverse), ("keypoints", "image_id", reverse),
+                                   ("descriptors", "image_id", reverse), ("frame_data", "data_id", reverse),
+                                   ("frame_data", "frame_id", {frames[old]: new for old, new in reverse.items()}),
+                                   ("frames", "frame_id", {frames[old]: new for old, new in reverse.items()})):
             conn.execute(f"UPDATE {table} SET {column} = {column} + 100")
-            conn.execute(f"UPDATE {table} SET {column} = 106 - {column}")
+            for old, new in ids.items():
+                conn.execute(f"UPDATE {table} SET {column} = ? WHERE {column} = ?", (new, old + 100))
     with closing(sqlite3.connect(db)) as conn:
         assert [n for n, in conn.execute("SELECT name FROM images ORDER BY image_id")] == [f"t{i}.png" for i in range(5, 0, -1)]
-    changed = number_images_by_name(db)
-    assert changed == {5: 1, 4: 2, 2: 4, 1: 5}
+    assert number_images_by_name(db) == {5: 1, 4: 2, 2: 4, 1: 5}
     with closing(sqlite3.connect(db)) as conn:
         assert conn.execute("SELECT image_id, name FROM images ORDER BY image_id").fetchall() == \
             [(i, f"t{i}.png") for i in range(1, 6)]
