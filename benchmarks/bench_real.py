@@ -268,7 +268,8 @@ def run_selfcal(images: Path, work: Path, seed: int, scale: ScaleOptions | None 
             "std": report["calibration_std"], "num_registered": int(components[0]["num_images"]),
             "num_registered_all_models": report["num_registered_images"], "num_models": report["num_models"],
             "stages": {k: v["seconds"] for k, v in report["stages"].items() if v.get("seconds") is not None},
-            "calibration_stages": report["stages"]["calibration"].get("stages", {}), "seconds": seconds, "report_seconds": report["seconds"], "scene": report["scene_type"]["scene"],
+            "calibration_stages": report["stages"]["calibration"].get("stages", {}), "seconds": seconds,
+            "report_seconds": report["seconds"], "scene": report["scene_type"]["scene"],
             "warnings": report["warnings"], "mean_reprojection_error_px": report["mean_reprojection_error_px"],
             "calibration_views": report["calibration_views"]["images"], "mapper": report["mapper"],
             "peak_rss_mb": report["peak_rss_mb"]}

@@ -140,3 +140,16 @@ class TestReadImages:
         seen = np.bincount(point, minlength=len(scene.X)) > 0
         expected_blue = [np.rint(np.mean(30 * view[point == j])) for j in range(len(scene.X)) if seen[j]]
         np.testing.assert_array_equal(two[seen, 2], expected_blue)
+
+
+def test_planar_read_images_names_and_warns(tmp_path):
+    """The planar pipeline's reader: readable images in order with their names, one line per unreadable file."""
+    from selfcal_cli.features.planar_images import read_images as planar_read_images
+
+    _coded_image(tmp_path / "a.png", blue=1)
+    _coded_image(tmp_path / "c.png", blue=3)
+    (tmp_path / "b.png").write_bytes(b"garbage")
+    images, warnings = planar_read_images([tmp_path / n for n in ("a.png", "b.png", "c.png")])
+    assert [name for name, _ in images] == ["a.png", "c.png"]
+    assert [int(bgr[0, 0, 0]) for _, bgr in images] == [1, 3]
+    assert warnings == ["skipped b.png: not a readable image"]

@@ -23,6 +23,7 @@ import numpy as np
 
 from ..errors import InputError, NotEnoughViewsError
 from ..io.database import TwoViewGeometryRecord
+from ..io.images import read_images as decode_images
 from ..planar.homographies import HomographyOptions, Standardisation, fit_homography
 
 __all__ = ["SiftMatchOptions", "ImageCorrespondences", "read_images", "sift_correspondences",
@@ -44,8 +45,7 @@ class SiftMatchOptions:
 def read_images(files: list[Path]) -> tuple[list[tuple[str, np.ndarray]], list[str]]:
     """(name, BGR image) of every readable file, and one warning per unreadable one."""
     images, warnings = [], []
-    for f in files:
-        bgr = cv2.imread(str(f), cv2.IMREAD_COLOR)
+    for f, bgr in decode_images(files, cv2.IMREAD_COLOR):
         if bgr is None:
             warnings.append(f"skipped {f.name}: not a readable image")
             continue

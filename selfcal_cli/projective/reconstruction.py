@@ -423,7 +423,7 @@ def run_projective_reconstruction(
         else:
             _bundle(state, options, scale, counters, local_views=_local_views(state, view, C, options.local_ba_views))
         if progress:
-            progress(int(state.registered.sum()), num_views)
+            progress(registered, num_views)
 
     # Final refinement, as COLMAP's global refinement: BA, reject, take back what the model now explains,
     # re-triangulate; again while that changes more than a small share of the observations.
