@@ -172,6 +172,8 @@ def plane_for_calibration(P: np.ndarray, K: np.ndarray, v0: np.ndarray, *, refer
     P_others = np.asarray(P, float)[others]
     fixed = pack(K, np.zeros(3))[:5]
     fun = lambda v: upgrade_residuals(np.concatenate([fixed, v]), P_others)
+    # A seed is only ranked (the best are refined by refine_upgrade): Ceres' default tolerance, not 1e-10,
+    # which spent 30 iterations on seeds 1000x the best one's cost (entry-P10: 0.16 of 0.79 s).
     result = levenberg_marquardt(fun, np.asarray(v0, float),
-                                 options=LMOptions(max_iterations=max_iterations, function_tolerance=1e-10))
+                                 options=LMOptions(max_iterations=max_iterations, function_tolerance=1e-6))
     return result.x, float(result.cost)

@@ -8,8 +8,9 @@
    cameras (§6) are taken in the quasi-Euclidean frame of Beardsley et al.
    (:func:`.two_view.quasi_euclidean_pair`).
 3. Views are registered one by one, the one seeing most reconstructed
-   points first (§6), by DLT resection or calibrated P4Pf under K₀,
-   whichever explains more of its points (:mod:`.registration`); new tracks
+   points first (§6), by DLT resection or calibrated P3P under K₀ (its
+   focal length refined), whichever explains more of its points
+   (:mod:`.registration`); new tracks
    are triangulated as soon as two registered views see them.
 4. As COLMAP's mapper does: a local bundle adjustment of each new view and
    its best-connected neighbours, a global one whenever the model has grown

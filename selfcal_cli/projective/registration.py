@@ -8,11 +8,14 @@ the one that explains more of them after a projective refinement wins:
   degrees of freedom to the few points off the plane, so the camera can
   start far from its optimum along them;
 * **calibrated resection** under the nominal calibration K₀ that chose the
-  quasi-Euclidean frame (Beardsley et al. 1997): pycolmap's P4Pf
-  (LO-RANSAC, focal length estimated per view, then refined). A dominant
-  plane is no problem for it, and when K₀ is near the truth the camera
-  starts near its optimum in the directions the plane leaves weak. When
-  K₀ is far off it fits worse and the DLT wins.
+  quasi-Euclidean frame (Beardsley et al. 1997): pycolmap's P3P in
+  LO-RANSAC under K₀, then the pose and the focal length refined. A
+  dominant plane is no problem for it, and when K₀ is near the truth the
+  camera starts near its optimum in the directions the plane leaves weak.
+  When K₀ is far off it fits worse and the DLT wins. P4Pf (the focal
+  length in the minimal sample) found the same inliers on the temple's 47
+  views at twice the cost (30 ms a view), and a plane makes its focal
+  length degenerate.
 
 Both are refined by LM on the reprojection error over the 11-dimensional
 tangent space of the unit-norm camera (robust Huber loss, then the
@@ -35,7 +38,7 @@ __all__ = ["RegistrationOptions", "Registration", "register_view", "refine_camer
 
 @dataclass(frozen=True, kw_only=True)
 class RegistrationOptions:
-    """Thresholds in pixels; ``calibrated_error_factor`` widens P4Pf's RANSAC threshold (a nominal K does not fit exactly)."""
+    """Thresholds in pixels; ``calibrated_error_factor`` widens the calibrated resection's RANSAC threshold (a nominal K does not fit exactly)."""
 
     max_error_px: float = 4.0
     min_inliers: int = 12
@@ -101,7 +104,8 @@ def refine_camera(P: np.ndarray, X_h: np.ndarray, x: np.ndarray, *, max_iteratio
 
 def _calibrated_candidate(X_h: np.ndarray, x_px: np.ndarray, T: np.ndarray, width: int, height: int,
                           max_error_px: float, seed: int) -> np.ndarray | None:
-    """P4Pf under K₀ = T⁻¹ (focal estimated, then refined) on the finite points; P in normalised coordinates.
+    """P3P under K₀ = T⁻¹, then the pose and the focal length refined, on the finite points; P in normalised
+    coordinates.
 
     ``seed`` seeds pycolmap's RANSAC: unseeded, it draws from a per-thread generator whose state is whatever
     the last pycolmap call left (the same ``--seed`` gave other last bits once the pairs were fitted in
@@ -114,7 +118,7 @@ def _calibrated_candidate(X_h: np.ndarray, x_px: np.ndarray, T: np.ndarray, widt
     camera = pycolmap.Camera(model="SIMPLE_PINHOLE", width=int(width), height=int(height),
                              params=[K0[0, 0], K0[0, 2], K0[1, 2]])
     estimation = pycolmap.AbsolutePoseEstimationOptions()
-    estimation.estimate_focal_length = True
+    estimation.estimate_focal_length = False
     estimation.ransac.max_error = float(max_error_px)
     estimation.ransac.random_seed = int(seed)
     refinement = pycolmap.AbsolutePoseRefinementOptions()
