@@ -14,8 +14,8 @@ the one that explains more of them after a projective refinement wins:
   camera starts near its optimum in the directions the plane leaves weak.
   When K₀ is far off it fits worse and the DLT wins. P4Pf (the focal
   length in the minimal sample) found the same inliers on the temple's 47
-  views at twice the cost (30 ms a view), and a plane makes its focal
-  length degenerate.
+  views at twice the cost (30 ms a view): the refinement that follows
+  fits the focal length anyway.
 
 Both are refined by LM on the reprojection error over the 11-dimensional
 tangent space of the unit-norm camera (robust Huber loss, then the
