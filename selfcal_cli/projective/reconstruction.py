@@ -10,8 +10,8 @@
 3. Views are registered one by one, the one seeing most reconstructed
    points first (§6), by DLT resection or calibrated P3P under K₀ (its
    focal length refined), whichever explains more of its points
-   (:mod:`.registration`); new tracks
-   are triangulated as soon as two registered views see them.
+   (:mod:`.registration`); new tracks are triangulated as soon as two
+   registered views see them.
 4. As COLMAP's mapper does: a local bundle adjustment of each new view and
    its best-connected neighbours, a global one whenever the model has grown
    by a factor, and a final global one with outlier rejection.
