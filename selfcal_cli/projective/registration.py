@@ -38,7 +38,8 @@ __all__ = ["RegistrationOptions", "Registration", "register_view", "refine_camer
 
 @dataclass(frozen=True, kw_only=True)
 class RegistrationOptions:
-    """Thresholds in pixels; ``calibrated_error_factor`` widens the calibrated resection's RANSAC threshold (a nominal K does not fit exactly)."""
+    """Thresholds in pixels; ``calibrated_error_factor`` widens the calibrated resection's RANSAC threshold (a
+    nominal K does not fit exactly)."""
 
     max_error_px: float = 4.0
     min_inliers: int = 12
