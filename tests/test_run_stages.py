@@ -102,11 +102,11 @@ def test_image_ids_follow_names_whatever_the_threads(tmp_path):
     # frame), whatever order this extraction left.
     with closing(sqlite3.connect(db)) as conn, conn:
         reverse = {old: 6 - int(name[1]) for old, name in conn.execute("SELECT image_id, name FROM images")}
-        frames = dict(conn.execute("SELECT data_id, frame_id FROM frame_data"))
+        frame_of = dict(conn.execute("SELECT data_id, frame_id FROM frame_data"))
+        reverse_frames = {frame_of[old]: new for old, new in reverse.items()}
         for table, column, ids in (("images", "image_id", reverse), ("keypoints", "image_id", reverse),
                                    ("descriptors", "image_id", reverse), ("frame_data", "data_id", reverse),
-                                   ("frame_data", "frame_id", {frames[old]: new for old, new in reverse.items()}),
-                                   ("frames", "frame_id", {frames[old]: new for old, new in reverse.items()})):
+                                   ("frame_data", "frame_id", reverse_frames), ("frames", "frame_id", reverse_frames)):
             conn.execute(f"UPDATE {table} SET {column} = {column} + 100")
             for old, new in ids.items():
                 conn.execute(f"UPDATE {table} SET {column} = ? WHERE {column} = ?", (new, old + 100))
