@@ -58,6 +58,29 @@ def rq_batch(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return U * signs[..., None, :], signs[..., :, None] * Q
 
 
+def rq_upper_batch(M: np.ndarray) -> np.ndarray:
+    """The upper-triangular factor of :func:`rq_batch` alone (positive diagonal), for a stack M (...,3,3).
+
+    ``K Kᵀ = M Mᵀ`` for M = K R, so K is the Cholesky factor of M Mᵀ taken
+    from the bottom-right corner (J L J with J the exchange matrix and L
+    the lower factor of J M Mᵀ J): a third of the time of the QR, which
+    the §7 cost calls thousands of times. A singular M (no Cholesky factor)
+    falls back to the QR.
+
+    >>> from selfcal_cli.geometry.rotation import rotation_from_axis_angle
+    >>> M = K_from_params(800, 780, 320, 240, 2) @ rotation_from_axis_angle(np.array([0.2, -0.1, 0.3]))
+    >>> bool(np.allclose(rq_upper_batch(M[None])[0], rq_batch(M[None])[0][0]))
+    True
+    """
+    M = np.asarray(M, dtype=float)
+    S = (M @ np.swapaxes(M, -1, -2))[..., ::-1, ::-1]  # J M Mᵀ J: the reversals are views, not products
+    try:
+        L = np.linalg.cholesky(S)
+    except np.linalg.LinAlgError:
+        return rq_batch(M)[0]
+    return L[..., ::-1, ::-1]
+
+
 def P_from_KRt(K: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Projection matrix ``P = K [R | t]`` of shape (3,4).
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry.camera import rq_batch
+from ..geometry.camera import rq_upper_batch
 from ..optim.lm import LMOptions, levenberg_marquardt
 from .priors import CalibrationPriors
 
@@ -62,7 +62,7 @@ def upgrade_residuals(p: np.ndarray, P_others: np.ndarray) -> np.ndarray:
     k, m = len(K), len(P_others)
     A, e = P_others[None, :, :, :3], P_others[None, :, :, 3:]
     W = (A - e * v[:, None, None, :]) @ K[:, None]  # (k, V-1, 3, 3)
-    K_i, _ = rq_batch(W.reshape(k * m, 3, 3))
+    K_i = rq_upper_batch(W.reshape(k * m, 3, 3))
     X = np.linalg.inv(K)[:, None] @ K_i.reshape(k, m, 3, 3)
     alpha = np.sqrt(3.0 / np.sum(np.diagonal(X, axis1=2, axis2=3) ** 2, axis=2))
     res = alpha[:, :, None, None] * X - np.eye(3)

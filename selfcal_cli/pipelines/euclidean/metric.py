@@ -14,11 +14,13 @@ import numpy as np
 
 from ...geometry.camera_models import intrinsics_from_K
 from ...metric.bundle import MetricBAOptions, MetricBAResult, linearized_refinement, run_metric_bundle_adjustment
+from ...metric.densify import triangulate_calibrated
 from ...scene import Intrinsics, MetricScene
 from ..stages import stage_figures
 from .options import EuclideanOptions
 
-__all__ = ["PixelModel", "metric_ba_figures", "principal_point_probe", "fit_pixel_model", "run_final_ba"]
+__all__ = ["PixelModel", "metric_ba_figures", "principal_point_probe", "fit_pixel_model", "fitted_start",
+           "run_final_ba"]
 
 
 def metric_ba_figures(result: MetricBAResult) -> dict:
@@ -124,3 +126,23 @@ def run_final_ba(full_scene: MetricScene, camera_model: str, ba_options: MetricB
     intr = full_scene.intrinsics
     model_intr = intr if intr.model == camera_model else intrinsics_from_K(intr.K, camera_model, intr.width, intr.height)
     return run_metric_bundle_adjustment(replace(full_scene, intrinsics=model_intr), ba_options)
+
+
+def fitted_start(scene: MetricScene, fit: MetricScene, *, max_error_px: float, min_angle_deg: float) -> MetricScene:
+    """The final BA's start: the chosen camera model's all-view fit ``fit`` (its camera and poses), with every
+    point of ``scene``.
+
+    ``scene``'s poses and points were fitted with another camera (the pixel
+    model's, e.g. the full K), so its points with the chosen camera start the
+    final BA far from its optimum (entry-P10 at half size: 2.1 px RMS against
+    0.52 at the end). The model-selection fit moved the poses to the chosen
+    camera in the same gauge (the same view and scale coordinate held); when
+    it saw a random subset of the points, all of them are triangulated again
+    with its cameras, and those that fail COLMAP's filters keep their old
+    position (the final BA adjusts every one).
+    """
+    if len(fit.X) == len(scene.X) and len(fit.observations) == len(scene.observations):
+        return replace(scene, intrinsics=fit.intrinsics, R=fit.R, t=fit.t, X=fit.X)
+    X, keep = triangulate_calibrated(fit.intrinsics, fit.R, fit.t, scene.observations, len(scene.X),
+                                     max_error_px=max_error_px, min_angle_deg=min_angle_deg)
+    return replace(scene, intrinsics=fit.intrinsics, R=fit.R, t=fit.t, X=np.where(keep[:, None], X, scene.X))

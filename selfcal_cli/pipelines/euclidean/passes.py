@@ -36,7 +36,7 @@ from ..stages import stage_figures
 from .densify import densify
 from .checks import (calibration_spread, check_consistent, check_plausible, consistency_limit,
                      plausibility_warnings, principal_point_undetermined)
-from .metric import PixelModel, fit_pixel_model, metric_ba_figures, principal_point_probe, run_final_ba
+from .metric import PixelModel, fit_pixel_model, fitted_start, metric_ba_figures, principal_point_probe, run_final_ba
 from .options import SQUARE_PIXEL_MODELS, Constraints, EuclideanOptions
 from .quasi_affine import Component
 from .repair import repair_inconsistent_views
@@ -209,7 +209,9 @@ def _written_model(full: MetricBAResult, model: PixelModel | None, constraints: 
         chosen = selection.scores[selection.chosen]
         jackknife = _lens_model_trade_off(selection, scene, one_axis, options, stages["camera_model_selection"],
                                           warnings)
-        return selection.model, replace(scene, intrinsics=chosen.fit.scene.intrinsics), jackknife
+        start = fitted_start(scene, chosen.fit.scene, max_error_px=options.densify_max_error_px,
+                             min_angle_deg=options.densify_min_angle_deg)
+        return selection.model, start, jackknife
     if model and model.square:
         # The data do not ask for aspect or skew (a score or likelihood-ratio
         # test): the written camera keeps square pixels rather than drift in a valley.
