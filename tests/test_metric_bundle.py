@@ -304,3 +304,32 @@ class TestRefinePoses:
         np.testing.assert_allclose(out.t[:5], scene.t[:5], atol=1e-8)
         np.testing.assert_array_equal(out.R[5], moved.R[5])
         np.testing.assert_array_equal(out.t[5], moved.t[5])
+
+
+class TestFittedStart:
+    """The final BA's start: the chosen model's fit, every point of the scene kept (pipelines/euclidean/metric.py)."""
+
+    def test_fit_of_every_point_is_taken_as_it_is(self):
+        from selfcal_cli.pipelines.euclidean.metric import fitted_start
+
+        scene = make_scene(np.random.default_rng(51), 6, 80, 0.0, model="SIMPLE_PINHOLE")
+        other = perturb(np.random.default_rng(52), scene)  # the other camera's structure
+        start = fitted_start(other, scene, max_error_px=4.0, min_angle_deg=1.5)
+        np.testing.assert_array_equal(start.X, scene.X)
+        np.testing.assert_array_equal(start.R, scene.R)
+        assert start.intrinsics == scene.intrinsics and start.observations is other.observations
+
+    def test_points_outside_the_fits_subset_are_triangulated_under_its_cameras(self):
+        """Noise free: every point of the start reprojects exactly under the fit's camera and poses."""
+        from selfcal_cli.metric.model_selection import _point_subset
+        from selfcal_cli.pipelines.euclidean.metric import fitted_start
+
+        scene = make_scene(np.random.default_rng(53), 6, 80, 0.0, model="SIMPLE_PINHOLE")
+        other = dataclasses.replace(perturb(np.random.default_rng(54), scene), observations=scene.observations)
+        fit = _point_subset(scene, 30, np.random.default_rng(55))  # the model choice fits a random subset
+        start = fitted_start(other, fit, max_error_px=4.0, min_angle_deg=1.5)
+        assert len(start.X) == 80 and start.intrinsics == scene.intrinsics
+        before = metric_residuals(start.intrinsics, start.R, start.t, other.X, start.observations)
+        after = metric_residuals(start.intrinsics, start.R, start.t, start.X, start.observations)
+        assert np.abs(before).max() > 1.0  # the other structure does not fit the chosen camera
+        assert np.abs(after).max() < 1e-6

@@ -63,7 +63,7 @@ def rq_upper_batch(M: np.ndarray) -> np.ndarray:
 
     ``K Kᵀ = M Mᵀ`` for M = K R, so K is the Cholesky factor of M Mᵀ taken
     from the bottom-right corner (J L J with J the exchange matrix and L
-    the lower factor of J M Mᵀ J): a third of the time of the QR, which
+    the lower factor of J M Mᵀ J): under a quarter of the time of the QR, which
     the §7 cost calls thousands of times. A singular M (no Cholesky factor)
     falls back to the QR.
 
