@@ -134,9 +134,10 @@ def fitted_start(scene: MetricScene, fit: MetricScene, *, max_error_px: float, m
 
     ``scene``'s poses and points were fitted with another camera (the pixel
     model's, e.g. the full K), so its points with the chosen camera start the
-    final BA far from its optimum (entry-P10 at half size: 2.1 px RMS against
-    0.52 at the end). The model-selection fit moved the poses to the chosen
-    camera in the same gauge (the same view and scale coordinate held); when
+    final BA far from its optimum (entry-P10 at half size: 7.5 px RMS against
+    0.34 at the end; 0.35 from here). The model-selection fit moved the poses
+    to the chosen camera in the same gauge (the same view and scale coordinate
+    held); when
     it saw a random subset of the points, all of them are triangulated again
     with its cameras, and those that fail COLMAP's filters keep their old
     position (the final BA adjusts every one).
