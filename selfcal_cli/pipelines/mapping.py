@@ -58,6 +58,12 @@ MAPPERS = ("selfcal", "incremental", "global")
 COLMAP_MAPPERS = ("incremental", "global")
 INTRINSICS_FIXED = "fixed"  # what the report says: the written camera is the calibration views'
 INTRINSICS_REFINED = "refined"  # ... refined over all images after the mapper (intrinsics_refinement)
+# The incremental mapper's global BA when the model grew by this factor in images or points (COLMAP's 1.1).
+# COLMAP's frequent global BAs keep the focal length that each of its BAs refines from a guess from
+# drifting; here the camera is fixed and the mapper continues a metric seed. selfcal's own growth uses the
+# same factor (ProjectiveOptions.ba_growth). Temple 47 seeded with 8 views: the mapper 6.0 -> 4.9 s, the
+# same 47 images registered, K after the refinement the same.
+GLOBAL_BA_GROWTH = 1.3
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -110,6 +116,7 @@ def _incremental_options(names: Sequence[str], options: MapperOptions, seed: int
     # alone (every point is still adjusted; the refinement after the mapper adjusts all of them with the
     # camera). The seeded mapper on temple 47 (39 views to add) took 1.28x as long without it, K the same.
     o.mapper.ba_global_ignore_redundant_points3D = True
+    o.ba_global_frames_ratio = o.ba_global_points_ratio = GLOBAL_BA_GROWTH
     return o
 
 

@@ -130,7 +130,7 @@ def estimate_division_model(pairs: list[tuple[np.ndarray, np.ndarray]], width: i
     def total(lam: float) -> float:
         return float(totals(np.array([lam]))[0])
 
-    costs = totals(grid)
+    grid, costs = _coarse_to_fine(totals, grid)
     k = int(np.argmin(costs))
     lam = float(grid[k])
     cost0 = float(costs[np.flatnonzero(grid == 0.0)[0]])
@@ -146,6 +146,20 @@ def estimate_division_model(pairs: list[tuple[np.ndarray, np.ndarray]], width: i
         lam, best = 0.0, cost0
     return DistortionEstimate(DivisionModel(lam, none.centre, none.scale), tuple(zip(grid.tolist(), costs.tolist())),
                               len(pairs), cost0, best)
+
+
+def _coarse_to_fine(totals, grid: np.ndarray, stride: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """The grid's costs where they decide the minimum: every ``stride``-th value and the grid's ends, then
+    every value within ``stride`` steps of the best of those (the cost is smooth in λ on that scale); the
+    values evaluated and their costs, in grid order. 19 fits a pair instead of 42 on the default grid."""
+    coarse = np.union1d(np.arange(0, len(grid), stride), [len(grid) - 1, int(np.argmin(np.abs(grid)))])
+    coarse_costs = totals(grid[coarse])
+    best = int(coarse[np.argmin(coarse_costs)])
+    fine = np.setdiff1d(np.arange(max(best - stride, 0), min(best + stride, len(grid) - 1) + 1), coarse)
+    idx = np.concatenate([coarse, fine])
+    costs = np.concatenate([coarse_costs, totals(grid[fine]) if len(fine) else np.zeros(0)])
+    order = np.argsort(idx)
+    return grid[idx[order]], costs[order]
 
 
 def polynomial_from_division(model: DivisionModel, focal: float, principal_point: tuple[float, float], *,

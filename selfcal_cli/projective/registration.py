@@ -15,7 +15,13 @@ the one that explains more of them after a projective refinement wins:
   When K₀ is far off it fits worse and the DLT wins. P4Pf (the focal
   length in the minimal sample) found the same inliers on the temple's 47
   views at twice the cost (30 ms a view): the refinement that follows
-  fits the focal length anyway.
+  fits the focal length anyway. Its RANSAC stops after
+  ``calibrated_max_trials``: near K₀ the inlier ratio is the DLT's and the
+  stopping rule ends it within a few hundred trials; far from it (the
+  focal search's K₀ is degenerate when the principal axes meet, as on the
+  temple's ring: f 346 px for 1520) the ratio falls and pycolmap's default
+  of 10 000 trials spent 0.86 s on the temple's 45 views for candidates
+  the DLT beat (0.36 s at 1000, 1 % fewer inliers found).
 
 Both are refined by LM on the reprojection error over the 11-dimensional
 tangent space of the unit-norm camera (robust Huber loss, then the
@@ -46,6 +52,7 @@ class RegistrationOptions:
     calibrated_error_factor: float = 2.0
     refine_iterations: int = 30
     use_calibrated: bool = True
+    calibrated_max_trials: int = 1000
 
 
 @dataclass(frozen=True)
@@ -104,7 +111,7 @@ def refine_camera(P: np.ndarray, X_h: np.ndarray, x: np.ndarray, *, max_iteratio
 
 
 def _calibrated_candidate(X_h: np.ndarray, x_px: np.ndarray, T: np.ndarray, width: int, height: int,
-                          max_error_px: float, seed: int) -> np.ndarray | None:
+                          max_error_px: float, seed: int, max_trials: int) -> np.ndarray | None:
     """P3P under K₀ = T⁻¹, then the pose and the focal length refined, on the finite points; P in normalised
     coordinates.
 
@@ -122,6 +129,7 @@ def _calibrated_candidate(X_h: np.ndarray, x_px: np.ndarray, T: np.ndarray, widt
     estimation.estimate_focal_length = False
     estimation.ransac.max_error = float(max_error_px)
     estimation.ransac.random_seed = int(seed)
+    estimation.ransac.max_num_trials = int(max_trials)
     refinement = pycolmap.AbsolutePoseRefinementOptions()
     refinement.refine_focal_length = True
     refinement.refine_extra_params = False
@@ -159,7 +167,7 @@ def register_view(X_h: np.ndarray, x_n: np.ndarray, x_px: np.ndarray, T: np.ndar
         candidates["dlt"] = dlt.P
     if options.use_calibrated:
         P = _calibrated_candidate(X_h, x_px, T, width, height, options.calibrated_error_factor * options.max_error_px,
-                                  seed=int(rng.integers(0, 2**31 - 1)))
+                                  seed=int(rng.integers(0, 2**31 - 1)), max_trials=options.calibrated_max_trials)
         if P is not None:
             candidates["calibrated"] = P
     best, counts = None, {}

@@ -127,6 +127,11 @@ REFIT_ROUNDS = 4  # fits at most, each on the inliers of the one before
 # F's search ends by RANSAC's own stopping rule after 100 trials at least, as in COLMAP's two-view verification
 # (TwoViewGeometryOptions; 4.6x faster on 40 real pairs); H keeps pycolmap's floor of 1000 (see ransac_options).
 F_MIN_TRIALS = 100
+# H's Sampson refinement for GRIC stops when a step gains less than this share of the cost (Ceres'
+# default; refine_homography_sampson's 1e-9 is for the homographies Triggs' method measures with): GRIC
+# compares costs of hundreds to well under one unit, and on entry-P10's 30 best pairs the costs agreed to
+# 1e-3 at 0.7x the time.
+GRIC_H_TOLERANCE = 1e-6
 
 
 def pair_geometry(x1: np.ndarray, x2: np.ndarray, *, max_error_px: float, seed: int, max_points: int = 500,
@@ -211,7 +216,7 @@ def _fit_H(a: np.ndarray, b: np.ndarray, ransac, max_error_px: float, all_a: np.
     # on its inliers, or GRIC compares a polished F with a rough H.
     h_inl = sampson_distance_sq_H(H, all_a, all_b) < max_error_px ** 2
     if h_inl.sum() >= 8:
-        H = refine_homography_sampson(H, all_a[h_inl], all_b[h_inl])
+        H = refine_homography_sampson(H, all_a[h_inl], all_b[h_inl], function_tolerance=GRIC_H_TOLERANCE)
     return H
 
 
