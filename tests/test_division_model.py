@@ -69,6 +69,20 @@ def test_estimate_finds_the_distortion(k1):
     assert est.cost_with < est.cost_without
 
 
+@pytest.mark.parametrize("k1", [-0.12, -0.03, 0.0])
+def test_coarse_to_fine_search_gives_the_full_grid_lambda(k1, monkeypatch):
+    """The search evaluates part of the grid; every λ of the grid evaluated gives the same estimate."""
+    import selfcal_cli.projective.distortion as distortion
+
+    pairs = _pairs(np.random.default_rng(5), k1, 0.5)
+    fast = estimate_division_model(pairs, W, H)
+    evaluated = len(fast.curve)
+    monkeypatch.setattr(distortion, "_coarse_to_fine", lambda totals, grid, stride=4: (grid, totals(grid)))
+    full = estimate_division_model(pairs, W, H)
+    assert evaluated < len(full.curve) / 2
+    assert fast.model.lam == full.model.lam and fast.cost_with == full.cost_with
+
+
 def test_a_pinhole_camera_keeps_lambda_zero():
     est = estimate_division_model(_pairs(np.random.default_rng(3), 0.0, 0.5), W, H)
     assert est.model.lam == 0.0

@@ -25,7 +25,8 @@ only adds the others (entry-P10 at half size, 8 of 10 views seeded: the
 mapper 1.9 s instead of 4.5 s, 2.5 s with the refinement after it).
 COLMAP's bundle adjustments refine the seed's
 poses and points with the rest; its global ones in COLMAP's two stages
-(``ba_global_ignore_redundant_points3D``).
+(``ba_global_ignore_redundant_points3D``), when the model grew by
+:data:`GLOBAL_BA_GROWTH`.
 
 The reconstructions come back as :class:`~selfcal_cli.scene.MetricScene`
 (database image ids and keypoint indices), so that they are written,
