@@ -40,15 +40,17 @@ def _import(tmp_path, corners_glob, tracks, *extra, name="database.db"):
     return result, tmp_path / name
 
 
+@pytest.fixture(scope="module")
+def house(vgg_house_dir, tmp_path_factory):
+    """The VGG house's corner tracks imported once: (database contents, the data folder)."""
+    tmp = tmp_path_factory.mktemp("house")
+    result, path = _import(tmp, vgg_house_dir / "2D" / "house.*.corners", vgg_house_dir / "2D" / "house.nview-corners")
+    assert result.exit_code == 0, result.output
+    return read_database(path), vgg_house_dir
+
+
 @pytest.mark.real_data
 class TestVggHouse:
-    @pytest.fixture(scope="class")
-    def house(self, vgg_house_dir, tmp_path_factory):
-        tmp = tmp_path_factory.mktemp("house")
-        result, path = _import(tmp, vgg_house_dir / "2D" / "house.*.corners", vgg_house_dir / "2D" / "house.nview-corners")
-        assert result.exit_code == 0, result.output
-        return read_database(path), vgg_house_dir
-
     def test_images_camera_and_keypoints(self, house):
         db, root = house
         ids = sorted(db.images)
