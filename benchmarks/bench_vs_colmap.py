@@ -1,11 +1,13 @@
-"""selfcal vs ``pycolmap.incremental_mapping`` on the same simulated databases, in the same run.
+"""selfcal vs ``pycolmap.incremental_mapping`` and COLMAP's view-graph chain on the same simulated databases.
 
 Each case is a Hartley §11.2 scene (20 views, 200 points, 1 px noise,
 image 1000 x 800) written like ``selfcal simulate general``; the database
 camera is COLMAP's feature-extractor guess (SIMPLE_RADIAL, f = 1.2 max(w, h)
 = 1200 px, principal point at the centre, no prior) unless the case says
 otherwise. COLMAP runs with default options on a copy of the database
-(it refines f and k, not the principal point); selfcal runs
+(it refines f and k, not the principal point), as ``incremental_mapping``
+and as ``calibrate_view_graph`` (focal lengths from the fundamental
+matrices) + ``global_mapping`` (GLOMAP, "colmap view graph"); selfcal runs
 ``--camera-model SIMPLE_RADIAL`` and ``PINHOLE``, and its full 5-parameter
 K (skew included) is reported too.
 
@@ -82,7 +84,7 @@ CASES = {
     "h": Case("h", "wrong prior marked trusted (f 500, EXIF-like)", prior_f=500.0, trusted_prior=True),
     "i": Case("i", "5 views and the wrong prior (f 500)", {"num_views": 5}, prior_f=500.0),
 }
-TOOLS = ("colmap", "selfcal SIMPLE_RADIAL", "selfcal PINHOLE", "selfcal full K")
+TOOLS = ("colmap", "colmap view graph", "selfcal SIMPLE_RADIAL", "selfcal PINHOLE", "selfcal full K")
 
 
 def _errors(K, K_true, d1, ok=True, **extra) -> dict:
@@ -96,8 +98,9 @@ def run_case(case: Case, seed: int, workdir: Path) -> dict:
                    camera=case.camera())
     K_true = sim.scene.K
     out = {"case": case.key, "seed": seed, "outliers_kept": sim.num_outliers_kept, "tools": {}}
-    col = run_colmap(sim, seed=seed)
-    out["tools"]["colmap"] = _errors(col.K, K_true, col.delta1, col.ok, registered=col.num_registered,
+    for tool, view_graph in (("colmap", False), ("colmap view graph", True)):
+        col = run_colmap(sim, seed=seed, view_graph=view_graph)
+        out["tools"][tool] = _errors(col.K, K_true, col.delta1, col.ok, registered=col.num_registered,
                                      num_models=col.num_models, seconds=col.seconds, params=col.params)
     for model in ("SIMPLE_RADIAL", "PINHOLE"):
         try:
@@ -191,7 +194,7 @@ def plot(summary: dict, path: Path) -> None:
         a.set_ylabel(label)
         a.grid(True, axis="y", which="both", alpha=0.3)
     ax[0].legend(fontsize=7)
-    fig.suptitle("selfcal vs pycolmap.incremental_mapping (same databases)")
+    fig.suptitle("selfcal vs COLMAP's incremental and view-graph chains (same databases)")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

@@ -378,7 +378,7 @@ def global_mapping_on_copy(database: Path, image_dir: Path, *, seed: int,
         options = pycolmap.GlobalPipelineOptions()
         options.random_seed = int(seed)
         t = time.perf_counter()
-        recs = pycolmap.global_mapping(tmp / "database.db", image_dir, tmp / "sparse", options)
+        recs = pycolmap.global_mapping(tmp / "database.db", image_dir or tmp, tmp / "sparse", options)
         seconds["global_mapping"] = time.perf_counter() - t
         return recs, seconds, info
 
@@ -393,8 +393,9 @@ def model_camera(rec) -> dict:
             "params": [float(p) for p in cam.params]}
 
 
-def run_colmap(sim_or_db: Simulated | Path, *, seed: int = 0) -> ColmapRun:
-    """``pycolmap.incremental_mapping`` with default options on a temporary copy of the database.
+def run_colmap(sim_or_db: Simulated | Path, *, seed: int = 0, view_graph: bool = False) -> ColmapRun:
+    """``pycolmap.incremental_mapping`` with default options on a temporary copy of the database, or with
+    ``view_graph`` ``pycolmap.calibrate_view_graph`` + ``global_mapping`` (:func:`global_mapping_on_copy`).
 
     The database camera is COLMAP's (the simulator writes its default guess
     f = 1.2 max(w, h) without a prior, or the camera a case asks for). Only
@@ -403,7 +404,11 @@ def run_colmap(sim_or_db: Simulated | Path, *, seed: int = 0) -> ColmapRun:
     """
     sim = sim_or_db if isinstance(sim_or_db, Simulated) else None
     database = sim.database if sim else Path(sim_or_db)
-    recs, seconds = incremental_mapping_on_copy(database, None, seed=seed)
+    if view_graph:
+        recs, stage_seconds, _ = global_mapping_on_copy(database, None, seed=seed)
+        seconds = float(sum(stage_seconds.values()))
+    else:
+        recs, seconds = incremental_mapping_on_copy(database, None, seed=seed)
     if not recs:
         return ColmapRun(False, None, "", [], 0, 0, 0, None, None, seconds)
     rec = largest_model(recs)
