@@ -19,9 +19,10 @@ the one that explains more of them after a projective refinement wins:
   ``calibrated_max_trials``: near K₀ the inlier ratio is the DLT's and the
   stopping rule ends it within a few hundred trials; far from it (the
   focal search's K₀ is degenerate when the principal axes meet, as on the
-  temple's ring: f 346 px for 1520) the ratio falls and pycolmap's default
-  of 10 000 trials spent 0.86 s on the temple's 45 views for candidates
-  the DLT beat (0.36 s at 1000, 1 % fewer inliers found).
+  temple's ring: f 346 px for 1520) the ratio falls, and in one run
+  pycolmap's default of 10 000 trials spent 0.86 s on the temple's 45
+  views for candidates the DLT beat (0.36 s at 1000, 1 % fewer inliers
+  found; a run with other draws never reached 1000).
 
 Both are refined by LM on the reprojection error over the 11-dimensional
 tangent space of the unit-norm camera (robust Huber loss, then the
