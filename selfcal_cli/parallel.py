@@ -11,6 +11,8 @@ random numbers of their own (their seeds are drawn by the caller first).
 :class:`Background` runs one task in a forked process while the caller goes on
 with other work (the scene-type decision beside the calibration it is
 about), or, where that cannot be, in the caller when its result is asked for.
+A task whose result turns out not to be needed (a fit started on the idle
+core in case a test asks for it) is stopped by :meth:`Background.cancel`.
 
 It runs serially when one worker is asked for, when there are fewer than two
 tasks, inside a daemonic process (a Dask worker, which may not fork
@@ -118,3 +120,21 @@ class Background:
         """Stop waiting for the task (a caller that failed first): the process is not left behind."""
         if self._pool is not None:
             self._pool.shutdown(wait=False, cancel_futures=True)
+
+    def cancel(self) -> None:
+        """The result is not needed: the worker is killed now, so that it gives its core back at once
+        (:meth:`close` would let a running task finish). In the caller's mode nothing ran, nothing runs."""
+        if self._pool is None:
+            return
+        if self._future is not None and self._future.done():
+            self.close()
+            return
+        # The executor offers no way to stop a running task before Python 3.14 (terminate_workers).
+        workers = list((getattr(self._pool, "_processes", None) or {}).values())
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        for process in workers:
+            if process.is_alive():
+                process.terminate()
+        for process in workers:
+            process.join(timeout=1.0)
+        self._pool = self._future = None

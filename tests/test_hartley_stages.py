@@ -163,6 +163,34 @@ class TestCheirality:
         with pytest.raises(EstimationError, match="even without the 5% of points"):
             run_cheiral_lp(Pp, Xp)
 
+    def test_region_samples_are_those_of_checking_every_row(self):
+        """A thin region: a diagonal slab 2 wide across the cube [-100, 100]³ (its bounding box), cut by
+        2000 halfspaces tangent to a ball of radius 150, so that 99 % of the draws fall outside. The rows
+        the sampler checks first must keep exactly the draws inside every inequality."""
+        from selfcal_cli.quasi_affine.cheiral import CheiralInequalities, sample_cheiral_region
+
+        rng = np.random.default_rng(5)
+        ball = rng.normal(size=(2000, 3))
+        ball /= np.linalg.norm(ball, axis=1, keepdims=True)
+        d = np.ones(3) / np.sqrt(3.0)
+        rows = np.vstack([ball, [d, -d], np.eye(3), -np.eye(3)])
+        g = -np.concatenate([np.full(2000, 150.0), [1.0, 1.0], np.full(6, 100.0)])  # rows · v >= g
+        ineq = CheiralInequalities(rows, g, num_points=len(rows))
+        samples = sample_cheiral_region(ineq, 200, rng=np.random.default_rng(9), max_rounds=30)
+
+        # The same draws in the same box, checked against every row: the same samples, in order.
+        draws = np.random.default_rng(9)
+        expected, inside = [], 0
+        for _ in range(30):
+            cand = -100.0 + 200.0 * draws.random((800, 3))
+            expected.append(cand[ineq.contains(cand)])
+            inside += len(expected[-1])
+            if inside >= 200:
+                break
+        assert 0.002 < inside / (800.0 * len(expected)) < 0.05  # a thin region, as meant
+        assert ineq.contains(samples).all()
+        np.testing.assert_allclose(samples, np.concatenate(expected)[:200], atol=1e-6)
+
     def test_quasi_affine_keeps_points_on_one_side(self, table2_scene):
         _, _, proj, qa, _ = _pipeline(table2_scene)
         Xq = qa.X_h @ qa.H.T

@@ -33,6 +33,30 @@ def _dies_in_a_worker(x: int) -> int:
     return -x
 
 
+def _busy_for(seconds: float) -> float:
+    import time
+
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        pass
+    return seconds
+
+
+def _child_pids() -> set[int]:
+    """The live child processes of this one (Linux /proc)."""
+    children = set()
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == os.getpid() and fields[0] != "Z":
+                children.add(int(entry))
+    return children
+
+
 def _workers_inside(queue) -> None:
     queue.put(resolve_workers(4, 10))
 
@@ -112,6 +136,21 @@ class TestBackground:
 
     def test_a_dead_worker_runs_the_task_in_the_caller(self):
         assert Background(_dies_in_a_worker, 4, workers=2).result() == -4
+
+    def test_cancel_stops_a_running_task_at_once(self):
+        import time
+
+        job = Background(_busy_for, 30.0, workers=2)
+        worker = _child_pids()
+        time.sleep(0.2)  # the task is running
+        t0 = time.perf_counter()
+        job.cancel()
+        assert time.perf_counter() - t0 < 2.0
+        assert worker and not (_child_pids() & worker)  # the worker is gone, not left to finish its 30 s
+
+    def test_cancel_in_the_caller_runs_nothing(self):
+        job = Background(_fails_on_three, 3, workers=1)
+        job.cancel()  # the task would raise if it ran
 
 
 def test_same_seed_same_calibration_in_one_process():

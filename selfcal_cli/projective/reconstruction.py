@@ -93,9 +93,14 @@ class ProjectiveOptions:
     # The final BAs stop at Ceres' default tolerance too: the projective frame only
     # starts the upgrade, and the metric BAs adjust every camera and point again
     # (K as with 1e-10 to 1e-11 on temple 47 and entry-P10, at a third of the final
-    # iterations). Every BA here starts near a minimum (the last BA's, one new
+    # iterations). They also stop at a step worth less than one noise variance, as
+    # the growth BAs do: on temple 47 the first final BA crept 17 iterations (1.2 s)
+    # by 0.2-0.5 σ² a step after its first three; K over seeds 0-4 on the seven real
+    # sets of docs/real.md was the same (one temple seed closer to the truth).
+    # Every BA here starts near a minimum (the last BA's, one new
     # view): λ starts at Gauss–Newton and the gain ratio raises it when a step fails.
     ba: ProjectiveBAOptions = field(default_factory=lambda: ProjectiveBAOptions(function_tolerance=1e-6,
+                                                                                noise_tolerance=1.0,
                                                                                 initial_lambda=1e-8))
 
 

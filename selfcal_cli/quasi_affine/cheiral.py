@@ -243,16 +243,17 @@ def sample_cheiral_region(
                 return np.zeros((0, 3))
             store[k] = res.x[k]
     samples, count = [], 0
-    tight = None  # the rows that rejected most of the first round, checked first after it
+    # The rows that rejected most draws so far are checked first, the others only on the draws those pass;
+    # the rows that then still reject join them. A thin region (entry-P10: 3 of 80 000 draws inside) is
+    # bounded by a few dozen of its thousands of rows. The samples are those of checking every row.
+    tight = np.zeros(0, dtype=np.int64)
     for _ in range(max_rounds):
         cand = lo + (hi - lo) * rng.random((max(4 * num_samples, 256), 3))
-        if tight is None:
-            violated = cand @ ineq.F.T - ineq.g <= 0
-            tight = np.argsort(-violated.sum(axis=0))[:64]
-            cand = cand[~violated.any(axis=1)]
-        else:
-            cand = cand[np.all(cand @ ineq.F[tight].T - ineq.g[tight] > 0, axis=1)]
-            cand = cand[ineq.contains(cand)]
+        cand = cand[np.all(cand @ ineq.F[tight].T - ineq.g[tight] > 0, axis=1)]
+        violated = cand @ ineq.F.T - ineq.g <= 0
+        hits = violated.sum(axis=0)
+        tight = np.union1d(tight, np.argsort(-hits)[: min(64, int(np.count_nonzero(hits)))])
+        cand = cand[~violated.any(axis=1)]
         samples.append(cand)
         count += len(cand)
         if count >= num_samples:

@@ -15,6 +15,7 @@ import numpy as np
 from ...geometry.camera_models import intrinsics_from_K
 from ...metric.bundle import MetricBAOptions, MetricBAResult, linearized_refinement, run_metric_bundle_adjustment
 from ...metric.densify import triangulate_calibrated
+from ...parallel import Background
 from ...scene import Intrinsics, MetricScene
 from ..stages import stage_figures
 from .options import EuclideanOptions
@@ -71,10 +72,26 @@ def fit_pixel_model(scene: MetricScene, ba_options: MetricBAOptions, options: Eu
     The test is Rao's score test at the square-pixel optimum (one undamped
     Gauss–Newton solve of the 5-parameter BA; its predicted decrease in units
     of the noise variance is chi-square with 2 dof under square pixels). When
-    it rejects, the full K is fitted from the square-pixel optimum and the
-    likelihood ratio of the two fits decides. Adds the BAs' figures to
-    ``stages``; returns the chosen BA result and the :class:`PixelModel`.
+    it rejects, the full K is fitted (from the upgrade, and again from the
+    square-pixel optimum when that one fits better) and the likelihood ratio
+    of the two fits decides. Adds the BAs' figures to ``stages``; returns the
+    chosen BA result and the :class:`PixelModel`.
+
+    The full K's fit from the upgrade does not depend on the square-pixel
+    one, so it starts on the other core at once and is stopped when the test
+    accepts square pixels. Entry-P10 and the cropped temple reject them, and
+    their full fit is then ready about when the square one is. Its result is
+    the same as in this process.
     """
+    full_fit = Background(run_metric_bundle_adjustment, scene, ba_options, workers=options.workers)
+    try:
+        return _fit_pixel_model(scene, full_fit, ba_options, options, stages)
+    finally:
+        full_fit.cancel()  # the test accepted square pixels, or something failed (nothing to stop once it returned)
+
+
+def _fit_pixel_model(scene: MetricScene, full_fit: Background, ba_options: MetricBAOptions, options: EuclideanOptions,
+                     stages: dict) -> tuple[MetricBAResult, PixelModel]:
     intr = scene.intrinsics
     w, h = intr.width, intr.height
     sq = run_metric_bundle_adjustment(replace(scene, intrinsics=intrinsics_from_K(intr.K, "SIMPLE_PINHOLE", w, h)),
@@ -104,7 +121,7 @@ def fit_pixel_model(scene: MetricScene, ba_options: MetricBAOptions, options: Eu
     # The data ask for aspect or skew, so the square-pixel fit distorted the
     # structure: start the full K from the upgrade, and from the square-pixel
     # optimum only if that one still fits better (a local minimum in a valley).
-    full = run_metric_bundle_adjustment(scene, ba_options)
+    full = full_fit.result()
     stages["square_pixel_ba"] = metric_ba_figures(sq)
     if sq.rms_reprojection_error_px < full.rms_reprojection_error_px:
         restart = run_metric_bundle_adjustment(as_full_k, ba_options)
