@@ -60,6 +60,9 @@ class MetricBAOptions:
     loss_scale_px: float = 2.0
     compute_covariance: bool = True
     priors: CalibrationPriors | None = None  # MAP priors on the calibration (metric/priors.py); None: ML
+    # The observations' noise σ (px per coordinate) that weighs the priors; None: the start's residuals' robust σ.
+    # Either way the solution's σ̂ decides: more than 20 % from it and the BA runs again with it.
+    noise_px: float | None = None
 
 
 @dataclass(frozen=True)
@@ -213,7 +216,7 @@ def run_metric_bundle_adjustment(
     )
     state0 = (np.asarray(scene.intrinsics.params, float).copy(), R, t, X)
     r0 = metric_residuals(scene.intrinsics, R, t, X, obs)
-    noise = robust_noise_px(r0)
+    noise = options.noise_px if options.noise_px else robust_noise_px(r0)
     prior = _shared_prior(scene, options.priors, noise)
     gauge = _gauge_mask(scene, options)
     # Observations by view: the engine's per-view sums are then slices, not gathers (the residuals

@@ -124,6 +124,7 @@ class ProjectiveResult:
     num_tracks_selected: int
     registration_methods: dict[str, int]
     distortion: DistortionEstimate  # the division model the observations were undistorted with
+    noise_px: float = float("nan")  # robust σ per coordinate of the last global BA's residuals (median-based)
 
 
 class _State:
@@ -241,6 +242,7 @@ class _Counters:
     rejected: int = 0
     iterations: int = 0
     rms: float = float("nan")
+    sigma: float = float("nan")
     methods: dict = field(default_factory=dict)
 
 
@@ -298,6 +300,7 @@ def _bundle(state: _State, options: ProjectiveOptions, scale: float, counters: _
     if local_views is None:
         sigma = float(np.median(np.linalg.norm(result.residuals_px, axis=1))) / np.sqrt(2.0 * np.log(2.0))
         state.threshold_n = max(options.outlier_sigma_factor * sigma, options.min_outlier_threshold_px) * scale
+        counters.sigma = sigma
     counts = np.bincount(obs.point[state.usable()], minlength=len(state.X_h))
     state.triangulated &= counts >= 2  # tracks left with fewer than two observations are no longer points
     counters.rejected += int(bad.sum())
@@ -452,5 +455,5 @@ def run_projective_reconstruction(
         num_local_ba_runs=counters.local_runs, num_rejected_observations=counters.rejected,
         ba_iterations=counters.iterations, seconds=time.perf_counter() - start, unregistered_reasons=reasons,
         focal_search=focal, num_tracks_selected=int(used.sum()), registration_methods=dict(counters.methods),
-        distortion=distortion,
+        distortion=distortion, noise_px=counters.sigma,
     )

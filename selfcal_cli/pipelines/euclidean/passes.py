@@ -128,13 +128,13 @@ def _principal_point(K: np.ndarray, std: dict, constraints: Constraints, scene: 
 
 
 def _pixel_model(scene: MetricScene, constraints: Constraints, options: EuclideanOptions, stages: dict,
-                 warm: MetricScene | None = None):
+                 warm: MetricScene | None = None, *, noise_px: float | None = None):
     """The metric BA (§5) of the pass: (result, pixel model or None, None), or (None, None, Escalation).
 
     ``warm``: the scene of the pass that found the principal point free, a
     second start for the BA with it fixed at the centre.
     """
-    ba_options = constraints.metric_ba(options)
+    ba_options = replace(constraints.metric_ba(options), noise_px=noise_px)
     if not constraints.square_pixels:
         # Square pixels first: that BA converges in a few tens of steps, while
         # the 5-parameter one crawls along flat valleys of fx or skew when the
@@ -404,10 +404,13 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
     scene = initial_scene(up, K_upgrade, main, prep.others, names, prep.tracks.image_ids, width, height, constraints,
                           options, candidates, stages, warnings, rng=rng)
 
-    full, model, escalation = _pixel_model(scene, constraints, options, stages, warm)
+    # The projective fit's σ̂ weighs the priors from the start: the upgrade's residuals are pixels, so their σ̂
+    # weighed them up to 20 times too much until a second BA with the solution's σ̂ (entry-P10: 9 more iterations).
+    noise = prep.main.proj.noise_px if np.isfinite(prep.main.proj.noise_px) else None
+    full, model, escalation = _pixel_model(scene, constraints, options, stages, warm, noise_px=noise)
     repaired = _repaired_views(full, prep, constraints, options, stages, warnings)
     if repaired is not None:  # the pixel-model choice again, on views one K explains
-        full, model, escalation = _pixel_model(repaired, constraints, options, stages, warm)
+        full, model, escalation = _pixel_model(repaired, constraints, options, stages, warm, noise_px=noise)
     if escalation is not None:
         return escalate(escalation)
     K_full = model.K_full if model else full.scene.intrinsics.K
