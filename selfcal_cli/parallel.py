@@ -26,6 +26,7 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
+import signal
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -60,7 +61,10 @@ def resolve_workers(workers: int, num_tasks: int) -> int:
     return n
 
 
-def _one_blas_thread() -> None:
+def _worker_init() -> None:
+    """A forked worker: BLAS on one thread, and SIGTERM's default action. pycolmap's glog installs a failure
+    handler in the parent that would print a stack trace when :meth:`Background.cancel` stops the worker."""
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     try:
         from threadpoolctl import threadpool_limits
     except ImportError:  # pragma: no cover - a dependency
@@ -79,7 +83,7 @@ def parallel_map(fn: Callable[[T], R], tasks: Sequence[T], *, workers: int = 1) 
         return [fn(t) for t in tasks]
     try:
         with ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("fork"),
-                                 initializer=_one_blas_thread) as pool:
+                                 initializer=_worker_init) as pool:
             # One chunk per worker and round: the tasks here take tens of milliseconds to seconds.
             return list(pool.map(fn, tasks, chunksize=max(1, len(tasks) // (4 * n))))
     except BrokenProcessPool as exc:
@@ -98,7 +102,7 @@ class Background:
         self._fn, self._args, self._pool, self._future = fn, args, None, None
         if resolve_workers(workers, 2) > 1:
             self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork"),
-                                             initializer=_one_blas_thread)
+                                             initializer=_worker_init)
             self._future = self._pool.submit(fn, *args)
 
     @property

@@ -137,8 +137,10 @@ class TestBackground:
     def test_a_dead_worker_runs_the_task_in_the_caller(self):
         assert Background(_dies_in_a_worker, 4, workers=2).result() == -4
 
-    def test_cancel_stops_a_running_task_at_once(self):
+    def test_cancel_stops_a_running_task_at_once(self, capfd):
         import time
+
+        import pycolmap  # noqa: F401 - its glog failure handler, inherited by the worker, must stay silent
 
         job = Background(_busy_for, 30.0, workers=2)
         worker = _child_pids()
@@ -147,6 +149,7 @@ class TestBackground:
         job.cancel()
         assert time.perf_counter() - t0 < 2.0
         assert worker and not (_child_pids() & worker)  # the worker is gone, not left to finish its 30 s
+        assert "SIGTERM" not in capfd.readouterr().err  # no stack trace of the killed worker
 
     def test_cancel_in_the_caller_runs_nothing(self):
         job = Background(_fails_on_three, 3, workers=1)

@@ -19,6 +19,7 @@ only read.
 from __future__ import annotations
 
 import logging
+import os
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -193,6 +194,16 @@ def _scene_type_task(contents: DatabaseContents, options: SceneTypeOptions, seed
     return run_scene_type(contents, options, rng=np.random.default_rng(seed), image_ids=image_ids, workers=workers)
 
 
+def _scene_type_beside(*args) -> SceneTypeDecision:
+    """:func:`_scene_type_task` in its forked process, at a lower priority than the calibration beside it.
+
+    Its result is asked for once Hartley's pipeline is done (or stops at its planar test), so it is not on the
+    critical path; at the same priority it took half a core from the tested pairs' two workers (COLMAP's mapper
+    does not pay for the decision at all)."""
+    os.nice(10)
+    return _scene_type_task(*args)
+
+
 def _decided(job: Background) -> SceneTypeDecision:
     decision = job.result()
     logger.info("scene type: %s (%s)", decision.scene, decision.reason)
@@ -215,8 +226,8 @@ def _calibrate_views(plan: ScalePlan, selection: ViewSelection, database_path: P
     ids, workers = list(selection.image_ids), options.features.num_threads
     beside = resolve_workers(workers, 2) > 1 and options.scene.override != "planar"
     # Beside Hartley's pipeline the decision fits its pairs in its one process; alone, on every core (at result()).
-    job = Background(_scene_type_task, contents, options.scene, seed, ids, 1 if beside else workers,
-                     workers=workers if beside else 1)
+    job = Background(_scene_type_beside if beside else _scene_type_task, contents, options.scene, seed, ids,
+                     1 if beside else workers, workers=workers if beside else 1)
     t0 = time.perf_counter()
     with calibration_database(database_path, contents, selection) as (path, subset):
         try:
