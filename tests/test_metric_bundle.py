@@ -154,8 +154,9 @@ class TestMetricBA:
         rng = np.random.default_rng(13)
         truth = make_scene(rng, 10, 200, 1.0)
         start = perturb(rng, truth)
-        fixed = run_metric_bundle_adjustment(start)
-        damped = run_metric_bundle_adjustment(start, MetricBAOptions(gauge="damping"))
+        # Both to the end (no early stop): the optima, not two points within 0.1 std of them, are compared.
+        fixed = run_metric_bundle_adjustment(start, MetricBAOptions(newton_decrement_tolerance=0.0))
+        damped = run_metric_bundle_adjustment(start, MetricBAOptions(gauge="damping", newton_decrement_tolerance=0.0))
         names = params_names("FULL_K")
         err = fixed.scene.intrinsics.params - truth.intrinsics.params
         std = np.array([fixed.intrinsics_std[n] for n in names])
@@ -165,6 +166,21 @@ class TestMetricBA:
         np.testing.assert_allclose(damped.scene.intrinsics.params, fixed.scene.intrinsics.params, rtol=1e-7)
         np.testing.assert_allclose([damped.intrinsics_std[n] for n in names], std, rtol=1e-4)
         assert damped.rms_reprojection_error_px == pytest.approx(fixed.rms_reprojection_error_px, rel=1e-9)
+
+    def test_newton_decrement_stops_within_a_tenth_of_the_std(self):
+        """The early stop (the Gauss–Newton decrease below 0.01 σ̂²) ends within 0.1 std of the tight solve's
+        K, in fewer iterations; a check that never passes leaves the solve as it was, bit for bit."""
+        rng = np.random.default_rng(15)
+        start = perturb(rng, make_scene(rng, 10, 200, 1.0))
+        tight = run_metric_bundle_adjustment(start, MetricBAOptions(newton_decrement_tolerance=0.0))
+        early = run_metric_bundle_adjustment(start)
+        assert early.termination == "newton_decrement" and early.iterations < tight.iterations
+        std = np.array([tight.intrinsics_std[n] for n in params_names("FULL_K")])
+        assert np.all(np.abs(early.scene.intrinsics.params - tight.scene.intrinsics.params) < 0.1 * std)
+        never = run_metric_bundle_adjustment(start, MetricBAOptions(newton_decrement_tolerance=1e-30))
+        assert never.iterations == tight.iterations and never.termination == tight.termination
+        np.testing.assert_array_equal(never.scene.intrinsics.params, tight.scene.intrinsics.params)
+        np.testing.assert_array_equal(never.scene.X, tight.scene.X)
 
     def test_std_matches_spread_over_trials(self):
         """z = (K − K_true)/std over independent noise draws has mean square ≈ 1."""

@@ -51,6 +51,9 @@ class MetricBAOptions:
 
     max_iterations: int = 100
     function_tolerance: float = 1e-12
+    # Stop once the Gauss–Newton model puts the minimum within 0.1 std of every parameter together
+    # (optim.problem.SchurOptions.newton_decrement_tolerance); where it does not, run to function_tolerance.
+    newton_decrement_tolerance: float = 0.01
     min_increment: float = 1e-12
     initial_lambda: float = 1e-3
     fixed_intrinsics: tuple[str, ...] = ()
@@ -208,6 +211,7 @@ def run_metric_bundle_adjustment(
     sopt = SchurOptions(
         max_iterations=options.max_iterations,
         function_tolerance=options.function_tolerance,
+        newton_decrement_tolerance=options.newton_decrement_tolerance,
         min_increment=options.min_increment,
         initial_lambda=options.initial_lambda,
         loss=options.loss,

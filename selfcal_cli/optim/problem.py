@@ -70,6 +70,15 @@ class SchurOptions:
     per step: where LM crawls along a valley it leaves the distance to the
     minimum unbounded, so the BAs that decide K do not use it;
     ``min_increment`` stops when the full increment norm falls below it.
+    ``newton_decrement_tolerance`` (0: off) stops earlier where that is safe:
+    once a step lowers the cost by less than ``decrement_check_tolerance`` of
+    it, the Gauss–Newton decrease gᵀN⁻¹g at the new state (the Newton
+    decrement, Boyd & Vandenberghe §9.5.1: what is left to gain, the squared
+    Mahalanobis distance to the model's minimum times σ̂²) is computed once;
+    below τ σ̂² the minimum is within √τ standard deviations of all
+    parameters together and the solve stops. Above it the solve is in a
+    valley that LM's damped steps crawl along, and it runs on to
+    ``function_tolerance`` as without the rule.
     ``min_diagonal`` floors N_ii in the damping term (see ``optim.lm``).
     ``damping`` is "gain_ratio" (Nielsen's λ update from the ratio of the
     actual to the predicted decrease, :func:`optim.lm.gain_ratio_iteration`)
@@ -97,6 +106,8 @@ class SchurOptions:
     damping: str = "gain_ratio"
     function_tolerance: float = 1e-12
     noise_tolerance: float = 0.0
+    newton_decrement_tolerance: float = 0.0
+    decrement_check_tolerance: float = 1e-6
     min_increment: float = 1e-12
     min_diagonal: float = 1e-12
     loss: str = "squared"

@@ -284,6 +284,17 @@ def _gauss_newton_step(problem: BundleProblem, state, options: SchurOptions) -> 
     )
 
 
+def _newton_decrement(eng: _Engine, blk: dict) -> float:
+    """gᵀN⁻¹g at the state of ``blk`` (the Gauss–Newton model's decrease; inf where N is singular)."""
+    try:
+        S, b, Vinv = eng.reduced_system(blk, 0.0)
+        dc = eng._solve_frames(S, b)
+    except (np.linalg.LinAlgError, RuntimeError):  # RuntimeError: SuperLU's singular factor
+        return float("inf")
+    decrease = float(b @ dc + np.einsum("ni,nij,nj->", blk["gp"], Vinv, blk["gp"]))
+    return decrease if np.isfinite(decrease) else float("inf")
+
+
 def _blas_threads(options: SchurOptions):
     """Context limiting BLAS threads to ``options.blas_threads`` (a no-op without threadpoolctl or a limit)."""
     if threadpool_limits is None or options.blas_threads is None:
@@ -324,11 +335,13 @@ def _solve_bundle(problem: BundleProblem, state0, options: SchurOptions, callbac
     lam, nu, termination, it = options.initial_lambda, 2.0, "max_iterations", 0
     if options.damping not in ("gain_ratio", "hartley"):
         raise ValueError(f"{options.damping=} but expected 'gain_ratio' or 'hartley'.")
+    check_decrement, blk_at_state = options.newton_decrement_tolerance > 0, None
     while it < options.max_iterations:
         if cost == 0.0:
             termination = "zero_cost"
             break
-        blk = eng.normal_blocks(problem.linearize(state), state)
+        blk = blk_at_state if blk_at_state is not None else eng.normal_blocks(problem.linearize(state), state)
+        blk_at_state = None
         it += 1
 
         def try_step(lam, blk=blk, state=state):
@@ -362,11 +375,17 @@ def _solve_bundle(problem: BundleProblem, state0, options: SchurOptions, callbac
         if small or decrease <= options.noise_tolerance * cost / redundancy:
             termination = "small_cost_decrease"
             break
+        if check_decrement and decrease <= options.decrement_check_tolerance * (cost + decrease):
+            check_decrement = False  # once: in a valley the solve runs on as without the rule
+            blk_at_state = eng.normal_blocks(problem.linearize(state), state)
+            if _newton_decrement(eng, blk_at_state) <= options.newton_decrement_tolerance * cost / redundancy:
+                termination = "newton_decrement"
+                break
     cov = cov_shared = sigma2 = dof = deficiency = None
     if options.compute_covariance:
         data_cost = eng.cost(eng.residuals(state))  # σ² from the observations; the prior enters N only
-        cov, cov_shared, sigma2, dof, deficiency = eng.covariance(eng.normal_blocks(problem.linearize(state), state),
-                                                                  data_cost, M)
+        blk = blk_at_state if blk_at_state is not None else eng.normal_blocks(problem.linearize(state), state)
+        cov, cov_shared, sigma2, dof, deficiency = eng.covariance(blk, data_cost, M)
     return SchurResult(
         state=state,
         cost=cost,
