@@ -462,6 +462,7 @@ def main() -> None:
         methods = [m for m in METHODS if m in args.methods or (m in ("incremental", "view_graph") and "colmap" in args.methods)]
         logging.getLogger("selfcal").setLevel(logging.ERROR)
         silence_colmap()
+        conditions = run_conditions(args, methods)  # at the start: edits made while it runs are not its code
         results = []
         with tempfile.TemporaryDirectory(prefix="bench_real_") as tmp:
             for name in args.sets:
@@ -469,7 +470,6 @@ def main() -> None:
                     results.append(bench_set(SETS[name], methods, args.seed, Path(tmp) / f"{name}_{k}",
                                              colmap_first=k % 2 == 1))
                     print(result_rows_summary(results[-1]), flush=True)
-        conditions = run_conditions(args, methods)
         print(f"raw figures: {save_results('real', {'conditions': conditions, 'sets': results})}")
     text = f"{conditions}\n\n{tables(results)}"
     print(f"\n{text}")
