@@ -184,6 +184,15 @@ def _fixed_intrinsics(scene: MetricScene, options: MetricBAOptions) -> tuple[tup
     return names, np.array([n in options.fixed_intrinsics for n in names])
 
 
+def _schur_options(options: MetricBAOptions) -> SchurOptions:
+    return SchurOptions(
+        max_iterations=options.max_iterations, function_tolerance=options.function_tolerance,
+        newton_decrement_tolerance=options.newton_decrement_tolerance, min_increment=options.min_increment,
+        initial_lambda=options.initial_lambda, loss=options.loss, loss_scale=options.loss_scale_px,
+        compute_covariance=options.compute_covariance,
+    )
+
+
 def run_metric_bundle_adjustment(
     scene: MetricScene, options: MetricBAOptions = MetricBAOptions(), *, callback=None
 ) -> MetricBAResult:
@@ -208,16 +217,7 @@ def run_metric_bundle_adjustment(
         raise ValueError(f"observations index views < {obs.view.max() + 1} and points < {obs.point.max() + 1}, "
                          f"but {V=} and {N=}.")
     names, fixed_shared = _fixed_intrinsics(scene, options)
-    sopt = SchurOptions(
-        max_iterations=options.max_iterations,
-        function_tolerance=options.function_tolerance,
-        newton_decrement_tolerance=options.newton_decrement_tolerance,
-        min_increment=options.min_increment,
-        initial_lambda=options.initial_lambda,
-        loss=options.loss,
-        loss_scale=options.loss_scale_px,
-        compute_covariance=options.compute_covariance,
-    )
+    sopt = _schur_options(options)
     state0 = (np.asarray(scene.intrinsics.params, float).copy(), R, t, X)
     r0 = metric_residuals(scene.intrinsics, R, t, X, obs)
     noise = options.noise_px if options.noise_px else robust_noise_px(r0)
