@@ -276,12 +276,15 @@ def _gauss_newton_step(problem: BundleProblem, state, options: SchurOptions) -> 
     else:
         dc = eng._solve_frames(S, b)
         shared = eng.inverse(S)[1]
-    # gᵀ N⁻¹ g after eliminating the points: the reduced part plus gpᵀ V⁻¹ gp
-    decrease = float(b @ dc + np.einsum("ni,nij,nj->", blk["gp"], Vinv, blk["gp"]))
     return GaussNewtonStep(
-        cost=eng.cost(np.asarray(lin.residuals, float), state), decrease=decrease,
+        cost=eng.cost(np.asarray(lin.residuals, float), state), decrease=_model_decrease(b, dc, blk["gp"], Vinv),
         d_shared=dc[s0:], covariance_shared=shared,
     )
+
+
+def _model_decrease(b: np.ndarray, dc: np.ndarray, gp: np.ndarray, Vinv: np.ndarray) -> float:
+    """gᵀ N⁻¹ g after eliminating the points: the reduced part bᵀ dc plus gpᵀ V⁻¹ gp."""
+    return float(b @ dc + np.einsum("ni,nij,nj->", gp, Vinv, gp))
 
 
 def _newton_decrement(eng: _Engine, blk: dict) -> float:
@@ -291,7 +294,7 @@ def _newton_decrement(eng: _Engine, blk: dict) -> float:
         dc = eng._solve_frames(S, b)
     except (np.linalg.LinAlgError, RuntimeError):  # RuntimeError: SuperLU's singular factor
         return float("inf")
-    decrease = float(b @ dc + np.einsum("ni,nij,nj->", blk["gp"], Vinv, blk["gp"]))
+    decrease = _model_decrease(b, dc, blk["gp"], Vinv)
     return decrease if np.isfinite(decrease) else float("inf")
 
 
