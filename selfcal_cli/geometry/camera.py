@@ -139,6 +139,17 @@ def max_triangulation_angle_deg(R: np.ndarray, t: np.ndarray, X: np.ndarray, vie
     return np.degrees(np.minimum(2.0 * largest, np.pi))
 
 
+def robust_noise_px(residuals_px: np.ndarray) -> float:
+    """Per-coordinate noise σ from residuals (M,2), robustly: median error norm / √(2 ln 2), the median of
+    a Rayleigh variable (1.0 when M = 0). The projective and the metric stages' one noise estimate.
+
+    >>> round(robust_noise_px(np.array([[3.0, 4.0], [0.0, 1.0], [6.0, 8.0]])), 6)
+    4.246609
+    """
+    err = np.linalg.norm(residuals_px, axis=1)
+    return float(np.median(err) / np.sqrt(2.0 * np.log(2.0))) if len(err) else 1.0
+
+
 def rms_reprojection_error_px(residuals: np.ndarray) -> float:
     """selfcal's one RMS reprojection error: sqrt of the mean over observations of the squared 2-D error norm.
 

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import InputError
-from ..geometry.camera import rms_reprojection_error_px
+from ..geometry.camera import rms_reprojection_error_px, robust_noise_px
 from ..geometry.camera_models import params_names, project_normalized_jacobians
 from ..geometry.rotation import rotation_from_axis_angle
 from ..optim.schur import BundleProblem, Linearization, SchurOptions, gauss_newton_step, solve_bundle
@@ -100,12 +100,6 @@ def metric_residuals(intr: Intrinsics, R: np.ndarray, t: np.ndarray, X: np.ndarr
     Xc = np.einsum("mij,mj->mi", R[obs.view], X[obs.point]) + t[obs.view]
     x, _, _ = project_normalized_jacobians(intr.model, intr.params, Xc[:, :2] / Xc[:, 2:], jacobians=False)
     return x - obs.x
-
-
-def robust_noise_px(residuals_px: np.ndarray) -> float:
-    """Per-coordinate noise σ from residuals (M,2), robustly: median error norm / √(2 ln 2) (Rayleigh)."""
-    err = np.linalg.norm(residuals_px, axis=1)
-    return float(np.median(err) / np.sqrt(2.0 * np.log(2.0))) if len(err) else 1.0
 
 
 def _shared_prior(scene: MetricScene, priors: CalibrationPriors | None, noise_px: float):

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..geometry.camera import robust_noise_px
 from ..geometry.homogeneous import orthonormal_complement
 from ..optim.schur import BundleProblem, Linearization, SchurOptions, solve_bundle
 from ..scene import Observations
@@ -268,5 +269,5 @@ def reject_outliers(
         raise ValueError(f"{residuals_px.shape=} but expected (M,2).")
     err = np.linalg.norm(residuals_px, axis=1)
     if sigma_px is None:
-        sigma_px = float(np.median(err)) / np.sqrt(2.0 * np.log(2.0)) if err.size else 0.0
+        sigma_px = robust_noise_px(residuals_px) if err.size else 0.0
     return err > max(sigma_factor * sigma_px, min_threshold_px)

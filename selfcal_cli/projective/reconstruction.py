@@ -29,6 +29,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import DegenerateConfigurationError
+from ..geometry.camera import robust_noise_px
 from ..scene import Observations
 from .bundle import ProjectiveBAOptions, reject_outliers, run_projective_bundle_adjustment
 from .distortion import DistortionEstimate, DivisionModel, estimate_division_model
@@ -298,7 +299,7 @@ def _bundle(state: _State, options: ProjectiveOptions, scale: float, counters: _
     bad = outlier | violating
     state.rejected[idx[bad]] = True
     if local_views is None:
-        sigma = float(np.median(np.linalg.norm(result.residuals_px, axis=1))) / np.sqrt(2.0 * np.log(2.0))
+        sigma = robust_noise_px(result.residuals_px)
         state.threshold_n = max(options.outlier_sigma_factor * sigma, options.min_outlier_threshold_px) * scale
         counters.sigma = sigma
     counts = np.bincount(obs.point[state.usable()], minlength=len(state.X_h))
