@@ -116,28 +116,60 @@ def _shared_prior(scene: MetricScene, priors: CalibrationPriors | None, noise_px
     return prior
 
 
+def _rows_by_view(view: np.ndarray, V: int) -> list:
+    """Each view's rows of ``view`` (M,): slices when it is sorted, index arrays otherwise."""
+    if np.all(np.diff(view) >= 0):
+        bounds = np.searchsorted(view, np.arange(V + 1))
+        return [slice(bounds[v], bounds[v + 1]) for v in range(V)]
+    order = np.argsort(view, kind="stable")
+    bounds = np.searchsorted(view[order], np.arange(V + 1))
+    return [order[bounds[v]:bounds[v + 1]] for v in range(V)]
+
+
+def _cross_rows(X: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """``X_m × a`` (M,k,3) for the rows a of A (M,k,3) and X (M,3), written out (np.cross is 1.5x slower)."""
+    out = np.empty(A.shape)
+    out[:, :, 0] = X[:, None, 1] * A[:, :, 2] - X[:, None, 2] * A[:, :, 1]
+    out[:, :, 1] = X[:, None, 2] * A[:, :, 0] - X[:, None, 0] * A[:, :, 2]
+    out[:, :, 2] = X[:, None, 0] * A[:, :, 1] - X[:, None, 1] * A[:, :, 0]
+    return out
+
+
 def _problem(scene: MetricScene, fixed_frame, fixed_shared, prior=None) -> BundleProblem:
     obs, model = scene.observations, scene.intrinsics.model
     view, point = np.asarray(obs.view), np.asarray(obs.point)
 
+    # Each view's observations: a slice when they are sorted by view (the BA's), else their indices.
+    rows_of = _rows_by_view(view, len(scene.R))
+
+    def camera_points(R, t, Xp):
+        Xc = np.empty(Xp.shape)
+        for v, rows in enumerate(rows_of):  # one GEMM per view, not M gathered rotations
+            Xc[rows] = Xp[rows] @ R[v].T + t[v]
+        return Xc
+
     def residuals(state):
         params, R, t, X = state
-        return metric_residuals(Intrinsics(model, 0, 0, params), R, t, X, obs)
+        Xc = camera_points(R, t, X[point])
+        x, _, _ = project_normalized_jacobians(model, params, Xc[:, :2] / Xc[:, 2:], jacobians=False)
+        return x - obs.x
 
     def linearize(state):
         params, R, t, X = state
-        Rm, Xp = R[view], X[point]
-        Xc = np.einsum("mij,mj->mi", Rm, Xp) + t[view]
+        M, Xp = len(view), X[point]
+        Xc = camera_points(R, t, Xp)
         z = Xc[:, 2]
         x, Jp, Jx = project_normalized_jacobians(model, params, Xc[:, :2] / z[:, None])
-        dn = np.zeros((len(z), 2, 3))  # ∂(X/Z, Y/Z)/∂x_cam
-        dn[:, 0, 0] = dn[:, 1, 1] = 1.0 / z
-        dn[:, :, 2] = -Xc[:, :2] / z[:, None] ** 2
-        G = Jx @ dn  # (M,2,3) ∂pixel/∂x_cam
-        J_point = G @ Rm
+        # G = ∂pixel/∂x_cam = Jx ∂(X/Z, Y/Z)/∂x_cam, whose rows are (1/z, 0, −X/z²) and (0, 1/z, −Y/z²)
+        inv_z = (1.0 / z)[:, None]
+        G = np.empty((M, 2, 3))
+        G[:, :, 0], G[:, :, 1] = Jx[:, :, 0] * inv_z, Jx[:, :, 1] * inv_z
+        G[:, :, 2] = -(Jx[:, :, 0] * Xc[:, None, 0] + Jx[:, :, 1] * Xc[:, None, 1]) * inv_z**2
+        J_point = np.empty((M, 2, 3))
+        for v, rows in enumerate(rows_of):
+            J_point[rows] = (G[rows].reshape(-1, 3) @ R[v]).reshape(-1, 2, 3)
         # R Δ(ω) X ≈ R (X + ω × X): ∂/∂ω = −G R [X]ₓ, whose rows aᵀ[X]ₓ are (a × X)ᵀ for a the rows of G R
-        J_rot = -np.cross(J_point, Xp[:, None, :])
-        return Linearization(x - obs.x, np.concatenate([J_rot, G], axis=2), Jp, J_point)
+        return Linearization(x - obs.x, np.concatenate([_cross_rows(Xp, J_point), G], axis=2), Jp, J_point)
 
     def retract(state, d_frame, d_shared, d_point):
         params, R, t, X = state

@@ -93,6 +93,9 @@ class _Engine:
         kept = np.flatnonzero(self.moving[self.view])
         self.kept = None if len(kept) == M else kept
         self.kept_view, self.kept_point = self.view[kept], self.point[kept]
+        # Rows of views with some parameters fixed (a gauge view): only theirs need the mask of the free ones.
+        partial = np.flatnonzero(~self.free_frame[self.kept_view].all(axis=1))
+        self.partial_rows = partial if len(partial) else None
         Mk = len(kept)
         self.Pv = scipy.sparse.csr_matrix((np.ones(Mk), (self.kept_view, np.arange(Mk))), shape=(V, Mk))
         self.Pp_kept = self.Pp if self.kept is None else scipy.sparse.csr_matrix(
@@ -143,7 +146,10 @@ class _Engine:
     def normal_blocks(self, lin: Linearization, state=None) -> dict:
         """Undamped blocks of N = Jᵀ Ω J and g = Jᵀ Ω r, with the prior's at ``state``."""
         r, B = np.asarray(lin.residuals, float), lin.J_point
-        A = self._kept(lin.J_frame) * self.free_frame[self.kept_view][:, None, :]
+        A = self._kept(np.asarray(lin.J_frame, float))
+        if self.partial_rows is not None:
+            A = A.copy() if A is lin.J_frame else A
+            A[self.partial_rows] *= self.free_frame[self.kept_view[self.partial_rows]][:, None, :]
         _, drho = _loss(self.w * np.einsum("mk,mk->m", r, r), self.opt.loss, self.opt.loss_scale)
         om = (self.w * drho)[:, None, None]
         Aw, Bw = self._kept(om) * A, om * B
@@ -154,7 +160,7 @@ class _Engine:
             "Vb": (self.Pp @ (BwT @ B).reshape(M, p * p)).reshape(-1, p, p),
             "W": np.swapaxes(Aw, 1, 2) @ self._kept(B),  # (Mk,c,p), the kept observations'
             "gc": self._per_view(Aw, self._kept(r)[:, :, None])[:, :, 0],
-            "gp": self.Pp @ (BwT @ r[:, :, None])[:, :, 0],
+            "gp": self.Pp @ np.einsum("mki,mk->mi", Bw, r),
         }
         if s:
             C = lin.J_shared * self.free_shared[None, None, :]

@@ -75,19 +75,39 @@ class ProjectiveBAResult:
     num_observations: int
 
 
+def householder_vectors(v: np.ndarray) -> np.ndarray:
+    """Unit vectors u (N,n) whose reflections ``Q = I − 2 u uᵀ`` map e₀ to ±v̂ for the rows of v (N,n):
+    the last n−1 columns of Q span the tangent space of the unit sphere at v̂."""
+    v = np.asarray(v, dtype=float)
+    v = v / np.linalg.norm(v, axis=1, keepdims=True)
+    u = v.copy()
+    u[:, 0] -= np.where(v[:, 0] < 0, 1.0, -1.0)
+    return u / np.linalg.norm(u, axis=1, keepdims=True)
+
+
 def sphere_tangent_bases(v: np.ndarray) -> np.ndarray:
     """Householder bases (N, n, n-1) of the tangent spaces of the unit sphere at rows of v (N,n).
 
     The vectorised form of :func:`geometry.homogeneous.orthonormal_complement`
     (identical columns).
     """
-    v = np.asarray(v, dtype=float)
-    v = v / np.linalg.norm(v, axis=1, keepdims=True)
-    u = v.copy()
-    u[:, 0] -= np.where(v[:, 0] < 0, 1.0, -1.0)
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    Q = np.eye(v.shape[1]) - 2.0 * u[:, :, None] * u[:, None, :]
+    u = householder_vectors(v)
+    Q = np.eye(u.shape[1]) - 2.0 * u[:, :, None] * u[:, None, :]
     return Q[:, :, 1:]
+
+
+def times_tangent_bases(A: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """``A_m Q_m[:, 1:]`` for A (M,k,n) and the Householder vectors u (M,n) of :func:`householder_vectors`,
+    without forming the bases: ``A Q = A − 2 (A u) uᵀ`` (a third of the batched products' time)."""
+    Au = np.einsum("mkn,mn->mk", A, u)
+    return A[:, :, 1:] - 2.0 * Au[:, :, None] * u[:, None, 1:]
+
+
+def tangent_steps(u: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """``Q_m[:, 1:] d_m`` (M,n) for the Householder vectors u (M,n) and tangent steps d (M,n-1)."""
+    step = np.zeros(u.shape)
+    step[:, 1:] = d
+    return step - 2.0 * np.einsum("mn,mn->m", u[:, 1:], d)[:, None] * u
 
 
 def reprojection_residuals(P: np.ndarray, X_h: np.ndarray, obs: Observations) -> np.ndarray:
@@ -152,18 +172,18 @@ def _problem(obs: Observations, V: int, N: int, fixed_views, gauge_view: int | N
         J_frame = np.zeros((M, 2, 11))
         bases = camera_bases(P)
         for v, rows in enumerate(by_view):
-            DP[rows] = D[rows] @ Pm[v]
+            DP[rows] = (D[rows].reshape(-1, 3) @ Pm[v]).reshape(-1, 2, 4)  # one GEMM, not a batch of (2,3)(3,4)
             if v in moving_set:  # ∂/∂vec(P) (row-major) times the view's basis (12,11); fixed views stay zero
                 J_P = (D[rows, :, :, None] * Xp[rows, None, None, :]).reshape(-1, 12)
                 J_frame[rows] = (J_P @ bases[v]).reshape(-1, 2, 11)
-        J_point = DP @ sphere_tangent_bases(X)[point]
+        J_point = times_tangent_bases(DP, householder_vectors(X)[point])
         return Linearization(x_h[:, :2] / w[:, None] - obs.x, J_frame, None, J_point)
 
     def retract(state, d_frame, d_shared, d_point):
         P, X = state
         P_new = P.copy()
         P_new[moving] = P[moving] + np.einsum("vij,vj->vi", camera_bases(P)[moving], d_frame[moving])
-        X_new = X + np.einsum("nij,nj->ni", sphere_tangent_bases(X), d_point)
+        X_new = X + tangent_steps(householder_vectors(X), d_point)
         return (
             P_new / np.linalg.norm(P_new, axis=1, keepdims=True),
             X_new / np.linalg.norm(X_new, axis=1, keepdims=True),
