@@ -66,6 +66,15 @@ def _loss(s: np.ndarray, kind: str, scale: float) -> tuple[np.ndarray, np.ndarra
     raise ValueError(f"loss={kind!r} but expected 'squared', 'huber' or 'cauchy'.")
 
 
+def _row_products(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """``left_mᵀ right_m`` (M,a,b) for (M,k,a) and (M,k,b), as k broadcast products: for the 3×3 point
+    blocks 1.4x faster than the batched matmul, whose cost is per matrix."""
+    out = left[:, 0, :, None] * right[:, 0, None, :]
+    for k in range(1, left.shape[1]):
+        out += left[:, k, :, None] * right[:, k, None, :]
+    return out
+
+
 class _Engine:
     """Per-problem index structures: the observations grouped by view, their pairs per point.
 
@@ -154,10 +163,9 @@ class _Engine:
         om = (self.w * drho)[:, None, None]
         Aw, Bw = self._kept(om) * A, om * B
         M, c, p, s = len(r), self.c, self.p, self.s
-        BwT = np.swapaxes(Bw, 1, 2)
         blk = {
             "U": self._per_view(Aw, A),
-            "Vb": (self.Pp @ (BwT @ B).reshape(M, p * p)).reshape(-1, p, p),
+            "Vb": (self.Pp @ _row_products(Bw, B).reshape(M, p * p)).reshape(-1, p, p),
             "W": np.swapaxes(Aw, 1, 2) @ self._kept(B),  # (Mk,c,p), the kept observations'
             "gc": self._per_view(Aw, self._kept(r)[:, :, None])[:, :, 0],
             "gp": self.Pp @ np.einsum("mki,mk->mi", Bw, r),
@@ -197,7 +205,8 @@ class _Engine:
             HS = blk["Sj"] @ F  # (N,s,p)
             Scs = blk["Ucs"] - (self.Pv @ (HW @ np.swapaxes(HS[self.kept_point], 1, 2)).reshape(-1, c * s)
                                 ).reshape(-1, c, s)
-            Sss = blk["Uss"] - np.einsum("nip,njp->ij", HS, HS)
+            HS_rows = np.ascontiguousarray(np.swapaxes(HS, 0, 1)).reshape(s, -1)  # (s, N·p): one GEMM, not N
+            Sss = blk["Uss"] - HS_rows @ HS_rows.T
             b[V * c:] += np.einsum("nij,nj->i", blk["Sj"], y)
         # Hartley's N′_ii = (1 + λ) N_ii: the damping scales the diagonal of U, not of S.
         d = np.concatenate([np.diagonal(blk["U"], axis1=1, axis2=2).ravel(), np.diag(blk["Uss"]) if s else np.zeros(0)])
