@@ -28,6 +28,7 @@ from ..errors import InputError
 from ..geometry.camera import rms_reprojection_error_px, robust_noise_px
 from ..geometry.camera_models import params_names, project_normalized_jacobians
 from ..geometry.rotation import rotation_from_axis_angle
+from ..optim.problem import rows_by_view
 from ..optim.schur import BundleProblem, Linearization, SchurOptions, gauss_newton_step, solve_bundle
 from ..scene import Intrinsics, MetricScene, view_components
 from .priors import CalibrationPriors, prior_residuals
@@ -116,16 +117,6 @@ def _shared_prior(scene: MetricScene, priors: CalibrationPriors | None, noise_px
     return prior
 
 
-def _rows_by_view(view: np.ndarray, V: int) -> list:
-    """Each view's rows of ``view`` (M,): slices when it is sorted, index arrays otherwise."""
-    if np.all(np.diff(view) >= 0):
-        bounds = np.searchsorted(view, np.arange(V + 1))
-        return [slice(bounds[v], bounds[v + 1]) for v in range(V)]
-    order = np.argsort(view, kind="stable")
-    bounds = np.searchsorted(view[order], np.arange(V + 1))
-    return [order[bounds[v]:bounds[v + 1]] for v in range(V)]
-
-
 def _cross_rows(X: np.ndarray, A: np.ndarray) -> np.ndarray:
     """``X_m × a`` (M,k,3) for the rows a of A (M,k,3) and X (M,3), written out (np.cross is 1.5x slower)."""
     out = np.empty(A.shape)
@@ -140,7 +131,7 @@ def _problem(scene: MetricScene, fixed_frame, fixed_shared, prior=None) -> Bundl
     view, point = np.asarray(obs.view), np.asarray(obs.point)
 
     # Each view's observations: a slice when they are sorted by view (the BA's), else their indices.
-    rows_of = _rows_by_view(view, len(scene.R))
+    rows_of = rows_by_view(view, len(scene.R))
 
     def camera_points(R, t, Xp):
         Xc = np.empty(Xp.shape)

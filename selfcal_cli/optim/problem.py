@@ -8,7 +8,19 @@ from typing import Any, Callable
 
 import numpy as np
 
-__all__ = ["Linearization", "BundleProblem", "SchurOptions", "SchurIteration", "SchurResult"]
+__all__ = ["Linearization", "BundleProblem", "SchurOptions", "SchurIteration", "SchurResult", "rows_by_view"]
+
+
+def rows_by_view(view: np.ndarray, num_views: int) -> list:
+    """Each view's rows of ``view`` (M,), for per-view GEMMs in a problem's callbacks: slices when the
+    observations are sorted by view (the bundle adjustments sort them), index arrays otherwise."""
+    view = np.asarray(view)
+    if np.all(np.diff(view) >= 0):
+        bounds = np.searchsorted(view, np.arange(num_views + 1))
+        return [slice(bounds[v], bounds[v + 1]) for v in range(num_views)]
+    order = np.argsort(view, kind="stable")
+    bounds = np.searchsorted(view[order], np.arange(num_views + 1))
+    return [order[bounds[v]:bounds[v + 1]] for v in range(num_views)]
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,7 @@ import numpy as np
 
 from ..geometry.camera import robust_noise_px
 from ..geometry.homogeneous import orthonormal_complement
+from ..optim.problem import rows_by_view
 from ..optim.schur import BundleProblem, Linearization, SchurOptions, solve_bundle
 from ..scene import Observations
 
@@ -147,8 +148,7 @@ def _problem(obs: Observations, V: int, N: int, fixed_views, gauge_view: int | N
         if gauge_view is not None:
             B[gauge_view] = gauge_fixing_basis(P[gauge_view])
         return B
-    bounds = np.searchsorted(view, np.arange(V + 1))
-    by_view = [slice(bounds[v], bounds[v + 1]) for v in range(V)]
+    by_view = rows_by_view(view, V)  # slices: the observations are sorted by view
     fixed = set(fixed_views)
     moving = [v for v in range(V) if v not in fixed]
     moving_set = set(moving)
