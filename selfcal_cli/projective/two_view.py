@@ -301,6 +301,14 @@ def quasi_euclidean_pair(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> tuple
     return P0, P1 / np.linalg.norm(P1), float(np.median(angle))
 
 
+def _newton_decrement(N: np.ndarray, g: np.ndarray) -> float:
+    """gᵀN⁻¹g: the decrease of ‖r‖² that the undamped Gauss-Newton step of N = JᵀJ, g = Jᵀr promises."""
+    try:
+        return float(g @ np.linalg.solve(N, g))
+    except np.linalg.LinAlgError:
+        return np.inf
+
+
 def refine_homography_sampson(H: np.ndarray, x1: np.ndarray, x2: np.ndarray, *, max_iterations: int = 30,
                               step_tolerance: float = 1e-12, function_tolerance: float = 1e-9,
                               initial_lambda: float = 1e-6, fd_step: float = 1e-6) -> np.ndarray:
@@ -327,6 +335,10 @@ def refine_homography_sampson(H: np.ndarray, x1: np.ndarray, x2: np.ndarray, *, 
         rb = sampson_residuals_H(batch, x1, x2)
         J = ((rb[:8] - rb[8:]) / (2.0 * fd_step)).T  # (2N,8)
         g, N = J.T @ r, J.T @ J
+        # Converged when the Gauss-Newton step promises less than the tolerance (its decrease gᵀN⁻¹g): tried
+        # instead, it fails and λ climbs to its limit, a dozen solves for nothing.
+        if _newton_decrement(N, g) <= function_tolerance * cost:
+            break
         d = np.maximum(np.diag(N), 1e-12 * max(np.max(np.diag(N)), 1e-300))
 
         def try_step(lam, B=B, g=g, N=N, d=d, h=h):
