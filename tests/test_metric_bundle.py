@@ -104,6 +104,28 @@ def make_scene(rng, V, N, noise_px, model="FULL_K", params=None, visibility=0.9)
     return MetricScene(intr, R, t, X, obs, np.arange(V))
 
 
+def make_ring_scene(rng, V, N, noise_px, *, distance, elevation):
+    """Views on a horizontal ring of radius ``distance`` about the unit ball of points (heights ~ ``elevation``
+    × distance), each seeing 30 % of the points: rotation about one axis, a narrow field of view."""
+    X = rng.standard_normal((N, 3))
+    X *= (rng.random(N) ** (1 / 3) / np.linalg.norm(X, axis=1))[:, None]
+    R, t = [], []
+    for angle in np.linspace(0, 2 * np.pi, V, endpoint=False):
+        C = distance * np.array([np.cos(angle), elevation * rng.standard_normal(), np.sin(angle)])
+        Ri = look_at(C, 0.05 * rng.standard_normal(3))
+        R.append(Ri)
+        t.append(-Ri @ C)
+    f = 250.0 * distance
+    intr = Intrinsics("FULL_K", 600, 500, np.array([f, 1.002 * f, 300.0, 250.0, 0.0]))
+    view, point = np.meshgrid(np.arange(V), np.arange(N), indexing="ij")
+    keep = rng.random((V, N)) < 0.3
+    obs = Observations(view[keep], point[keep], np.zeros((keep.sum(), 2)))
+    R, t = np.stack(R), np.stack(t)
+    clean = metric_residuals(intr, R, t, X, obs)
+    obs = Observations(obs.view, obs.point, clean + noise_px * rng.standard_normal(clean.shape))
+    return MetricScene(intr, R, t, X, obs, np.arange(V))
+
+
 def perturb(rng, scene, k_rel=0.03, params0=None):
     p = scene.intrinsics.params
     p0 = p * (1 + k_rel * rng.standard_normal(p.shape)) if params0 is None else np.asarray(params0, float)
@@ -181,6 +203,24 @@ class TestMetricBA:
         assert never.iterations == tight.iterations and never.termination == tight.termination
         np.testing.assert_array_equal(never.scene.intrinsics.params, tight.scene.intrinsics.params)
         np.testing.assert_array_equal(never.scene.X, tight.scene.X)
+
+    def test_acceleration_follows_the_valley_of_a_weak_focal_length(self):
+        """A ring of views about one axis, far away (a narrow field of view), leaves fy weak (std ~100 px):
+        from 5 % off, LM's damped steps crawl along its valley and the geodesic acceleration follows it, to
+        the same minimum in a fraction of the iterations."""
+        rng = np.random.default_rng(4)
+        truth = make_ring_scene(rng, 30, 400, 0.5, distance=12.0, elevation=0.02)
+        start = dataclasses.replace(truth, intrinsics=dataclasses.replace(
+            truth.intrinsics, params=truth.intrinsics.params * [1.0, 1.05, 1.0, 1.0, 1.0]))
+        off = run_metric_bundle_adjustment(start, MetricBAOptions(geodesic_acceleration="off"))
+        auto = run_metric_bundle_adjustment(start)
+        assert off.iterations > 40  # the crawl this is about
+        assert auto.iterations <= off.iterations / 3 and auto.termination == "newton_decrement"
+        # the Newton-decrement stop's own bounds: within 0.01 σ̂² of the cost and 0.1 std of the parameters
+        assert abs(np.sum(auto.residuals_px**2) - np.sum(off.residuals_px**2)) < 0.01 * off.sigma_px**2
+        std = np.array([off.intrinsics_std[n] for n in params_names("FULL_K")])
+        assert off.intrinsics_std["fy"] > 10 * off.intrinsics_std["fx"]
+        assert np.all(np.abs(auto.scene.intrinsics.params - off.scene.intrinsics.params) < 0.1 * std)
 
     def test_std_matches_spread_over_trials(self):
         """z = (K − K_true)/std over independent noise draws has mean square ≈ 1."""

@@ -106,7 +106,7 @@ class TestSchurEqualsDenseLM:
                                     options=LMOptions(max_iterations=n_it, min_increment=0.0))
         sparse = solve_bundle(model.problem(w, fixed), x0, SchurOptions(
             max_iterations=n_it, min_increment=0.0, function_tolerance=0.0, max_pairs_per_chunk=7, damping="hartley",
-            dense_limit=dense_limit, compute_covariance=True))
+            dense_limit=dense_limit, compute_covariance=True, geodesic_acceleration="off"))
         assert sparse.iterations == dense.iterations == n_it
         np.testing.assert_allclose(sparse.cost_history, dense.cost_history, rtol=1e-10)
         np.testing.assert_allclose(sparse.state[free], dense.x, rtol=1e-9, atol=1e-10)
@@ -237,7 +237,8 @@ class TestGainRatioDamping:
         runs = {}
         for damping in ("gain_ratio", "hartley"):
             trials = []
-            r = solve_bundle(model.problem(fixed=fixed), x0, SchurOptions(max_iterations=200, damping=damping),
+            r = solve_bundle(model.problem(fixed=fixed), x0, SchurOptions(max_iterations=200, damping=damping,
+                                                                          geodesic_acceleration="off"),
                              callback=lambda it: trials.append(it.trials) and False)
             runs[damping] = (r, sum(trials))
         assert runs["gain_ratio"][0].cost == pytest.approx(runs["hartley"][0].cost, rel=1e-9)
@@ -247,3 +248,55 @@ class TestGainRatioDamping:
         model, _, x0, fixed, _ = make(np.random.default_rng(13), 4, 12, 0.5)
         with pytest.raises(ValueError, match="damping"):
             solve_bundle(model.problem(fixed=fixed), x0, SchurOptions(damping="ceres"))
+
+
+class TestGeodesicAcceleration:
+    def test_acceleration_is_the_second_order_correction(self):
+        """a = −N⁻¹ Jᵀ r_vv (λ → 0), r_vv the residuals' second derivative along the step v."""
+        from selfcal_cli.optim.acceleration import geodesic_acceleration
+        from selfcal_cli.optim.schur import _Engine
+        model, _, x0, fixed, _ = make(np.random.default_rng(21), 5, 30, 0.5)
+        problem = model.problem(fixed=fixed)
+        eng = _Engine(problem, SchurOptions())
+        blk = eng.normal_blocks(problem.linearize(x0))
+        v = eng.solve(blk, 1e-12)
+        a, ratio = geodesic_acceleration(eng, blk, x0, 1e-12, v, h=1e-4)
+        free = np.concatenate([~fixed.ravel(), np.ones(S + model.N * P, bool)])
+        dv = np.concatenate([x.ravel() for x in v])
+        e = 1e-3  # central second difference of the residuals along v
+        r_vv = ((model.predict(x0 + e * dv) - 2 * model.predict(x0) + model.predict(x0 - e * dv)) / e**2).ravel()
+        J = model.dense_jacobian(x0)[:, free]
+        expected = -np.linalg.solve(J.T @ J, J.T @ r_vv)
+        got = np.concatenate([x.ravel() for x in a])[free]
+        # the engine's forward difference of step h is exact to O(h)
+        np.testing.assert_allclose(got, expected, rtol=1e-3, atol=1e-6 * np.abs(expected).max())
+        assert ratio == pytest.approx(2 * np.linalg.norm(got) / np.linalg.norm(dv[free]), rel=1e-3)
+
+    @pytest.mark.parametrize("seed", [1, 2, 3])
+    def test_auto_is_plain_lm_while_the_steps_turn(self, seed):
+        """Converging normally, "auto" takes the very steps of "off" (no extra solve) until the last few, whose
+        steps line up as LM closes in along the flattest direction; the minimum is the same."""
+        model, _, x0, fixed, _ = make(np.random.default_rng(seed), 8, 60, 0.5)
+        off, auto = (solve_bundle(model.problem(fixed=fixed), x0, SchurOptions(max_iterations=200,
+                                                                               geodesic_acceleration=m))
+                     for m in ("off", "auto"))
+        assert auto.iterations == off.iterations
+        half = off.iterations // 2
+        assert auto.cost_history[:half] == off.cost_history[:half]
+        assert auto.cost == pytest.approx(off.cost, rel=1e-12)
+
+    @pytest.mark.parametrize("damping", ["gain_ratio", "hartley"])
+    def test_same_minimum_in_fewer_iterations(self, damping):
+        """Where LM's steps line up (this start: 23 and 28 iterations), the acceleration reaches the same minimum
+        in fewer."""
+        model, _, x0, fixed, _ = make(np.random.default_rng(12), 8, 60, 0.5)
+        runs = {m: solve_bundle(model.problem(fixed=fixed), x0, SchurOptions(
+            max_iterations=200, damping=damping, geodesic_acceleration=m)) for m in ("off", "auto", "on")}
+        for m in ("auto", "on"):
+            assert runs[m].cost == pytest.approx(runs["off"].cost, rel=1e-9)
+            assert runs[m].iterations <= 0.75 * runs["off"].iterations
+
+    def test_unknown_mode_is_refused(self):
+        model, _, x0, fixed, _ = make(np.random.default_rng(13), 4, 12, 0.5)
+        with pytest.raises(ValueError, match="geodesic_acceleration"):
+            solve_bundle(model.problem(fixed=fixed), x0, SchurOptions(geodesic_acceleration="yes"))

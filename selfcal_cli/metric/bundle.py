@@ -67,6 +67,7 @@ class MetricBAOptions:
     # The observations' noise σ (px per coordinate) that weighs the priors; None: the start's residuals' robust σ.
     # Either way the solution's σ̂ decides: more than 20 % from it and the BA runs again with it.
     noise_px: float | None = None
+    geodesic_acceleration: str = "auto"  # "auto", "on" or "off" (optim.problem.SchurOptions)
 
 
 @dataclass(frozen=True)
@@ -96,11 +97,16 @@ class MetricBAResult:
     predicted_gain: float | None = None  # not fitted: the relative decrease one Gauss–Newton step predicts
 
 
+def _pixels(model: str, params: np.ndarray, Xc: np.ndarray) -> np.ndarray:
+    """Pixels (M,2) of camera-frame points Xc (M,3) through the camera ``model`` with ``params``."""
+    x, _, _ = project_normalized_jacobians(model, params, Xc[:, :2] / Xc[:, 2:], jacobians=False)
+    return x
+
+
 def metric_residuals(intr: Intrinsics, R: np.ndarray, t: np.ndarray, X: np.ndarray, obs) -> np.ndarray:
-    """Predicted − observed pixels (M,2) of a metric scene."""
+    """Predicted − observed pixels (M,2) of a metric scene (observations in any order)."""
     Xc = np.einsum("mij,mj->mi", R[obs.view], X[obs.point]) + t[obs.view]
-    x, _, _ = project_normalized_jacobians(intr.model, intr.params, Xc[:, :2] / Xc[:, 2:], jacobians=False)
-    return x - obs.x
+    return _pixels(intr.model, intr.params, Xc) - obs.x
 
 
 def _shared_prior(scene: MetricScene, priors: CalibrationPriors | None, noise_px: float):
@@ -141,9 +147,7 @@ def _problem(scene: MetricScene, fixed_frame, fixed_shared, prior=None) -> Bundl
 
     def residuals(state):
         params, R, t, X = state
-        Xc = camera_points(R, t, X[point])
-        x, _, _ = project_normalized_jacobians(model, params, Xc[:, :2] / Xc[:, 2:], jacobians=False)
-        return x - obs.x
+        return _pixels(model, params, camera_points(R, t, X[point])) - obs.x
 
     def linearize(state):
         params, R, t, X = state
@@ -206,7 +210,7 @@ def _schur_options(options: MetricBAOptions) -> SchurOptions:
         max_iterations=options.max_iterations, function_tolerance=options.function_tolerance,
         newton_decrement_tolerance=options.newton_decrement_tolerance, min_increment=options.min_increment,
         initial_lambda=options.initial_lambda, loss=options.loss, loss_scale=options.loss_scale_px,
-        compute_covariance=options.compute_covariance,
+        compute_covariance=options.compute_covariance, geodesic_acceleration=options.geodesic_acceleration,
     )
 
 

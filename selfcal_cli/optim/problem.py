@@ -109,6 +109,17 @@ class SchurOptions:
     during the solve when threadpoolctl is installed (None leaves them
     alone): the reduced systems are a few hundred wide, where threaded
     LAPACK loses badly to contention on a busy machine.
+    ``geodesic_acceleration`` ("auto", "on" or "off") adds to each LM step v
+    half its second-order correction a = −(N + λD)⁻¹ Jᵀ Ω r_vv, with the
+    residuals' second derivative along v taken by a finite difference of step
+    ``acceleration_h`` (Transtrum & Sethna, "Improvements to the
+    Levenberg-Marquardt algorithm for nonlinear least-squares
+    minimization", 2012), and rejects the step when ``2‖a‖/‖v‖`` exceeds
+    ``max_acceleration_ratio``. Where the damping holds each step to a small
+    share of a long, bent valley (a weakly determined focal length: one-axis
+    motion, a narrow field of view) the steps then follow the valley. It
+    costs a second solve per step, so "auto" turns it on only once steps
+    line up, for a few steps (``optim.acceleration.CrawlDetector``).
     """
 
     max_iterations: int = 50
@@ -131,6 +142,9 @@ class SchurOptions:
     blas_threads: int | None = 1
     compute_covariance: bool = False
     covariance_rcond: float = 1e-10
+    geodesic_acceleration: str = "auto"
+    acceleration_h: float = 0.1
+    max_acceleration_ratio: float = 0.75
 
 
 @dataclass(frozen=True)

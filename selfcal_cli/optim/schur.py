@@ -24,7 +24,9 @@ views they couple, and each group's sum is one GEMM. S is dense for up to
 long sequence of views costs what its view graph costs. λ follows
 Nielsen's gain-ratio rule by default (one solve per iteration where
 Hartley's ×10 / ÷10 spends two in the long valleys of projective BA);
-``damping="hartley"`` restores the paper's schedule.
+``damping="hartley"`` restores the paper's schedule. Where successive steps
+line up (LM crawling along a bent valley) they take the geodesic
+acceleration of :mod:`.acceleration`.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ try:  # small dense LAPACK calls are far slower with BLAS threads on a shared 2-
 except ImportError:  # pragma: no cover - optional
     threadpool_limits = None
 
+from .acceleration import CrawlDetector, geodesic_acceleration
 from .lm import damped_iteration, gain_ratio_iteration
 from .problem import BundleProblem, Linearization, SchurIteration, SchurOptions, SchurResult
 from .reduced_system import PairStructure, assemble, free_inverse, inverse_sqrt, solve_free
@@ -164,6 +167,7 @@ class _Engine:
         Aw, Bw = self._kept(om) * A, om * B
         M, c, p, s = len(r), self.c, self.p, self.s
         blk = {
+            "lin": lin, "Aw": Aw, "Bw": Bw,  # for gradients of other residual vectors (the acceleration's)
             "U": self._per_view(Aw, A),
             "Vb": (self.Pp @ _row_products(Bw, B).reshape(M, p * p)).reshape(-1, p, p),
             "W": np.swapaxes(Aw, 1, 2) @ self._kept(B),  # (Mk,c,p), the kept observations'
@@ -173,6 +177,7 @@ class _Engine:
         if s:
             C = lin.J_shared * self.free_shared[None, None, :]
             Cw = om * C
+            blk["Cw"] = Cw
             blk["Ucs"] = self._per_view(Aw, self._kept(C))
             blk["Uss"] = Cw.reshape(-1, s).T @ C.reshape(-1, s)
             blk["Sj"] = (self.Pp @ (np.swapaxes(Cw, 1, 2) @ B).reshape(M, s * p)).reshape(-1, s, p)
@@ -183,6 +188,22 @@ class _Engine:
                 blk["Uss"] = blk["Uss"] + J_p.T @ J_p
                 blk["gs"] = blk["gs"] + J_p.T @ np.asarray(r_p, float)
         return blk
+
+    def gradient(self, blk: dict, r: np.ndarray) -> dict:
+        """``Jᵀ Ω r`` (gc, gp, gs) of residuals r (M,2) with the weights and Jacobian of ``blk``."""
+        g = {"gc": self._per_view(blk["Aw"], self._kept(r)[:, :, None])[:, :, 0],
+             "gp": self.Pp @ np.einsum("mki,mk->mi", blk["Bw"], r)}
+        if self.s:
+            g["gs"] = blk["Cw"].reshape(-1, self.s).T @ r.ravel()
+        return g
+
+    def directional(self, lin: Linearization, d_frame, d_shared, d_point) -> np.ndarray:
+        """``J δ`` (M,2): the first-order change of the residuals along the increment δ."""
+        Jd = np.einsum("mki,mi->mk", lin.J_frame, d_frame[self.view]) + np.einsum(
+            "mki,mi->mk", lin.J_point, d_point[self.point])
+        if self.s:
+            Jd += lin.J_shared @ (d_shared * self.free_shared)
+        return Jd
 
     def reduced_system(self, blk: dict, lam: float):
         """Damped reduced camera system S (dense array or sparse CSC), right-hand side b, and V′⁻¹ (§4.4)."""
@@ -354,6 +375,7 @@ def _solve_bundle(problem: BundleProblem, state0, options: SchurOptions, callbac
     if options.damping not in ("gain_ratio", "hartley"):
         raise ValueError(f"{options.damping=} but expected 'gain_ratio' or 'hartley'.")
     check_decrement, blk_at_state = options.newton_decrement_tolerance > 0, None
+    crawl = CrawlDetector(options.geodesic_acceleration)
     while it < options.max_iterations:
         if cost == 0.0:
             termination = "zero_cost"
@@ -364,11 +386,18 @@ def _solve_bundle(problem: BundleProblem, state0, options: SchurOptions, callbac
 
         def try_step(lam, blk=blk, state=state):
             d_frame, d_shared, d_point = eng.solve(blk, lam)
+            predicted = eng.predicted_decrease(blk, lam, d_frame, d_shared, d_point)
+            if crawl.accelerate:
+                a, ratio = geodesic_acceleration(eng, blk, state, lam, (d_frame, d_shared, d_point),
+                                                 options.acceleration_h)
+                if not ratio <= options.max_acceleration_ratio:  # the step bends too much: a smaller one
+                    return np.inf, np.inf, None, predicted
+                d_frame, d_shared, d_point = d_frame + 0.5 * a[0], d_shared + 0.5 * a[1], d_point + 0.5 * a[2]
             step = float(np.sqrt((d_frame**2).sum() + (d_shared**2).sum() + (d_point**2).sum()))
             new_state = problem.retract(state, d_frame, d_shared, d_point)
             r_new = eng.residuals(new_state)
             cost_new = eng.cost(r_new, new_state) if np.all(np.isfinite(r_new)) else np.inf
-            return cost_new, step, new_state, eng.predicted_decrease(blk, lam, d_frame, d_shared, d_point)
+            return cost_new, step, (new_state, (d_frame, d_shared, d_point)), predicted
 
         if options.damping == "gain_ratio":
             trial, nu = gain_ratio_iteration(try_step, cost, lam, nu, options)
@@ -381,7 +410,8 @@ def _solve_bundle(problem: BundleProblem, state0, options: SchurOptions, callbac
         if options.damping != "gain_ratio":
             lam /= options.lambda_factor
         step, decrease = trial.step, cost - trial.cost
-        state, cost = trial.payload, trial.cost
+        (state, increment), cost = trial.payload, trial.cost
+        crawl.accepted(increment)
         history.append(cost)
         if callback is not None and callback(SchurIteration(it, cost, lam, step, trial.trials)):
             termination = "callback"
