@@ -213,7 +213,7 @@ class TestMetricBA:
         start = dataclasses.replace(truth, intrinsics=dataclasses.replace(
             truth.intrinsics, params=truth.intrinsics.params * [1.0, 1.05, 1.0, 1.0, 1.0]))
         off = run_metric_bundle_adjustment(start, MetricBAOptions(geodesic_acceleration="off"))
-        auto = run_metric_bundle_adjustment(start)
+        auto = run_metric_bundle_adjustment(start, MetricBAOptions(geodesic_acceleration="auto"))
         assert off.iterations > 40  # the crawl this is about
         assert auto.iterations <= off.iterations / 3 and auto.termination == "newton_decrement"
         # the Newton-decrement stop's own bounds: within 0.01 σ̂² of the cost and 0.1 std of the parameters

@@ -67,7 +67,7 @@ class MetricBAOptions:
     # The observations' noise σ (px per coordinate) that weighs the priors; None: the start's residuals' robust σ.
     # Either way the solution's σ̂ decides: more than 20 % from it and the BA runs again with it.
     noise_px: float | None = None
-    geodesic_acceleration: str = "auto"  # "auto", "on" or "off" (optim.problem.SchurOptions)
+    geodesic_acceleration: str = "off"  # "auto", "on" or "off" (optim.problem.SchurOptions)
 
 
 @dataclass(frozen=True)

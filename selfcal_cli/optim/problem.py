@@ -142,7 +142,7 @@ class SchurOptions:
     blas_threads: int | None = 1
     compute_covariance: bool = False
     covariance_rcond: float = 1e-10
-    geodesic_acceleration: str = "auto"
+    geodesic_acceleration: str = "off"
     acceleration_h: float = 0.1
     max_acceleration_ratio: float = 0.75
 

@@ -248,7 +248,6 @@ def run_projective_bundle_adjustment(
         initial_lambda=options.initial_lambda,
         loss=options.loss,
         loss_scale=options.loss_scale_px / s,
-        geodesic_acceleration="off",  # projective valleys are short here; the metric BA's weak intrinsics are not
     )
     # By view: each view's Jacobian rows and normal-equation sums are then slices, not gathers.
     by_view = obs.subset(np.argsort(obs.view, kind="stable"))

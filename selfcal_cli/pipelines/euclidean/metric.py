@@ -83,11 +83,25 @@ def fit_pixel_model(scene: MetricScene, ba_options: MetricBAOptions, options: Eu
     their full fit is then ready about when the square one is. Its result is
     the same as in this process.
     """
-    full_fit = Background(run_metric_bundle_adjustment, scene, ba_options, workers=options.workers)
+    full_fit = Background(run_metric_bundle_adjustment, scene, _full_k_options(ba_options), workers=options.workers)
     try:
         return _fit_pixel_model(scene, full_fit, ba_options, options, stages)
     finally:
         full_fit.cancel()  # the test accepted square pixels, or something failed (nothing to stop once it returned)
+
+
+def _full_k_options(ba_options: MetricBAOptions) -> MetricBAOptions:
+    """The full K's BA with the geodesic acceleration where its steps crawl (``optim.acceleration``).
+
+    A narrow field of view leaves the aspect weak, and its valley has a minimum. The full K's fit on the
+    cropped temple crawled there for 63 iterations, and takes 11 with the acceleration. The other metric
+    BAs keep plain LM. Under one-axis motion their valleys have no minimum near, and where the early stop
+    of each candidate camera lands is the disagreement that the model choice reports as an undetermined
+    calibration. With the acceleration, the VGG house's SIMPLE_PINHOLE fit followed f's valley to
+    SIMPLE_RADIAL's f, and f was called determined (std 3.9 px). The house's supplied cameras span
+    594-666 px.
+    """
+    return replace(ba_options, geodesic_acceleration="auto")
 
 
 def _fit_pixel_model(scene: MetricScene, full_fit: Background, ba_options: MetricBAOptions, options: EuclideanOptions,
@@ -124,7 +138,7 @@ def _fit_pixel_model(scene: MetricScene, full_fit: Background, ba_options: Metri
     full = full_fit.result()
     stages["square_pixel_ba"] = metric_ba_figures(sq)
     if sq.rms_reprojection_error_px < full.rms_reprojection_error_px:
-        restart = run_metric_bundle_adjustment(as_full_k, ba_options)
+        restart = run_metric_bundle_adjustment(as_full_k, _full_k_options(ba_options))
         figures["restarted_from_square_pixels"] = bool(restart.rms_reprojection_error_px < full.rms_reprojection_error_px)
         full = min(full, restart, key=lambda r: r.rms_reprojection_error_px)
     stages["metric_ba"] = metric_ba_figures(full)
