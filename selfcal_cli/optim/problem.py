@@ -116,8 +116,8 @@ class SchurOptions:
     Levenberg-Marquardt algorithm for nonlinear least-squares
     minimization", 2012), and rejects the step when ``2‖a‖/‖v‖`` exceeds
     ``max_acceleration_ratio``. Where the damping holds each step to a small
-    share of a long, bent valley (a weakly determined focal length: one-axis
-    motion, a narrow field of view) the steps then follow the valley. It
+    share of a long, bent valley with a minimum (an aspect ratio that a
+    narrow field of view leaves weak) the steps then follow the valley. It
     costs a second solve per step, so "auto" turns it on only once steps
     line up, for a few steps (``optim.acceleration.CrawlDetector``).
     """

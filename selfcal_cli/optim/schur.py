@@ -171,8 +171,6 @@ class _Engine:
             "U": self._per_view(Aw, A),
             "Vb": (self.Pp @ _row_products(Bw, B).reshape(M, p * p)).reshape(-1, p, p),
             "W": np.swapaxes(Aw, 1, 2) @ self._kept(B),  # (Mk,c,p), the kept observations'
-            "gc": self._per_view(Aw, self._kept(r)[:, :, None])[:, :, 0],
-            "gp": self.Pp @ np.einsum("mki,mk->mi", Bw, r),
         }
         if s:
             C = lin.J_shared * self.free_shared[None, None, :]
@@ -181,12 +179,12 @@ class _Engine:
             blk["Ucs"] = self._per_view(Aw, self._kept(C))
             blk["Uss"] = Cw.reshape(-1, s).T @ C.reshape(-1, s)
             blk["Sj"] = (self.Pp @ (np.swapaxes(Cw, 1, 2) @ B).reshape(M, s * p)).reshape(-1, s, p)
-            blk["gs"] = Cw.reshape(-1, s).T @ r.ravel()
-            if state is not None and self.pr.shared_prior is not None:
-                r_p, J_p = self.pr.shared_prior(state)
-                J_p = np.asarray(J_p, float) * self.free_shared[None, :]
-                blk["Uss"] = blk["Uss"] + J_p.T @ J_p
-                blk["gs"] = blk["gs"] + J_p.T @ np.asarray(r_p, float)
+        blk.update(self.gradient(blk, r))  # gc, gp (and gs)
+        if s and state is not None and self.pr.shared_prior is not None:
+            r_p, J_p = self.pr.shared_prior(state)
+            J_p = np.asarray(J_p, float) * self.free_shared[None, :]
+            blk["Uss"] = blk["Uss"] + J_p.T @ J_p
+            blk["gs"] = blk["gs"] + J_p.T @ np.asarray(r_p, float)
         return blk
 
     def gradient(self, blk: dict, r: np.ndarray) -> dict:
