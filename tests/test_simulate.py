@@ -232,6 +232,26 @@ class TestCli:
         result = CliRunner().invoke(cli, ["simulate", "general", str(tmp_path / "s"), "--views", "1"])
         assert result.exit_code == 2 and "--views" in result.output and not (tmp_path / "s").exists()
 
+    def test_verbosity_after_the_command(self, tmp_path):
+        def simulate(name, *flags, before=()):
+            args = [*before, "simulate", "general", str(tmp_path / name), "--views", "4", "--points", "20", *flags]
+            result = CliRunner().invoke(cli, args)
+            assert result.exit_code == 0, result.output
+            return result.stdout
+
+        assert "wrote" in simulate("normal")
+        assert simulate("quiet_before", before=["-q"]) == "" == simulate("quiet_after", "-q")
+        assert "wrote" in simulate("both", "-v", before=["-q"])  # the two counts add up, as -q -v does
+
+    def test_every_command_takes_verbosity(self):
+        def leaves(command, path):
+            subs = getattr(command, "commands", None)
+            return [p for n, c in subs.items() for p in leaves(c, [*path, n])] if subs else [path]
+
+        for path in leaves(cli, []):
+            result = CliRunner().invoke(cli, [*path, "--help"])
+            assert result.exit_code == 0 and "--quiet" in result.output and "--verbose" in result.output, path
+
     def test_help_lists_general(self):
         result = CliRunner().invoke(cli, ["simulate", "--help"])
         assert result.exit_code == 0 and "general" in result.output

@@ -15,7 +15,7 @@ import click
 
 from .. import __version__
 from ..errors import SelfcalError
-from .options import configure_logging
+from .options import add_verbosity_options, configure_logging
 
 
 ENVIRONMENT_EXIT_CODE = 5
@@ -76,6 +76,7 @@ def _register_commands() -> None:
     from .commands import COMMANDS
 
     for command in COMMANDS:
+        add_verbosity_options(command)
         cli.add_command(command)
 
 

@@ -22,6 +22,26 @@ def verbosity_from_context(ctx: click.Context) -> int:
     return int((root.obj or {}).get("verbosity", 0))
 
 
+def _add_verbosity(ctx: click.Context, param: click.Parameter, count: int) -> None:
+    """A command's own -v/-q count, added to the group's (``selfcal run -q ...`` as ``selfcal -q run ...``)."""
+    if not count or ctx.resilient_parsing:
+        return
+    root = ctx.find_root()
+    root.ensure_object(dict)
+    root.obj["verbosity"] = verbosity_from_context(ctx) + (count if param.name == "verbose" else -count)
+    configure_logging(root.obj["verbosity"])
+
+
+def add_verbosity_options(command: click.Command) -> None:
+    """-v/-q on ``command`` and on every command under it, as on the group: users put them after the command too."""
+    for name, flag, what in (("verbose", "-v", "More output (repeatable)."),
+                             ("quiet", "-q", "Less output: errors and warnings only.")):
+        command.params.append(click.Option([flag, f"--{name}"], count=True, expose_value=False, is_eager=True,
+                                           callback=_add_verbosity, help=what))
+    for sub in getattr(command, "commands", {}).values():
+        add_verbosity_options(sub)
+
+
 def configure_logging(verbosity: int) -> None:
     level = logging.WARNING if verbosity < 0 else logging.INFO if verbosity == 0 else logging.DEBUG
     logging.basicConfig(level=level, format="%(message)s")
