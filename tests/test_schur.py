@@ -300,3 +300,25 @@ class TestGeodesicAcceleration:
         model, _, x0, fixed, _ = make(np.random.default_rng(13), 4, 12, 0.5)
         with pytest.raises(ValueError, match="geodesic_acceleration"):
             solve_bundle(model.problem(fixed=fixed), x0, SchurOptions(geodesic_acceleration="yes"))
+
+
+def test_covariance_of_a_parameter_at_rounding_level_stays_finite():
+    """A false minimum's reduced system (entries to 3e25) had two zero diagonals coupled by 7e10, the
+    rounding of the Schur complement: Jacobi scaling divided by ~0 (an overflow warning printed to the user)."""
+    import warnings
+
+    from selfcal_cli.optim.reduced_system import free_inverse
+
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(6, 6))
+    S = A @ A.T * np.logspace(0, 25, 6)[:, None] ** 0.5 * np.logspace(0, 25, 6)[None, :] ** 0.5
+    S[[1, 2], :] = S[:, [1, 2]] = 0.0
+    S[1, 2] = S[2, 1] = 2.0**36  # the rounding residue between two diagonals of 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        full, _, deficiency = free_inverse(S, np.ones(6, bool), 4, dense=True, rcond=1e-12)
+    assert np.isfinite(full).all() and deficiency >= 1
+    # A well-scaled system keeps its exact inverse.
+    B = A @ A.T + 6 * np.eye(6)
+    full, tail, deficiency = free_inverse(B, np.ones(6, bool), 4, dense=True, rcond=1e-12)
+    assert deficiency == 0 and np.allclose(full, np.linalg.inv(B)) and np.allclose(tail, np.linalg.inv(B)[4:, 4:])

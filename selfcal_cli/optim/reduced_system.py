@@ -164,7 +164,10 @@ def free_inverse(S, free: np.ndarray, s0: int, *, dense: bool, rcond: float) -> 
     D = len(free)
     if dense:
         Sf = S[np.ix_(free, free)]
-        scale = np.sqrt(np.maximum(np.diag(Sf), 1e-300))
+        d = np.diag(Sf)
+        # S = U - W V⁻¹ Wᵀ is exact to about eps times its largest entry: a diagonal below that is rounding (a
+        # false minimum's S reached 3e25 with two zero diagonals coupled by 7e10), and must not scale rows to inf.
+        scale = np.sqrt(np.maximum(d, np.finfo(float).eps * max(float(d.max(initial=0.0)), 1e-300)))
         evals, Q = np.linalg.eigh(Sf / np.outer(scale, scale))
         keep = evals > rcond * evals.max()
         full = np.zeros((D, D))
