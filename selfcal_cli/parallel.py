@@ -100,6 +100,7 @@ class Background:
 
     def __init__(self, fn: Callable[..., R], *args, workers: int = -1):
         self._fn, self._args, self._pool, self._future = fn, args, None, None
+        self._outcome: tuple[bool, object] | None = None  # (raised, value or exception), once asked for
         if resolve_workers(workers, 2) > 1:
             self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork"),
                                              initializer=_worker_init)
@@ -109,7 +110,24 @@ class Background:
     def concurrent(self) -> bool:
         return self._future is not None
 
+    def done(self) -> bool:
+        """Whether :meth:`result` would return at once: the forked task finished (False in the caller's mode
+        until :meth:`result` has run it)."""
+        return self._outcome is not None or (self._future is not None and self._future.done())
+
     def result(self) -> R:
+        """The task's value, or its exception raised; computed once, the same on every call."""
+        if self._outcome is None:
+            try:
+                self._outcome = (False, self._compute())
+            except Exception as exc:  # noqa: BLE001 - raised again on every call
+                self._outcome = (True, exc)
+        raised, value = self._outcome
+        if raised:
+            raise value
+        return value
+
+    def _compute(self) -> R:
         if self._future is None:
             return self._fn(*self._args)
         try:

@@ -137,6 +137,26 @@ class TestBackground:
     def test_a_dead_worker_runs_the_task_in_the_caller(self):
         assert Background(_dies_in_a_worker, 4, workers=2).result() == -4
 
+    def test_done_then_the_same_result_each_time(self):
+        import time
+
+        job = Background(_busy_for, 0.3, workers=2)
+        assert not job.done()  # still running
+        time.sleep(1.5)
+        assert job.done() and job.result() == job.result() == 0.3
+        failing = Background(_fails_on_three, 3, workers=2)
+        errors = []
+        for _ in range(2):
+            with pytest.raises(ValueError, match="three") as info:
+                failing.result()
+            errors.append(info.value)
+        assert errors[0] is errors[1]  # computed once
+        # A dead worker's task runs in the caller once, not at every result().
+        dead = Background(_dies_in_a_worker, 4, workers=2)
+        assert dead.result() == -4 and dead.result() == -4 and dead.done()
+        alone = Background(_square_and_pid, 2, workers=1)
+        assert not alone.done() and alone.result() == (4, PARENT) and alone.done()
+
     def test_cancel_stops_a_running_task_at_once(self, capfd):
         import time
 

@@ -288,6 +288,40 @@ def test_a_planar_decision_discards_the_general_run(monkeypatch):
     assert calls == ["general", "planar"]
 
 
+def test_a_planar_decision_stops_the_general_run(monkeypatch):
+    """Hartley's pipeline beside the decision stops at its first progress call once the decision says
+    "planar", and Triggs' pipeline then draws from the generator where one core has it (the decision first,
+    nothing else before it)."""
+    import time
+    from dataclasses import replace
+
+    from selfcal_cli.pipelines import run as run_module
+    from selfcal_cli.pipelines.scene_type import run_scene_type
+
+    progress_calls, draws = [], {}
+
+    def calibrate(kind, *args, rng, progress, **kwargs):
+        if kind == "planar":
+            draws[len(draws)] = rng.integers(0, 2**62, size=4).tolist()
+            return "planar scene", {"calibration": {}}
+        rng.integers(0, 2**62, size=1000)  # what Hartley's pipeline draws before it is stopped
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < 60.0:  # a pipeline that would not meet a planar test for a minute
+            progress("registering views", len(progress_calls), 100)
+            progress_calls.append(time.perf_counter())
+            time.sleep(0.05)
+        raise AssertionError("the planar decision did not stop Hartley's pipeline")
+
+    monkeypatch.setattr(run_module, "run_scene_type",
+                        lambda *a, **k: replace(run_scene_type(*a, **k), scene="planar", reason="the test"))
+    monkeypatch.setattr(run_module, "_calibrate", calibrate)
+    t0 = time.perf_counter()
+    decision, cal = _calibrated_views(2)
+    assert cal.used == "planar" and time.perf_counter() - t0 < 30.0 and progress_calls
+    _calibrated_views(1)  # the decision first, then Triggs' pipeline alone
+    assert draws[0] == draws[1]
+
+
 def test_a_failure_of_the_general_run_does_not_stop_a_planar_decision(monkeypatch):
     """Hartley's pipeline meets planar scenes only beside the decision: whatever it raises there (here a
     LinAlgError) is dropped when the decision is planar."""

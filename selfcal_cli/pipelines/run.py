@@ -18,6 +18,7 @@ only read.
 
 from __future__ import annotations
 
+import copy
 import logging
 import os
 import time
@@ -87,9 +88,13 @@ def _calibrate(scene_type: str, database_path: Path, contents: DatabaseContents,
     """
     if scene_type == "planar":
         from .planar import PlanarOptions, input_from_contents, run_planar
+        from .relief import refine_relief
 
         result = run_planar(input_from_contents(contents), PlanarOptions(camera_model=options.camera_model), rng=rng)
-        return result.scene, result.report
+        # A scene called planar by its pairs may stand off its plane by more than the noise (a facade from afar).
+        models = None if options.camera_model == "auto" else (options.camera_model,)
+        return refine_relief(result.scene, result.report, contents, rng=rng, models=models,
+                             workers=options.features.num_threads)
     from .euclidean import EuclideanOptions, run_euclidean
 
     model = options.camera_model  # "auto": Hartley's pipeline cross-validates the COLMAP models
@@ -98,22 +103,48 @@ def _calibrate(scene_type: str, database_path: Path, contents: DatabaseContents,
     return outcome.scene, outcome.report
 
 
+class _Superseded(Exception):
+    """The scene-type decision came back other than "general" while Hartley's pipeline ran beside it."""
+
+
 class _Attempt:
-    """What a call gave: its value, or the exception it raised (raised again by :meth:`get`, only if asked for).
+    """Hartley's pipeline run beside the decision on its own copy of the generator: its value, or the exception
+    it raised (raised again by :meth:`get`, only if asked for), or ``superseded`` when the decision stopped it.
 
     Any exception, not only selfcal's: Hartley's pipeline now also runs on scenes that the decision then calls
-    planar, where it never ran before, and whatever it meets there must not stop Triggs' pipeline."""
+    planar, where it never ran before, and whatever it meets there must not stop Triggs' pipeline. The copy keeps
+    the caller's generator where the serial program has it when the decision is not "general" (Triggs' pipeline
+    then draws what it draws on one core), however far Hartley's got; :meth:`get` moves it on as if that
+    pipeline had run in the caller."""
 
-    def __init__(self, fn: Callable[[], tuple]):
+    def __init__(self, fn: Callable[[np.random.Generator], tuple], rng: np.random.Generator):
+        self._rng, self._own = rng, copy.deepcopy(rng)
+        self.value, self.error, self.superseded = None, None, False
         try:
-            self.value, self.error = fn(), None
+            self.value = fn(self._own)
+        except _Superseded:
+            self.superseded = True
         except Exception as exc:  # kept, and raised at get() only if the general result is used
-            self.value, self.error = None, exc
+            self.error = exc
 
     def get(self) -> tuple:
+        self._rng.bit_generator.state = self._own.bit_generator.state
         if self.error is not None:
             raise self.error
         return self.value
+
+
+def _stopped_by_decision(job: Background, progress: Progress | None) -> Progress:
+    """``progress`` for Hartley's pipeline beside the decision: it stops that pipeline (:class:`_Superseded`)
+    at its next call once the decision says "planar" or "rotation". On a facade seen from afar the pipeline
+    does not meet its own planar test soon: entry-P10 at a quarter of its size went through three attempts
+    (about 50 s) before Triggs' pipeline could start, its decision ready after one second."""
+    def watched(stage: str, done: int, total: int) -> None:
+        if job.done() and job.result().scene != "general":
+            raise _Superseded(job.result().reason)
+        if progress:
+            progress(stage, done, total)
+    return watched
 
 
 def _calibrate_with_fallback(decision: SceneTypeDecision, database_path: Path, contents: DatabaseContents,
@@ -123,7 +154,7 @@ def _calibrate_with_fallback(decision: SceneTypeDecision, database_path: Path, c
     scene degenerate for it (a plane for Hartley, no plane for Triggs), run the other one. ``general``:
     Hartley's pipeline already run on these views (beside the decision), used instead of running it again."""
     def calibrate(kind: str) -> tuple[MetricScene, dict]:
-        if kind == "general" and general is not None:
+        if kind == "general" and general is not None and not general.superseded:
             return general.get()
         return _calibrate(kind, database_path, contents, options, rng=rng, progress=progress)
 
@@ -218,9 +249,9 @@ def _calibrate_views(plan: ScalePlan, selection: ViewSelection, database_path: P
     """The scene type of the calibration views ``selection`` (the pairs among them) and its pipeline on them.
 
     On more than one core the decision is made in a forked process while Hartley's pipeline already runs on
-    the views here (most scenes are general; on a plane it stops at its own planar test, within a second or
-    so): its result is kept when the decision is "general", and the decided pipeline runs otherwise. Both
-    draw from their own generator, so one core or two give the same calibration.
+    the views here (most scenes are general): its result is kept when the decision is "general"; otherwise
+    it is stopped at its next progress call after the decision (:func:`_stopped_by_decision`) and the decided
+    pipeline runs. Both draw from their own generator, so one core or two give the same calibration.
     """
     seed = int(rng.integers(0, 2**31 - 1))
     ids, workers = list(selection.image_ids), options.features.num_threads
@@ -233,7 +264,8 @@ def _calibrate_views(plan: ScalePlan, selection: ViewSelection, database_path: P
         try:
             general = None
             if beside:
-                general = _Attempt(lambda: _calibrate("general", path, subset, options, rng=rng, progress=progress))
+                general = _Attempt(lambda own: _calibrate("general", path, subset, options, rng=own,
+                                                          progress=_stopped_by_decision(job, progress)), rng)
             decision = _decided(job)
         finally:
             job.close()

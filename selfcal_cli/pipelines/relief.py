@@ -1,0 +1,157 @@
+"""A scene that `selfcal run` called planar, refined with its points in 3-D when the plane does not explain it.
+
+The scene-type decision calls a scene planar when most image pairs fit a
+homography within the noise (GRIC). A facade seen from afar does, yet its
+doorways and columns stand off the wall by a pixel or so. Triggs' pipeline
+puts every point on the plane, and its K then takes up the relief: on
+entry-P10 at 768x512 it wrote f 0.76 % off, a false aspect (fx/fy 0.983) and
+skew, at 0.60 px RMS, where COLMAP's mapper got f 0.19 % off.
+
+So, from Triggs' poses and K:
+
+1. *The plane test.* A metric BA of the same observations with each point
+   free in 3-D. Under the plane the cost falls by σ² χ²_N (N points, one dof
+   each); a fall far beyond that (a one-sided normal bound of χ²_N) rejects it.
+   A real plane (Zhang's pattern) keeps Triggs' result, unchanged.
+2. *All tracks in 3-D.* Every track of the views is triangulated with the
+   refined cameras under COLMAP's mapper filters and adjusted in each
+   candidate COLMAP model; BIC (the cost in units of the richest model's σ̂²,
+   plus ln(2M) per parameter) chooses. The near-plane leaves the aspect ratio
+   weak, as a narrow field of view does, and the square-pixel models win
+   unless the data ask for two focal lengths.
+
+On that facade: f 0.09 % off, the principal point 4 px off, 0.35 px RMS.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..geometry.camera_models import intrinsics_from_K
+from ..io.database import DatabaseContents
+from ..metric.bundle import MetricBAOptions, MetricBAResult, metric_residuals, run_metric_bundle_adjustment
+from ..metric.densify import triangulate_calibrated
+from ..metric.model_selection import cross_validate_models
+from ..scene import MetricScene, Observations
+from ..tracks import build_tracks
+from .report import contract_fields
+
+__all__ = ["ReliefOptions", "refine_relief"]
+
+logger = logging.getLogger("selfcal")
+
+CANDIDATE_MODELS = ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "PINHOLE", "OPENCV")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ReliefOptions:
+    plane_test_z: float = 3.09  # one-sided normal quantile (0.999) of the χ²_N bound of the plane test
+    max_error_px: float = 4.0  # COLMAP's mapper filters for the triangulated tracks
+    min_angle_deg: float = 1.5
+    min_track_length: int = 2
+
+
+def _cost(scene: MetricScene) -> float:
+    r = metric_residuals(scene.intrinsics, scene.R, scene.t, scene.X, scene.observations)
+    return float(np.sum(r * r))
+
+
+def _plane_test(scene: MetricScene, plane_rms_px: float, options: ReliefOptions) -> tuple[dict, MetricBAResult]:
+    """Triggs' scene with its points free in 3-D: the figures of the likelihood ratio, and that BA.
+
+    The plane's cost is that of Triggs' BA (``plane_rms_px``, with its skew); the written camera, and so the
+    3-D fit, has none, which only makes the test more cautious."""
+    free = run_metric_bundle_adjustment(scene, MetricBAOptions(compute_covariance=False))
+    N, M = len(scene.X), len(scene.observations)
+    plane_cost, free_cost = plane_rms_px**2 * M, _cost(free.scene)
+    dof = 2 * M - 6 * len(scene.R) - 3 * N - len(scene.intrinsics.params) + 7
+    sigma2 = free_cost / max(dof, 1)
+    statistic = (plane_cost - free_cost) / max(sigma2, 1e-300)
+    bound = N + options.plane_test_z * np.sqrt(2.0 * N)
+    figures = {"num_points": N, "statistic": float(statistic), "bound": float(bound),
+               "rms_px_plane": float(plane_rms_px), "rms_px_3d": free.rms_reprojection_error_px, "rejected": bool(statistic > bound)}
+    return figures, free
+
+
+def _all_tracks(scene: MetricScene, contents: DatabaseContents, options: ReliefOptions) -> MetricScene:
+    """Every track among the scene's views, triangulated with its cameras (kept under the mapper's filters)."""
+    tracks = build_tracks(contents, min_track_length=options.min_track_length)
+    view_of = {int(i): v for v, i in enumerate(scene.image_ids)}
+    o = tracks.observations
+    ids = tracks.image_ids[o.view]
+    keep = np.isin(ids, scene.image_ids)
+    obs = Observations(np.array([view_of[int(i)] for i in ids[keep]], int), o.point[keep], o.x[keep],
+                       None if o.keypoint is None else o.keypoint[keep])
+    X, ok = triangulate_calibrated(scene.intrinsics, scene.R, scene.t, obs, tracks.num_tracks,
+                                   max_error_px=options.max_error_px, min_angle_deg=options.min_angle_deg)
+    rows = ok[obs.point]
+    index = np.cumsum(ok) - 1
+    kept = Observations(obs.view[rows], index[obs.point[rows]], obs.x[rows],
+                        None if obs.keypoint is None else obs.keypoint[rows])
+    return replace(scene, X=X[ok], observations=kept, colors=None)
+
+
+def _best_model(start: MetricScene, models: tuple[str, ...], *, rng: np.random.Generator,
+                workers: int) -> tuple[MetricBAResult, str, dict]:
+    """The COLMAP model of ``models`` that cross-validation over views chooses (as Hartley's pipeline does),
+    fitted to all the points, and its jackknife std over the folds ({} for the one model given by the user)."""
+    intr = start.intrinsics
+    if len(models) == 1:
+        chosen, jackknife = intrinsics_from_K(intr.K, models[0], intr.width, intr.height), {}
+    else:
+        selection = cross_validate_models(start, list(models), MetricBAOptions(), rng=rng, workers=workers)
+        score = selection.scores[selection.chosen]
+        chosen, jackknife = score.fit.scene.intrinsics, score.jackknife_std()
+    final = run_metric_bundle_adjustment(replace(start, intrinsics=chosen), MetricBAOptions())
+    return final, chosen.model, jackknife
+
+
+def refine_relief(scene: MetricScene, report: dict, contents: DatabaseContents,
+                  options: ReliefOptions = ReliefOptions(), *, rng: np.random.Generator,
+                  models: tuple[str, ...] | None = None, workers: int = 1) -> tuple[MetricScene, dict]:
+    """Triggs' ``scene`` and ``report``, or both of the tracks in 3-D when they reject the plane (see the module).
+
+    ``models``: the COLMAP models to choose from (default :data:`CANDIDATE_MODELS`)."""
+    t0 = time.perf_counter()
+    test, free = _plane_test(scene, float(report["rms_reprojection_error_px"]), options)
+    figures: dict = {"plane_test": test}
+    if not test["rejected"]:
+        report["stages"]["relief"] = {**figures, "used": "plane", "seconds": time.perf_counter() - t0}
+        return scene, report
+    models = tuple(models or CANDIDATE_MODELS)
+    final, chosen, jackknife = _best_model(_all_tracks(free.scene, contents, options), models, rng=rng,
+                                           workers=workers)
+    figures.update(used="3-D", camera_model=chosen, candidates=list(models), seconds=time.perf_counter() - t0)
+    how = "chosen by cross-validation" if len(models) > 1 else "as asked for"
+    message = (f"the scene is a plane only nearly: its points in 3-D fit the same tracks at {test['rms_px_3d']:.2f} "
+               f"px against the plane's {test['rms_px_plane']:.2f} px (likelihood ratio {test['statistic']:.0f}, "
+               f"bound {test['bound']:.0f} for {test['num_points']} points); the calibration is a metric BA of all "
+               f"{len(final.scene.X)} tracks in 3-D from Triggs' start ({chosen}, {how})")
+    logger.debug(message)  # a warning of the report
+    return final.scene, _refined_report(report, final, jackknife, figures, message)
+
+
+def _refined_report(report: dict, final: MetricBAResult, jackknife: dict, figures: dict, message: str) -> dict:
+    """Triggs' report with the contract keys of the 3-D calibration; Triggs' K kept as ``triggs_calibration``.
+
+    The std is the larger of the BA's covariance (noise only) and the jackknife over folds of views, which also
+    sees model error, as in Hartley's pipeline."""
+    refined = final.scene
+    K = refined.intrinsics.K
+    std = {n: max(v, jackknife.get(n, 0.0)) for n, v in final.intrinsics_std.items()}
+    calibration = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "skew": 0.0}
+    one_focal = std.get("f", 0.0)
+    calibration_std = {"fx": std.get("fx", one_focal), "fy": std.get("fy", one_focal), "cx": std.get("cx", 0.0),
+                       "cy": std.get("cy", 0.0), "skew": 0.0}
+    warnings = [w for w in report["warnings"] if "not representable" not in w] + [message]  # no skew written now
+    residuals = metric_residuals(refined.intrinsics, refined.R, refined.t, refined.X, refined.observations)
+    new = contract_fields(command=report["command"], method=report["method"] + "; points refined in 3-D",
+                          scene=refined, residuals_px=residuals, calibration=calibration,
+                          calibration_std=calibration_std, stages={**report["stages"], "relief": figures},
+                          warnings=warnings, seconds=report.get("seconds", 0.0))
+    new.update({k: v for k, v in report.items() if k not in new}, triggs_calibration=report["calibration"])
+    return new
