@@ -67,3 +67,31 @@ def test_relief_is_refined_in_3d(tmp_path):
     assert report["triggs_calibration"] == result.report["calibration"]
     assert any("plane only nearly" in w for w in report["warnings"])
     assert report["num_points"] == len(scene.X) and report["rms_reprojection_error_px"] < 1.5 * NOISE_PX * np.sqrt(2)
+
+
+@pytest.mark.real_data
+def test_zhang_corners_reject_the_plane_yet_no_worse_in_3d():
+    """Zhang's pattern is a plane, but with a strong lens (k1 -0.23) the free points take up what the lens model
+    misses: the test rejects the plane (548 against 326 for 256 points). The 3-D fit must then not be worse than
+    Triggs' against Zhang's own calibration (it was better: f 0.09 -> 0.05 %, principal point 11.5 -> 6.8 px)."""
+    from conftest import SHARED_DATA
+    from selfcal_cli.io.zhang import read_zhang_views
+    from selfcal_cli.pipelines.planar import input_from_correspondences
+
+    folder = SHARED_DATA / "zhang_planar"
+    if not (folder / "data1.txt").is_file():
+        pytest.skip(f"Zhang's data not found in {folder}")
+    views, _ = read_zhang_views(folder)
+    inp = input_from_correspondences(views, 640, 480, names=[f"CalibIm{k + 1}.tif" for k in range(5)])
+    zhang = {"fx": 832.50, "fy": 832.53, "cx": 303.96 + 0.5, "cy": 206.59 + 0.5}  # his pixels + 0.5: COLMAP's
+    result = run_planar(inp, PlanarOptions(), rng=np.random.default_rng(0))
+    triggs = dict(result.report)  # refine_relief returns a new report when it refines
+    _, report = refine_relief(result.scene, result.report, inp.contents, rng=np.random.default_rng(1))
+    assert report["stages"]["relief"]["used"] == "3-D"
+
+    def errors(c):
+        f = (abs(c["fx"] / zhang["fx"] - 1) + abs(c["fy"] / zhang["fy"] - 1)) / 2
+        return f, float(np.hypot(c["cx"] - zhang["cx"], c["cy"] - zhang["cy"]))
+
+    (f3, pp3), (ft, ppt) = errors(report["calibration"]), errors(triggs["calibration"])
+    assert f3 <= ft + 0.001 and pp3 <= ppt + 1.0, (report["calibration"], triggs["calibration"])

@@ -11,14 +11,18 @@ So, from Triggs' poses and K:
 
 1. *The plane test.* A metric BA of the same observations with each point
    free in 3-D. Under the plane the cost falls by σ² χ²_N (N points, one dof
-   each); a fall far beyond that (a one-sided normal bound of χ²_N) rejects it.
-   A real plane (Zhang's pattern) keeps Triggs' result, unchanged.
+   each); a fall far beyond that (a one-sided normal bound of χ²_N) rejects it,
+   and Triggs' result is kept otherwise. Synthetic planes stay at about N.
+   Zhang's corners (a real plane) do not, 548 against 326: the free points
+   take up what the lens model misses, and step 2 then did no harm there
+   (f 0.09 -> 0.05 %, principal point 11.5 -> 6.8 px from Zhang's calibration).
 2. *All tracks in 3-D.* Every track of the views is triangulated with the
-   refined cameras under COLMAP's mapper filters and adjusted in each
-   candidate COLMAP model; BIC (the cost in units of the richest model's σ̂²,
-   plus ln(2M) per parameter) chooses. The near-plane leaves the aspect ratio
-   weak, as a narrow field of view does, and the square-pixel models win
-   unless the data ask for two focal lengths.
+   refined cameras under COLMAP's mapper filters and adjusted in the COLMAP
+   model that cross-validation over views chooses (as in Hartley's pipeline).
+   The near-plane leaves the aspect ratio weak, as a narrow field of view
+   does (in-sample BIC preferred OPENCV with fx/fy 0.987 on the facade
+   below), and the square-pixel models win
+   unless held-out views ask for two focal lengths.
 
 On that facade: f 0.09 % off, the principal point 4 px off, 0.35 px RMS.
 """
