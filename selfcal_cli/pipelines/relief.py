@@ -20,11 +20,12 @@ So, from Triggs' poses and K:
    refined cameras under COLMAP's mapper filters and adjusted in the COLMAP
    model that cross-validation over views chooses (as in Hartley's pipeline).
    The near-plane leaves the aspect ratio weak, as a narrow field of view
-   does (in-sample BIC preferred OPENCV with fx/fy 0.987 on the facade
-   below), and the square-pixel models win
-   unless held-out views ask for two focal lengths.
+   does, and the square-pixel models win unless held-out views ask for two
+   focal lengths (in-sample, BIC preferred OPENCV with fx/fy 0.987 on that
+   facade).
 
-On that facade: f 0.09 % off, the principal point 4 px off, 0.35 px RMS.
+On that facade: SIMPLE_PINHOLE, f 0.11 % off, the principal point 3 px off,
+0.35 px RMS (docs/run.md, "A plane with relief").
 """
 
 from __future__ import annotations
@@ -77,7 +78,8 @@ def _plane_test(scene: MetricScene, plane_rms_px: float, options: ReliefOptions)
     statistic = (plane_cost - free_cost) / max(sigma2, 1e-300)
     bound = N + options.plane_test_z * np.sqrt(2.0 * N)
     figures = {"num_points": N, "statistic": float(statistic), "bound": float(bound),
-               "rms_px_plane": float(plane_rms_px), "rms_px_3d": free.rms_reprojection_error_px, "rejected": bool(statistic > bound)}
+               "rms_px_plane": float(plane_rms_px), "rms_px_3d": free.rms_reprojection_error_px,
+               "rejected": bool(statistic > bound)}
     return figures, free
 
 
