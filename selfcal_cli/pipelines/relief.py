@@ -16,16 +16,17 @@ So, from Triggs' poses and K:
    Zhang's corners (a real plane) do not, 548 against 326: the free points
    take up what the lens model misses, and step 2 then did no harm there
    (f 0.09 -> 0.05 %, principal point 11.5 -> 6.8 px from Zhang's calibration).
-2. *All tracks in 3-D.* Every track of the views is triangulated with the
-   refined cameras under COLMAP's mapper filters and adjusted in the COLMAP
+2. *All tracks in 3-D.* The tracks Triggs' BA left out are triangulated with
+   the refined cameras under COLMAP's mapper filters (Hartley's densify
+   stage), and all are adjusted in the COLMAP
    model that cross-validation over views chooses (as in Hartley's pipeline).
    The near-plane leaves the aspect ratio weak, as a narrow field of view
    does, and the square-pixel models win unless held-out views ask for two
    focal lengths (in-sample, BIC preferred OPENCV with fx/fy 0.987 on that
    facade).
 
-On that facade: SIMPLE_PINHOLE, f 0.11 % off, the principal point 3 px off,
-0.35 px RMS (docs/run.md, "A plane with relief").
+On that facade: SIMPLE_PINHOLE, f 0.09 % off, the principal point 3.3 px
+off, 0.32 px RMS (docs/run.md, "A plane with relief").
 """
 
 from __future__ import annotations
@@ -39,10 +40,11 @@ import numpy as np
 from ..geometry.camera_models import intrinsics_from_K
 from ..io.database import DatabaseContents
 from ..metric.bundle import MetricBAOptions, MetricBAResult, metric_residuals, run_metric_bundle_adjustment
-from ..metric.densify import triangulate_calibrated
 from ..metric.model_selection import cross_validate_models
-from ..scene import MetricScene, Observations
+from ..scene import MetricScene
 from ..tracks import build_tracks
+from .euclidean.densify import densify
+from .euclidean.options import EuclideanOptions
 from .report import contract_fields
 
 __all__ = ["ReliefOptions", "refine_relief"]
@@ -55,9 +57,6 @@ CANDIDATE_MODELS = ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "PINHOLE", "OPE
 @dataclass(frozen=True, kw_only=True)
 class ReliefOptions:
     plane_test_z: float = 3.09  # one-sided normal quantile (0.999) of the χ²_N bound of the plane test
-    max_error_px: float = 4.0  # COLMAP's mapper filters for the triangulated tracks
-    min_angle_deg: float = 1.5
-    min_track_length: int = 2
 
 
 def _cost(scene: MetricScene) -> float:
@@ -83,22 +82,10 @@ def _plane_test(scene: MetricScene, plane_rms_px: float, options: ReliefOptions)
     return figures, free
 
 
-def _all_tracks(scene: MetricScene, contents: DatabaseContents, options: ReliefOptions) -> MetricScene:
-    """Every track among the scene's views, triangulated with its cameras (kept under the mapper's filters)."""
-    tracks = build_tracks(contents, min_track_length=options.min_track_length)
-    view_of = {int(i): v for v, i in enumerate(scene.image_ids)}
-    o = tracks.observations
-    ids = tracks.image_ids[o.view]
-    keep = np.isin(ids, scene.image_ids)
-    obs = Observations(np.array([view_of[int(i)] for i in ids[keep]], int), o.point[keep], o.x[keep],
-                       None if o.keypoint is None else o.keypoint[keep])
-    X, ok = triangulate_calibrated(scene.intrinsics, scene.R, scene.t, obs, tracks.num_tracks,
-                                   max_error_px=options.max_error_px, min_angle_deg=options.min_angle_deg)
-    rows = ok[obs.point]
-    index = np.cumsum(ok) - 1
-    kept = Observations(obs.view[rows], index[obs.point[rows]], obs.x[rows],
-                        None if obs.keypoint is None else obs.keypoint[rows])
-    return replace(scene, X=X[ok], observations=kept, colors=None)
+def _all_tracks(scene: MetricScene, contents: DatabaseContents) -> tuple[MetricScene, dict]:
+    """The 3-D scene with every other track of its views, as Hartley's pipeline adds them before its final BA
+    (:func:`~.euclidean.densify.densify`: COLMAP's mapper filters, 4 px and 1.5°)."""
+    return densify(scene, build_tracks(contents), EuclideanOptions())
 
 
 def _best_model(start: MetricScene, models: tuple[str, ...], *, rng: np.random.Generator,
@@ -129,8 +116,8 @@ def refine_relief(scene: MetricScene, report: dict, contents: DatabaseContents,
         report["stages"]["relief"] = {**figures, "used": "plane", "seconds": time.perf_counter() - t0}
         return scene, report
     models = tuple(models or CANDIDATE_MODELS)
-    final, chosen, jackknife = _best_model(_all_tracks(free.scene, contents, options), models, rng=rng,
-                                           workers=workers)
+    every, figures["densify"] = _all_tracks(free.scene, contents)
+    final, chosen, jackknife = _best_model(every, models, rng=rng, workers=workers)
     figures.update(used="3-D", camera_model=chosen, candidates=list(models), seconds=time.perf_counter() - t0)
     how = "chosen by cross-validation" if len(models) > 1 else "as asked for"
     message = (f"the scene is a plane only nearly: its points in 3-D fit the same tracks at {test['rms_px_3d']:.2f} "
