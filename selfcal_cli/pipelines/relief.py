@@ -45,7 +45,8 @@ from ..scene import MetricScene
 from ..tracks import build_tracks
 from .euclidean.densify import densify
 from .euclidean.options import EuclideanOptions
-from .report import contract_fields
+from .euclidean.report import honest_std
+from .report import calibration_of, contract_fields
 
 __all__ = ["ReliefOptions", "refine_relief"]
 
@@ -59,11 +60,6 @@ class ReliefOptions:
     plane_test_z: float = 3.09  # one-sided normal quantile (0.999) of the χ²_N bound of the plane test
 
 
-def _cost(scene: MetricScene) -> float:
-    r = metric_residuals(scene.intrinsics, scene.R, scene.t, scene.X, scene.observations)
-    return float(np.sum(r * r))
-
-
 def _plane_test(scene: MetricScene, plane_rms_px: float, options: ReliefOptions) -> tuple[dict, MetricBAResult]:
     """Triggs' scene with its points free in 3-D: the figures of the likelihood ratio, and that BA.
 
@@ -71,7 +67,7 @@ def _plane_test(scene: MetricScene, plane_rms_px: float, options: ReliefOptions)
     3-D fit, has none, which only makes the test more cautious."""
     free = run_metric_bundle_adjustment(scene, MetricBAOptions(compute_covariance=False))
     N, M = len(scene.X), len(scene.observations)
-    plane_cost, free_cost = plane_rms_px**2 * M, _cost(free.scene)
+    plane_cost, free_cost = plane_rms_px**2 * M, free.rms_reprojection_error_px**2 * M  # RMS per image point
     dof = 2 * M - 6 * len(scene.R) - 3 * N - len(scene.intrinsics.params) + 7
     sigma2 = free_cost / max(dof, 1)
     statistic = (plane_cost - free_cost) / max(sigma2, 1e-300)
@@ -134,17 +130,12 @@ def _refined_report(report: dict, final: MetricBAResult, jackknife: dict, figure
     The std is the larger of the BA's covariance (noise only) and the jackknife over folds of views, which also
     sees model error, as in Hartley's pipeline."""
     refined = final.scene
-    K = refined.intrinsics.K
-    std = {n: max(v, jackknife.get(n, 0.0)) for n, v in final.intrinsics_std.items()}
-    calibration = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "skew": 0.0}
-    one_focal = std.get("f", 0.0)
-    calibration_std = {"fx": std.get("fx", one_focal), "fy": std.get("fy", one_focal), "cx": std.get("cx", 0.0),
-                       "cy": std.get("cy", 0.0), "skew": 0.0}
     warnings = [w for w in report["warnings"] if "not representable" not in w] + [message]  # no skew written now
     residuals = metric_residuals(refined.intrinsics, refined.R, refined.t, refined.X, refined.observations)
     new = contract_fields(command=report["command"], method=report["method"] + "; points refined in 3-D",
-                          scene=refined, residuals_px=residuals, calibration=calibration,
-                          calibration_std=calibration_std, stages={**report["stages"], "relief": figures},
-                          warnings=warnings, seconds=report.get("seconds", 0.0))
+                          scene=refined, residuals_px=residuals, calibration=calibration_of(refined.intrinsics.K),
+                          calibration_std=honest_std(final.intrinsics_std, jackknife),
+                          stages={**report["stages"], "relief": figures}, warnings=warnings,
+                          seconds=report.get("seconds", 0.0))
     new.update({k: v for k, v in report.items() if k not in new}, triggs_calibration=report["calibration"])
     return new
