@@ -91,35 +91,65 @@ def parallel_map(fn: Callable[[T], R], tasks: Sequence[T], *, workers: int = 1) 
         return [fn(t) for t in tasks]
 
 
+def _run_in_child(connection, fn: Callable[..., R], args: tuple) -> None:
+    """A :class:`Background` process: ``fn(*args)``, then ``(raised, value or exception)`` sent to the caller."""
+    _worker_init()
+    try:
+        outcome = (False, fn(*args))
+    except Exception as exc:  # noqa: BLE001 - raised in the caller
+        outcome = (True, exc)
+    try:
+        connection.send(outcome)
+    except Exception as exc:  # noqa: BLE001 - e.g. an unpicklable value
+        connection.send((True, RuntimeError(f"the background task's result could not be sent: {exc}")))
+    finally:
+        connection.close()
+
+
 class Background:
     """``fn(*args)`` in one forked process from now on, its result (or exception) at :meth:`result`.
 
     With ``workers`` 1, inside a daemonic process or without ``fork`` (:func:`resolve_workers`), ``fn`` runs in
     the caller at :meth:`result` instead, as the serial program would; a worker that dies is retried so too.
+
+    One process and one pipe, not a process pool: a pool's manager thread reads
+    the result while the worker writes it, and a worker stopped by
+    :meth:`cancel` in the middle of a large result left that thread waiting for
+    the rest, so the interpreter hung at exit (a full-K bundle adjustment
+    cancelled as it finished, one run in five on entry-P10). Here nothing
+    reads until :meth:`result`, and a stopped worker only closes the pipe.
     """
 
     def __init__(self, fn: Callable[..., R], *args, workers: int = -1):
-        self._fn, self._args, self._pool, self._future = fn, args, None, None
+        self._fn, self._args = fn, args
+        self._process = self._connection = None
         self._outcome: tuple[bool, object] | None = None  # (raised, value or exception), once asked for
         if resolve_workers(workers, 2) > 1:
-            self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork"),
-                                             initializer=_worker_init)
-            self._future = self._pool.submit(fn, *args)
+            context = multiprocessing.get_context("fork")
+            self._connection, child_end = context.Pipe(duplex=False)
+            # Daemonic: never waited for at exit, and it forks no workers of its own (resolve_workers).
+            self._process = context.Process(target=_run_in_child, args=(child_end, fn, args), daemon=True)
+            self._process.start()
+            child_end.close()
 
     @property
     def concurrent(self) -> bool:
-        return self._future is not None
+        return self._process is not None
 
     def done(self) -> bool:
         """Whether :meth:`result` would return at once: the forked task finished (False in the caller's mode
         until :meth:`result` has run it)."""
-        return self._outcome is not None or (self._future is not None and self._future.done())
+        if self._outcome is not None:
+            return True
+        if self._connection is None:
+            return False
+        return self._connection.poll() or not self._process.is_alive()
 
     def result(self) -> R:
         """The task's value, or its exception raised; computed once, the same on every call."""
         if self._outcome is None:
             try:
-                self._outcome = (False, self._compute())
+                self._outcome = self._receive()
             except Exception as exc:  # noqa: BLE001 - raised again on every call
                 self._outcome = (True, exc)
         raised, value = self._outcome
@@ -127,36 +157,29 @@ class Background:
             raise value
         return value
 
-    def _compute(self) -> R:
-        if self._future is None:
-            return self._fn(*self._args)
+    def _receive(self) -> tuple[bool, object]:
+        if self._connection is None:
+            return False, self._fn(*self._args)
         try:
-            return self._future.result()
-        except BrokenProcessPool as exc:
-            logger.warning("a worker process died (%s); running its task in this process", exc)
-            return self._fn(*self._args)
+            return self._connection.recv()
+        except (EOFError, OSError) as exc:
+            logger.warning("a worker process died (%s); running its task in this process",
+                           exc or f"exit code {self._process.exitcode}")
+            return False, self._fn(*self._args)
         finally:
             self.close()
 
     def close(self) -> None:
         """Stop waiting for the task (a caller that failed first): the process is not left behind."""
-        if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
+        self.cancel()
 
     def cancel(self) -> None:
-        """The result is not needed: the worker is killed now, so that it gives its core back at once
-        (:meth:`close` would let a running task finish). In the caller's mode nothing ran, nothing runs."""
-        if self._pool is None:
+        """The result is not needed: the worker is stopped now, so that it gives its core back at once.
+        In the caller's mode nothing ran, nothing runs."""
+        if self._process is None:
             return
-        if self._future is not None and self._future.done():
-            self.close()
-            return
-        # The executor offers no way to stop a running task before Python 3.14 (terminate_workers).
-        workers = list((getattr(self._pool, "_processes", None) or {}).values())
-        self._pool.shutdown(wait=False, cancel_futures=True)
-        for process in workers:
-            if process.is_alive():
-                process.terminate()
-        for process in workers:
-            process.join(timeout=1.0)
-        self._pool = self._future = None
+        if self._process.is_alive():
+            self._process.terminate()
+        self._process.join(timeout=5.0)
+        self._connection.close()
+        self._process = self._connection = None

@@ -171,6 +171,24 @@ class TestBackground:
         assert worker and not (_child_pids() & worker)  # the worker is gone, not left to finish its 30 s
         assert "SIGTERM" not in capfd.readouterr().err  # no stack trace of the killed worker
 
+    def test_cancel_while_the_result_is_sent_does_not_hang_the_exit(self):
+        """Cancelled as a large result passes the pipe: the process still exits (a pool's manager thread hung)."""
+        import subprocess
+        import sys
+
+        script = (
+            "import time\n"
+            "import numpy as np\n"
+            "from selfcal_cli.parallel import Background\n"
+            "for k in range(12):\n"
+            "    job = Background(np.ones, 20_000_000, workers=2)  # 160 MB to send\n"
+            "    time.sleep(0.05 + 0.05 * k)  # one of these lands while it is being sent\n"
+            "    job.cancel()\n"
+            "print('exited')\n"
+        )
+        run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+        assert run.returncode == 0 and "exited" in run.stdout, run.stderr
+
     def test_cancel_in_the_caller_runs_nothing(self):
         job = Background(_fails_on_three, 3, workers=1)
         job.cancel()  # the task would raise if it ran
