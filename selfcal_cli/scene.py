@@ -17,7 +17,7 @@ import numpy as np
 from .geometry.camera_models import Intrinsics
 
 __all__ = ["Intrinsics", "MetricScene", "Observations", "in_front_of_cameras", "split_scene", "subscene",
-           "view_components"]
+           "view_components", "without_observations"]
 
 
 @dataclass(frozen=True)
@@ -127,13 +127,19 @@ def in_front_of_cameras(scene: MetricScene) -> tuple[MetricScene, int, int]:
     """
     obs = scene.observations
     depth = np.einsum("mj,mj->m", scene.R[obs.view, 2], scene.X[obs.point]) + scene.t[obs.view, 2]
-    behind = ~(depth >= np.finfo(float).eps)  # NaN too
-    if not behind.any():
+    return without_observations(scene, ~(depth >= np.finfo(float).eps))  # NaN too
+
+
+def without_observations(scene: MetricScene, drop: np.ndarray) -> tuple[MetricScene, int, int]:
+    """The scene without the observations ``drop`` (bool mask), nor the points they leave with fewer than two
+    (a point seen once is free along its ray); and the numbers of observations and points dropped."""
+    obs = scene.observations
+    if not drop.any():
         return scene, 0, 0
     N = len(scene.X)
     before = np.bincount(obs.point, minlength=N)
-    after = np.bincount(obs.point[~behind], minlength=N)
+    after = np.bincount(obs.point[~drop], minlength=N)
     lost = (after < before) & (after < 2)
-    keep = ~behind & ~lost[obs.point]
+    keep = ~drop & ~lost[obs.point]
     points = np.flatnonzero(~lost)
     return subscene(scene, np.arange(len(scene.R)), points, keep), int((~keep).sum()), int(lost.sum())

@@ -54,6 +54,9 @@ class EuclideanOptions:
     densify: bool = True
     densify_max_error_px: float = 4.0
     densify_min_angle_deg: float = 1.5
+    # COLMAP's filter after a global BA (its mapper's filter_max_reproj_error): observations a metric BA
+    # leaves beyond this are dropped, with the points left with one, and the fit is redone once.
+    metric_max_error_px: float = 4.0
     max_attempts: int = 3  # projective reconstructions tried when the plane search finds nothing
     max_other_components: int = 8  # groups of views besides the largest one, calibrated jointly with it
     other_component_samples: int = 100  # plane candidates per cheiral region of a further group of views

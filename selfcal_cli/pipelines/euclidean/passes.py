@@ -29,7 +29,7 @@ from ...metric.bundle import MetricBAResult, run_metric_bundle_adjustment
 from ...geometry.camera_models import intrinsics_from_K, params_names
 from ...metric.model_selection import cross_validate_models, jackknife_of
 from ...projective.distortion import DivisionModel, polynomial_from_division
-from ...scene import Intrinsics, MetricScene, Observations, view_components
+from ...scene import Intrinsics, MetricScene, Observations, view_components, without_observations
 from ...tracks import Tracks
 from ..degeneracy import rotation_axis_spread
 from ..stages import stage_figures
@@ -129,6 +129,32 @@ def _principal_point(K: np.ndarray, std: dict, constraints: Constraints, scene: 
 
 def _pixel_model(scene: MetricScene, constraints: Constraints, options: EuclideanOptions, stages: dict,
                  warm: MetricScene | None = None, *, noise_px: float | None = None):
+    """:func:`_pixel_model_fit`, then COLMAP's filter: where the fit leaves observations beyond
+    ``options.metric_max_error_px``, they are dropped from ``scene`` and the fit is redone once.
+
+    The projective stage's own filter holds in its normalised units with
+    its cameras; a track can still end up far off once one K is shared:
+    entry-P10 at half size, one seed of five, one 3-view track 33-63 px
+    off, 40 % of the squared error, the principal point 20 px off.
+    """
+    full, model, escalation = _pixel_model_fit(scene, constraints, options, stages, warm, noise_px=noise_px)
+    if full is None:
+        return full, model, escalation
+    errors = np.linalg.norm(full.residuals_px, axis=1)
+    filtered, num_obs, num_points = without_observations(scene, ~(errors <= options.metric_max_error_px))
+    if not num_obs:
+        return full, model, escalation
+    t0 = time.perf_counter()
+    refit = _pixel_model_fit(filtered, constraints, options, stages, warm, noise_px=noise_px)
+    stages["metric_outliers"] = stage_figures(
+        max_error_px=options.metric_max_error_px, num_observations_dropped=num_obs, num_points_dropped=num_points,
+        largest_error_px=float(errors.max()), rms_reprojection_error_px_before=full.rms_reprojection_error_px,
+        seconds=time.perf_counter() - t0)
+    return refit
+
+
+def _pixel_model_fit(scene: MetricScene, constraints: Constraints, options: EuclideanOptions, stages: dict,
+                     warm: MetricScene | None = None, *, noise_px: float | None = None):
     """The metric BA (§5) of the pass: (result, pixel model or None, None), or (None, None, Escalation).
 
     ``warm``: the scene of the pass that found the principal point free, a
@@ -333,6 +359,23 @@ def radial_starts(intr: Intrinsics, division: DivisionModel) -> dict[str, Intrin
     return out
 
 
+def _final_ba(written: MetricScene, camera_model: str, ba_options, options: EuclideanOptions,
+              stages: dict) -> MetricBAResult:
+    """The written model's BA, and COLMAP's filter after it: observations beyond ``options.metric_max_error_px``
+    are dropped (with the points left with one) and the BA is run again from its solution."""
+    final = run_final_ba(written, camera_model, ba_options)
+    errors = np.linalg.norm(final.residuals_px, axis=1)
+    filtered, num_obs, num_points = without_observations(final.scene, ~(errors <= options.metric_max_error_px))
+    if not num_obs:
+        return final
+    again = run_metric_bundle_adjustment(filtered, ba_options)
+    stages["final_ba_outliers"] = stage_figures(
+        max_error_px=options.metric_max_error_px, num_observations_dropped=num_obs, num_points_dropped=num_points,
+        largest_error_px=float(errors.max()), rms_reprojection_error_px_before=final.rms_reprojection_error_px,
+        seconds=again.seconds)
+    return again
+
+
 def _final_ba_figures(final: MetricBAResult, camera_model: str) -> dict:
     return stage_figures(
         camera_model=camera_model, rms_reprojection_error_px_initial=final.rms_reprojection_error_px_initial,
@@ -423,7 +466,7 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
     written = start
     if options.densify and start.observations.keypoint is not None:
         written, stages["densify"] = densify(start, prep.tracks, options)
-    final = run_final_ba(written, camera_model, constraints.metric_ba(options))
+    final = _final_ba(written, camera_model, constraints.metric_ba(options), options, stages)
     if jackknife is None and len(final.scene.R) >= options.model_selection_min_views:
         jackknife = jackknife_of(final.scene, constraints.metric_ba(options), rng=rng,
                                  num_folds=options.model_selection_folds, max_points=options.model_selection_max_points,

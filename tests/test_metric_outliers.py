@@ -1,0 +1,73 @@
+"""COLMAP's filter after the metric BAs: tracks one shared K cannot explain are dropped, and the fit redone."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from selfcal_cli.pipelines.euclidean import passes
+from selfcal_cli.pipelines.euclidean.options import Constraints, EuclideanOptions
+from selfcal_cli.scene import without_observations
+
+from test_metric_bundle import make_scene, perturb
+
+
+def _mismatched(rng, scene, points, shift_px):
+    """The scene with every observation of ``points`` moved ``shift_px`` in a random direction (a wrong track)."""
+    obs = scene.observations
+    bad = np.isin(obs.point, points)
+    angle = rng.uniform(0, 2 * np.pi, bad.sum())
+    x = obs.x.copy()
+    x[bad] += shift_px * np.column_stack([np.cos(angle), np.sin(angle)])
+    return dataclasses.replace(scene, observations=dataclasses.replace(obs, x=x)), bad
+
+
+def _fit(scene, options):
+    stages = {}
+    full, model, escalation = passes._pixel_model(scene, Constraints.of(options), options, stages)
+    assert escalation is None
+    return full, stages
+
+
+def test_pixel_model_drops_the_wrong_tracks_and_refits():
+    rng = np.random.default_rng(0)
+    truth = make_scene(rng, 8, 300, 0.5, params=[850.0, 850.0, 500.0, 400.0, 0.0])
+    corrupted, bad = _mismatched(rng, truth, [0, 1, 2], 40.0)
+    start = perturb(rng, corrupted, k_rel=0.02)
+    options = EuclideanOptions()
+
+    filtered, stages = _fit(start, options)
+    figures = stages["metric_outliers"]
+    # Every observation of the three tracks, and no other: 4 px is 8 sigma of the noise.
+    assert figures["num_observations_dropped"] == bad.sum() and figures["num_points_dropped"] == 3
+    assert figures["largest_error_px"] > 10 and figures["rms_reprojection_error_px_before"] > 1.0
+    assert filtered.num_observations == (~bad).sum()
+
+    # The same optimum as the fit that never saw those tracks (same start, same data).
+    reference, ref_stages = _fit(without_observations(start, bad)[0], options)
+    assert "metric_outliers" not in ref_stages
+    np.testing.assert_allclose(filtered.scene.intrinsics.K, reference.scene.intrinsics.K, atol=1e-3)
+    std = reference.intrinsics_std
+    K_true = truth.intrinsics.K
+    assert abs(reference.scene.intrinsics.K[0, 0] - K_true[0, 0]) < 4 * max(std.get("f", std.get("fx", 0.0)), 0.1)
+
+    # Without the filter the wrong tracks pull K: the figure this filter exists for.
+    unfiltered, stages_off = _fit(start, dataclasses.replace(options, metric_max_error_px=np.inf))
+    assert "metric_outliers" not in stages_off
+    assert unfiltered.rms_reprojection_error_px > 2 * filtered.rms_reprojection_error_px
+
+
+def test_final_ba_drops_what_it_leaves_beyond_the_limit():
+    rng = np.random.default_rng(1)
+    truth = make_scene(rng, 8, 300, 0.5, params=[850.0, 850.0, 500.0, 400.0, 0.0])
+    corrupted, bad = _mismatched(rng, truth, [5, 6], 30.0)
+    options = EuclideanOptions()
+    stages = {}
+    final = passes._final_ba(perturb(rng, corrupted, k_rel=0.01), "SIMPLE_PINHOLE",
+                             Constraints.of(options).metric_ba(options), options, stages)
+    assert stages["final_ba_outliers"]["num_observations_dropped"] == bad.sum()
+    assert final.scene.intrinsics.model == "SIMPLE_PINHOLE"
+    assert np.linalg.norm(final.residuals_px, axis=1).max() < options.metric_max_error_px
+    # The noise's RMS less what the fit absorbs: 2M residuals, 6V + 3N + 3 parameters (less the gauge's 7).
+    m, dof = final.num_observations, 6 * len(final.scene.R) + 3 * len(final.scene.X) + 3 - 7
+    assert final.rms_reprojection_error_px == pytest.approx(0.5 * np.sqrt(2 - dof / m), rel=0.05)
