@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from selfcal_cli.pipelines.euclidean import passes
+from selfcal_cli.pipelines.euclidean.metric import run_final_ba
 from selfcal_cli.pipelines.euclidean.options import Constraints, EuclideanOptions
 from selfcal_cli.scene import without_observations
 
@@ -31,8 +32,8 @@ def _fit(scene, options):
 
 def test_pixel_model_drops_the_wrong_tracks_and_refits():
     rng = np.random.default_rng(0)
-    truth = make_scene(rng, 8, 300, 0.5, params=[850.0, 850.0, 500.0, 400.0, 0.0])
-    corrupted, bad = _mismatched(rng, truth, [0, 1, 2], 40.0)
+    truth = make_scene(rng, 8, 600, 0.5, params=[850.0, 850.0, 500.0, 400.0, 0.0])
+    corrupted, bad = _mismatched(rng, truth, [0, 1, 2], 40.0)  # 0.5 % of the tracks
     start = perturb(rng, corrupted, k_rel=0.02)
     options = EuclideanOptions()
 
@@ -51,6 +52,11 @@ def test_pixel_model_drops_the_wrong_tracks_and_refits():
     K_true = truth.intrinsics.K
     assert abs(reference.scene.intrinsics.K[0, 0] - K_true[0, 0]) < 4 * max(std.get("f", std.get("fx", 0.0)), 0.1)
 
+    # Many observations beyond the limit are not outliers but a K that fails views: left to the checks.
+    many, _ = _mismatched(rng, truth, np.arange(0, 600, 20), 40.0)  # 30 of 600 tracks: 5 %
+    _, stages_many = _fit(perturb(rng, many, k_rel=0.02), options)
+    assert "metric_outliers" not in stages_many
+
     # Without the filter the wrong tracks pull K: the figure this filter exists for.
     unfiltered, stages_off = _fit(start, dataclasses.replace(options, metric_max_error_px=np.inf))
     assert "metric_outliers" not in stages_off
@@ -63,8 +69,8 @@ def test_final_ba_drops_what_it_leaves_beyond_the_limit():
     corrupted, bad = _mismatched(rng, truth, [5, 6], 30.0)
     options = EuclideanOptions()
     stages = {}
-    final = passes._final_ba(perturb(rng, corrupted, k_rel=0.01), "SIMPLE_PINHOLE",
-                             Constraints.of(options).metric_ba(options), options, stages)
+    final = run_final_ba(perturb(rng, corrupted, k_rel=0.01), "SIMPLE_PINHOLE",
+                         Constraints.of(options).metric_ba(options), options, stages)
     assert stages["final_ba_outliers"]["num_observations_dropped"] == bad.sum()
     assert final.scene.intrinsics.model == "SIMPLE_PINHOLE"
     assert np.linalg.norm(final.residuals_px, axis=1).max() < options.metric_max_error_px

@@ -16,12 +16,12 @@ from ...geometry.camera_models import intrinsics_from_K
 from ...metric.bundle import MetricBAOptions, MetricBAResult, linearized_refinement, run_metric_bundle_adjustment
 from ...metric.densify import triangulate_calibrated
 from ...parallel import Background
-from ...scene import Intrinsics, MetricScene
+from ...scene import Intrinsics, MetricScene, without_observations
 from ..stages import stage_figures
 from .options import EuclideanOptions
 
 __all__ = ["PixelModel", "metric_ba_figures", "principal_point_probe", "fit_pixel_model", "fitted_start",
-           "run_final_ba"]
+           "run_final_ba", "without_reprojection_outliers"]
 
 
 def metric_ba_figures(result: MetricBAResult) -> dict:
@@ -152,11 +152,44 @@ def _fit_pixel_model(scene: MetricScene, full_fit: Background, ba_options: Metri
                                                   full.intrinsics_covariance)
 
 
-def run_final_ba(full_scene: MetricScene, camera_model: str, ba_options: MetricBAOptions) -> MetricBAResult:
-    """The BA in the written COLMAP camera model, started from the scene's camera (converted if it is another model)."""
+def run_final_ba(full_scene: MetricScene, camera_model: str, ba_options: MetricBAOptions, options: EuclideanOptions,
+                 stages: dict) -> MetricBAResult:
+    """The BA in the written COLMAP camera model, started from the scene's camera (converted if it is another
+    model); then :func:`without_reprojection_outliers` and the BA again from its solution
+    (``stages["final_ba_outliers"]``) where it drops any."""
     intr = full_scene.intrinsics
     model_intr = intr if intr.model == camera_model else intrinsics_from_K(intr.K, camera_model, intr.width, intr.height)
-    return run_metric_bundle_adjustment(replace(full_scene, intrinsics=model_intr), ba_options)
+    final = run_metric_bundle_adjustment(replace(full_scene, intrinsics=model_intr), ba_options)
+    filtered = without_reprojection_outliers(final, final.scene, options)
+    if filtered is None:
+        return final
+    again = run_metric_bundle_adjustment(filtered[0], ba_options)
+    stages["final_ba_outliers"] = stage_figures(**filtered[1], seconds=again.seconds)
+    return again
+
+
+def without_reprojection_outliers(fit: MetricBAResult, scene: MetricScene, options: EuclideanOptions
+                                  ) -> tuple[MetricScene, dict] | None:
+    """COLMAP's filter after a global BA: ``scene`` (the fit's start or the fit itself, the same observations)
+    without the observations ``fit`` leaves beyond ``options.metric_max_error_px`` and the points left with
+    one, and the figures; None when there are none, or more than ``metric_max_outlier_share`` of them.
+
+    The projective stage's own filter holds in its normalised units with
+    its cameras; a track can still end up far off once one K is shared:
+    entry-P10 at half size, one seed of five, one 3-view track 33-63 px
+    off, 40 % of the squared error, the principal point 20 px off. Many
+    observations beyond the limit are not outliers but a K that fails
+    views, for the consistency check and the view repair to judge (views of
+    two focal lengths leave half beyond 4 px; the track above was 0.05 %).
+    """
+    errors = np.linalg.norm(fit.residuals_px, axis=1)
+    beyond = ~(errors <= options.metric_max_error_px)
+    if not beyond.any() or beyond.mean() > options.metric_max_outlier_share:
+        return None
+    filtered, num_obs, num_points = without_observations(scene, beyond)
+    return filtered, {"max_error_px": options.metric_max_error_px, "num_observations_dropped": num_obs,
+                      "num_points_dropped": num_points, "largest_error_px": float(errors.max()),
+                      "rms_reprojection_error_px_before": fit.rms_reprojection_error_px}
 
 
 def fitted_start(scene: MetricScene, fit: MetricScene, *, max_error_px: float, min_angle_deg: float) -> MetricScene:

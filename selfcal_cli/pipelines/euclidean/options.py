@@ -57,6 +57,7 @@ class EuclideanOptions:
     # COLMAP's filter after a global BA (its mapper's filter_max_reproj_error): observations a metric BA
     # leaves beyond this are dropped, with the points left with one, and the fit is redone once.
     metric_max_error_px: float = 4.0
+    metric_max_outlier_share: float = 0.01  # above it, not outliers but a K that fails views: not filtered
     max_attempts: int = 3  # projective reconstructions tried when the plane search finds nothing
     max_other_components: int = 8  # groups of views besides the largest one, calibrated jointly with it
     other_component_samples: int = 100  # plane candidates per cheiral region of a further group of views

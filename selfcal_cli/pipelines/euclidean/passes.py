@@ -29,14 +29,15 @@ from ...metric.bundle import MetricBAResult, run_metric_bundle_adjustment
 from ...geometry.camera_models import intrinsics_from_K, params_names
 from ...metric.model_selection import cross_validate_models, jackknife_of
 from ...projective.distortion import DivisionModel, polynomial_from_division
-from ...scene import Intrinsics, MetricScene, Observations, view_components, without_observations
+from ...scene import Intrinsics, MetricScene, Observations, view_components
 from ...tracks import Tracks
 from ..degeneracy import rotation_axis_spread
 from ..stages import stage_figures
 from .densify import densify
 from .checks import (calibration_spread, check_consistent, check_plausible, consistency_limit,
                      plausibility_warnings, principal_point_undetermined)
-from .metric import PixelModel, fit_pixel_model, fitted_start, metric_ba_figures, principal_point_probe, run_final_ba
+from .metric import (PixelModel, fit_pixel_model, fitted_start, metric_ba_figures, principal_point_probe,
+                     run_final_ba, without_reprojection_outliers)
 from .options import SQUARE_PIXEL_MODELS, Constraints, EuclideanOptions
 from .quasi_affine import Component
 from .repair import repair_inconsistent_views
@@ -129,27 +130,15 @@ def _principal_point(K: np.ndarray, std: dict, constraints: Constraints, scene: 
 
 def _pixel_model(scene: MetricScene, constraints: Constraints, options: EuclideanOptions, stages: dict,
                  warm: MetricScene | None = None, *, noise_px: float | None = None):
-    """:func:`_pixel_model_fit`, then COLMAP's filter: where the fit leaves observations beyond
-    ``options.metric_max_error_px``, they are dropped from ``scene`` and the fit is redone once.
-
-    The projective stage's own filter holds in its normalised units with
-    its cameras; a track can still end up far off once one K is shared:
-    entry-P10 at half size, one seed of five, one 3-view track 33-63 px
-    off, 40 % of the squared error, the principal point 20 px off.
-    """
+    """:func:`_pixel_model_fit`, redone once without the outliers it leaves
+    (:func:`~.metric.without_reprojection_outliers`, ``stages["metric_outliers"]``)."""
     full, model, escalation = _pixel_model_fit(scene, constraints, options, stages, warm, noise_px=noise_px)
-    if full is None:
-        return full, model, escalation
-    errors = np.linalg.norm(full.residuals_px, axis=1)
-    filtered, num_obs, num_points = without_observations(scene, ~(errors <= options.metric_max_error_px))
-    if not num_obs:
+    filtered = None if full is None else without_reprojection_outliers(full, scene, options)
+    if filtered is None:
         return full, model, escalation
     t0 = time.perf_counter()
-    refit = _pixel_model_fit(filtered, constraints, options, stages, warm, noise_px=noise_px)
-    stages["metric_outliers"] = stage_figures(
-        max_error_px=options.metric_max_error_px, num_observations_dropped=num_obs, num_points_dropped=num_points,
-        largest_error_px=float(errors.max()), rms_reprojection_error_px_before=full.rms_reprojection_error_px,
-        seconds=time.perf_counter() - t0)
+    refit = _pixel_model_fit(filtered[0], constraints, options, stages, warm, noise_px=noise_px)
+    stages["metric_outliers"] = stage_figures(**filtered[1], seconds=time.perf_counter() - t0)
     return refit
 
 
@@ -359,23 +348,6 @@ def radial_starts(intr: Intrinsics, division: DivisionModel) -> dict[str, Intrin
     return out
 
 
-def _final_ba(written: MetricScene, camera_model: str, ba_options, options: EuclideanOptions,
-              stages: dict) -> MetricBAResult:
-    """The written model's BA, and COLMAP's filter after it: observations beyond ``options.metric_max_error_px``
-    are dropped (with the points left with one) and the BA is run again from its solution."""
-    final = run_final_ba(written, camera_model, ba_options)
-    errors = np.linalg.norm(final.residuals_px, axis=1)
-    filtered, num_obs, num_points = without_observations(final.scene, ~(errors <= options.metric_max_error_px))
-    if not num_obs:
-        return final
-    again = run_metric_bundle_adjustment(filtered, ba_options)
-    stages["final_ba_outliers"] = stage_figures(
-        max_error_px=options.metric_max_error_px, num_observations_dropped=num_obs, num_points_dropped=num_points,
-        largest_error_px=float(errors.max()), rms_reprojection_error_px_before=final.rms_reprojection_error_px,
-        seconds=again.seconds)
-    return again
-
-
 def _final_ba_figures(final: MetricBAResult, camera_model: str) -> dict:
     return stage_figures(
         camera_model=camera_model, rms_reprojection_error_px_initial=final.rms_reprojection_error_px_initial,
@@ -466,7 +438,7 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
     written = start
     if options.densify and start.observations.keypoint is not None:
         written, stages["densify"] = densify(start, prep.tracks, options)
-    final = _final_ba(written, camera_model, constraints.metric_ba(options), options, stages)
+    final = run_final_ba(written, camera_model, constraints.metric_ba(options), options, stages)
     if jackknife is None and len(final.scene.R) >= options.model_selection_min_views:
         jackknife = jackknife_of(final.scene, constraints.metric_ba(options), rng=rng,
                                  num_folds=options.model_selection_folds, max_points=options.model_selection_max_points,
