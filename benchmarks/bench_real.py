@@ -6,6 +6,8 @@ a fresh temporary folder:
 1. ``selfcal``: ``run_project`` with default options and the seed (what
    ``selfcal run IMAGES PROJECT --no-preview --seed S`` does); K from
    ``report["calibration"]``, per-stage seconds from ``report["stages"]``.
+1a. ``selfcal_colmap_sift``: the same with ``--extractor colmap`` (COLMAP's own
+   SIFT extractor instead of OpenCV's with COLMAP's settings).
 1b. ``selfcal_subset``: the same with ``--calibration-views 8 --mapper
    incremental`` (8 views calibrate, ``pycolmap.incremental_mapping`` maps
    every image with that calibration fixed; issue 11's target).
@@ -62,6 +64,7 @@ from common import (  # noqa: E402
 )
 
 from selfcal_cli.geometry.distortion import radial_distort, radial_undistort  # noqa: E402
+from selfcal_cli.features.extract_match import FeatureOptions  # noqa: E402
 from selfcal_cli.pipelines.run import RunOptions, run_project  # noqa: E402
 from selfcal_cli.pipelines.subset_mapping import ScaleOptions  # noqa: E402
 
@@ -78,9 +81,10 @@ HALF = 0.5
 K1 = -0.08  # SIMPLE_RADIAL k1 added to entry_half (normalised by the true fx)
 JPEG_QUALITY = 95
 INTERPOLATION_MARGIN_PX = 2.0  # distance of a remap source from the image edge for bicubic to use image pixels only
-METHODS = ("selfcal", "selfcal_subset", "incremental", "view_graph")
+METHODS = ("selfcal", "selfcal_colmap_sift", "selfcal_subset", "incremental", "view_graph")
 SUBSET_VIEWS = 8  # selfcal_subset: run --calibration-views 8 --mapper incremental (issue 11's target)
-METHOD_NAMES = {"selfcal": "selfcal run", "selfcal_subset": f"selfcal run, {SUBSET_VIEWS} views + incremental",
+METHOD_NAMES = {"selfcal": "selfcal run", "selfcal_colmap_sift": "selfcal run --extractor colmap",
+                "selfcal_subset": f"selfcal run, {SUBSET_VIEWS} views + incremental",
                 "incremental": "COLMAP incremental", "view_graph": "COLMAP view graph + global"}
 STAGE_NAMES = {"scan": "scan", "feature_extraction": "extract", "matching": "match", "scene_type": "scene",
                "calibration": "calib", "outputs": "out", "preview": "preview", "extraction": "extract",
@@ -251,10 +255,12 @@ def camera_errors(camera: dict, truth: dict) -> dict:
     return out
 
 
-def run_selfcal(images: Path, work: Path, seed: int, scale: ScaleOptions | None = None) -> dict:
-    """``selfcal run IMAGES PROJECT --no-preview --seed seed`` (with ``scale``: ``--calibration-views``, ``--mapper``), in process."""
+def run_selfcal(images: Path, work: Path, seed: int, scale: ScaleOptions | None = None, extractor: str = "opencv") -> dict:
+    """``selfcal run IMAGES PROJECT --no-preview --seed seed`` (with ``scale``: ``--calibration-views``, ``--mapper``;
+    ``--extractor``), in process."""
     t = time.perf_counter()
-    options = RunOptions(preview=False, seed=seed, **({"scale": scale} if scale else {}))
+    options = RunOptions(preview=False, seed=seed, features=FeatureOptions(extractor=extractor),
+                         **({"scale": scale} if scale else {}))
     try:
         report = run_project(images, work / "project", options, rng=np.random.default_rng(seed)).report
     except Exception as exc:  # a benchmark records failures
@@ -337,6 +343,10 @@ def bench_set(real_set: RealSet, methods: list[str], seed: int, work: Path, *, c
         if "selfcal" in methods:
             (work / "selfcal").mkdir()
             result["rows"]["selfcal"] = run_selfcal(images, work / "selfcal", seed)
+        if "selfcal_colmap_sift" in methods:
+            (work / "selfcal_colmap_sift").mkdir()
+            result["rows"]["selfcal_colmap_sift"] = run_selfcal(images, work / "selfcal_colmap_sift", seed,
+                                                                extractor="colmap")
         if "selfcal_subset" in methods:
             (work / "selfcal_subset").mkdir()
             scale = ScaleOptions(calibration_views=min(SUBSET_VIEWS, len(names)), mapper="incremental")

@@ -150,8 +150,9 @@ def write_summary(root: Path, rows: list[dict]) -> tuple[Path, Path]:
 
 def _run_args(matcher, max_image_size, camera_model, scene, num_threads, no_preview, seed, overwrite, text,
               prior=(), no_priors=False, calibration_views="auto", mapper="auto",
-              mapper_intrinsics="refined") -> list[str]:
-    args = ["--matcher", matcher, "--max-image-size", str(max_image_size), "--camera-model", camera_model,
+              mapper_intrinsics="refined", extractor="opencv") -> list[str]:
+    args = ["--matcher", matcher, "--max-image-size", str(max_image_size), "--extractor", extractor,
+            "--camera-model", camera_model,
             "--scene", scene, "--num-threads", str(num_threads), "--seed", str(seed),
             "--calibration-views", str(calibration_views), "--mapper", mapper, "--mapper-intrinsics", mapper_intrinsics]
     args += ["--no-preview"] * bool(no_preview) + ["--overwrite"] * bool(overwrite) + ["--text"] * bool(text)
@@ -185,7 +186,8 @@ def _run_local(todo: list[Dataset], run_args: list[str], *, jobs: int, timeout: 
 @overwrite_option
 @text_option
 @click.pass_context
-def batch(ctx, root, jobs, projects, timeout, scheduler, connect_timeout, matcher, max_image_size, camera_model, scene,
+def batch(ctx, root, jobs, projects, timeout, scheduler, connect_timeout, matcher, max_image_size, extractor,
+          camera_model, scene,
           num_threads, no_preview, prior, no_priors, calibration_views, mapper, mapper_intrinsics, seed, overwrite,
           text):
     """Run `selfcal run` on every image folder under ROOT, JOBS at a time.
@@ -208,7 +210,7 @@ def batch(ctx, root, jobs, projects, timeout, scheduler, connect_timeout, matche
     priors_from_cli(prior, no_priors)  # a prior that makes no sense fails here, not in every dataset
     scale_from_cli(calibration_views, mapper)  # so does --calibration-views 2
     run_args = _run_args(matcher, max_image_size, camera_model, scene, num_threads, no_preview, seed, overwrite, text,
-                         prior, no_priors, calibration_views, mapper, mapper_intrinsics)
+                         prior, no_priors, calibration_views, mapper, mapper_intrinsics, extractor)
     todo = [d for d in datasets if overwrite or not (d.project_dir / "report.json").is_file()]
     outcomes = {d.name: {"dataset": d.name, "status": "resumed", "error": ""} for d in datasets if d not in todo}
     if scheduler is None:

@@ -22,6 +22,9 @@ def run_options(f):
                                              "and large folders); auto: exhaustive up to 100 images."),
         click.option("--max-image-size", type=click.IntRange(min=100), default=1600, show_default=True,
                      help="Longest image side (px) at which SIFT runs; keypoints are scaled back to full size."),
+        click.option("--extractor", type=click.Choice(["opencv", "colmap"]), default="opencv", show_default=True,
+                     help="SIFT by OpenCV with COLMAP's detector settings, budget and descriptor (about 4x faster "
+                          "on the CPU), or COLMAP's own extractor. pycolmap matches either."),
         click.option("--camera-model", type=click.Choice(["auto", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL",
                                                           "RADIAL", "OPENCV"]), default="auto", show_default=True,
                      help="COLMAP model of the calibrated camera (auto: PINHOLE for general scenes, RADIAL/OPENCV "
@@ -40,12 +43,13 @@ def run_options(f):
 
 def build_run_options(*, matcher, max_image_size, camera_model, scene, num_threads, no_preview, text, overwrite,
                       colmap_log: bool, seed: int | None = None, prior: tuple[str, ...] = (), no_priors: bool = False,
-                      calibration_views="auto", mapper="auto", mapper_intrinsics="refined"):
+                      calibration_views="auto", mapper="auto", mapper_intrinsics="refined", extractor="opencv"):
     from ..features.extract_match import FeatureOptions
     from ..pipelines.run import RunOptions
     from ..pipelines.scene_type import SceneTypeOptions
 
-    features = FeatureOptions(matcher=matcher, max_image_size=max_image_size, num_threads=num_threads,
+    features = FeatureOptions(matcher=matcher, max_image_size=max_image_size, extractor=extractor,
+                              num_threads=num_threads,
                               camera_model="SIMPLE_RADIAL" if camera_model == "auto" else camera_model,
                               colmap_log=colmap_log)
     return RunOptions(features=features, scene=SceneTypeOptions(override=None if scene == "auto" else scene),
@@ -99,7 +103,7 @@ def summary_lines(report: dict) -> list[str]:
 @overwrite_option
 @text_option
 @click.pass_context
-def run(ctx, image_dir, project_dir, matcher, max_image_size, camera_model, scene, num_threads, no_preview, prior,
+def run(ctx, image_dir, project_dir, matcher, max_image_size, extractor, camera_model, scene, num_threads, no_preview, prior,
         no_priors, calibration_views, mapper, mapper_intrinsics, seed, overwrite, text):
     """Calibrate the camera of a folder of photos and write a COLMAP project.
 
@@ -124,7 +128,7 @@ def run(ctx, image_dir, project_dir, matcher, max_image_size, camera_model, scen
                                 scene=scene, num_threads=num_threads, no_preview=no_preview, text=text,
                                 overwrite=overwrite, colmap_log=verbosity_from_context(ctx) >= 1, seed=seed,
                                 prior=prior, no_priors=no_priors, calibration_views=calibration_views, mapper=mapper,
-                                mapper_intrinsics=mapper_intrinsics)
+                                mapper_intrinsics=mapper_intrinsics, extractor=extractor)
     progress = StageProgress(progress_enabled(ctx))
     try:
         outcome = run_project(image_dir, project_dir, options, rng=np.random.default_rng(seed), progress=progress)

@@ -1,9 +1,12 @@
-"""SIFT features and verified matches of an image folder, written by pycolmap on the CPU.
+"""SIFT features and verified matches of an image folder, in COLMAP's database, on the CPU.
 
-The database is COLMAP's own (``PROJECT_DIR/database.db``, written by
-``pycolmap.extract_features`` and ``pycolmap.match_exhaustive`` /
-``match_sequential``), so every later stage and COLMAP itself read the same
-file. Sequential matching (``--matcher sequential``, and ``auto`` above 100
+The database is COLMAP's own (``PROJECT_DIR/database.db``): its images,
+cameras, rigs and frames are written by ``pycolmap.import_images``, SIFT by
+OpenCV with COLMAP's settings (:mod:`.opencv_sift`, about 4x faster than
+COLMAP's CPU extractor; ``extractor="colmap"`` runs
+``pycolmap.extract_features`` instead), and the matches by
+``pycolmap.match_exhaustive`` / ``match_sequential``, so every later stage and
+COLMAP itself read the same file. Sequential matching (``--matcher sequential``, and ``auto`` above 100
 images) pairs each image with its next ``sequential_overlap`` ones and
 COLMAP's quadratic offsets (i + 2^k), then closes loops without a
 vocabulary tree: up to ``loop_key_images`` evenly spaced key images (every
@@ -18,12 +21,13 @@ few images for self-calibration is reported and not extracted. Files that
 OpenCV cannot decode are skipped with a warning before COLMAP sees them, so
 COLMAP is only ever given an explicit list of readable images. Keypoints
 in the database are in COLMAP's pixel convention (centre of the top-left
-pixel at (0.5, 0.5)), also with ``max_image_size`` (COLMAP rescales them to
+pixel at (0.5, 0.5)), also with ``max_image_size`` (they are rescaled to
 the full image).
 
-pycolmap offers no per-image callbacks: extraction is one call per size
-group, and its per-image progress comes from COLMAP's own log lines
-(:mod:`.colmap_output`); matching reports per stage. The database is not
+pycolmap offers no per-image callbacks: COLMAP's extraction is one call per
+size group, and its per-image progress comes from COLMAP's own log lines
+(:mod:`.colmap_output`); OpenCV's reports each image; matching reports per
+stage. The database is not
 polled while COLMAP writes it: pycolmap links its own SQLite, and a
 connection of Python's sqlite3 opened and closed on the same file in the
 same process releases COLMAP's POSIX locks (two SQLite libraries in one
@@ -46,9 +50,11 @@ from ..io.database import size_group_key
 from ..io.images import read_images
 from ..io.project_db import number_images_by_name
 from .colmap_output import colmap_lines, processed_file_count
+from .opencv_sift import write_sift_features
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".webp")
 MATCHERS = ("auto", "exhaustive", "sequential")
+EXTRACTORS = ("opencv", "colmap")
 Progress = Callable[[str, int, int], None]
 
 
@@ -62,6 +68,7 @@ class FeatureOptions:
     loop_key_images: int = 50  # sequential: evenly spaced key images matched with one another (0: no loop pairs)
     max_image_size: int = 1600  # longest side (px) at which SIFT runs; keypoints are rescaled to full size
     max_num_features: int = 8192
+    extractor: str = "opencv"  # SIFT by OpenCV with COLMAP's settings (:mod:`.opencv_sift`), or "colmap" (its own)
     camera_model: str = "SIMPLE_RADIAL"  # camera written at extraction (COLMAP's default prior f = 1.2 max(w, h))
     min_group_size: int = 3  # images of one size needed for a camera group (self-calibration needs 3 views)
     num_threads: int = -1  # -1: all cores
@@ -87,6 +94,7 @@ class FeatureResult:
     skipped_groups: tuple[ImageGroup, ...]
     unreadable: tuple[str, ...]
     matcher: str
+    extractor: str
     num_images: int
     num_keypoints: int
     keypoints_per_image: dict[str, int]
@@ -100,6 +108,7 @@ class FeatureResult:
     def report(self) -> dict:
         kp = np.array(list(self.keypoints_per_image.values()) or [0])
         return {
+            "extractor": self.extractor,
             "matcher": self.matcher,
             "num_images": self.num_images,
             "camera_groups": [{"width": g.width, "height": g.height, "num_images": len(g.names),
@@ -175,31 +184,68 @@ def _max_camera_id(database_path: Path) -> int:
 
 def _extract_group(database_path: Path, image_dir: Path, group: ImageGroup, options: FeatureOptions,
                    done: int, total: int, progress: Progress | None) -> tuple[ImageGroup, int]:
-    """Extract one size group in one call, all images on one new camera (per-image progress from COLMAP's log)."""
+    """Extract one size group, all images on one new camera (the extractor of ``options.extractor``)."""
+    before = _max_camera_id(database_path) if database_path.exists() else 0
+    if options.extractor == "colmap":
+        _extract_group_colmap(database_path, image_dir, group, options, done, total, progress)
+    else:
+        _extract_group_opencv(database_path, image_dir, group, options, done, total, progress)
+    camera_id = _max_camera_id(database_path)
+    done += len(group.names)
+    if progress:
+        progress("extracting features", done, total)
+    return ImageGroup(group.width, group.height, group.names, camera_id if camera_id > before else None), done
+
+
+def _reader_options(options: FeatureOptions):
+    import pycolmap
+
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = options.camera_model
+    return reader
+
+
+def _extract_group_colmap(database_path: Path, image_dir: Path, group: ImageGroup, options: FeatureOptions,
+                          done: int, total: int, progress: Progress | None) -> None:
+    """COLMAP's extractor in one call (per-image progress from COLMAP's log)."""
     import pycolmap
 
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = int(options.max_image_size)
     extraction.num_threads = int(options.num_threads)
     extraction.sift.max_num_features = int(options.max_num_features)
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = options.camera_model
 
     def on_line(line: str) -> None:
         count = processed_file_count(line)
         if count is not None and progress:
             progress("extracting features", done + count, total)
 
-    before = _max_camera_id(database_path) if database_path.exists() else 0
     with colmap_lines(on_line, verbose=options.colmap_log):
         pycolmap.extract_features(database_path, image_dir, image_names=list(group.names),
-                                  camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                                  camera_mode=pycolmap.CameraMode.SINGLE, reader_options=_reader_options(options),
                                   extraction_options=extraction, device=pycolmap.Device.cpu)
-    camera_id = _max_camera_id(database_path)
-    done += len(group.names)
-    if progress:
-        progress("extracting features", done, total)
-    return ImageGroup(group.width, group.height, group.names, camera_id if camera_id > before else None), done
+
+
+def _extract_group_opencv(database_path: Path, image_dir: Path, group: ImageGroup, options: FeatureOptions,
+                          done: int, total: int, progress: Progress | None) -> None:
+    """COLMAP's image rows (``import_images``), then OpenCV's SIFT into them (:mod:`.opencv_sift`)."""
+    import pycolmap
+
+    if not database_path.exists():
+        pycolmap.Database.open(database_path).close()  # import_images needs the file; this writes COLMAP's tables
+    pycolmap.import_images(database_path, image_dir, camera_mode=pycolmap.CameraMode.SINGLE,
+                           image_names=list(group.names), options=_reader_options(options))
+    written = 0
+
+    def on_image(name: str, count: int) -> None:
+        nonlocal written
+        written += 1
+        if progress:
+            progress("extracting features", done + written, total)
+
+    write_sift_features(database_path, image_dir, list(group.names), max_image_size=int(options.max_image_size),
+                        max_num_features=int(options.max_num_features), num_threads=int(options.num_threads),
+                        on_image=on_image)
 
 
 def _database_counts(database_path: Path) -> tuple[dict[str, int], int, int]:
@@ -320,6 +366,8 @@ def run_features(image_dir: str | Path, database_path: str | Path, options: Feat
     image_dir, database_path = Path(image_dir), Path(database_path)
     if options.matcher not in MATCHERS:
         raise InputError(f"matcher {options.matcher!r} is not one of {', '.join(MATCHERS)}")
+    if options.extractor not in EXTRACTORS:
+        raise InputError(f"extractor {options.extractor!r} is not one of {', '.join(EXTRACTORS)}")
     if database_path.exists():
         raise InputError(f"{database_path} already exists; the feature stage writes a new database")
     t0 = time.perf_counter()
@@ -359,7 +407,7 @@ def run_features(image_dir: str | Path, database_path: str | Path, options: Feat
     keypoints, matched, verified = _database_counts(database_path)
     return FeatureResult(
         database_path=database_path, groups=tuple(extracted), skipped_groups=tuple(skipped),
-        unreadable=tuple(unreadable), matcher=matcher, num_images=num_images,
+        unreadable=tuple(unreadable), matcher=matcher, extractor=options.extractor, num_images=num_images,
         num_keypoints=int(sum(keypoints.values())), keypoints_per_image=keypoints, num_pairs_matched=matched,
         num_verified_pairs=verified, scan_seconds=scan_seconds, extraction_seconds=extraction_seconds,
         matching_seconds=matching_seconds, warnings=tuple(warnings),
