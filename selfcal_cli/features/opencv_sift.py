@@ -6,9 +6,8 @@ of ``selfcal run``'s wall time. This module gives pycolmap's matcher the
 same kind of features, by OpenCV:
 
 - the same scale space: the image doubled first (octave -1, with OpenCV's
-  ``enable_precise_upscale``: the plain 2x resize shifts that octave's
-  keypoints by a quarter pixel against the others, and on entry-P10 half
-  size the principal point moved by up to 30 px between RANSAC seeds),
+  ``enable_precise_upscale``: with the plain 2x resize every keypoint sat
+  +0.25 px off COLMAP's in x and y on a temple photo, with it 0.00),
   3 levels an octave, sigma 1.6, edge threshold 10, and COLMAP's peak
   threshold 0.02 / 3 on the difference of Gaussians (OpenCV's
   ``contrastThreshold`` is that times the levels an octave);
@@ -16,8 +15,9 @@ same kind of features, by OpenCV:
   until ``max_num_features`` is passed, so the finest octave kept is kept
   entire (COLMAP's extractor does the same: 11 258 features an image on
   entry-P10 half size with a budget of 8192). Keeping only the 8192
-  strongest responses instead left a third fewer points and took the
-  principal point 34 px off on one seed of five;
+  strongest responses instead left a fifth fewer points, and (before the
+  metric stages' outlier filter) the principal point 34 px off on one seed
+  of five;
 - COLMAP's descriptor: RootSIFT (L1, square root) scaled by 512 into bytes,
   what COLMAP's ``L1_ROOT`` normalisation stores, so its matcher's distance
   and ratio tests mean what they mean for its own features;
