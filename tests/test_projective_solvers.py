@@ -185,3 +185,27 @@ class TestResection:
         _, _, X_h, x = self._scene(8, MIN_SAMPLE_SIZE - 1)
         res = resection_ransac(X_h, x, max_error=1.0, rng=np.random.default_rng(0))
         assert res.P is None and not res.inliers.any() and res.num_trials == 0
+
+
+@pytest.mark.parametrize("angle_deg,baseline", [(5.0, [-0.5, 0.0, 0.05]), (-20.0, [1.0, 0.2, 0.3]),
+                                                (2.0, [0.1, -0.3, 0.0])])
+def test_quasi_euclidean_pair_reports_the_parallax(angle_deg, baseline):
+    """The median ray angle of the chosen metric pair is the points' parallax. It was measured with the last of
+    the four (R, t) candidates tried instead of the chosen one: 169 deg for a 5.6 deg pair."""
+    from selfcal_cli.projective.two_view import quasi_euclidean_pair
+
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-1, 1, (200, 3)) + [0.0, 0.0, 5.0]
+    R = rotation_from_axis_angle(np.radians(angle_deg) * np.array([0.0, 1.0, 0.1]) / np.hypot(1.0, 0.1))
+    t = np.asarray(baseline)
+    x1 = X[:, :2] / X[:, 2:]
+    Xc = X @ R.T + t
+    x2 = Xc[:, :2] / Xc[:, 2:]
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    E = tx @ R
+    _, P1, angle = quasi_euclidean_pair(E / np.linalg.norm(E), x1, x2)
+    C2 = -R.T @ t
+    rays1 = X / np.linalg.norm(X, axis=1, keepdims=True)
+    rays2 = (X - C2) / np.linalg.norm(X - C2, axis=1, keepdims=True)
+    parallax = np.degrees(np.arccos(np.clip(np.sum(rays1 * rays2, axis=1), -1, 1)))
+    assert angle == pytest.approx(np.median(parallax), abs=1e-6)

@@ -295,6 +295,7 @@ def quasi_euclidean_pair(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> tuple
     if y[4] < 0:
         P1 = -P1
     rays1 = a / np.linalg.norm(a, axis=1, keepdims=True)
+    Rb = b @ R  # the second rays in the first camera's frame, by the chosen rotation (not the loop's last)
     rays2 = Rb / np.linalg.norm(Rb, axis=1, keepdims=True)
     angle = np.degrees(np.arccos(np.clip(np.sum(rays1 * rays2, axis=1), -1.0, 1.0)))
     P0 = np.hstack([np.eye(3), np.zeros((3, 1))])
