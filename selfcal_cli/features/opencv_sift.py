@@ -30,7 +30,10 @@ the rows its extractor writes, with the camera model and the focal prior
 of EXIF or 1.2 max(w, h)); only keypoints and descriptors come from here.
 OpenCV orders the 128 descriptor bins unlike VLFeat does, so features of the
 two extractors are not to be matched with each other: a database holds one
-kind (``--extractor`` chooses; ``colmap`` is COLMAP's own extractor).
+kind (``--extractor`` chooses). COLMAP's own extractor stays the default: on
+entry-P10 at half size with radial distortion (k1 -0.08) these features
+failed one seed in five and put the principal point 2-3 px further off
+(docs/run.md, "OpenCV's SIFT"); the cause is not found.
 """
 
 from __future__ import annotations
