@@ -38,15 +38,13 @@ failed one seed in five and put the principal point 2-3 px further off
 
 from __future__ import annotations
 
-from collections import deque
 from collections.abc import Callable, Iterator
-from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
-from ..parallel import available_cores
+from ..io.images import map_in_order, read_image
 
 __all__ = ["COLMAP_PEAK_THRESHOLD", "detect_sift", "root_sift_bytes", "keep_coarse_octaves", "write_sift_features"]
 
@@ -99,8 +97,7 @@ def _detector():
                            * OCTAVE_LEVELS, edgeThreshold=EDGE_THRESHOLD, sigma=SIGMA, enable_precise_upscale=True)
 
 
-def detect_sift(gray: np.ndarray, *, max_image_size: int, max_num_features: int,
-                detector=None) -> tuple[np.ndarray, np.ndarray]:
+def detect_sift(gray: np.ndarray, *, max_image_size: int, max_num_features: int) -> tuple[np.ndarray, np.ndarray]:
     """SIFT of a grey image as COLMAP stores it: (N, 6) float32 affine keypoints and (N, 128) uint8 descriptors.
 
     Keypoints are (x, y, a11, a12, a21, a22) in full-image COLMAP pixels
@@ -115,8 +112,7 @@ def detect_sift(gray: np.ndarray, *, max_image_size: int, max_num_features: int,
     if scale < 1.0:
         image = cv2.resize(gray, (max(1, round(width * scale)), max(1, round(height * scale))),
                            interpolation=cv2.INTER_AREA)
-    detector = detector or _detector()
-    keypoints, descriptors = detector.detectAndCompute(image, None)
+    keypoints, descriptors = _detector().detectAndCompute(image, None)  # one detector a call: threads share none
     if not keypoints:
         return np.zeros((0, 6), np.float32), np.zeros((0, 128), np.uint8)
     kept = keep_coarse_octaves(_octave([k.octave for k in keypoints]), max_num_features)
@@ -144,17 +140,6 @@ def _opencv_threads(count: int) -> Iterator[None]:
         cv2.setNumThreads(old)
 
 
-def _in_order(pool: ThreadPoolExecutor, fn: Callable, items: list, *, ahead: int) -> Iterator:
-    """``fn(item)`` for each item in order, at most ``ahead`` submitted and not yet taken (bounded memory)."""
-    pending: deque = deque()
-    for item in items:
-        pending.append(pool.submit(fn, item))
-        if len(pending) >= ahead:
-            yield pending.popleft().result()
-    while pending:
-        yield pending.popleft().result()
-
-
 def write_sift_features(database_path: Path, image_dir: Path, names: list[str], *, max_image_size: int,
                         max_num_features: int, num_threads: int = -1,
                         on_image: Callable[[str, int], None] | None = None) -> dict[str, int]:
@@ -169,22 +154,19 @@ def write_sift_features(database_path: Path, image_dir: Path, names: list[str], 
     import cv2
     import pycolmap
 
-    threads = min(available_cores() if num_threads <= 0 else int(num_threads), max(1, len(names)))
-
     def detect(name: str):
-        gray = cv2.imread(str(image_dir / name), cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)
-        if gray is None or gray.size == 0:
+        gray = read_image(image_dir / name, cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)
+        if gray is None:
             return name, None
-        return name, detect_sift(gray, max_image_size=max_image_size, max_num_features=max_num_features,
-                                 detector=_detector())
+        return name, detect_sift(gray, max_image_size=max_image_size, max_num_features=max_num_features)
 
     counts: dict[str, int] = {}
     database = pycolmap.Database.open(database_path)
     try:
         ids = {image.name: image.image_id for image in database.read_all_images()}
         imported = [name for name in names if name in ids]  # COLMAP's reader may have refused some
-        with _opencv_threads(1), ThreadPoolExecutor(threads) as pool:
-            for name, features in _in_order(pool, detect, imported, ahead=2 * threads):
+        with _opencv_threads(1):
+            for name, features in map_in_order(detect, imported, workers=num_threads):
                 if features is None:
                     continue
                 keypoints, descriptors = features
