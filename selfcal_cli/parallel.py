@@ -167,15 +167,11 @@ class Background:
                            exc or f"exit code {self._process.exitcode}")
             return False, self._fn(*self._args)
         finally:
-            self.close()
-
-    def close(self) -> None:
-        """Stop waiting for the task (a caller that failed first): the process is not left behind."""
-        self.cancel()
+            self.cancel()
 
     def cancel(self) -> None:
-        """The result is not needed: the worker is stopped now, so that it gives its core back at once.
-        In the caller's mode nothing ran, nothing runs."""
+        """The result is not needed (or was received, or the caller failed first): the worker is stopped now,
+        so that it gives its core back at once and is not left behind. In the caller's mode nothing ran."""
         if self._process is None:
             return
         if self._process.is_alive():

@@ -268,7 +268,7 @@ def _calibrate_views(plan: ScalePlan, selection: ViewSelection, database_path: P
                                                           progress=_stopped_by_decision(job, progress)), rng)
             decision = _decided(job)
         finally:
-            job.close()
+            job.cancel()
         used, scene, inner = _calibrate_with_fallback(decision, path, subset, options, warnings, rng=rng,
                                                       progress=progress, general=general)
     if not selection.is_all and "database" in inner:
