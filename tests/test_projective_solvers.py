@@ -209,3 +209,45 @@ def test_quasi_euclidean_pair_reports_the_parallax(angle_deg, baseline):
     rays2 = (X - C2) / np.linalg.norm(X - C2, axis=1, keepdims=True)
     parallax = np.degrees(np.arccos(np.clip(np.sum(rays1 * rays2, axis=1), -1, 1)))
     assert angle == pytest.approx(np.median(parallax), abs=1e-6)
+
+
+def test_initial_pair_counts_every_match_not_the_sample():
+    """The initial pair is the one with most F inliers among *all* its matches. Each pair's F is fitted on at
+    most 500 of them, and the score once counted inliers of that sample: every well-matched pair had 498-500,
+    so on entry-P10 (k1 -0.08) a 60 deg pair with 1103 matches beat one with 3362 by a single inlier, and the
+    reconstruction from it ended where no plane at infinity gives a positive-definite K K^T."""
+    from types import SimpleNamespace
+
+    from selfcal_cli.projective.initial_pair import choose_initial_pair
+    from selfcal_cli.projective.two_view import pair_geometry
+
+    rng = np.random.default_rng(3)
+    K = K_from_params(900.0, 900.0, 500.0, 400.0, 0.0)
+    centre = np.array([0.0, 0.0, 6.0])
+    X = centre + rng.uniform([-2.5, -1.5, -1.5], [2.5, 1.5, 1.5], (3000, 3))
+
+    def view(theta_deg: float) -> np.ndarray:  # looking at the centre from 6 units, turned about y
+        R = rotation_from_axis_angle(np.radians(theta_deg) * np.array([0.0, 1.0, 0.0]))
+        return P_from_KRt(K, R, centre - R @ centre)
+
+    def image(P: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        x = np.hstack([X[idx], np.ones((len(idx), 1))]) @ P.T
+        return x[:, :2] / x[:, 2:] + rng.normal(0.0, 0.5, (len(idx), 2))
+
+    P0 = view(0.0)
+    tested = []
+    # (views, rotation, matches, share of mismatches): the narrow pair has three times the matches, 10 % wrong
+    for b, theta, n, wrong in [(1, 12.0, 3000, 0.1), (2, 50.0, 1000, 0.0)]:
+        idx = rng.choice(len(X), n, replace=False)
+        x1, x2 = image(P0, idx), image(view(theta), idx)
+        bad = rng.random(n) < wrong
+        x2[bad] = rng.uniform([0, 0], [1000, 800], (int(bad.sum()), 2))
+        g = pair_geometry(x1, x2, max_error_px=4.0, seed=0)
+        assert g is not None and g.kind == "general" and g.num_matches == n
+        assert len(g.sample) == 500
+        tested.append((0, b, g, x1, x2))
+    wide = tested[1][2]
+    assert wide.F_inliers.sum() > tested[0][2].F_inliers.sum()  # the sample alone prefers the wide pair
+    pair, _ = choose_initial_pair(tested, np.linalg.inv(K), SimpleNamespace(min_initial_angle_deg=8.0))
+    assert (pair.view1, pair.view2) == (0, 1)
+    assert tested[0][2].num_F_inliers == pytest.approx(0.9 * 3000, rel=0.05)

@@ -132,7 +132,7 @@ def choose_initial_pair(tested: list[tuple], T: np.ndarray, options) -> tuple[In
         P0, P1, angle = quasi_euclidean_pair(F_n / np.linalg.norm(F_n), y1, y2)
         # Matches count fully once their rays meet at the preferred angle; a
         # narrower pair is worth its share (equal matches: the wider pair).
-        score = g.F_inliers.sum() * min(1.0, angle / options.min_initial_angle_deg)
+        score = g.num_F_inliers * min(1.0, angle / options.min_initial_angle_deg)
         scored.append((score, a, b, g, angle, len(x1), P1))
     _, a, b, g, angle, n, P1 = max(scored, key=lambda s: s[0])
     summary = tuple((ta, tb, tg.kind, tg.gric_excess_per_point) for ta, tb, tg, _, _ in tested)

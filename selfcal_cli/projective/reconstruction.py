@@ -338,7 +338,7 @@ def _focal(tested: list, width: int, height: int, options: ProjectiveOptions) ->
     if options.nominal_focal is not None:
         return FocalSearch(float(options.nominal_focal), True, float("nan"), float("nan"), 0, ())
     return focal_from_fundamentals(np.array([g.F for g in general]).reshape(-1, 3, 3), width, height,
-                                   weights=np.array([g.F_inliers.sum() for g in general], float))
+                                   weights=np.array([g.num_F_inliers for g in general]))
 
 
 def run_projective_reconstruction(

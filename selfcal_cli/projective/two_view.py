@@ -81,8 +81,8 @@ class PairGeometry:
     parallax) or "no_parallax" (H is conjugate to a rotation and wins, or
     loses only by what a degenerate F gains from its free epipole: a pure
     rotation or a near-duplicate view). ``F_inliers`` is over the (evenly
-    subsampled) correspondences that were fitted, ``sample`` their indices;
-    ``H_inliers`` likewise for H.
+    subsampled) correspondences that were fitted, ``sample`` their indices
+    among the pair's ``num_matches``; ``H_inliers`` likewise for H.
     """
 
     F: np.ndarray
@@ -96,6 +96,13 @@ class PairGeometry:
     H_F_inlier_ratio: float
     rotation_like: bool
     kind: str
+    num_matches: int
+
+    @property
+    def num_F_inliers(self) -> float:
+        """F's inliers among all the pair's matches, estimated from the sample's share: the sample saturates at
+        ``max_points`` (a 60 deg pair with 1103 matches and one with 3362 both had 500 of 500)."""
+        return float(self.F_inliers.mean()) * self.num_matches if len(self.F_inliers) else 0.0
 
     @property
     def gric_excess_per_point(self) -> float:
@@ -173,7 +180,7 @@ def pair_geometry(x1: np.ndarray, x2: np.ndarray, *, max_error_px: float, seed: 
         kind = "no_parallax"
     else:
         kind = "general" if gH - gF > planar_margin else "planar"
-    return PairGeometry(F, H, f_inl, sample, h_inl, sigma, gF, gH, ratio, rotation, kind)
+    return PairGeometry(F, H, f_inl, sample, h_inl, sigma, gF, gH, ratio, rotation, kind, len(x1))
 
 
 def _fit_F_and_H(a: np.ndarray, b: np.ndarray, max_error_px: float, seed: int,
