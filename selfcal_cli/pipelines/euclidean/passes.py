@@ -428,6 +428,10 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
         full, model, escalation = _pixel_model(repaired, constraints, options, stages, warm, noise_px=noise)
     if escalation is not None:
         return escalate(escalation)
+    # The metric BA of the chosen pixel model, skew included (the written COLMAP model may not hold skew, which
+    # is no false minimum). Checked before the model selection, densify and final BA, which do not change it:
+    # on entry-P10 cropped they took 25 s of the 30 s of an attempt that ended here.
+    check_consistent(full.rms_reprojection_error_px, float(np.sqrt(2.0) * main.proj.rms_px), options)
     K_full = model.K_full if model else full.scene.intrinsics.K
     camera_model, start, jackknife = _written_model(full, model, constraints, options, stages, warnings, db=prep.db,
                                                     division=main.proj.distortion.model, rng=rng,
@@ -453,9 +457,6 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
         return escalate(_principal_point(final.scene.intrinsics.K, std, constraints, full.scene))
     K_final = final.scene.intrinsics.K
     check_plausible(K_final, width, height, options)
-    # The metric BA of the chosen pixel model, skew included: the written
-    # COLMAP model may not hold skew (warned above), which is no false minimum.
-    check_consistent(full.rms_reprojection_error_px, float(np.sqrt(2.0) * main.proj.rms_px), options)
     warnings += plausibility_warnings(K_final, K_full, std, options)
     calibrated = Calibrated(final, full.scene, K_upgrade, K_full, std_full, model, camera_model, spread, jackknife or {})
     return PassResult(constraints, stages, tuple(warnings), calibrated=calibrated)
