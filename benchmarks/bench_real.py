@@ -6,8 +6,8 @@ a fresh temporary folder:
 1. ``selfcal``: ``run_project`` with default options and the seed (what
    ``selfcal run IMAGES PROJECT --no-preview --seed S`` does); K from
    ``report["calibration"]``, per-stage seconds from ``report["stages"]``.
-1a. ``selfcal_opencv_sift``: the same with ``--extractor opencv`` (OpenCV's SIFT
-   with COLMAP's settings instead of COLMAP's own extractor).
+1a. ``selfcal_colmap_sift``: the same with ``--extractor colmap`` (COLMAP's own
+   SIFT extractor instead of OpenCV's with COLMAP's settings).
 1b. ``selfcal_subset``: the same with ``--calibration-views 8 --mapper
    incremental`` (8 views calibrate, ``pycolmap.incremental_mapping`` maps
    every image with that calibration fixed; issue 11's target).
@@ -81,9 +81,9 @@ HALF = 0.5
 K1 = -0.08  # SIMPLE_RADIAL k1 added to entry_half (normalised by the true fx)
 JPEG_QUALITY = 95
 INTERPOLATION_MARGIN_PX = 2.0  # distance of a remap source from the image edge for bicubic to use image pixels only
-METHODS = ("selfcal", "selfcal_opencv_sift", "selfcal_subset", "incremental", "view_graph")
+METHODS = ("selfcal", "selfcal_colmap_sift", "selfcal_subset", "incremental", "view_graph")
 SUBSET_VIEWS = 8  # selfcal_subset: run --calibration-views 8 --mapper incremental (issue 11's target)
-METHOD_NAMES = {"selfcal": "selfcal run", "selfcal_opencv_sift": "selfcal run --extractor opencv",
+METHOD_NAMES = {"selfcal": "selfcal run", "selfcal_colmap_sift": "selfcal run --extractor colmap",
                 "selfcal_subset": f"selfcal run, {SUBSET_VIEWS} views + incremental",
                 "incremental": "COLMAP incremental", "view_graph": "COLMAP view graph + global"}
 STAGE_NAMES = {"scan": "scan", "feature_extraction": "extract", "matching": "match", "scene_type": "scene",
@@ -255,7 +255,7 @@ def camera_errors(camera: dict, truth: dict) -> dict:
     return out
 
 
-def run_selfcal(images: Path, work: Path, seed: int, scale: ScaleOptions | None = None, extractor: str = "colmap") -> dict:
+def run_selfcal(images: Path, work: Path, seed: int, scale: ScaleOptions | None = None, extractor: str = "opencv") -> dict:
     """``selfcal run IMAGES PROJECT --no-preview --seed seed`` (with ``scale``: ``--calibration-views``, ``--mapper``;
     ``--extractor``), in process."""
     t = time.perf_counter()
@@ -343,10 +343,10 @@ def bench_set(real_set: RealSet, methods: list[str], seed: int, work: Path, *, c
         if "selfcal" in methods:
             (work / "selfcal").mkdir()
             result["rows"]["selfcal"] = run_selfcal(images, work / "selfcal", seed)
-        if "selfcal_opencv_sift" in methods:
-            (work / "selfcal_opencv_sift").mkdir()
-            result["rows"]["selfcal_opencv_sift"] = run_selfcal(images, work / "selfcal_opencv_sift", seed,
-                                                                extractor="opencv")
+        if "selfcal_colmap_sift" in methods:
+            (work / "selfcal_colmap_sift").mkdir()
+            result["rows"]["selfcal_colmap_sift"] = run_selfcal(images, work / "selfcal_colmap_sift", seed,
+                                                                extractor="colmap")
         if "selfcal_subset" in methods:
             (work / "selfcal_subset").mkdir()
             scale = ScaleOptions(calibration_views=min(SUBSET_VIEWS, len(names)), mapper="incremental")

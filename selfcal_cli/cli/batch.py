@@ -150,7 +150,7 @@ def write_summary(root: Path, rows: list[dict]) -> tuple[Path, Path]:
 
 def _run_args(matcher, max_image_size, camera_model, scene, num_threads, no_preview, seed, overwrite, text,
               prior=(), no_priors=False, calibration_views="auto", mapper="auto",
-              mapper_intrinsics="refined", extractor="colmap") -> list[str]:
+              mapper_intrinsics="refined", extractor="opencv") -> list[str]:
     args = ["--matcher", matcher, "--max-image-size", str(max_image_size), "--extractor", extractor,
             "--camera-model", camera_model,
             "--scene", scene, "--num-threads", str(num_threads), "--seed", str(seed),

@@ -22,10 +22,10 @@ def run_options(f):
                                              "and large folders); auto: exhaustive up to 100 images."),
         click.option("--max-image-size", type=click.IntRange(min=100), default=1600, show_default=True,
                      help="Longest image side (px) at which SIFT runs; keypoints are scaled back to full size."),
-        click.option("--extractor", type=click.Choice(["colmap", "opencv"]), default="colmap", show_default=True,
-                     help="COLMAP's own SIFT, or OpenCV's with COLMAP's detector settings, budget and descriptor "
-                          "(about 4x faster on the CPU; on a set with strong radial distortion it calibrated "
-                          "worse, docs/run.md). pycolmap matches either."),
+        click.option("--extractor", type=click.Choice(["opencv", "colmap"]), default="opencv", show_default=True,
+                     help="SIFT by OpenCV with COLMAP's detector settings, budget and descriptor (about 4x faster "
+                          "on the CPU), or COLMAP's own extractor (about 10 % more features). pycolmap matches "
+                          "either."),
         click.option("--camera-model", type=click.Choice(["auto", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL",
                                                           "RADIAL", "OPENCV"]), default="auto", show_default=True,
                      help="COLMAP model of the calibrated camera (auto: PINHOLE for general scenes, RADIAL/OPENCV "
@@ -44,7 +44,7 @@ def run_options(f):
 
 def build_run_options(*, matcher, max_image_size, camera_model, scene, num_threads, no_preview, text, overwrite,
                       colmap_log: bool, seed: int | None = None, prior: tuple[str, ...] = (), no_priors: bool = False,
-                      calibration_views="auto", mapper="auto", mapper_intrinsics="refined", extractor="colmap"):
+                      calibration_views="auto", mapper="auto", mapper_intrinsics="refined", extractor="opencv"):
     from ..features.extract_match import FeatureOptions
     from ..pipelines.run import RunOptions
     from ..pipelines.scene_type import SceneTypeOptions

@@ -1,11 +1,12 @@
 """SIFT features and verified matches of an image folder, in COLMAP's database, on the CPU.
 
-The database is COLMAP's own (``PROJECT_DIR/database.db``), written by
-``pycolmap.extract_features`` (or, with ``extractor="opencv"``, its rows by
-``pycolmap.import_images`` and SIFT by OpenCV with COLMAP's settings,
-:mod:`.opencv_sift`, about 4x faster) and ``pycolmap.match_exhaustive`` /
-``match_sequential``, so every later stage and COLMAP itself read the same
-file. Sequential matching (``--matcher sequential``, and ``auto`` above 100
+The database is COLMAP's own (``PROJECT_DIR/database.db``): its images,
+cameras, rigs and frames are written by ``pycolmap.import_images``, SIFT by
+OpenCV with COLMAP's settings (:mod:`.opencv_sift`, about 4x faster than
+COLMAP's CPU extractor; ``extractor="colmap"`` runs
+``pycolmap.extract_features`` instead), and the matches by
+``pycolmap.match_exhaustive`` / ``match_sequential``, so every later stage and
+COLMAP itself read the same file. Sequential matching (``--matcher sequential``, and ``auto`` above 100
 images) pairs each image with its next ``sequential_overlap`` ones and
 COLMAP's quadratic offsets (i + 2^k), then closes loops without a
 vocabulary tree: up to ``loop_key_images`` evenly spaced key images (every
@@ -67,7 +68,7 @@ class FeatureOptions:
     loop_key_images: int = 50  # sequential: evenly spaced key images matched with one another (0: no loop pairs)
     max_image_size: int = 1600  # longest side (px) at which SIFT runs; keypoints are rescaled to full size
     max_num_features: int = 8192
-    extractor: str = "colmap"  # COLMAP's own SIFT, or "opencv": OpenCV's with COLMAP's settings (:mod:`.opencv_sift`)
+    extractor: str = "opencv"  # SIFT by OpenCV with COLMAP's settings (:mod:`.opencv_sift`), or "colmap" (its own)
     camera_model: str = "SIMPLE_RADIAL"  # camera written at extraction (COLMAP's default prior f = 1.2 max(w, h))
     min_group_size: int = 3  # images of one size needed for a camera group (self-calibration needs 3 views)
     num_threads: int = -1  # -1: all cores

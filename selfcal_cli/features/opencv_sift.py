@@ -30,10 +30,12 @@ the rows its extractor writes, with the camera model and the focal prior
 of EXIF or 1.2 max(w, h)); only keypoints and descriptors come from here.
 OpenCV orders the 128 descriptor bins unlike VLFeat does, so features of the
 two extractors are not to be matched with each other: a database holds one
-kind (``--extractor`` chooses). COLMAP's own extractor stays the default: on
-entry-P10 at half size with radial distortion (k1 -0.08) these features
-failed one seed in five and put the principal point 2-3 px further off
-(docs/run.md, "OpenCV's SIFT"); the cause is not found.
+kind (``--extractor`` chooses; ``colmap`` is COLMAP's own extractor).
+
+The two detectors do not find the same points: on an entry-P10 photo 17 %
+of COLMAP's keypoints have none of OpenCV's within 0.5 px, in every octave
+and at any peak threshold, so OpenCV's give about 10 % fewer keypoints and
+15 % fewer verified matches. K is as good (docs/run.md, "OpenCV's SIFT").
 """
 
 from __future__ import annotations
