@@ -45,6 +45,9 @@ class EuclideanOptions:
     max_metric_to_projective_rms: float = 2.0
     min_metric_rms_excess_px: float = 0.5
     max_relative_focal_std: float = 0.05  # a focal std above this share is reported
+    # A principal point fixed this many std from where the free fit put it (in x or in y) contradicts the
+    # data there: f, fitted with it, is reported as possibly biased.
+    max_assumed_principal_point_sigma: float = 3.0
     # Points whose rays meet at less than this have a depth the noise barely
     # fixes (a depth std above 1 % at 0.2 px and f = 1500); one such point can stall the metric BA
     # (COLMAP's mapper drops points below 1.5 deg). Kept if most points are such.

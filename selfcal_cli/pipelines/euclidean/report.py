@@ -68,9 +68,16 @@ def _record_escalation(report: dict, earlier: PassResult, options: EuclideanOpti
                                                           "cy": e.std.get("cy", 0.0)}
         outside = outside_image(e.K, width, height)
         moved = abs(e.K[0, 0] - f) > options.max_relative_focal_std * f
-        if f_std > options.max_relative_focal_std * f or outside or moved:
+        # The free fit may leave one coordinate undetermined and still pin the other far from the centre
+        # assumed (ten cropped temple views: cx 236 ± 318, cy 117 ± 16 for 180): f then takes up the difference.
+        assumed = (report["calibration"]["cx"], report["calibration"]["cy"])
+        sigmas = [abs(e.K[i, 2] - assumed[i]) / e.std[axis] for i, axis in enumerate(("cx", "cy"))
+                  if e.std.get(axis, 0.0) > 0.0]
+        contradicted = max(sigmas, default=0.0) > options.max_assumed_principal_point_sigma
+        if f_std > options.max_relative_focal_std * f or outside or moved or contradicted:
             why = (f"with it free the fit put it at ({e.K[0, 2]:.0f}, {e.K[1, 2]:.0f}) with f = {e.K[0, 0]:.0f} px"
                    + (", outside the image" if outside else "")
+                   + (f", {max(sigmas):.1f} std from the centre assumed" if contradicted else "")
                    + (f"; f's standard deviation was then {f_std:.0f} px" if f_std > options.max_relative_focal_std * f
                       else ""))
             report["warnings"].insert(1, (
