@@ -249,6 +249,7 @@ class TestBadInput:
         assert report["camera_model"] in ("PINHOLE", "OPENCV")
         assert abs(report["full_K"]["K"][0][1] + 50.0) < 5.0
         assert any("significant skew" in w and report["camera_model"] in w for w in report["warnings"])
+        assert report["full_K"]["skew_significant"] is True
 
     def test_views_of_two_focal_lengths(self, tmp_path):
         """Half the views zoomed out (keypoints scaled by 0.7 about the principal point): the projective

@@ -187,6 +187,24 @@ class TestCli:
         assert upgrade["abs_error"] == pytest.approx({"fx": 9.0, "fy": 0.0, "cx": 0.0, "cy": 1.0, "skew": 2.0})
         assert "upgrade.K" in result.output
 
+    def test_leads_with_the_full_K_where_the_camera_has_skew(self, project, tmp_path):
+        """A report whose full K has the camera's skew: the summary shows that K first, then the written
+        camera; without the flag the written camera comes first and the full K is one line after it."""
+        model, gt_path = self._write(project, tmp_path, **SIM)
+        full_K = [[901.0, -50.0, 500.0], [0.0, 1000.0, 400.0], [0.0, 0.0, 1.0]]
+        for flag in (True, False):
+            (tmp_path / "out" / "report.json").write_text(json.dumps(
+                {"calibration": {"skew": 0.0}, "full_K": {"K": full_K, "skew_significant": flag}}))
+            result = CliRunner().invoke(cli, ["evaluate", "--model", str(model), "--ground-truth", str(gt_path),
+                                              "--overwrite"])
+            assert result.exit_code == 0, result.output
+            lines = result.output.splitlines()
+            first_table = next(i for i, line in enumerate(lines) if "against the truth" in line)
+            assert ("full 5-parameter K" in lines[first_table]) is flag, result.output
+            assert read_json(tmp_path / "out" / "evaluation.json")["leading"] == (
+                "full_K" if flag else "written_camera")
+            assert any(line.startswith("  fx") and "(0.111 %)" in line for line in lines) is flag
+
     def test_bad_inputs_one_line(self, project, tmp_path):
         model, gt_path = self._write(project, tmp_path)
         runner = CliRunner()

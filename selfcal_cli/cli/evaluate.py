@@ -68,19 +68,41 @@ def _fmt(value) -> str:
     return "n/a" if value is None or (isinstance(value, float) and not math.isfinite(value)) else f"{value:.6g}"
 
 
-def summary_lines(result: dict) -> list[str]:
-    """The human summary of :func:`evaluate_reconstruction`'s result."""
-    K = result["K"]
-    lines = [f"{'':6}{'estimated':>14}{'truth':>14}{'abs error':>14}{'rel error':>12}"]
+def leading_full_K(report: dict | None) -> dict | None:
+    """``report["full_K"]`` where selfcal found a skew that the written COLMAP camera cannot hold, else None."""
+    full = (report or {}).get("full_K")
+    return full if isinstance(full, dict) and full.get("skew_significant") is True else None
+
+
+def k_table(errors: dict) -> list[str]:
+    """A K of :func:`~selfcal_cli.evaluation.metrics.k_errors` against the truth: pixels and per cent."""
+    lines = [f"  {'':6}{'estimated':>11}{'truth':>11}{'error':>12}"]
     for name in ("fx", "fy", "cx", "cy", "skew"):
-        lines.append(f"{name:6}{_fmt(K['estimated'][name]):>14}{_fmt(K['ground_truth'][name]):>14}"
-                     f"{_fmt(K['abs_error'][name]):>14}{_fmt(K['rel_error'][name]):>12}")
+        error = errors["abs_error"][name]
+        rel = errors["rel_error"][name] if name in ("fx", "fy") else None
+        lines.append(f"  {name:6}{errors['estimated'][name]:>11.2f}{errors['ground_truth'][name]:>11.2f}"
+                     f"{error:>+9.2f} px" + (f"  ({100 * rel:.3f} %)" if rel is not None else ""))
+    lines.append(f"  focal length {100 * errors['focal_rel_error']:.3f} % off, principal point "
+                 f"{errors['pp_px']:.2f} px off")
+    return lines
+
+
+def summary_lines(result: dict) -> list[str]:
+    """The human summary of :func:`evaluate_reconstruction`'s result: the calibration that stands for the
+    camera first (the full K where the camera has a skew no COLMAP model holds), then the structure."""
+    lines = []
+    full = result.get("report_K", {}).get("full_K") if result.get("leading") == "full_K" else None
+    if full is not None:
+        lines += [f"the camera has a skew ({full['estimated']['skew']:.1f} px) that no COLMAP camera model holds: "
+                  "report.json's full_K is the calibration, and the written camera approximates it without skew",
+                  "full 5-parameter K (report.json full_K) against the truth:", *k_table(full)]
+    lines += [f"written camera ({result['camera_model']}, {Path(result['model']).as_posix()}) against the truth:",
+              *k_table(result["K"])]
     p = result["points"]
     lines += [
-        f"focal length relative error {_fmt(K['focal_rel_error'])}, aspect fx/fy error {_fmt(K['aspect_error'])}",
-        f"Delta1 (RMS 3-D point error after similarity) {_fmt(result['delta1'])} ground-truth units, "
+        f"3-D points: Delta1 (RMS error after a similarity) {_fmt(result['delta1'])} ground-truth units, "
         f"over {p['num_associated']}/{p['num_points']} points",
-        f"camera centres RMS {_fmt(result['camera_center_rms'])}, rotations mean "
+        f"cameras: centres RMS {_fmt(result['camera_center_rms'])}, rotations mean "
         f"{_fmt(result['rotation_error_deg']['mean'])} deg / max {_fmt(result['rotation_error_deg']['max'])} deg, "
         f"over {result['num_images_compared']}/{result['num_images_ground_truth']} images",
     ]
@@ -123,13 +145,13 @@ def evaluate(ctx: click.Context, model_dir: Path, ground_truth: Path, output: Pa
     result = evaluate_reconstruction(rec, gt, skew=skew)
     result = {"model": str(model_dir), "ground_truth": str(ground_truth),
               "skew_from": str(report_path) if skew is not None else None, **result,
-              "report_K": report_K_errors(report, gt["K"])}
+              "report_K": report_K_errors(report, gt["K"]),
+              "leading": "full_K" if leading_full_K(report) else "written_camera"}
     write_report(output, result)
     for line in summary_lines(result):
         echo(ctx, line)
     for key, errors in result["report_K"].items():
-        rel = errors["rel_error"]
-        echo(ctx, f"report {key}.K: fx {_fmt(rel['fx'])}, fy {_fmt(rel['fy'])} relative error; "
-                  f"cx {_fmt(errors['abs_error']['cx'])}, cy {_fmt(errors['abs_error']['cy'])}, "
-                  f"skew {_fmt(errors['abs_error']['skew'])} px")
+        if not (key == "full_K" and result["leading"] == "full_K"):
+            echo(ctx, f"report {key}.K: focal length {100 * errors['focal_rel_error']:.3f} % off, principal point "
+                      f"{errors['pp_px']:.2f} px off, skew {errors['abs_error']['skew']:+.2f} px")
     echo(ctx, f"wrote {output}")

@@ -91,6 +91,7 @@ class Calibrated:
     camera_model: str
     spread_deg: float | None
     jackknife_std: dict  # the written camera's delete-d jackknife std over folds of views ({} with too few views)
+    skew_significant: bool = False  # the full K's skew is the camera's, and the written COLMAP model lacks it
 
 
 @dataclass(frozen=True)
@@ -249,19 +250,21 @@ def _written_model(full: MetricBAResult, model: PixelModel | None, constraints: 
     return camera_model, scene, None
 
 
-def _skew_warning(model: PixelModel | None, K_full: np.ndarray, std_full: dict, camera_model: str,
-                  options: EuclideanOptions) -> list[str]:
-    """A warning when the 5-parameter K has a skew the data ask for, which no COLMAP model can hold."""
+def significant_skew(model: PixelModel | None, K_full: np.ndarray, std_full: dict,
+                     camera_model: str, options: EuclideanOptions) -> bool:
+    """Whether the 5-parameter K has a skew the data ask for, which no COLMAP model can hold."""
     skew_std = std_full.get("skew", 0.0)
     # The chi-square of tens of thousands of correlated residuals finds "skew" in
     # any model error (entry-P10: -18.6 px, std 0.34); when the held-out views
     # do not even ask for an aspect ratio, it is not called the camera's.
     held_out_square = options.camera_model == "auto" and "f" in params_names(camera_model)
-    if not model or model.square or held_out_square or \
-            abs(K_full[0, 1]) <= options.skew_significance * max(skew_std, 1e-12):
-        return []
-    return [f"the camera has a significant skew ({K_full[0, 1]:.3g} px, std {skew_std:.2g}); COLMAP models cannot "
-            f"hold skew, so the {camera_model} model is fitted without it"]
+    return bool(model and not model.square and not held_out_square
+                and abs(K_full[0, 1]) > options.skew_significance * max(skew_std, 1e-12))
+
+
+def _skew_warning(K_full: np.ndarray, std_full: dict, camera_model: str) -> str:
+    return (f"the camera has a significant skew ({K_full[0, 1]:.3g} px, std {std_full.get('skew', 0.0):.2g}); "
+            f"COLMAP models cannot hold skew, so the {camera_model} model is fitted without it")
 
 
 def _lens_model_trade_off(selection, scene: MetricScene, one_axis: bool, options: EuclideanOptions, figures: dict,
@@ -432,12 +435,12 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
     # is no false minimum). Checked before the model selection, densify and final BA, which do not change it:
     # on entry-P10 cropped they took 25 s of the 30 s of an attempt that ended here.
     check_consistent(full.rms_reprojection_error_px, float(np.sqrt(2.0) * main.proj.rms_px), options)
-    K_full = model.K_full if model else full.scene.intrinsics.K
+    K_full, std_full = (model.K_full, model.std_full) if model else (full.scene.intrinsics.K, full.intrinsics_std)
     camera_model, start, jackknife = _written_model(full, model, constraints, options, stages, warnings, db=prep.db,
                                                     division=main.proj.distortion.model, rng=rng,
                                                     one_axis=square and not Constraints.of(options).square_pixels)
-    std_full = model.std_full if model else full.intrinsics_std
-    warnings += _skew_warning(model, K_full, std_full, camera_model, options)
+    skewed = significant_skew(model, K_full, std_full, camera_model, options)
+    warnings += [_skew_warning(K_full, std_full, camera_model)] if skewed else []
 
     written = start
     if options.densify and start.observations.keypoint is not None:
@@ -458,7 +461,8 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
     K_final = final.scene.intrinsics.K
     check_plausible(K_final, width, height, options)
     warnings += plausibility_warnings(K_final, K_full, std, options)
-    calibrated = Calibrated(final, full.scene, K_upgrade, K_full, std_full, model, camera_model, spread, jackknife or {})
+    calibrated = Calibrated(final, full.scene, K_upgrade, K_full, std_full, model, camera_model, spread,
+                            jackknife or {}, skewed)
     return PassResult(constraints, stages, tuple(warnings), calibrated=calibrated)
 
 
