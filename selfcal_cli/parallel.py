@@ -19,20 +19,34 @@ tasks, inside a daemonic process (a Dask worker, which may not fork
 children), and where ``fork`` is not available; a pool that breaks (a worker
 killed, e.g. out of memory) is retried serially. Each worker keeps BLAS to
 one thread, so two workers do not fight over two cores.
+
+Workers die with the process that forked them: on Linux each asks for
+SIGKILL at its parent's death (``PR_SET_PDEATHSIG``, as the Dask path's runs
+do) and exits at once if the parent died before it asked. Without that, a
+``kill -9`` of ``selfcal`` during the calibration left its pool workers
+asleep for good: each holds the write end of the pool's task pipe, so none
+of them reads an end of file. A :class:`Background` child also closes the
+pipe ends of every other :class:`Background` it inherited. The signal comes
+when the parent's *thread* that forked the worker exits; the pipeline forks
+from its main thread, and a pool or :class:`Background` lives inside the call
+that made it.
 """
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import multiprocessing
 import os
 import signal
+import sys
+import weakref
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import TypeVar
 
-__all__ = ["available_cores", "resolve_workers", "parallel_map", "Background"]
+__all__ = ["available_cores", "resolve_workers", "parallel_map", "Background", "die_with_parent"]
 
 logger = logging.getLogger("selfcal")
 T = TypeVar("T")
@@ -61,9 +75,39 @@ def resolve_workers(workers: int, num_tasks: int) -> int:
     return n
 
 
-def _worker_init() -> None:
-    """A forked worker: BLAS on one thread, and SIGTERM's default action. pycolmap's glog installs a failure
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+# The caller's ends of the pipes of the Background jobs alive in this process: a child forked later closes its copies.
+_CALLER_ENDS: "weakref.WeakSet" = weakref.WeakSet()
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """In a process just forked from ``parent_pid``: SIGKILL when the parent's forking thread exits (Linux
+    ``PR_SET_PDEATHSIG``), and exit now if the parent is already gone (it died between the fork and the prctl)."""
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        except (OSError, AttributeError):  # pragma: no cover - a libc without prctl
+            pass
+    if os.getppid() != parent_pid:
+        os._exit(1)
+
+
+def _close_inherited_ends() -> None:
+    """Close this child's copies of the caller's ends of :class:`Background` pipes (its own job's among them)."""
+    for connection in list(_CALLER_ENDS):
+        try:
+            connection.close()
+        except OSError:  # pragma: no cover - already closed
+            pass
+    _CALLER_ENDS.clear()
+
+
+def _worker_init(parent_pid: int) -> None:
+    """A forked worker: dies with ``parent_pid`` (:func:`die_with_parent`), holds no inherited pipe end of a
+    :class:`Background` job, BLAS on one thread, and SIGTERM's default action. pycolmap's glog installs a failure
     handler in the parent that would print a stack trace when :meth:`Background.cancel` stops the worker."""
+    die_with_parent(parent_pid)
+    _close_inherited_ends()
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     try:
         from threadpoolctl import threadpool_limits
@@ -83,7 +127,7 @@ def parallel_map(fn: Callable[[T], R], tasks: Sequence[T], *, workers: int = 1) 
         return [fn(t) for t in tasks]
     try:
         with ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("fork"),
-                                 initializer=_worker_init) as pool:
+                                 initializer=_worker_init, initargs=(os.getpid(),)) as pool:
             # One chunk per worker and round: the tasks here take tens of milliseconds to seconds.
             return list(pool.map(fn, tasks, chunksize=max(1, len(tasks) // (4 * n))))
     except BrokenProcessPool as exc:
@@ -91,9 +135,9 @@ def parallel_map(fn: Callable[[T], R], tasks: Sequence[T], *, workers: int = 1) 
         return [fn(t) for t in tasks]
 
 
-def _run_in_child(connection, fn: Callable[..., R], args: tuple) -> None:
+def _run_in_child(connection, parent_pid: int, fn: Callable[..., R], args: tuple) -> None:
     """A :class:`Background` process: ``fn(*args)``, then ``(raised, value or exception)`` sent to the caller."""
-    _worker_init()
+    _worker_init(parent_pid)
     try:
         outcome = (False, fn(*args))
     except Exception as exc:  # noqa: BLE001 - raised in the caller
@@ -127,8 +171,10 @@ class Background:
         if resolve_workers(workers, 2) > 1:
             context = multiprocessing.get_context("fork")
             self._connection, child_end = context.Pipe(duplex=False)
+            _CALLER_ENDS.add(self._connection)  # the child closes its copy of this end, and of any other job's
             # Daemonic: never waited for at exit, and it forks no workers of its own (resolve_workers).
-            self._process = context.Process(target=_run_in_child, args=(child_end, fn, args), daemon=True)
+            self._process = context.Process(target=_run_in_child, args=(child_end, os.getpid(), fn, args),
+                                            daemon=True)
             self._process.start()
             child_end.close()
 
@@ -177,5 +223,6 @@ class Background:
         if self._process.is_alive():
             self._process.terminate()
         self._process.join(timeout=5.0)
+        _CALLER_ENDS.discard(self._connection)
         self._connection.close()
         self._process = self._connection = None

@@ -194,6 +194,89 @@ class TestBackground:
         job.cancel()  # the task would raise if it ran
 
 
+def _pipe_ends(pid: int) -> set[tuple[str, str]]:
+    """``(pipe:[inode], "r" or "w")`` of every pipe end process ``pid`` holds open (both ends share the inode)."""
+    ends = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        try:
+            link = os.readlink(f"/proc/{pid}/fd/{fd}")
+            with open(f"/proc/{pid}/fdinfo/{fd}") as f:
+                flags = int(next(line for line in f if line.startswith("flags:")).split()[1], 8)
+        except (OSError, StopIteration):
+            continue
+        if link.startswith("pipe:"):
+            ends.add((link, "w" if flags & os.O_WRONLY else "r"))
+    return ends
+
+
+def _descendants(pid: int) -> set[int]:
+    """Live descendants of ``pid`` (Linux /proc)."""
+    parents: dict[int, int] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if fields[0] != "Z":
+                parents[int(entry)] = int(fields[1])
+    found, todo = set(), [pid]
+    while todo:
+        p = todo.pop()
+        children = {c for c, pp in parents.items() if pp == p}
+        todo += sorted(children - found)
+        found |= children
+    return found
+
+
+class TestWorkersDieWithTheRun:
+    def test_kill_9_of_the_caller_ends_its_pool_and_background_workers(self):
+        """A caller killed by SIGKILL while its workers run: none of them is left (each held the pool's task
+        pipe open, so none saw the end of file; they slept for good)."""
+        import signal
+        import subprocess
+        import sys
+        import time
+
+        script = ("import time\n"
+                  "from selfcal_cli.parallel import Background, parallel_map\n"
+                  "job = Background(time.sleep, 60.0, workers=2)\n"
+                  "parallel_map(time.sleep, [60.0, 60.0], workers=2)\n")
+        proc = subprocess.Popen([sys.executable, "-c", script], start_new_session=True)
+        try:
+            deadline = time.monotonic() + 60
+            while len(_descendants(proc.pid)) < 3 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            workers = _descendants(proc.pid)
+            assert len(workers) == 3, workers
+        finally:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait()
+        deadline = time.monotonic() + 5
+        while {w for w in workers if os.path.exists(f"/proc/{w}")} and time.monotonic() < deadline:
+            time.sleep(0.05)
+        alive = {w for w in workers if os.path.exists(f"/proc/{w}")}
+        for w in alive:
+            os.kill(w, signal.SIGKILL)
+        assert not alive, f"workers left alive after the caller was killed: {sorted(alive)}"
+
+    def test_a_background_child_holds_no_callers_pipe_end(self):
+        import time
+
+        first = Background(time.sleep, 30.0, workers=2)
+        second = Background(time.sleep, 30.0, workers=2)
+        try:
+            first_pipe, own_pipe = (f"pipe:[{os.fstat(job._connection.fileno()).st_ino}]" for job in (first, second))
+            time.sleep(0.5)  # the child has closed what it inherited
+            held = _pipe_ends(second._process.pid)
+            assert (own_pipe, "w") in held  # the end it sends its result on
+            assert (own_pipe, "r") not in held and not {end for end in held if end[0] == first_pipe}, held
+        finally:
+            first.cancel()
+            second.cancel()
+
+
 def test_same_seed_same_calibration_in_one_process():
     """Two runs with one --seed in one process (as the batch and the tests do) agree to the last bit on two cores.
 
