@@ -283,3 +283,12 @@ class TestBadInput:
         db = _simulate(tmp_path / "s", "--pure-rotation", "--points", "80")
         r = _run("euclidean", "--database", str(db), "--output", str(tmp_path / "o"))
         assert_one_line_error(r, "pure camera rotation")
+
+    @pytest.mark.parametrize("seed", ["1", "4", "5"])
+    def test_pure_rotation_with_pairs_whose_parallax_is_noise(self, tmp_path, seed):
+        """8 rotating views of 50 points: a few pairs' F beats their rotation-like H by what a degenerate F
+        gains on few matches (40-48); they show no parallax, and the error names the rotation, not a plane."""
+        db = _simulate(tmp_path / "s", "--pure-rotation", "--views", "8", "--seed", seed)
+        r = _run("euclidean", "--database", str(db), "--output", str(tmp_path / "o"))
+        assert_one_line_error(r, "pure camera rotation", "28 without parallax of 28")
+        assert "selfcal planar" not in r.output

@@ -151,10 +151,11 @@ def pair_geometry(x1: np.ndarray, x2: np.ndarray, *, max_error_px: float, seed: 
     a fit). σ is estimated from the median Sampson error of the F inliers
     (χ²₁ median), floored at ``min_sigma_px``. With no parallax F is
     degenerate (F = [e']ₓ H for any e') and its free epipole absorbs part of
-    the noise, so GRIC favours F by up to ~0.4 per point: a rotation-like H
-    within ``degenerate_margin_per_point`` of F counts as "no_parallax". The same degeneracy on a
+    the noise, so GRIC favours F by up to ~0.4 per point. The same degeneracy on a
     plane lets F win by up to ``planar_margin`` in total (see PLANAR_MARGIN): F must win by more
-    for the pair to count as "general". None when F or H cannot be fitted.
+    for the pair to count as "general". A rotation-like H within the larger of the two margins
+    (``degenerate_margin_per_point`` a match, ``planar_margin``) of F counts as "no_parallax".
+    None when F or H cannot be fitted.
 
     ``earlier``: a fit of the same matches before a small change of coordinates (the lens undistortion):
     F and H are fitted again on its inliers only (:data:`REFIT_TRIALS`), and every match is scored as above.
@@ -176,7 +177,10 @@ def pair_geometry(x1: np.ndarray, x2: np.ndarray, *, max_error_px: float, seed: 
     gH = gric(eH, sigma, d=2, k=8, lambda3=lambda3)
     ratio = float((f_inl & h_inl).sum() / max(int(f_inl.sum()), 1))
     rotation = is_rotation_like(H, tolerance=rotation_tolerance)
-    if rotation and gH - gF < degenerate_margin_per_point * len(a):
+    # A rotation's F is as degenerate as a plane's (F = [e']x H for any e'): its free epipole fits the noise by
+    # up to ~0.4 a match and, on few matches, by up to planar_margin in all. A rotation-like H that F does not
+    # beat by more shows no parallax, never a plane (8 rotating views of 50 points: 3 of 28 pairs at 40-48).
+    if rotation and gH - gF < max(degenerate_margin_per_point * len(a), planar_margin):
         kind = "no_parallax"
     else:
         kind = "general" if gH - gF > planar_margin else "planar"
