@@ -48,8 +48,9 @@ log(observations) or log(views).
         [--no-profile] [--no-memory] [--docs]
     python benchmarks/bench_ba_scaling.py --from-results FILE.json [--docs]
 
-Prints a markdown table, writes ``<tmp>/selfcal_benchmarks/ba_scaling.json``
-and, with ``--docs``, the ``ba_scaling`` block of docs/hartley.md. Not a test.
+Prints the tables and writes the dated record ``benchmarks/results/ba_scaling-<date>.md`` (every table,
+and the raw ``.json``); with ``--docs`` also the ``ba_scaling`` block of docs/hartley.md (the
+per-iteration table and the growth exponents). Not a test.
 """
 
 from __future__ import annotations
@@ -68,7 +69,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common import DOCS, fmt, replace_section, save_results, silence_colmap
+from common import DOCS, fmt, replace_section, silence_colmap, write_result
 from selfcal_cli.geometry.homogeneous import hartley_normalization, to_homogeneous
 from selfcal_cli.geometry.rotation import rotation_from_axis_angle
 from selfcal_cli.metric.bundle import MetricBAOptions, run_metric_bundle_adjustment
@@ -517,6 +518,7 @@ def report(data: dict, *, docs: bool = False) -> str:
         "Growth exponents a in (seconds per iteration) ∝ x^a, least squares in log-log over all sizes of a curve and "
         "over its 3 largest (x = points or views along the curve, and the observations M):",
         exponent_table(rows),
+    ] + ([] if docs else [
         "In detail: steady = median time between consecutive LM iterations (selfcal, without the set-up) and "
         "Ceres' minimizer time / iterations; S build + solve = the reduced camera system's assembly and its "
         "Cholesky (dense) or SuperLU (sparse) solve per linear solve, from a cProfile'd run (share of that run); "
@@ -527,9 +529,9 @@ def report(data: dict, *, docs: bool = False) -> str:
         "`pycolmap.bundle_adjustment` call):",
         colmap_table(rows),
         "Where selfcal's time goes (cumulative cProfile time as a share of the profiled run; `reduced_system` "
-        "includes `pair_blocks` and `assemble`" + ("; smallest and largest size of each curve" if docs else "") + "):",
-        profile_table(rows, ends_only=docs),
-    ])
+        "includes `pair_blocks` and `assemble`):",
+        profile_table(rows),
+    ]))
 
 
 def main() -> None:
@@ -546,7 +548,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-profile", action="store_true", help="skip the cProfile'd selfcal runs")
     parser.add_argument("--no-memory", action="store_true", help="skip the tracemalloc'd selfcal runs")
-    parser.add_argument("--docs", action="store_true", help="rewrite the ba_scaling block of docs/hartley.md")
+    parser.add_argument("--docs", action="store_true", help="also rewrite the ba_scaling block of docs/hartley.md")
     parser.add_argument("--from-results", type=Path, default=None, metavar="FILE.json")
     args = parser.parse_args()
     if args.from_results:
@@ -559,8 +561,10 @@ def main() -> None:
                 "machine": f"{platform.processor() or platform.machine()}, Python {platform.python_version()}",
                 "sweep_seconds": time.perf_counter() - t0}
         data = {"meta": meta, "rows": rows}
-        print(f"raw results: {save_results('ba_scaling', data)}")
-    print(report(data))
+    text = report(data)
+    print(text)
+    if not args.from_results:
+        write_result("ba_scaling", text, data)
     if args.docs:
         replace_section(DOCS / "hartley.md", "ba_scaling", report(data, docs=True))
 

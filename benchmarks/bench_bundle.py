@@ -6,15 +6,22 @@ cx 500, cy 400; each point is seen by each view with probability
 ``--visibility`` (default 0.5: 40 × 3000 gives about 60k observations).
 
     python benchmarks/bench_bundle.py [--views 40] [--points 3000] [--noise 0.5] [--iterations 5]
+
+Prints its lines and writes them to the dated record benchmarks/results/bundle-<date>.md.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import write_result  # noqa: E402
 
 from selfcal_cli.geometry.homogeneous import hartley_normalization, to_homogeneous
 from selfcal_cli.geometry.rotation import rotation_from_axis_angle
@@ -73,17 +80,23 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
+    lines: list[str] = []
+
+    def say(line: str) -> None:
+        print(line, flush=True)
+        lines.extend(line.splitlines())
+
     rng = np.random.default_rng(args.seed)
     scene = make_scene(rng, args.views, args.points, args.noise, args.visibility)
     M = len(scene.observations)
-    print(f"{args.views} views x {args.points} points, {M} observations, noise {args.noise} px")
+    say(f"{args.views} views x {args.points} points, {M} observations, noise {args.noise} px")
 
     P0, X0, obs_n, px = projective_start(rng, scene)
     t0 = time.perf_counter()
     pr = run_projective_bundle_adjustment(P0, X0, obs_n, ProjectiveBAOptions(pixel_scale=px, max_iterations=args.iterations))
     wall = time.perf_counter() - t0
-    print(f"projective BA: {pr.iterations} iterations in {pr.seconds:.2f} s = {pr.seconds / pr.iterations:.3f} s/iteration "
-          f"(wall {wall:.2f} s); rms {pr.rms_px_initial:.3f} -> {pr.rms_px_final:.3f} px per coordinate ({pr.termination})")
+    say(f"projective BA: {pr.iterations} iterations in {pr.seconds:.2f} s = {pr.seconds / pr.iterations:.3f} s/iteration "
+        f"(wall {wall:.2f} s); rms {pr.rms_px_initial:.3f} -> {pr.rms_px_final:.3f} px per coordinate ({pr.termination})")
 
     V = args.views
     start = dataclasses.replace(
@@ -96,11 +109,12 @@ def main() -> None:
     t0 = time.perf_counter()
     mr = run_metric_bundle_adjustment(start, MetricBAOptions(max_iterations=args.iterations))
     wall = time.perf_counter() - t0
-    print(f"metric BA:     {mr.iterations} iterations in {mr.seconds:.2f} s = {mr.seconds / mr.iterations:.3f} s/iteration "
-          f"(wall {wall:.2f} s incl. covariance); rms {mr.rms_reprojection_error_px_initial:.3f} -> {mr.rms_reprojection_error_px:.3f} px per image point ({mr.termination})")
+    say(f"metric BA:     {mr.iterations} iterations in {mr.seconds:.2f} s = {mr.seconds / mr.iterations:.3f} s/iteration "
+        f"(wall {wall:.2f} s incl. covariance); rms {mr.rms_reprojection_error_px_initial:.3f} -> {mr.rms_reprojection_error_px:.3f} px per image point ({mr.termination})")
     std = ", ".join(f"{k} {v:.3f}" for k, v in mr.intrinsics_std.items())
     err = ", ".join(f"{k} {v:+.3f}" for k, v in zip(mr.intrinsics_std, mr.scene.intrinsics.params - scene.intrinsics.params))
-    print(f"K error: {err}\nK std:   {std}")
+    say(f"K error: {err}\nK std:   {std}")
+    write_result("bundle", "```text\n" + "\n".join(lines) + "\n```")
 
 
 if __name__ == "__main__":

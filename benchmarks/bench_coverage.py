@@ -4,9 +4,9 @@ Trials of ``selfcal euclidean`` (run_euclidean in-process, default priors) on Ha
 random camera (f 700-1500 px, square pixels, principal point up to 60 px off centre), 3 to 40 views, 0.5 to
 2 px noise. For every trial and every one of fx, fy, cx, cy: z = |estimate − truth| / calibration_std. A
 σ that is right puts |z| < 3 in 99.7 % of cases and has median |z| 0.674; the target is at least 95 %.
-Prints a table per number of views and noise, raw JSON to <tmp>/selfcal_benchmarks/coverage.json;
-``--docs`` rewrites the block between ``<!-- coverage:begin -->`` and ``<!-- coverage:end -->`` in
-docs/hartley.md.
+Prints a table per number of views and noise and writes the dated record
+benchmarks/results/coverage-<date>.md (and the raw .json); ``--docs`` also rewrites the block between
+``<!-- coverage:begin -->`` and ``<!-- coverage:end -->`` in docs/hartley.md.
 
     python benchmarks/bench_coverage.py [--trials 200] [--views 3 8 15 40] [--noise 0.5 1 2] [--docs]
 """
@@ -14,18 +14,14 @@ docs/hartley.md.
 from __future__ import annotations
 
 import argparse
-import json
-import re
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-from common import GeneralSceneOptions, run_selfcal, simulate
+from common import DOCS, GeneralSceneOptions, replace_section, run_selfcal, simulate, write_result
 
-RESULTS = Path(tempfile.gettempdir()) / "selfcal_benchmarks"
-DOCS = Path(__file__).resolve().parents[1] / "docs" / "hartley.md"
 KEYS = ("fx", "fy", "cx", "cy")
 
 
@@ -72,23 +68,19 @@ def main() -> None:
     ap.add_argument("--views", type=int, nargs="+", default=[3, 8, 15, 40])
     ap.add_argument("--noise", type=float, nargs="+", default=[0.5, 1.0, 2.0])
     ap.add_argument("--camera-model", default="PINHOLE")
-    ap.add_argument("--docs", action="store_true")
+    ap.add_argument("--docs", action="store_true", help="also rewrite the coverage block of docs/hartley.md")
     args = ap.parse_args()
-    RESULTS.mkdir(parents=True, exist_ok=True)
     rows, t0 = [], time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="selfcal-coverage-") as tmp:
         configs = [(v, n) for n in args.noise for v in args.views]
         for k in range(args.trials):
             views, noise = configs[k % len(configs)]
             rows.append(trial(k, views, noise, Path(tmp), args.camera_model))
-    (RESULTS / "coverage.json").write_text(json.dumps(rows, indent=1))
     text = table(rows) + f"\n\n{args.trials} trials, {time.perf_counter() - t0:.0f} s, camera model {args.camera_model}."
     print(text)
+    write_result("coverage", text, rows)
     if args.docs:
-        doc = DOCS.read_text()
-        doc = re.sub(r"<!-- coverage:begin -->.*<!-- coverage:end -->",
-                     f"<!-- coverage:begin -->\n{text}\n<!-- coverage:end -->", doc, flags=re.S)
-        DOCS.write_text(doc)
+        replace_section(DOCS / "hartley.md", "coverage", text)
 
 
 if __name__ == "__main__":

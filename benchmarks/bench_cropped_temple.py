@@ -11,8 +11,10 @@ of the crop (``GT`` below; f is unchanged). Image sets:
 
 For each: ``run_project`` (features, matching, scene type, calibration;
 preview off), then the principal point, f, their standard deviations, the
-warnings about undetermined parameters and the seconds. Prints a markdown
-table; raw JSON goes to <tmp>/selfcal_benchmarks/cropped_temple.json.
+warnings about undetermined parameters and the seconds. The images are
+``common.DATA``'s ($SELFCAL_DATA, else ../shared/data beside the checkout).
+Prints a markdown table and writes the dated record
+benchmarks/results/cropped_temple-<date>.md (and the raw .json).
 
     python benchmarks/bench_cropped_temple.py [--sets all47 one_axis two_arcs] [--seed 0]
 """
@@ -20,7 +22,7 @@ table; raw JSON goes to <tmp>/selfcal_benchmarks/cropped_temple.json.
 from __future__ import annotations
 
 import argparse
-import json
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -28,10 +30,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from selfcal_cli.io.report import to_jsonable
-from selfcal_cli.pipelines.run import RunOptions, run_project
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import DATA, write_result  # noqa: E402
 
-TEMPLE = Path("/work/shared/data/middlebury_templeRing")
+from selfcal_cli.pipelines.run import RunOptions, run_project  # noqa: E402
+
+TEMPLE = DATA / "middlebury_templeRing"
 SIZE, OFFSET = (480, 360), (60, 40)
 GT = {"fx": 1520.4, "fy": 1525.9, "cx": 302.82 - (320 + OFFSET[0] - SIZE[0] // 2),
       "cy": 247.37 - (240 + OFFSET[1] - SIZE[1] // 2)}
@@ -40,7 +44,6 @@ SETS = {
     "one_axis": [*range(1, 6), *range(24, 32)],
     "two_arcs": [*range(6, 13), *range(35, 42)],
 }
-RESULTS = Path(tempfile.gettempdir()) / "selfcal_benchmarks"
 
 
 def crop(views: list[int], folder: Path) -> None:
@@ -87,13 +90,14 @@ def main() -> None:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench_cropped_") as tmp:
         results = [bench(name, args.seed, Path(tmp)) for name in args.sets]
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "cropped_temple.json").write_text(json.dumps(to_jsonable(results), indent=1))
-    print(f"ground truth in the crop: cx {GT['cx']:.2f}, cy {GT['cy']:.2f}, fx {GT['fx']}, fy {GT['fy']}\n")
-    print("| set | registered | principal point (error) | focal | warnings about K | seconds (calibration of run) |")
-    print("|---|---|---|---|---|---|")
-    for r in results:
-        print(row(r))
+    text = "\n".join([
+        f"Seed {args.seed}. Ground truth in the crop: cx {GT['cx']:.2f}, cy {GT['cy']:.2f}, fx {GT['fx']}, fy {GT['fy']}.",
+        "",
+        "| set | registered | principal point (error) | focal | warnings about K | seconds (calibration of run) |",
+        "|---|---|---|---|---|---|",
+        *(row(r) for r in results)])
+    print(text)
+    write_result("cropped_temple", text, results)
 
 
 if __name__ == "__main__":

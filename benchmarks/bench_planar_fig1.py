@@ -2,7 +2,7 @@
 
 Usage (from the repository root; one script at a time on the shared cores)::
 
-    python benchmarks/bench_planar_fig1.py [--trials 200] [--target-trials 1000] [--no-docs]
+    python benchmarks/bench_planar_fig1.py [--trials 200] [--target-trials 1000] [--docs]
 
 Each trial draws a §5 scene (selfcal_cli.simulate.planar: f log-normal 30 %
 about 1024, aspect 10 %, skew 0.01, principal point 50 px, 40 points in
@@ -18,19 +18,23 @@ A trial fails when |df/f| > 20 %, or, for a free parameter, |da| > 0.1,
 |ds| > 0.1 or |du0|, |dv0| > 0.2 f (the paper's "fixed thresholds",
 values not given). The error is the RMS of df/f over the successes; the
 ML floor is a bundle adjustment of the same observations started at the
-truth with the same free parameters (plane points on z = 0). Plots go to
-docs/img/planar_fig1_*.png, the raw numbers to <tmp>/selfcal_benchmarks/.
+truth with the same free parameters (plane points on z = 0). The tables go to
+the dated record benchmarks/results/planar_fig1-<date>.md (the raw numbers to its .json);
+with ``--docs`` the plots to docs/img/planar_fig1_*.png.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import tempfile
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import write_result  # noqa: E402
 
 from selfcal_cli.planar.autocalibration import autocalibrate
 from selfcal_cli.planar.bundle import PlaneBundleOptions, PlaneBundleState, bundle_adjust_plane
@@ -176,7 +180,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--trials", type=int, default=200)
     ap.add_argument("--target-trials", type=int, default=1000)
-    ap.add_argument("--no-docs", action="store_true")
+    ap.add_argument("--docs", action="store_true", help="also redraw docs/img/planar_fig1_*.png")
     ap.add_argument("--replot", type=Path, default=None, help="only redraw the plots from a planar_fig1.json")
     args = ap.parse_args()
     if args.replot is not None:
@@ -190,14 +194,14 @@ def main() -> None:
             xs = [float(k) for k in data[key]]
             plot(name, xs, list(data[key].values()), label, img / f"planar_fig1_{file}.png", starts_fail=starts)
         return
-    out_dir = Path(tempfile.gettempdir()) / "selfcal_benchmarks"
-    out_dir.mkdir(exist_ok=True)
     img = ROOT / "docs" / "img"
     t0 = time.perf_counter()
     summary = {}
 
     target = run_condition(args.target_trials, 1, starts=("default", "selfcal"), floor=True)
     summary["target"] = target
+    md = ["Target point (1 px, 10 views, 30 deg):", "",
+          "| parameters | start | RMS df/f | mean \\|df/f\\| | failures (95 % CI) | trials |", "|---|---|---|---|---|---|"]
     for mode in MODES:
         for start in ("default", "selfcal"):
             r = target[mode][start]
@@ -205,9 +209,13 @@ def main() -> None:
             print(f"target 1 px, 10 views, 30 deg, {mode}, {start}: RMS df/f {100 * r['rms']:.2f} %, "
                   f"mean |df/f| {100 * r['mean_abs']:.2f} %, failures {100 * r['failure_rate']:.2f} % "
                   f"(95 % CI {100 * lo:.2f}-{100 * hi:.2f}) of {r['trials']}")
+            md.append(f"| {mode} | {start} | {100 * r['rms']:.2f} % | {100 * r['mean_abs']:.2f} % | "
+                      f"{100 * r['failure_rate']:.2f} % ({100 * lo:.2f}-{100 * hi:.2f} %) | {r['trials']} |")
         fl = target[mode]["ml_floor"]
         print(f"   ML floor: RMS {100 * fl['rms']:.2f} %, mean |.| {100 * fl['mean_abs']:.2f} %; "
               f"ratio {target[mode]['default']['rms'] / fl['rms']:.2f}")
+        md.append(f"| {mode} | ML floor | {100 * fl['rms']:.2f} % | {100 * fl['mean_abs']:.2f} % | – | "
+                  f"ratio {target[mode]['default']['rms'] / fl['rms']:.2f} |")
 
     noises = [0.25, 0.5, 1.0, 2.0, 3.0, 4.0]
     res = [run_condition(args.trials, 10 + k, noise=n, floor=True) for k, n in enumerate(noises)]
@@ -220,22 +228,26 @@ def main() -> None:
     res_s = [run_condition(args.trials, 50 + k, spread=s) for k, s in enumerate(spreads)]
     summary["spread"] = dict(zip(map(str, spreads), res_s))
     summary["seconds"] = time.perf_counter() - t0
-    (out_dir / "planar_fig1.json").write_text(json.dumps(summary, indent=1))
     for name, xs, rs in (("noise (px)", noises, res), ("views", views, res_v), ("spread (deg)", spreads, res_s)):
         print(f"\n{name:>12} | " + " | ".join(f"{m}: RMS df/f %, fail %" for m in MODES))
+        md += ["", f"Default start, {args.trials} trials a point:", "",
+               f"| {name} | " + " | ".join(f"{m}: RMS df/f, failures" for m in MODES) + " |", "|---|" + "---|" * len(MODES)]
         for x, r in zip(xs, rs):
+            md.append(f"| {x:g} | " + " | ".join(f"{100 * r[m]['default']['rms']:.2f} %, "
+                                                 f"{100 * r[m]['default']['failure_rate']:.1f} %" for m in MODES) + " |")
             print(f"{x:>12} | " + " | ".join(f"{100 * r[m]['default']['rms']:6.2f} {100 * r[m]['default']['failure_rate']:6.1f}"
                                               for m in MODES)
                   + ("" if "selfcal" not in r["all 5 free"] else
                      "  | all-5 fail: search {:.1f} 2-phase {:.1f} selfcal {:.1f}".format(
                          *(100 * r["all 5 free"][s]["failure_rate"] for s in ("search", "2-phase", "selfcal")))))
-    if not args.no_docs:
+    write_result("planar_fig1", "\n".join(md) + f"\n\n{summary['seconds']:.0f} s.", summary)
+    if args.docs:
         plot("vs noise (10 views, 30 deg)", noises, res, "image noise (px)", img / "planar_fig1_noise.png")
         plot("vs number of images (1 px, 30 deg)", views, res_v, "number of images", img / "planar_fig1_images.png",
              starts_fail=("default", "search", "2-phase", "selfcal"))
         plot("vs angular spread (1 px, 10 views)", spreads, res_s, "angular spread sigma (deg)",
              img / "planar_fig1_spread.png")
-    print(f"\n{summary['seconds']:.0f} s; raw results in {out_dir / 'planar_fig1.json'}")
+    print(f"\n{summary['seconds']:.0f} s")
 
 
 if __name__ == "__main__":

@@ -9,15 +9,21 @@ the core (:func:`autocalibrate` from the default start), selfcal's full
 initialisation (default + focal search + two-phase starts, :func:`calibrate_with_search`),
 the homography fits (MAGSAC + Sampson) and the whole ``run_planar`` (with the
 final bundle adjustment), for 5 to 40 views. Wall-clock medians; the
-machine's cores are shared, so the numbers are upper bounds.
+machine's cores are shared, so the numbers are upper bounds. Writes the dated
+record benchmarks/results/planar_speed-<date>.md.
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import write_result  # noqa: E402
 
 from selfcal_cli.planar.autocalibration import autocalibrate
 from selfcal_cli.planar.cost import CALIBRATION_NAMES
@@ -36,6 +42,9 @@ def main() -> None:
     print(f"{'views':>5} | {'core ms/img':>11} {'iters':>5} | {'full init ms/img':>16} | {'H fit ms/img':>12} | "
           f"{'run_planar ms/img':>17}")
     e1, e2 = np.array([1.0, 0, 0]), np.array([0, 1.0, 0])
+    md = [f"§5 scenes, 1 px, all five free, medians of {args.scenes}:", "",
+          "| views | core (default start) ms/image | iterations | full initialisation ms/image "
+          "| homography fit ms/image | whole `run_planar` ms/image |", "|---|---|---|---|---|---|"]
     for m in (5, 10, 20, 40):
         rng = np.random.default_rng(m)
         core, full, hfit, whole, its = [], [], [], [], []
@@ -60,6 +69,9 @@ def main() -> None:
                 whole.append((time.perf_counter() - t) / m)
         print(f"{m:>5} | {1e3 * np.median(core):11.3f} {np.median(its):5.0f} | {1e3 * np.median(full):16.3f} | "
               f"{1e3 * np.median(hfit):12.3f} | {1e3 * np.median(whole):17.2f}")
+        md.append(f"| {m} | {1e3 * np.median(core):.2f} | {np.median(its):.0f} | {1e3 * np.median(full):.1f} | "
+                  f"{1e3 * np.median(hfit):.1f} | {1e3 * np.median(whole):.0f} |")
+    write_result("planar_speed", "\n".join(md))
 
 
 if __name__ == "__main__":

@@ -15,14 +15,13 @@ COLMAP's mapper runs with default options (``random_seed`` only; one thread):
 its SIMPLE_RADIAL camera has one focal length and it does not refine the
 principal point by default, so only the easy case is in its reach. selfcal
 runs ``run_planar`` on the same database with its defaults. Errors: fx and
-fy relative, principal point in pixels; the raw results go to
-<tmp>/selfcal_benchmarks/planar_vs_colmap.json.
+fy relative, principal point in pixels; the dated record (medians, and the
+raw results in its .json) goes to benchmarks/results/planar_vs_colmap-<date>.md.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
@@ -31,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import write_result  # noqa: E402
 
 from selfcal_cli.pipelines.planar import PlanarOptions, input_from_database, run_planar  # noqa: E402
 from selfcal_cli.simulate.database_writer import CameraSpec, write_simulated_database  # noqa: E402
@@ -92,6 +92,8 @@ def main() -> None:
                   f"{100 * row['selfcal']['fy_rel']:.2f} % pp {row['selfcal']['pp_px']:.1f} px ({t_self:.1f} s) | "
                   + (f"COLMAP fx {100 * col['fx_rel']:.2f} % fy {100 * col['fy_rel']:.2f} % pp {col['pp_px']:.1f} px "
                      f"({n_col}/{args.views} images, {t_col:.1f} s)" if col else "COLMAP: no model"), flush=True)
+    md = [f"{args.views} views, {args.points} points, medians over {args.seeds} seeds:", "",
+          "| case | selfcal fx | fy | pp (px) | COLMAP fx | fy | pp (px) | COLMAP models |", "|---|---|---|---|---|---|---|---|"]
     print("\nmedians over seeds")
     print(f"{'case':>14} | {'selfcal fx %':>12} {'fy %':>6} {'pp px':>6} | {'COLMAP fx %':>11} {'fy %':>6} {'pp px':>6}")
     for case, rs in rows.items():
@@ -100,9 +102,9 @@ def main() -> None:
         c = {k: np.median([r[k] for r in cs]) if cs else float("nan") for k in ("fx_rel", "fy_rel", "pp_px")}
         print(f"{case:>14} | {100 * s['fx_rel']:12.2f} {100 * s['fy_rel']:6.2f} {s['pp_px']:6.1f} | "
               f"{100 * c['fx_rel']:11.2f} {100 * c['fy_rel']:6.2f} {c['pp_px']:6.1f}  ({len(cs)}/{len(rs)} COLMAP models)")
-    out = Path(tempfile.gettempdir()) / "selfcal_benchmarks"
-    out.mkdir(exist_ok=True)
-    (out / "planar_vs_colmap.json").write_text(json.dumps(rows, indent=1, default=float))
+        md.append(f"| {case} | {100 * s['fx_rel']:.2f} % | {100 * s['fy_rel']:.2f} % | {s['pp_px']:.1f} | "
+                  f"{100 * c['fx_rel']:.2f} % | {100 * c['fy_rel']:.2f} % | {c['pp_px']:.1f} | {len(cs)}/{len(rs)} |")
+    write_result("planar_vs_colmap", "\n".join(md), rows)
 
 
 if __name__ == "__main__":

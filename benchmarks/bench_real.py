@@ -21,12 +21,14 @@ a fresh temporary folder:
    the seeds.
 
 K is the largest model's (selfcal writes one K for all its models). The
-sets (``SETS``) are built from /work/shared/data into a temporary folder;
-the data are only read. Ground truth is in COLMAP's pixel convention (the
-centre of the top-left pixel is (0.5, 0.5)). Prints a markdown table, writes
-the raw figures to <tmp>/selfcal_benchmarks/real.json and, with ``--docs``,
-the block between ``<!-- real:begin -->`` and ``<!-- real:end -->`` of
-docs/real.md. A method that fails on a set is a row with its error.
+sets (``SETS``) are built from the data folder (``$SELFCAL_DATA``, else
+``../shared/data`` beside the checkout: ``common.DATA``) into a temporary
+folder; the data are only read. Ground truth is in COLMAP's pixel convention
+(the centre of the top-left pixel is (0.5, 0.5)). Prints the tables and writes
+the dated record benchmarks/results/real-<date>.md (and the raw .json, which
+``--from-results`` reads back); with ``--docs`` also the block between
+``<!-- real:begin -->`` and ``<!-- real:end -->`` of docs/real.md (one row per set and method). A method
+that fails on a set is a row with its error.
 
 The machine's speed drifts (by half within minutes on a shared host), so one
 run's ratio is not better than about ±0.1: ``--repeat N`` runs every set N
@@ -46,7 +48,6 @@ import datetime
 import json
 import logging
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -59,8 +60,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import (  # noqa: E402
-    DOCS, REPO, colmap_features, global_mapping_on_copy, incremental_mapping_on_copy, k_errors, largest_model,
-    model_camera, replace_section, save_results, silence_colmap,
+    DATA, DOCS, colmap_features, global_mapping_on_copy, incremental_mapping_on_copy, k_errors,
+    git_commit, largest_model, model_camera, replace_section, silence_colmap, write_result,
 )
 
 from selfcal_cli.geometry.distortion import radial_distort, radial_undistort  # noqa: E402
@@ -68,7 +69,6 @@ from selfcal_cli.features.extract_match import FeatureOptions  # noqa: E402
 from selfcal_cli.pipelines.run import RunOptions, run_project  # noqa: E402
 from selfcal_cli.pipelines.subset_mapping import ScaleOptions  # noqa: E402
 
-DATA = Path("/work/shared/data")
 TEMPLE = DATA / "middlebury_templeRing"
 ENTRY = DATA / "strecha_entry_P10" / "images"
 # templeR_par.txt (Middlebury pixels) + 0.5 = COLMAP pixels
@@ -423,6 +423,25 @@ def tables(results: list[dict]) -> str:
     return "\n".join(lines + ratio_summary(results))
 
 
+def compact_table(results: list[dict]) -> str:
+    """docs/real.md's table: per set and method the focal and principal-point errors, images and wall time."""
+    lines = ["| set | method | \\|f err\\| % | pp err px | registered | total s | x COLMAP incr. |",
+             "|---|---|---|---|---|---|---|"]
+    for res in results:
+        for m in METHODS:
+            row = res["rows"].get(m)
+            if row is None:
+                continue
+            total, ratio = _f(row.get("seconds"), ".1f"), _f(row.get("ratio_to_colmap_incremental"), ".2f")
+            if not row.get("ok"):
+                lines.append(f"| {res['set']} | {METHOD_NAMES[m]} | failed: {row['error'][:80]} | | | {total} | {ratio} |")
+                continue
+            e = row["errors"]
+            lines.append(f"| {res['set']} | {METHOD_NAMES[m]} | {e['f_pct']:.2f} | {e['pp_px']:.1f} | "
+                         f"{_registered(res, row)} | {total} | {ratio} |")
+    return "\n".join(lines + ratio_summary(results))
+
+
 def ratio_summary(results: list[dict]) -> list[str]:
     """Per set seen more than once and method: the ratios to COLMAP incremental of each run, and their median."""
     runs: dict[str, dict[str, list[float]]] = {}
@@ -444,11 +463,7 @@ def ratio_summary(results: list[dict]) -> list[str]:
 def run_conditions(args, methods: list[str]) -> str:
     import pycolmap
 
-    commit = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
-                            text=True).stdout.strip() or "unknown"
-    dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--", "selfcal_cli"],
-                           capture_output=True, text=True).stdout.strip()
-    return (f"Run of {datetime.date.today().isoformat()}: selfcal {commit}{' (uncommitted edits)' if dirty else ''}, "
+    return (f"Run of {datetime.date.today().isoformat()}: selfcal {git_commit()}, "
             f"pycolmap {pycolmap.__version__}, {os.cpu_count()} cores, seed {args.seed}, sets {', '.join(args.sets)}, "
             f"methods {', '.join(methods)}{f', {args.repeat} times each' if args.repeat > 1 else ''}.")
 
@@ -460,7 +475,7 @@ def main() -> None:
                         help="colmap: both COLMAP chains")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--repeat", type=int, default=1, help="run every set this many times (medians at the end)")
-    parser.add_argument("--docs", action="store_true", help="rewrite the real block of docs/real.md")
+    parser.add_argument("--docs", action="store_true", help="also rewrite the real block of docs/real.md")
     parser.add_argument("--from-results", type=Path, nargs="+", default=None, metavar="FILE.json",
                         help="re-write the tables from saved runs (their sets in order) instead of running")
     args = parser.parse_args()
@@ -480,11 +495,12 @@ def main() -> None:
                     results.append(bench_set(SETS[name], methods, args.seed, Path(tmp) / f"{name}_{k}",
                                              colmap_first=k % 2 == 1))
                     print(result_rows_summary(results[-1]), flush=True)
-        print(f"raw figures: {save_results('real', {'conditions': conditions, 'sets': results})}")
     text = f"{conditions}\n\n{tables(results)}"
     print(f"\n{text}")
+    if not args.from_results:
+        write_result("real", text, {"conditions": conditions, "sets": results})
     if args.docs:
-        replace_section(DOCS / "real.md", "real", text)
+        replace_section(DOCS / "real.md", "real", f"{conditions}\n\n{compact_table(results)}")
 
 
 def result_rows_summary(res: dict) -> str:

@@ -21,9 +21,9 @@ from ``os.wait4``; wall time of the whole process, imports included):
    (GLOMAP), default options but the seeds, on a copy (as bench_real.py).
 
 K is compared with the ground truth (the largest model's camera for COLMAP).
-Prints a markdown table, writes the raw figures to
-``<tmp>/selfcal_benchmarks/scale_<layout>_<views>.json`` and, with ``--docs``, the block
-between ``<!-- scale:begin -->`` and ``<!-- scale:end -->`` of docs/scale.md.
+Prints a markdown table and writes the dated record benchmarks/results/scale-<date>.md (and the
+raw .json, which ``--from-results`` reads back); with ``--docs`` also the block between
+``<!-- scale:begin -->`` and ``<!-- scale:end -->`` of docs/run.md.
 
     python benchmarks/bench_scale.py [--views 100 300 1000] [--methods selfcal incremental view_graph] [--docs]
     python benchmarks/bench_scale.py --from-results RUN1.json [RUN2.json ...] [--docs]   # tables of saved runs
@@ -43,8 +43,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import (  # noqa: E402
-    DOCS, REPO, global_mapping_on_copy, incremental_mapping_on_copy, k_errors, largest_model, model_camera,
-    replace_section, save_results,
+    DOCS, global_mapping_on_copy, incremental_mapping_on_copy, k_errors, largest_model, model_camera,
+    git_commit, replace_section, write_result,
 )
 
 METHODS = ("selfcal", "incremental", "view_graph")
@@ -179,14 +179,10 @@ def table(results: list[dict]) -> str:
 def conditions(results: list[dict]) -> str:
     import pycolmap
 
-    commit = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
-                            text=True).stdout.strip() or "unknown"
-    dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--", "selfcal_cli"],
-                           capture_output=True, text=True).stdout.strip()
     t, v = results[0]["truth"], results[0]["views"]
     args = " ".join(results[0]["scene_args"]).replace(f"--views {v}", "--views V").replace(f"--points {50 * v}",
                                                                                           "--points 50V")
-    return (f"Run of {datetime.date.today().isoformat()}: selfcal {commit}{' (uncommitted edits)' if dirty else ''}, "
+    return (f"Run of {datetime.date.today().isoformat()}: selfcal {git_commit()}, "
             f"pycolmap {pycolmap.__version__}, {os.cpu_count()} cores (shared), seed 0. Ground truth fx = fy = "
             f"{t['fx']:g}, cx {t['cx']:g}, cy {t['cy']:g}; scenes: `selfcal simulate general OUT {args}`.")
 
@@ -196,7 +192,7 @@ def main() -> None:
     parser.add_argument("--views", nargs="+", type=int, default=[100, 300, 1000])
     parser.add_argument("--layout", choices=["path", "orbit"], default="path")
     parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
-    parser.add_argument("--docs", action="store_true", help="rewrite the scale block of docs/scale.md")
+    parser.add_argument("--docs", action="store_true", help="also rewrite the scale block of docs/run.md")
     parser.add_argument("--from-results", nargs="+", type=Path, default=None, help="tables of saved runs")
     parser.add_argument("--child", choices=["incremental", "view_graph"], help=argparse.SUPPRESS)
     parser.add_argument("--database", type=Path, help=argparse.SUPPRESS)
@@ -215,12 +211,12 @@ def main() -> None:
                 work.mkdir()
                 results.append(bench_scene(views, args.layout, args.methods, work))
                 print(table(results[-1:]), flush=True)
-        name = f"scale_{args.layout}_" + "_".join(str(v) for v in args.views)
-        print(f"wrote {save_results(name, {'results': results})}")
     text = conditions(results) + "\n\n" + table(results)
     print(text)
+    if not args.from_results:
+        write_result(f"scale_{args.layout}", text, {"results": results})
     if args.docs:
-        replace_section(DOCS / "scale.md", "scale", text)
+        replace_section(DOCS / "run.md", "scale", text)
 
 
 if __name__ == "__main__":

@@ -12,7 +12,8 @@ process's peak resident set size from ``os.wait4``. Cases:
 - ``orbit1000``: 1000 views on an orbit, 50 000 points, depths 5-15.
 
 Usage: ``python benchmarks/bench_simulate.py [--ransac] [--cases path1000 ...]``.
-Prints a table and writes ``<tmp>/selfcal_benchmarks/bench_simulate.json``. Not a test.
+Prints a line per case and writes the dated record ``benchmarks/results/simulate-<date>.md`` (a table, and
+the raw ``.json``). Not a test.
 """
 
 from __future__ import annotations
@@ -27,6 +28,9 @@ import tempfile
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import write_result  # noqa: E402
+
 COMMON = ["--seed", "0", "--noise", "1.0"]
 CASES = {
     "sphere80": ["--views", "80", "--points", "2000", "--verification", "exact"],
@@ -35,7 +39,6 @@ CASES = {
                  "--depth-range", "1", "100", "--outliers", "0.05", "--k1", "-0.08"],
     "orbit1000": ["--layout", "orbit", "--views", "1000", "--points", "50000", "--depth-range", "5", "15"],
 }
-RESULTS = Path(tempfile.gettempdir()) / "selfcal_benchmarks"
 
 
 def run_case(name: str, args: list[str], workdir: Path) -> dict:
@@ -76,10 +79,12 @@ def main(argv=None) -> None:
                   f"{row['points']} points, {row['observations']} observations, {row['pairs']} pairs, "
                   f"{row['matches']} matches; database {row['database_mb']:.0f} MB, "
                   f"ground truth {row['ground_truth_mb']:.0f} MB", flush=True)
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    path = RESULTS / "bench_simulate.json"
-    path.write_text(json.dumps(rows, indent=1))
-    print(f"wrote {path}")
+    lines = ["| case | views x points | observations | pairs / matches | wall s | peak RSS MB | database / ground truth MB |",
+             "|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['case']} (`{' '.join(CASES[r['case']])}`) | {r['views']} x {r['points']} | {r['observations']} | "
+              f"{r['pairs']} / {r['matches']} | {r['seconds']:.1f} | {r['peak_rss_mb']:.0f} | "
+              f"{r['database_mb']:.0f} / {r['ground_truth_mb']:.0f} |" for r in rows]
+    write_result("simulate", "\n".join(lines), rows)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,8 @@ same database (COLMAP on a copy):
 Both get the whole machine (COLMAP's default num_threads = all cores; numpy's
 BLAS its default threads). Usage:
 python benchmarks/bench_speed.py [--views 40] [--points 3000] [--repeats 1]
-Writes <tmp>/selfcal_benchmarks/speed.json and the speed block of docs/hartley.md.
+Writes the dated record benchmarks/results/speed-<date>.md (and .json); with ``--docs`` also the speed
+block of docs/hartley.md.
 """
 
 from __future__ import annotations
@@ -32,7 +33,9 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import DOCS, GeneralSceneOptions, k_errors, median, replace_section, run_colmap, save_results, simulate  # noqa: E402
+from common import (  # noqa: E402
+    DOCS, GeneralSceneOptions, k_errors, median, replace_section, run_colmap, simulate, write_result,
+)
 
 import numpy as np  # noqa: E402
 
@@ -130,7 +133,7 @@ def main(argv=None) -> None:
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--camera-model", default="SIMPLE_RADIAL")
     ap.add_argument("--cameras", nargs="+", default=list(CAMERAS), choices=list(CAMERAS))
-    ap.add_argument("--no-docs", action="store_true")
+    ap.add_argument("--docs", action="store_true", help="also rewrite the speed block of docs/hartley.md")
     ap.add_argument("--from-results", type=Path, default=None, help="re-write the table from a saved JSON")
     args = ap.parse_args(argv)
     if args.from_results:
@@ -143,8 +146,8 @@ def main(argv=None) -> None:
         results = [race(camera, args, Path(tmp)) for camera in args.cameras]
     table = markdown(results, args)
     print(table)
-    save_results("speed", {"views": args.views, "points": args.points, "results": results})
-    if not args.no_docs:
+    write_result("speed", table, {"views": args.views, "points": args.points, "results": results})
+    if args.docs:
         replace_section(DOCS / "hartley.md", "speed", table)
 
 

@@ -15,8 +15,8 @@ The paper's 3-view results degrade fast with noise (p_u off by 170 px at
 three views: the problem itself is ill-conditioned, not only the method.
 
 Usage: python benchmarks/bench_table1.py [--seeds 10]
-Writes <tmp>/selfcal_benchmarks/table1.json, docs/img/hartley_table1.png and the
-table1 block of docs/hartley.md.
+Writes the dated record benchmarks/results/table1-<date>.md (and .json); with ``--docs`` also
+docs/img/hartley_table1.png and the table1 block of docs/hartley.md.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import (  # noqa: E402
     DOCS, IMG, GeneralSceneOptions, fmt, inlier_threshold_px, k_errors, k_row, median, ml_floor, replace_section,
-    run_selfcal, save_results, scene_delta1, simulate,
+    run_selfcal, scene_delta1, simulate, write_result,
 )
 
 NOISE = (0.0, 0.1, 0.5, 1.0, 2.0)
@@ -165,7 +165,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--noise", type=float, nargs="+", default=list(NOISE))
-    ap.add_argument("--no-docs", action="store_true")
+    ap.add_argument("--docs", action="store_true", help="also rewrite the plot and the table1 block of docs/hartley.md")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     rows = []
@@ -182,8 +182,8 @@ def main(argv=None) -> None:
     table = markdown(summary, args.seeds)
     print(table)
     print(f"total {time.perf_counter() - t0:.0f} s")
-    save_results("table1", {"rows": rows, "summary": summary})
-    if not args.no_docs:
+    write_result("table1", table, {"rows": rows, "summary": summary})
+    if args.docs:
         plot(summary, IMG / "hartley_table1.png")
         replace_section(DOCS / "hartley.md", "table1", table)
 

@@ -22,8 +22,8 @@ Columns:
   started at the truth on the same observations), and ours / floor.
 
 Usage: python benchmarks/bench_table2.py [--seeds 10] [--noise 0 0.5 1 2 4 8 16]
-Writes <tmp>/selfcal_benchmarks/table2.json, docs/img/hartley_table2.png and the
-table2 block of docs/hartley.md.
+Writes the dated record benchmarks/results/table2-<date>.md (and .json); with ``--docs`` also
+docs/img/hartley_table2.png and the table2 block of docs/hartley.md.
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import (  # noqa: E402
     DOCS, IMG, GeneralSceneOptions, fmt, inlier_threshold_px, k_errors, k_row, median, ml_floor,
-    replace_section, run_selfcal, save_results, scene_delta1, simulate,
+    replace_section, run_selfcal, scene_delta1, simulate, write_result,
 )
 
 NOISE = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
@@ -174,7 +174,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--noise", type=float, nargs="+", default=list(NOISE))
-    ap.add_argument("--no-docs", action="store_true", help="print only; do not touch docs/")
+    ap.add_argument("--docs", action="store_true", help="also rewrite the plot and the table2 block of docs/hartley.md")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     rows = []
@@ -194,8 +194,9 @@ def main(argv=None) -> None:
     table = markdown(summary, args.seeds)
     print(table)
     print(f"total {time.perf_counter() - t0:.0f} s")
-    save_results("table2", {"rows": rows, "summary": summary})
-    if not args.no_docs:
+    write_result("table2", table + f"\n\n{len(rows)} runs, {time.perf_counter() - t0:.0f} s.",
+                 {"rows": rows, "summary": summary})
+    if args.docs:
         plot(summary, IMG / "hartley_table2.png")
         replace_section(DOCS / "hartley.md", "table2", table)
 

@@ -14,8 +14,9 @@ selfcal does not use the database's focal prior (Hartley's pipeline uses
 only the image size), so its result is the same for both priors.
 
 Ground truth: K = [[1520.4, 0, 302.32], [0, 1525.9, 246.87]] (Middlebury's
-pixel convention, +0.5 for COLMAP's). Prints a markdown table; raw JSON goes
-to <tmp>/selfcal_benchmarks/temple.json.
+pixel convention, +0.5 for COLMAP's). The images are ``common.DATA``'s ($SELFCAL_DATA, else
+../shared/data beside the checkout). Prints the tables and writes the dated record
+benchmarks/results/temple-<date>.md (and the raw .json).
 
     python benchmarks/bench_temple.py [--views 16 47] [--seed 0]
 """
@@ -23,7 +24,6 @@ to <tmp>/selfcal_benchmarks/temple.json.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sqlite3
 import sys
@@ -35,15 +35,13 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import incremental_mapping_on_copy, largest_model  # noqa: E402
+from common import DATA, incremental_mapping_on_copy, largest_model, write_result  # noqa: E402
 
 from selfcal_cli.features.extract_match import FeatureOptions  # noqa: E402
-from selfcal_cli.io.report import to_jsonable  # noqa: E402
 from selfcal_cli.pipelines.run import RunOptions, run_project  # noqa: E402
 
-TEMPLE = Path("/work/shared/data/middlebury_templeRing")
+TEMPLE = DATA / "middlebury_templeRing"
 GT = {"fx": 1520.4, "fy": 1525.9, "cx": 302.32 + 0.5, "cy": 246.87 + 0.5}  # COLMAP pixels
-RESULTS = Path(tempfile.gettempdir()) / "selfcal_benchmarks"
 SIMPLE_RADIAL = 2
 
 
@@ -150,14 +148,13 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     logging.getLogger("selfcal").setLevel(logging.ERROR)
-    RESULTS.mkdir(parents=True, exist_ok=True)
     results = []
     with tempfile.TemporaryDirectory(prefix="bench_temple_") as work:
         for n in args.views:
             results.append(bench(n, args.seed, Path(work)))
-            print(json.dumps(to_jsonable({k: v for k, v in results[-1].items()}), indent=None)[:2000], flush=True)
-    (RESULTS / "temple.json").write_text(json.dumps(to_jsonable(results), indent=2))
+            print(table(results[-1:]), flush=True)
     print(table(results))
+    write_result("temple", table(results), results)
 
 
 if __name__ == "__main__":

@@ -26,7 +26,8 @@ unit-sphere units). The ML floor (FULL_K BA from the truth) is given for
 each case, and the SIMPLE_RADIAL floor for (a).
 
 Usage: python benchmarks/bench_vs_colmap.py [--seeds 5] [--cases a b ...]
-Writes <tmp>/selfcal_benchmarks/vs_colmap.json, docs/img/hartley_vs_colmap.png and
+Writes the dated record benchmarks/results/vs_colmap-<date>.md (every tool, and .json); with
+``--docs`` also docs/img/hartley_vs_colmap.png and (one row per case)
 the vs_colmap block of docs/hartley.md.
 """
 
@@ -44,7 +45,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import (  # noqa: E402
     DOCS, IMG, GeneralSceneOptions, fmt, k_errors, median, ml_floor, replace_section, run_colmap, run_selfcal,
-    save_results, scene_delta1, simulate,
+    scene_delta1, simulate, write_result,
 )
 from selfcal_cli.simulate.database_writer import CameraSpec  # noqa: E402
 
@@ -169,6 +170,27 @@ def markdown(summary: dict, seeds: int) -> str:
     return "\n".join(lines)
 
 
+def compact_markdown(summary: dict, seeds: int) -> str:
+    """One row per case (the median focal error, then the principal-point error in px): docs/hartley.md's table."""
+    tools = ("colmap", "colmap view graph", "selfcal SIMPLE_RADIAL", "selfcal PINHOLE", "selfcal full K", "floor full K")
+    lines = [
+        f"Median over {seeds} seeds; 20 views x 200 points, 1 px noise unless the case says otherwise. Each cell: "
+        "focal error (max relative error of fx, fy), principal-point error (px). *floor* = ML floor (metric BA "
+        "from the truth on the same observations, full K).",
+        "",
+        "| case | COLMAP incremental | COLMAP view graph | selfcal SIMPLE_RADIAL | selfcal PINHOLE | selfcal full K "
+        "| floor |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for key, s in summary.items():
+        cells = []
+        for tool in tools:
+            t = s.get(tool)
+            cells.append("–" if t is None else f"{fmt(t['focal_rel'], '.2e')}, {fmt(t['pp_px'], '.1f')}")
+        lines.append(f"| ({key}) {CASES[key].title} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def plot(summary: dict, path: Path) -> None:
     import matplotlib
 
@@ -205,8 +227,9 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
-    ap.add_argument("--no-docs", action="store_true")
-    ap.add_argument("--from-results", type=Path, default=None, help="re-write table and plot from a saved JSON")
+    ap.add_argument("--docs", action="store_true", help="also rewrite the plot and the vs_colmap block of docs/hartley.md")
+    ap.add_argument("--from-results", type=Path, default=None,
+                    help="re-write the plot and the docs/hartley.md table from a saved JSON")
     args = ap.parse_args(argv)
     if args.from_results:
         import json
@@ -214,7 +237,7 @@ def main(argv=None) -> None:
         rows = json.loads(args.from_results.read_text())["rows"]
         summary = summarise(rows)
         plot(summary, IMG / "hartley_vs_colmap.png")
-        replace_section(DOCS / "hartley.md", "vs_colmap", markdown(summary, len({r["seed"] for r in rows})))
+        replace_section(DOCS / "hartley.md", "vs_colmap", compact_markdown(summary, len({r["seed"] for r in rows})))
         return
     t0 = time.perf_counter()
     rows = []
@@ -232,10 +255,10 @@ def main(argv=None) -> None:
     table = markdown(summary, args.seeds)
     print(table)
     print(f"total {time.perf_counter() - t0:.0f} s")
-    save_results("vs_colmap", {"rows": rows, "summary": summary})
-    if not args.no_docs:
+    write_result("vs_colmap", table + f"\n\nTotal {time.perf_counter() - t0:.0f} s.", {"rows": rows, "summary": summary})
+    if args.docs:
         plot(summary, IMG / "hartley_vs_colmap.png")
-        replace_section(DOCS / "hartley.md", "vs_colmap", table)
+        replace_section(DOCS / "hartley.md", "vs_colmap", compact_markdown(summary, args.seeds))
 
 
 if __name__ == "__main__":

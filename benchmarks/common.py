@@ -25,6 +25,9 @@ What is here:
   and :func:`model_camera` are COLMAP's photos-to-model chains of
   bench_real.py.
 
+- :func:`write_result` writes the dated record of a run into ``benchmarks/results/``;
+  :func:`replace_section` refreshes a method doc's table with ``--docs``.
+
 Benchmarks do I/O and print; nothing under ``selfcal_cli`` imports this.
 """
 
@@ -32,7 +35,11 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import platform
 import shutil
+import subprocess
+import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -60,7 +67,10 @@ from selfcal_cli.simulate.general import GeneralScene, GeneralSceneOptions, make
 REPO = Path(__file__).resolve().parents[1]
 DOCS = REPO / "docs"
 IMG = DOCS / "img"
-RESULTS = Path(tempfile.gettempdir()) / "selfcal_benchmarks"  # raw per-run JSON (not part of the repo)
+RESULTS = REPO / "benchmarks" / "results"  # the dated record of every run (write_result), part of the repo
+# The real data sets (VGG house, Middlebury temple, Strecha entry-P10, Zhang): $SELFCAL_DATA, else ../shared/data
+# beside the checkout, as tests/conftest.py finds them. They are not redistributed.
+DATA = Path(os.environ.get("SELFCAL_DATA") or REPO.parent / "shared" / "data")
 
 K_PARAMS = ("fx", "fy", "cx", "cy", "skew")
 DEFAULT_MAX_ERROR_PX = 4.0  # COLMAP's verification threshold and selfcal's default inlier threshold
@@ -436,18 +446,60 @@ def median(values) -> float:
     return float(np.median(v)) if v else float("nan")
 
 
-def save_results(name: str, data) -> Path:
-    """Raw results as <tmp>/selfcal_benchmarks/<name>.json (plain JSON); returns the path."""
+def git_commit() -> str:
+    """The checkout's commit, with "(uncommitted edits)" when selfcal_cli/ or benchmarks/ differ from it."""
+    try:
+        sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True,
+                             check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "selfcal_cli", "benchmarks/*.py"], cwd=REPO,
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown (not a git checkout)"
+    return sha + (" (uncommitted edits)" if dirty else "")
+
+
+def run_conditions() -> str:
+    """One line: selfcal's commit, the libraries' versions, the machine."""
+    import pycolmap
+
+    return (f"selfcal {git_commit()}, pycolmap {pycolmap.__version__}, numpy {np.__version__}, "
+            f"Python {platform.python_version()}; {platform.machine()}, {os.cpu_count()} cores "
+            "(shared with other work: timings are indicative)")
+
+
+def write_result(name: str, markdown: str, data=None, *, day: str | None = None) -> Path:
+    """The dated record of one run: ``benchmarks/results/<name>-<YYYY-MM-DD>.md`` (and ``.json``).
+
+    The markdown starts with the command line, the commit and the machine, then ``markdown`` (the
+    tables). ``data`` (plain JSON after :func:`selfcal_cli.io.report.to_jsonable`) is the raw figures,
+    which ``--from-results`` of the scripts reads back. A second run on the same day gets ``-2``,
+    ``-3``, ...: records are never overwritten. Returns the markdown's path.
+    """
     from selfcal_cli.io.report import to_jsonable
 
+    day = day or time.strftime("%Y-%m-%d")
     RESULTS.mkdir(parents=True, exist_ok=True)
-    path = RESULTS / f"{name}.json"
-    path.write_text(json.dumps(to_jsonable(data), indent=1))
+    stem, n = f"{name}-{day}", 1
+    while (RESULTS / f"{stem}.md").exists() or (RESULTS / f"{stem}.json").exists():
+        n += 1
+        stem = f"{name}-{day}-{n}"
+    command = " ".join(["python", f"benchmarks/{Path(sys.argv[0]).name}", *sys.argv[1:]])
+    head = [f"# {name}, {day}", "", f"`{command}`", "", f"- {run_conditions()}"]
+    if data is not None:
+        (RESULTS / f"{stem}.json").write_text(json.dumps(to_jsonable(data), indent=1) + "\n")
+        head.append(f"- raw figures: [{stem}.json]({stem}.json)")
+    path = RESULTS / f"{stem}.md"
+    path.write_text("\n".join(head) + "\n\n" + markdown.strip() + "\n")
+    print(f"wrote {path.relative_to(REPO)}", flush=True)
     return path
 
 
 def replace_section(path: Path, marker: str, text: str) -> None:
-    """Replace the block between ``<!-- marker:begin -->`` and ``<!-- marker:end -->`` in a doc."""
+    """Replace the block between ``<!-- marker:begin -->`` and ``<!-- marker:end -->`` in a doc (``--docs``).
+
+    The method docs keep the measured table that supports them there; the dated record of the run
+    is :func:`write_result`'s.
+    """
     begin, end = f"<!-- {marker}:begin -->", f"<!-- {marker}:end -->"
     doc = path.read_text() if path.exists() else ""
     block = f"{begin}\n{text.rstrip()}\n{end}"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -10,13 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-if not SHARED_DATA.is_dir():  # the checkout may live elsewhere; the data stay in /work/shared
-    SHARED_DATA = Path("/work/shared/data")
-COLMAP38 = Path("/usr/bin/colmap")
+# The real data (VGG house, Middlebury temple, Strecha entry-P10, Zhang; not redistributed): $SELFCAL_DATA, else
+# ../shared/data beside the checkout. The one place tests find them (benchmarks/common.py's DATA follows the same rule).
+SHARED_DATA = Path(os.environ.get("SELFCAL_DATA") or Path(__file__).resolve().parents[2] / "shared" / "data")
 
 
-# Fixtures that read /work/shared/data: a test that uses one belongs to the real_data tier.
+# Fixtures that read SHARED_DATA: a test that uses one belongs to the real_data tier.
 REAL_DATA_FIXTURES = {"vgg_house_dir"}
 
 
@@ -29,10 +29,11 @@ def pytest_collection_modifyitems(items) -> None:
 
 @pytest.fixture(scope="session")
 def colmap_binary() -> Path:
-    """The Debian COLMAP 3.8 binary, or skip."""
-    if not COLMAP38.is_file() or not os.access(COLMAP38, os.X_OK):
-        pytest.skip(f"COLMAP binary not found at {COLMAP38} (apt install colmap for the interoperability tests)")
-    return COLMAP38
+    """The ``colmap`` binary on PATH (Debian's COLMAP 3.8 in CI, scripts/test.sh installs it), or skip."""
+    found = shutil.which("colmap")
+    if found is None:
+        pytest.skip("no colmap binary on PATH (apt install colmap for the interoperability tests)")
+    return Path(found)
 
 
 def assert_one_line_error(result, *needles: str) -> None:
@@ -57,7 +58,7 @@ def run_colmap(colmap: Path, *args: str, timeout: float = 120) -> subprocess.Com
 
 @pytest.fixture(scope="session")
 def vgg_house_dir() -> Path:
-    """/work/shared/data/vgg_model_house (tracks and cameras), or skip."""
+    """SHARED_DATA/vgg_model_house (tracks and cameras), or skip."""
     path = SHARED_DATA / "vgg_model_house"
     if not (path / "2D" / "house.nview-corners").is_file():
         pytest.skip(f"VGG model house data not found at {path}")

@@ -35,12 +35,12 @@ from selfcal_cli.pipelines.report import missing_contract_keys
 from selfcal_cli.pipelines.subset_mapping import ScaleOptions, plan_scale
 from selfcal_cli.pipelines.view_selection import select_calibration_views, view_graph
 
-from conftest import assert_one_line_error, run_colmap
+from conftest import SHARED_DATA, assert_one_line_error, run_colmap
 from test_report_contract import DOCS, _keys, _model_rms
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / "sample_projects" / "hartley_table2" / "database.db"
-TEMPLE = Path("/work/shared/data/middlebury_templeRing")
+TEMPLE = SHARED_DATA / "middlebury_templeRing"
 TEMPLE_K = {"fx": 1520.4, "fy": 1525.9}
 
 
