@@ -27,6 +27,12 @@ import numpy as np
 
 DEFAULT_SIZE = (960, 720)
 DEFAULT_TIMEOUT_S = 120.0
+FOV_DEG = 60.0  # vertical field of view of the picture
+# Points farther than this many reaches (view_from_cameras) from the target are left out of the picture,
+# and the clipping planes enclose the sphere of that radius. Three points 1e9 away (rays meeting at under
+# 0.1 deg) hid all 20 000 others of a courtyard; leaving them out shows the others, setting Open3D's
+# near and far planes with them drawn did not (a ring of 300 points: no point pixel either way).
+SHOWN_REACH = 3.0
 
 
 @dataclass(frozen=True)
@@ -80,14 +86,15 @@ def render_preview(X: np.ndarray, colors: np.ndarray | None, R: np.ndarray, t: n
     return PreviewResult(output_png, None, time.perf_counter() - t0)
 
 
-def view_from_cameras(X: np.ndarray, R: np.ndarray, t: np.ndarray, *, fov_deg: float = 60.0):
-    """Eye, target and up vector that show the points and the cameras.
+def view_from_cameras(X: np.ndarray, R: np.ndarray, t: np.ndarray, *, fov_deg: float = FOV_DEG):
+    """Eye, target, up vector and reach (radius of the framed sphere) that show the points and the cameras.
 
     The target is the median point; "up" is minus the mean camera y axis
     (COLMAP cameras look down +z with y pointing down in the image). The
     eye is behind the cameras along their mean viewing direction or, when
     they surround the scene (a ring), on the ring's axis; tilted towards
-    "up"; the sphere around points and cameras fills the view.
+    "up"; the sphere around the cameras and the 95 % of the points nearest
+    the median (the robust extent) fills the view.
     """
     centres = -np.einsum("vji,vj->vi", R, t)
     middle = np.median(X, axis=0) if len(X) else centres.mean(axis=0)
@@ -118,6 +125,17 @@ def view_from_cameras(X: np.ndarray, R: np.ndarray, t: np.ndarray, *, fov_deg: f
     return eye, target, up, reach
 
 
+def shown_points(X: np.ndarray, eye: np.ndarray, target: np.ndarray, reach: float, *,
+                 shown_reach: float = SHOWN_REACH) -> tuple[np.ndarray, float, float]:
+    """Mask (N,) of the points X (N,3) within ``shown_reach * reach`` of the target, and the near and far
+    clipping distances from ``eye`` that enclose that sphere (its near side, or a thousandth of the far one
+    when the eye is inside it)."""
+    radius = shown_reach * reach
+    distance = float(np.linalg.norm(np.asarray(eye) - np.asarray(target)))
+    far = distance + radius
+    return np.linalg.norm(X - target, axis=1) <= radius, max(distance - radius, 1e-3 * far), far
+
+
 def _render(scene_npz: Path, output_png: Path, width: int, height: int) -> None:
     """The child: preload libusb, import open3d, draw and save (may abort the process; that is why it is one)."""
     import ctypes
@@ -139,6 +157,8 @@ def _render(scene_npz: Path, output_png: Path, width: int, height: int) -> None:
     finite = np.isfinite(X).all(axis=1)
     X, colors = X[finite], colors[finite]
     eye, target, up, reach = view_from_cameras(X, R, t)
+    shown, near, far = shown_points(X, eye, target, reach)
+    X, colors = X[shown], colors[shown]
     renderer = o3d.visualization.rendering.OffscreenRenderer(width, height)
     renderer.scene.set_background([1.0, 1.0, 1.0, 1.0])
     renderer.scene.view.set_post_processing(False)  # no tone mapping: white stays white
@@ -157,7 +177,9 @@ def _render(scene_npz: Path, output_png: Path, width: int, height: int) -> None:
         frustum = o3d.geometry.LineSet.create_camera_visualization(w_img, h_img, K_draw, extrinsic, 0.12 * reach)
         frustum.paint_uniform_color([0.85, 0.1, 0.1])
         renderer.scene.add_geometry(f"camera{v}", frustum, lines)
-    renderer.setup_camera(60.0, target, eye, up)
+    renderer.setup_camera(FOV_DEG, target, eye, up)
+    renderer.scene.camera.set_projection(FOV_DEG, width / height, near, far,
+                                         o3d.visualization.rendering.Camera.FovType.Vertical)
     image = renderer.render_to_image()
     if not o3d.io.write_image(str(output_png), image):
         raise RuntimeError(f"open3d could not write {output_png}")

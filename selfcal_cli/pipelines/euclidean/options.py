@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 from ...metric.bundle import MetricBAOptions
+from ...metric.densify import COLMAP_MAX_REPROJ_ERROR_PX, COLMAP_MIN_TRI_ANGLE_DEG, MAX_OUTLIER_SHARE
 from ...errors import InputError
 from ...metric.priors import PRIOR_NAMES, CalibrationPriors
 from ...metric.search import PlaneSearchOptions
@@ -53,14 +54,14 @@ class EuclideanOptions:
     # (COLMAP's mapper drops points below 1.5 deg). Kept if most points are such.
     min_triangulation_angle_deg: float = 1.0
     # The tracks the projective stage's grid left out are triangulated with the calibrated cameras and
-    # join the written model's BA, under COLMAP's mapper filters (4 px, 1.5 deg).
+    # join the written model's BA, under COLMAP's mapper filters (4 px, 1.5 deg; metric/densify.py).
     densify: bool = True
-    densify_max_error_px: float = 4.0
-    densify_min_angle_deg: float = 1.5
+    densify_max_error_px: float = COLMAP_MAX_REPROJ_ERROR_PX
+    densify_min_angle_deg: float = COLMAP_MIN_TRI_ANGLE_DEG
     # COLMAP's filter after a global BA (its mapper's filter_max_reproj_error): observations a metric BA
     # leaves beyond this are dropped, with the points left with one, and the fit is redone once.
-    metric_max_error_px: float = 4.0
-    metric_max_outlier_share: float = 0.01  # above it, not outliers but a K that fails views: not filtered
+    metric_max_error_px: float = COLMAP_MAX_REPROJ_ERROR_PX
+    metric_max_outlier_share: float = MAX_OUTLIER_SHARE  # above it, not outliers but a K that fails views: not filtered
     max_attempts: int = 3  # projective reconstructions tried when the plane search finds nothing
     max_other_components: int = 8  # groups of views besides the largest one, calibrated jointly with it
     other_component_samples: int = 100  # plane candidates per cheiral region of a further group of views
