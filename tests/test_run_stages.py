@@ -30,9 +30,9 @@ def test_scan_groups_by_size_and_skips_unreadable(tmp_path):
     for name, (h, w) in {"a.png": (40, 60), "b.png": (40, 60), "c.jpg": (50, 30)}.items():
         cv2.imwrite(str(tmp_path / name), _texture(rng, h, w))
     (tmp_path / "d.png").write_bytes(b"garbage")
-    groups, unreadable = scan_images(sorted(tmp_path.iterdir()))
+    groups, unreadable, damaged = scan_images(sorted(tmp_path.iterdir()))
     assert groups == {(60, 40): ["a.png", "b.png"], (30, 50): ["c.jpg"]}
-    assert unreadable == ["d.png"]
+    assert unreadable == ["d.png"] and damaged == {}
 
 
 @requires_temple

@@ -36,6 +36,7 @@ process): a batch run that did so read "database disk image is malformed".
 
 from __future__ import annotations
 
+import logging
 import sqlite3
 import time
 from collections.abc import Callable, Iterator
@@ -47,11 +48,12 @@ import numpy as np
 
 from ..errors import InputError, NotEnoughViewsError
 from ..io.database import size_group_key
-from ..io.images import read_images
+from ..io.images import file_damage, map_in_order, read_image
 from ..io.project_db import number_images_by_name
 from .colmap_output import colmap_lines, processed_file_count
 from .opencv_sift import write_sift_features
 
+logger = logging.getLogger("selfcal")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".webp")
 MATCHERS = ("auto", "exhaustive", "sequential")
 EXTRACTORS = ("opencv", "colmap")
@@ -145,8 +147,10 @@ def list_image_files(image_dir: str | Path) -> list[Path]:
     return files
 
 
-def scan_images(files: list[Path], *, workers: int = -1) -> tuple[dict[tuple[int, int], list[str]], list[str]]:
-    """Sizes (w, h) -> names of the files OpenCV decodes, and the names of the others.
+def scan_images(files: list[Path], *, workers: int = -1) -> tuple[dict[tuple[int, int], list[str]], list[str],
+                                                                   dict[str, str]]:
+    """Sizes (w, h) -> names of the files OpenCV decodes, the names of the others, and name -> damage of every
+    truncated or damaged JPEG or PNG (:func:`~selfcal_cli.io.images.image_damage`), decoded or not.
 
     The EXIF orientation is ignored, as COLMAP ignores it, so that the size
     is the one COLMAP will see. ``workers``: decoding threads (-1: all cores).
@@ -154,13 +158,31 @@ def scan_images(files: list[Path], *, workers: int = -1) -> tuple[dict[tuple[int
     import cv2
 
     groups: dict[tuple[int, int], list[str]] = {}
-    unreadable = []
-    for f, img in read_images(files, cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION, workers=workers):
+    unreadable, damaged = [], {}
+    flags = cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION
+    for f, img, damage in map_in_order(lambda f: (f, read_image(f, flags), file_damage(f)), files, workers=workers):
+        if damage is not None:
+            damaged[f.name] = damage
         if img is None:
             unreadable.append(f.name)
             continue
         groups.setdefault((int(img.shape[1]), int(img.shape[0])), []).append(f.name)
-    return groups, unreadable
+    return groups, unreadable, damaged
+
+
+def damage_warnings(unreadable: list[str], damaged: dict[str, str]) -> list[str]:
+    """One warning per unreadable or damaged file, naming it and saying whether it is used or skipped. Those of
+    damaged files are also logged at once, beside libjpeg's own lines on stderr ("Premature end of JPEG file"),
+    which name no file."""
+    warnings = [f"skipped {name}: not a readable image" for name in unreadable if name not in damaged]
+    for name, damage in damaged.items():
+        libjpeg = (" (libjpeg's 'Premature end of JPEG file' or 'Corrupt JPEG data' lines are about it)"
+                   if Path(name).suffix.lower() in (".jpg", ".jpeg") else "")
+        message = (f"skipped {name}: the file is {damage}" if name in unreadable
+                   else f"{name} is {damage}; used as far as it decodes{libjpeg}")
+        logger.warning("warning: %s", message)
+        warnings.append(message)
+    return warnings
 
 
 @contextmanager
@@ -319,8 +341,8 @@ def _match(database_path: Path, matcher: str, options: FeatureOptions, rng: np.r
 def _size_groups(image_dir: Path, options: FeatureOptions):
     """The readable images by size: groups to extract (the calibrated one first), groups too small, unreadable files."""
     files = list_image_files(image_dir)
-    sizes, unreadable = scan_images(files, workers=options.num_threads)
-    warnings = [f"skipped {name}: not a readable image" for name in unreadable]
+    sizes, unreadable, damaged = scan_images(files, workers=options.num_threads)
+    warnings = damage_warnings(unreadable, damaged)
     readable = sum(len(v) for v in sizes.values())
     if readable < 3:
         raise NotEnoughViewsError(

@@ -23,8 +23,9 @@ import numpy as np
 
 from ..errors import InputError, NotEnoughViewsError
 from ..io.database import TwoViewGeometryRecord
-from ..io.images import read_images as decode_images
+from ..io.images import file_damage, read_images as decode_images
 from ..planar.homographies import HomographyOptions, Standardisation, fit_homography
+from .extract_match import damage_warnings
 
 __all__ = ["SiftMatchOptions", "ImageCorrespondences", "read_images", "sift_correspondences",
            "chessboard_correspondences"]
@@ -43,14 +44,17 @@ class SiftMatchOptions:
 
 
 def read_images(files: list[Path]) -> tuple[list[tuple[str, np.ndarray]], list[str]]:
-    """(name, BGR image) of every readable file, and one warning per unreadable one."""
-    images, warnings = [], []
+    """(name, BGR image) of every readable file, and one warning per unreadable or damaged one (used or skipped:
+    :func:`~selfcal_cli.features.extract_match.damage_warnings`)."""
+    images, unreadable, damaged = [], [], {}
     for f, bgr in decode_images(files, cv2.IMREAD_COLOR):
+        if (damage := file_damage(f)) is not None:
+            damaged[f.name] = damage
         if bgr is None:
-            warnings.append(f"skipped {f.name}: not a readable image")
+            unreadable.append(f.name)
             continue
         images.append((f.name, bgr))
-    return images, warnings
+    return images, damage_warnings(unreadable, damaged)
 
 
 def _colors(bgr: np.ndarray, x: np.ndarray) -> np.ndarray:
