@@ -165,6 +165,9 @@ def test_written_model_has_no_point_at_infinity(tmp_path, far_scene):
     assert report["point_filters"]["min_triangulation_angle_deg"] == COLMAP_MIN_TRI_ANGLE_DEG
     assert report["rms_reprojection_error_px"] < 1e-6
     json.dumps(report)
+    # a report whose counts are already the written models' (COLMAP's mappers: mapping.model_figures) keeps them
+    again = finish_report(dict(report), written)
+    assert (again["num_points"], again["num_observations"]) == (len(ms.X), len(ms.observations))
 
 
 def _ring(n_views: int = 8, n_points: int = 300) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -105,7 +105,7 @@ def _filter_warnings(f: PointFilterCounts) -> list[str]:
                    "(in effect at infinity) were not written, as COLMAP's mapper filters them")
     if f.num_observations_by_max_error:
         out.append(f"{f.num_observations_by_max_error} observations (beyond {f.max_reproj_error_px:g} px, and of the "
-                   f"{f.num_points_by_max_error} points they left with one) were not written, as COLMAP's mapper "
+                   f"{f.num_points_by_max_error} point(s) they left with one) were not written, as COLMAP's mapper "
                    "filters them")
     if f.num_observations_kept_beyond_max_error:
         out.append(f"{f.num_observations_kept_beyond_max_error} observations beyond {f.max_reproj_error_px:g} px "
