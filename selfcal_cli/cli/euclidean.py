@@ -59,7 +59,7 @@ def mapped_summary_lines(report: dict) -> list[str]:
 @click.option("--database", "database", type=click.Path(path_type=Path), required=True,
               help="COLMAP database.db with features and verified matches (read only).")
 @click.option("--output", "output", type=click.Path(path_type=Path), required=True,
-              help="Output folder: sparse/0, points.ply, report.json.")
+              help="Output folder: sparse/0, points.ply, report.json, report.html.")
 @click.option("--image-path", type=click.Path(path_type=Path, file_okay=False), default=None,
               help="Image folder; colours the point cloud.")
 @click.option("--camera-model", type=click.Choice(["auto", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"]),
@@ -103,4 +103,5 @@ def euclidean(ctx, database, output, image_path, camera_model, num_threads, prio
         echo(ctx, line)
     models = ", ".join(str(output / folder) for folder in outcome.written.folders)
     extra = f"{output / 'database.db'}, " if (output / "database.db").exists() else ""
-    echo(ctx, f"wrote {extra}{models}, {output / 'points.ply'}, {output / 'report.json'}")
+    page = f", {output / 'report.html'}" if (output / "report.html").exists() else ""
+    echo(ctx, f"wrote {extra}{models}, {output / 'points.ply'}, {output / 'report.json'}{page}")

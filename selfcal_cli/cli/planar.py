@@ -59,7 +59,7 @@ def summary_lines(report: dict) -> list[str]:
 @click.option("--images", type=click.Path(path_type=Path), default=None,
               help="Folder of images of a plane (SIFT + MAGSAC homographies, or --corners).")
 @click.option("--output", type=click.Path(path_type=Path), required=True,
-              help="Output folder: sparse/0, points.ply, report.json.")
+              help="Output folder: sparse/0, points.ply, report.json, report.html.")
 @click.option("--free", callback=_parse_free, default=None,
               help="Free intrinsics, a subset of f,a,s,u0,v0 (default: by the number of views).")
 @click.option("--corners", type=click.Choice(["chessboard"]), default=None,
@@ -113,4 +113,5 @@ def planar(ctx, database, images, output, free, corners, pattern, camera_model, 
     result = run_planar_project(inp, output, options, rng=rng, seed=seed, text=text, overwrite=overwrite)
     for line in summary_lines(result.report):
         echo(ctx, line)
-    echo(ctx, f"wrote {output / 'sparse' / '0'}, {output / 'points.ply'}, {output / 'report.json'}")
+    page = f", {output / 'report.html'}" if (output / "report.html").exists() else ""
+    echo(ctx, f"wrote {output / 'sparse' / '0'}, {output / 'points.ply'}, {output / 'report.json'}{page}")

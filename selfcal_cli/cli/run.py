@@ -114,6 +114,7 @@ def run(ctx, image_dir, project_dir, matcher, max_image_size, extractor, camera_
     PROJECT_DIR/sparse/0      COLMAP model (colmap image_undistorter reads it)
     PROJECT_DIR/points.ply    point cloud coloured from the images
     PROJECT_DIR/report.json   calibration, scene-type decision and evidence, times
+    PROJECT_DIR/report.html   the same as a page with plots (self-contained)
     PROJECT_DIR/preview.png   points and cameras (Open3D, offscreen)
 
     The scene type (planar or general) is decided from the image pairs; the
@@ -137,6 +138,7 @@ def run(ctx, image_dir, project_dir, matcher, max_image_size, extractor, camera_
         progress.close()
     for line in summary_lines(outcome.report):
         echo(ctx, line)
-    written = [name for name in ("database.db", *outcome.written.folders, "points.ply", "report.json", "preview.png")
+    written = [name for name in ("database.db", *outcome.written.folders, "points.ply", "report.json", "report.html",
+                                   "preview.png")
                if (project_dir / name).exists()]
     echo(ctx, f"wrote {project_dir}: " + ", ".join(written))

@@ -122,7 +122,7 @@ def run_euclidean_database(database_path: Path, output: Path, options, scale: Sc
         finish_report(report, written)
         report["seconds"] = time.perf_counter() - t0
         report["peak_rss_mb"] = peak_rss_mb()
-        from ..io.report import write_report
+        from .report_page import write_report_and_page
 
-        write_report(tmp / REPORT_NAME, report)
+        write_report_and_page(tmp / REPORT_NAME, report, written.scenes)
     return MappedOutcome(scene=written.scenes[0], report=report, written=written, calibration=outcome)

@@ -23,7 +23,6 @@ from ..io.database import DatabaseContents
 from ..io.model import write_models
 from ..io.output import staged_output_dir
 from ..io.ply import sample_colors, write_ply
-from ..io.report import write_report
 from ..metric.bundle import metric_residuals
 from ..metric.densify import PointFilterCounts, colmap_point_filters
 from ..scene import MetricScene, in_front_of_cameras
@@ -132,8 +131,11 @@ def finish_report(report: dict, written: WrittenModels) -> dict:
 
 def write_outputs(output: Path, scene: MetricScene, report: dict, *, database: DatabaseContents | None,
                   text: bool, overwrite: bool, image_path: Path | None = None) -> WrittenModels:
-    """``output/{sparse/*, points.ply, report.json}``, staged in a temporary folder and renamed at the end."""
+    """``output/{sparse/*, points.ply, report.json, report.html}``, staged in a temporary folder and renamed at
+    the end."""
+    from .report_page import write_report_and_page
+
     with staged_output_dir(Path(output), overwrite=overwrite) as tmp:
         written = write_model_outputs(tmp, scene, database=database, text=text, image_path=image_path)
-        write_report(tmp / REPORT_NAME, finish_report(report, written))
+        write_report_and_page(tmp / REPORT_NAME, finish_report(report, written), written.scenes)
     return written

@@ -8,7 +8,8 @@ pipeline (:func:`selfcal_cli.pipelines.euclidean.run_euclidean`) or Triggs'
 camera set to the calibration (prior-focal flag on) -> the models: selfcal's
 own, or COLMAP's incremental or global mapper of every image with the
 calibration fixed (:mod:`.mapping`) -> the project: ``sparse/0``,
-``points.ply`` coloured from the images, ``report.json`` and ``preview.png``.
+``points.ply`` coloured from the images, ``report.json``, ``report.html`` and
+``preview.png``.
 
 The whole project is written into a temporary folder beside PROJECT_DIR
 and renamed at the end, so a failed run leaves nothing behind and an
@@ -338,7 +339,7 @@ def run_project(image_dir: str | Path, project_dir: str | Path, options: RunOpti
     DegenerateConfigurationError
         The camera only rotated, or the chosen pipeline finds the scene degenerate.
     """
-    from ..io.report import write_report
+    from .report_page import write_report_and_page
 
     t0 = time.perf_counter()
     image_dir, project_dir = Path(image_dir), Path(project_dir)
@@ -393,5 +394,5 @@ def run_project(image_dir: str | Path, project_dir: str | Path, options: RunOpti
         finish_report(report, written)
         report["seconds"] = time.perf_counter() - t0
         report["peak_rss_mb"] = peak_rss_mb()
-        write_report(tmp / REPORT_NAME, report)
+        write_report_and_page(tmp / REPORT_NAME, report, written.scenes)
     return ProjectOutcome(project_dir=project_dir, scene=scene0, report=report, written=written)
