@@ -55,7 +55,9 @@ def test_batch_finishes_the_good_folders_and_reports_the_broken_one(tmp_path):
     assert result.exit_code == 1, result.output
     assert "1 of 3 datasets failed (broken)" in result.output
 
-    rows = {r["dataset"]: r for r in csv.DictReader(open(root / "selfcal_summary.csv"))}
+    projects = root / "selfcal_projects"  # the default, and where the summary goes: beside the projects
+    rows = {r["dataset"]: r for r in csv.DictReader(open(projects / "selfcal_summary.csv"))}
+    assert not list(root.glob("selfcal_summary.*"))
     assert set(rows) == {"plane_a", "plane_b", "broken"}
     assert rows["broken"]["status"] == "failed" and "1 readable image" in rows["broken"]["error"]
     for name in truths:
@@ -64,7 +66,7 @@ def test_batch_finishes_the_good_folders_and_reports_the_broken_one(tmp_path):
         assert abs(float(row["fx"]) / 600 - 1) < 0.02 and abs(float(row["fy"]) / 600 - 1) < 0.02, row
         assert float(row["fx_std"]) > 0 and float(row["rms_reprojection_error_px"]) < 1.0 and float(row["seconds"]) > 0
         assert (root / "selfcal_projects" / name / "sparse" / "0").is_dir()
-    summary = json.loads((root / "selfcal_summary.json").read_text())["datasets"]
+    summary = json.loads((projects / "selfcal_summary.json").read_text())["datasets"]
     assert {d["dataset"]: d["status"] for d in summary} == {"broken": "failed", "plane_a": "ok", "plane_b": "ok"}
     ok = next(d for d in summary if d["dataset"] == "plane_a")
     assert np.asarray(ok["K"]).shape == (3, 3) and isinstance(ok["warnings"], list)
@@ -75,5 +77,46 @@ def test_batch_finishes_the_good_folders_and_reports_the_broken_one(tmp_path):
     again = CliRunner().invoke(cli, args)
     assert again.exit_code == 1 and "1 to run, 2 already done" in again.output
     assert (root / "selfcal_projects" / "plane_a" / "report.json").stat().st_mtime_ns == stamp
-    rows = {r["dataset"]: r for r in csv.DictReader(open(root / "selfcal_summary.csv"))}
+    rows = {r["dataset"]: r for r in csv.DictReader(open(projects / "selfcal_summary.csv"))}
     assert rows["plane_a"]["status"] == "resumed" and rows["plane_a"]["fx"] != ""
+
+
+def _tree(root: Path) -> dict:
+    """Every path under ``root`` with its kind, size, mode and mtime: what a read-only share must keep."""
+    return {str(p.relative_to(root)): (p.is_dir(), p.stat().st_size if p.is_file() else 0, p.stat().st_mode,
+                                       p.stat().st_mtime_ns) for p in [root, *root.rglob("*")]}
+
+
+@pytest.mark.slow
+@requires_temple
+def test_batch_of_a_read_only_root_writes_only_beside_the_projects(tmp_path):
+    """ROOT on a read-only share: with --projects elsewhere nothing under ROOT changes (tests run as root, for whom
+    a read-only mode is not enforced, so the tree is compared entry by entry), and the summary is in PROJECTS."""
+    from test_report_html import CHROMIUM, assert_drawn, assert_self_contained, render
+
+    root, projects = tmp_path / "share", tmp_path / "projects"
+    planar_views(root / "plane_a", size=(480, 360), num_views=6, seed=0,
+                 K=np.array([[600.0, 0, 240], [0, 600, 180], [0, 0, 1]]))
+    (root / "broken").mkdir()
+    cv2.imwrite(str(root / "broken" / "only.png"), np.full((100, 100), 90, np.uint8))
+    for folder in (root / "plane_a", root / "broken", root):
+        folder.chmod(0o555)
+    before = _tree(root)
+    try:
+        result = CliRunner().invoke(cli, ["batch", str(root), "--projects", str(projects), "--no-preview",
+                                          "--max-image-size", "480"])
+        after = _tree(root)
+    finally:
+        for folder in (root, root / "plane_a", root / "broken"):
+            folder.chmod(0o755)
+    assert result.exit_code == 1 and "1 of 2 datasets failed (broken)" in result.output, result.output
+    assert after == before
+    rows = {r["dataset"]: r for r in csv.DictReader(open(projects / "selfcal_summary.csv"))}
+    assert rows["plane_a"]["status"] == "ok" and rows["broken"]["status"] == "failed"
+    assert (projects / "selfcal_summary.json").is_file() and (projects / "plane_a" / "report.html").is_file()
+    page = (projects / "selfcal_summary.html").read_text(encoding="utf-8")
+    assert '<a href="plane_a/report.html">plane_a</a>' in page and "broken" in page
+    assert_self_contained(page)
+    if CHROMIUM is not None:
+        assert_drawn(render(projects / "selfcal_summary.html", tmp_path / "batch.png", tmp_path, window=(1400, 900)),
+                     figures=False)

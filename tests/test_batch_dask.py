@@ -101,14 +101,14 @@ def test_cluster_batch_gives_the_local_pool_summary_and_resumes(tmp_path, dask_c
     local = CliRunner().invoke(cli, ["batch", str(root), "--jobs", "2", "--projects", str(tmp_path / "local"),
                                      *BATCH_ARGS])
     assert local.exit_code == 1, local.output
-    local_rows = _rows(root / "selfcal_summary.csv")
-    local_json = json.loads((root / "selfcal_summary.json").read_text())["datasets"]
+    local_rows = _rows(tmp_path / "local" / "selfcal_summary.csv")  # the summary goes beside the projects
+    local_json = json.loads((tmp_path / "local" / "selfcal_summary.json").read_text())["datasets"]
 
     args = ["batch", str(root), "--scheduler", str(dask_cluster), "--projects", str(tmp_path / "cluster"), *BATCH_ARGS]
     result = CliRunner().invoke(cli, args)
     assert result.exit_code == 1, result.output
     assert "on the Dask cluster" in result.output and "1 of 3 datasets failed (broken)" in result.output
-    rows = _rows(root / "selfcal_summary.csv")
+    rows = _rows(tmp_path / "cluster" / "selfcal_summary.csv")
     assert list(rows) == list(local_rows) and set(rows) == {"plane_a", "plane_b", "broken"}
     for name, row in rows.items():
         assert list(row) == list(local_rows[name])  # the same columns
@@ -119,7 +119,7 @@ def test_cluster_batch_gives_the_local_pool_summary_and_resumes(tmp_path, dask_c
                 assert value == local_rows[name][key], (name, key)
     assert rows["broken"]["status"] == "failed" and "1 readable image" in rows["broken"]["error"]
     assert rows["plane_a"]["status"] == "ok" and abs(float(rows["plane_a"]["fx"]) / 600 - 1) < 0.02
-    summary = json.loads((root / "selfcal_summary.json").read_text())["datasets"]
+    summary = json.loads((tmp_path / "cluster" / "selfcal_summary.json").read_text())["datasets"]
     assert [sorted(d) for d in summary] == [sorted(d) for d in local_json]
     assert (tmp_path / "cluster" / "broken.log").read_text().strip().endswith(rows["broken"]["error"])
     assert (tmp_path / "cluster" / "plane_a" / "sparse" / "0").is_dir()
@@ -127,7 +127,8 @@ def test_cluster_batch_gives_the_local_pool_summary_and_resumes(tmp_path, dask_c
 
     again = CliRunner().invoke(cli, args)
     assert again.exit_code == 1 and "1 to run, 2 already done" in again.output
-    assert _rows(root / "selfcal_summary.csv")["plane_a"]["status"] == "resumed"
+    assert _rows(tmp_path / "cluster" / "selfcal_summary.csv")["plane_a"]["status"] == "resumed"
+    assert not list(root.glob("selfcal_summary.*"))
 
 
 @pytest.mark.slow
@@ -163,7 +164,7 @@ def test_a_worker_killed_mid_task_fails_its_dataset(tmp_path, dask_cluster):
             os.killpg(batch.pid, signal.SIGKILL)
             batch.wait()
     assert batch.returncode == 1, output
-    rows = _rows(root / "selfcal_summary.csv")
+    rows = _rows(root / "selfcal_projects" / "selfcal_summary.csv")
     assert rows["victim"]["status"] == "failed" and "worker running it died" in rows["victim"]["error"], output
     assert rows["survivor"]["status"] == "ok", output
     time.sleep(1.0)
@@ -186,7 +187,7 @@ def test_unreachable_scheduler_is_one_line_naming_it(tmp_path):
     assert time.monotonic() - t0 < 15
     result = CliRunner().invoke(cli, ["batch", str(tmp_path), "--scheduler", "127.0.0.1"])
     assert_one_line_error(result, "not a Dask scheduler address: 127.0.0.1")
-    assert not (tmp_path / "selfcal_summary.csv").exists()
+    assert not (tmp_path / "selfcal_projects" / "selfcal_summary.csv").exists()
 
 
 def test_missing_distributed_is_one_line(tmp_path, monkeypatch):

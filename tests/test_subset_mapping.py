@@ -185,7 +185,7 @@ class TestBadInput:
         (tmp_path / "set" / "a.png").write_bytes(b"")
         result = _run("batch", str(tmp_path), "--calibration-views", "1")
         assert_one_line_error(result, "--calibration-views 1")
-        assert not (tmp_path / "selfcal_summary.csv").exists()
+        assert not (tmp_path / "selfcal_projects" / "selfcal_summary.csv").exists()
 
     @pytest.mark.parametrize("command", ["run", "euclidean", "batch"])
     def test_unknown_mapper_is_refused_by_click(self, tmp_path, command):

@@ -10,8 +10,11 @@ project is ``PROJECTS/<relative path, '/' -> '__'>`` (PROJECTS defaults to
 process (a crash or a hang of one cannot take the others down), with its
 output in ``PROJECTS/<name>.log``. A failure is recorded and the batch
 carries on; a dataset whose ``report.json`` exists is skipped (resume)
-unless ``--overwrite``. The summary table goes to
-``ROOT/selfcal_summary.csv`` and ``ROOT/selfcal_summary.json``.
+unless ``--overwrite``. The summary goes beside the projects:
+``PROJECTS/selfcal_summary.csv``, ``.json`` and ``.html`` (a page that
+tabulates the calibrations and links each project's ``report.html``).
+ROOT is only read, so a dataset on a read-only share can be batched with
+``--projects`` elsewhere.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
+from urllib.parse import quote
 
 import click
 
@@ -129,11 +133,32 @@ def summary_row(dataset: Dataset, outcome: dict) -> dict:
     return row
 
 
-def write_summary(root: Path, rows: list[dict]) -> tuple[Path, Path]:
-    """ROOT/selfcal_summary.json (every field) and .csv (CSV_COLUMNS, warnings joined by ' | ')."""
+def _write_text(path: Path, text: str) -> Path:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+    return path
+
+
+def _summary_page(projects: Path, rows: list[dict], root: Path) -> str:
+    """selfcal_summary.html: the rows as a table, each dataset linked to its project's report.html."""
+    from ..render.summary_page import build_summary_page
+
+    links = {}
+    for row in rows:
+        page = Path(row["project_dir"]) / "report.html"
+        if page.is_file():
+            links[row["dataset"]] = Path(os.path.relpath(page, projects.resolve())).as_posix()
+    return build_summary_page(rows, {k: quote(v) for k, v in links.items()}, root=str(root.resolve()),
+                              projects=str(projects.resolve()))
+
+
+def write_summary(projects: Path, rows: list[dict], *, root: Path) -> tuple[Path, Path, Path]:
+    """PROJECTS/selfcal_summary.json (every field), .csv (CSV_COLUMNS, warnings joined by ' | ') and .html."""
     from ..io.report import write_report
 
-    json_path = write_report(root / f"{SUMMARY_NAME}.json", {"datasets": rows})
+    projects.mkdir(parents=True, exist_ok=True)
+    json_path = write_report(projects / f"{SUMMARY_NAME}.json", {"datasets": rows})
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=CSV_COLUMNS, extrasaction="ignore", lineterminator="\n")
     writer.writeheader()
@@ -141,11 +166,9 @@ def write_summary(root: Path, rows: list[dict]) -> tuple[Path, Path]:
         flat = dict(row)
         flat["warnings"] = " | ".join(row.get("warnings", []))
         writer.writerow(flat)
-    csv_path = root / f"{SUMMARY_NAME}.csv"
-    tmp = csv_path.with_name(f".{csv_path.name}.tmp")
-    tmp.write_text(buffer.getvalue(), encoding="utf-8")
-    os.replace(tmp, csv_path)
-    return csv_path, json_path
+    csv_path = _write_text(projects / f"{SUMMARY_NAME}.csv", buffer.getvalue())
+    html_path = _write_text(projects / f"{SUMMARY_NAME}.html", _summary_page(projects, rows, root))
+    return csv_path, json_path, html_path
 
 
 def _run_args(matcher, max_image_size, camera_model, scene, num_threads, no_preview, seed, overwrite, text,
@@ -173,7 +196,8 @@ def _run_local(todo: list[Dataset], run_args: list[str], *, jobs: int, timeout: 
 @click.option("--jobs", "-j", type=click.IntRange(min=1), default=1, show_default=True,
               help="Datasets processed at the same time.")
 @click.option("--projects", type=click.Path(path_type=Path, file_okay=False), default=None,
-              help=f"Folder of the projects (default ROOT/{DEFAULT_PROJECTS}).")
+              help=f"Folder of the projects and of the summary (default ROOT/{DEFAULT_PROJECTS}); "
+                   "with a folder outside ROOT, ROOT is only read.")
 @click.option("--timeout", type=click.FloatRange(min=1), default=None, help="Seconds allowed per dataset.")
 @click.option("--scheduler", default=None, metavar="ADDRESS",
               help="Run every dataset as a task on the Dask distributed cluster whose scheduler is at ADDRESS "
@@ -193,9 +217,11 @@ def batch(ctx, root, jobs, projects, timeout, scheduler, connect_timeout, matche
     """Run `selfcal run` on every image folder under ROOT, JOBS at a time.
 
     Carries on after a failure; datasets whose project has a report.json
-    are skipped unless --overwrite. Writes ROOT/selfcal_summary.csv and
-    .json: each dataset's K, standard deviations, reprojection errors, scene decision,
-    warnings, seconds and status or error. Exits 1 when a dataset failed.
+    are skipped unless --overwrite. Writes PROJECTS/selfcal_summary.csv,
+    .json and .html (beside the projects, never into ROOT): each dataset's
+    K, standard deviations, reprojection errors, scene decision, warnings,
+    seconds and status or error; the page links each project's report.html.
+    Exits 1 when a dataset failed.
     """
     from ..errors import InputError
 
@@ -232,9 +258,9 @@ def batch(ctx, root, jobs, projects, timeout, scheduler, connect_timeout, matche
             echo(ctx, f"{o['status']:>6}  {d.name}  ({o['wall_seconds']:.1f} s)" + (f"  {o['error']}" if o["error"] else ""))
             bar.update(1)
     rows = [summary_row(d, outcomes[d.name]) for d in datasets]
-    csv_path, json_path = write_summary(root, rows)
+    csv_path, json_path, html_path = write_summary(projects, rows, root=root)
     failed = [r["dataset"] for r in rows if r["status"] == "failed"]
-    echo(ctx, f"{len(rows) - len(failed)} ok, {len(failed)} failed; wrote {csv_path} and {json_path}")
+    echo(ctx, f"{len(rows) - len(failed)} ok, {len(failed)} failed; wrote {csv_path}, {json_path} and {html_path}")
     if failed:
         click.echo(f"Error: {len(failed)} of {len(rows)} datasets failed ({', '.join(failed)}); see {csv_path}",
                    err=True)
