@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Install the test extras (and the COLMAP 3.8 binary used by the
-# interoperability tests), then run the whole suite, slow tests included.
+# interoperability tests, and Chromium for the report pages' renders),
+# then run the whole suite, slow tests included.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if ! command -v colmap >/dev/null 2>&1; then
@@ -8,6 +9,15 @@ if ! command -v colmap >/dev/null 2>&1; then
         apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq colmap >/dev/null
     else
         echo "note: no colmap binary and no root apt-get; the COLMAP 3.8 interoperability tests will be skipped" >&2
+    fi
+fi
+# Headless Chromium draws report.html and selfcal_summary.html in tests/test_report_html.py; without it those renders skip.
+if ! command -v chromium >/dev/null 2>&1; then
+    if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then
+        apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null \
+            || echo "note: chromium could not be installed; the real-browser renders of the report pages will be skipped" >&2
+    else
+        echo "note: no chromium and no root apt-get; the real-browser renders of the report pages will be skipped" >&2
     fi
 fi
 # Vulkan (Mesa lavapipe) for the Open3D offscreen preview of `selfcal run`; without it the preview is a warning.
