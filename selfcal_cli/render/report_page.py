@@ -128,7 +128,7 @@ def _calibration(report: dict) -> str:
         K, s = np.asarray(full["K"], dtype=float), full.get("std") or {}
         values = dict(zip(CALIBRATION_KEYS, (K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1])))
         notes.append("5-parameter K with skew (" + str(full.get("estimate", "")) + "): " + ", ".join(
-            f"{k} {fmt(v, 6)} ± {fmt(s.get(k), 3)}" for k, v in values.items()))
+            f"{k} {fmt(v, 6)}" + ("" if s.get(k) is None else f" ± {fmt(s[k], 3)}") for k, v in values.items()))
     return out + "".join(f"<p>{esc(n)}</p>" for n in notes)
 
 

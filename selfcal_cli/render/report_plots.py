@@ -158,7 +158,7 @@ def top_view_svg(R: np.ndarray, centres: np.ndarray, points: np.ndarray) -> str:
     ax.set_ylim(lo[1] - pad, hi[1] + pad)
     ax.set_aspect("equal")
     ax.set_xlabel("model units")
-    ax.legend(loc="best", fontsize=8, markerscale=2, framealpha=0.8)
+    fig.legend(loc="outside lower center", ncols=2, fontsize=8, markerscale=2, frameon=False)
     return _svg(fig)
 
 
