@@ -139,6 +139,21 @@ class TestEuclideanPage:
         assert_self_contained(_page(euclidean_project))
 
 
+@pytest.mark.slow
+def test_mapped_euclidean_writes_the_page(simulated_project, tmp_path):
+    """`selfcal euclidean --calibration-views 6 --mapper incremental`: the page of COLMAP's models, with the
+    calibration views' model selection and the mapper's stage."""
+    out = tmp_path / "mapped"
+    _invoke("euclidean", "--database", str(simulated_project / "database.db"), "--output", str(out),
+            "--calibration-views", "6", "--mapper", "incremental", "--seed", "0")
+    page, report = _page(out), _report(out)
+    assert_sections(page)
+    chosen = report["calibration_report"]["stages"]["camera_model_selection"]["chosen"]
+    assert f'<tr class="chosen"><td>{chosen}</td>' in section_of(page, "camera-models")
+    assert "<td>mapping</td>" in section_of(page, "stage-times") and "calibration: metric_upgrade" in page
+    assert page.count("<svg") >= 5 and not [w for w in report["warnings"] if "report.html" in w]
+
+
 class TestPlanarPage:
     def test_sections_and_what_triggs_does_not_report(self, planar_project):
         page, report = _page(planar_project), _report(planar_project)
