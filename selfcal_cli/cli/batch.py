@@ -224,6 +224,7 @@ def batch(ctx, root, jobs, projects, timeout, scheduler, connect_timeout, matche
     Exits 1 when a dataset failed.
     """
     from ..errors import InputError
+    from ..io.output import check_writable_folder
 
     if not root.is_dir():
         raise InputError(f"batch root not found or not a folder: {root}")
@@ -235,6 +236,7 @@ def batch(ctx, root, jobs, projects, timeout, scheduler, connect_timeout, matche
         num_threads = max(1, (os.cpu_count() or 1) // jobs)
     priors_from_cli(prior, no_priors)  # a prior that makes no sense fails here, not in every dataset
     scale_from_cli(calibration_views, mapper)  # so does --calibration-views 2
+    check_writable_folder(projects)  # and a PROJECTS inside a file, before any run
     run_args = _run_args(matcher, max_image_size, camera_model, scene, num_threads, no_preview, seed, overwrite, text,
                          prior, no_priors, calibration_views, mapper, mapper_intrinsics, extractor)
     todo = [d for d in datasets if overwrite or not (d.project_dir / "report.json").is_file()]

@@ -32,10 +32,10 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from ..errors import OutputExistsError
+from ..errors import InputError, OutputExistsError
 
-__all__ = ["check_output_available", "staged_output_dir", "staged_output_file", "remove_stale_staging",
-           "OWNER_NAME"]
+__all__ = ["check_output_available", "check_writable_folder", "staged_output_dir", "staged_output_file",
+           "remove_stale_staging", "OWNER_NAME"]
 
 logger = logging.getLogger("selfcal")
 OWNER_NAME = ".selfcal-owner"
@@ -150,7 +150,10 @@ def remove_stale_staging(parent: Path) -> list[Path]:
         final, inside = parent / match["name"], entry / match["name"]
         if match["kind"] == "old" and (inside.exists() or inside.is_symlink()) \
                 and not (final.exists() or final.is_symlink()):
-            os.rename(inside, final)
+            try:
+                os.rename(inside, final)
+            except OSError:  # a folder this process may not write: left as it is
+                continue
             logger.info("put %s back: a run replacing it (pid %s) was killed before its output was complete",
                         final, record.get("pid"))
         _remove_staging(entry)
@@ -164,8 +167,29 @@ def _refuse_existing(final: Path, overwrite: bool) -> None:
         raise OutputExistsError(f"{final} already exists; pass --overwrite to replace it")
 
 
+def check_writable_folder(folder: Path, *, what: Path | None = None) -> None:
+    """InputError now if ``folder`` cannot be made or written: it or its nearest existing ancestor is a file, or a
+    folder this process may not write (permissions, a read-only file system). ``what``: the path named."""
+    folder = Path(folder)
+    what = folder if what is None else what
+    ancestor = folder
+    while not (ancestor.exists() or ancestor.is_symlink()) and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise InputError(f"cannot write {what}: {ancestor} is a file, not a folder; give an output path inside a "
+                         "folder")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise InputError(f"cannot write {what}: the folder {ancestor} is not writable (permissions or a read-only "
+                         "file system); give an output path in a folder you may write")
+
+
+def _check_parent(final: Path) -> None:
+    check_writable_folder(final.parent, what=final)
+
+
 def check_output_available(final: Path, *, overwrite: bool) -> None:
-    """Raise OutputExistsError now if ``final`` exists and ``overwrite`` is off.
+    """Raise OutputExistsError now if ``final`` exists and ``overwrite`` is off, InputError if its folder cannot
+    be written.
 
     Commands call this before long work, so that the refusal comes first. Stale staging folders beside
     ``final`` are removed first (:func:`remove_stale_staging`).
@@ -173,6 +197,7 @@ def check_output_available(final: Path, *, overwrite: bool) -> None:
     final = Path(final)
     remove_stale_staging(final.parent)
     _refuse_existing(final, overwrite)
+    _check_parent(final)
 
 
 def _umask() -> int:
@@ -208,6 +233,7 @@ def _prepare(final: Path, overwrite: bool, *, file: bool = False) -> Path:
     if final.parent.is_dir():
         remove_stale_staging(final.parent)
     _refuse_existing(final, overwrite)
+    _check_parent(final)
     if file and final.is_dir():
         raise OutputExistsError(f"{final} is a folder; give a file name such as {final / 'database.db'}")
     final.parent.mkdir(parents=True, exist_ok=True)
