@@ -41,6 +41,7 @@ TWO_VIEW_CONFIGS = {
 }
 
 REQUIRED_TABLES = ("cameras", "images", "keypoints", "two_view_geometries")
+LOCK_WAIT_S = 5.0  # how long a write lock held by another program is waited for
 # COLMAP's feature extractor guesses f = 1.2 max(w, h) without EXIF.
 DEFAULT_FOCAL_FACTOR = 1.2
 
@@ -117,6 +118,32 @@ def _matrix_or_none(blob: bytes | None) -> np.ndarray | None:
     return M if np.any(M) else None
 
 
+def _wait_for_writer(path: Path) -> None:
+    """Raise DatabaseError when another program holds ``path`` locked for writing for ``LOCK_WAIT_S`` seconds.
+
+    The immutable connection of :func:`open_read_only` ignores locks, so it would read pages that a writer (COLMAP
+    extracting or matching) is changing. A plain read-only connection asks for a shared lock instead, which
+    writes nothing. Databases in write-ahead-log mode are not probed: there, readers take no such lock, and the
+    probe would create the ``-shm`` file beside them. Any other failure is left to the read itself to report.
+    """
+    try:
+        with open(path, "rb") as f:
+            header = f.read(20)
+    except OSError:
+        return
+    if len(header) < 20 or header[18] == 2:  # bytes 18-19: file format versions, 2 = write-ahead log
+        return
+    try:
+        with closing(sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True, timeout=LOCK_WAIT_S)) as conn:
+            conn.execute("SELECT count(*) FROM sqlite_master").fetchone()
+    except sqlite3.OperationalError as exc:
+        if "locked" in str(exc) or "busy" in str(exc):
+            raise DatabaseError(f"{path} is locked by another program (COLMAP or sqlite3 writing it?) for "
+                                f"{LOCK_WAIT_S:g} s; run selfcal once that program has finished, or give a copy") from None
+    except sqlite3.DatabaseError:
+        return
+
+
 @contextmanager
 def open_read_only(path: Path) -> Iterator[sqlite3.Connection]:
     """A sqlite3 connection that cannot change the file (also on read-only files).
@@ -125,7 +152,8 @@ def open_read_only(path: Path) -> Iterator[sqlite3.Connection]:
     database, so nothing changes even in a read-only folder. It also makes
     SQLite ignore a write-ahead log, so a database with a live ``-wal``
     file (another program has it open) is first copied, with its log, to a
-    temporary folder and read from there.
+    temporary folder and read from there. A database that another program
+    holds locked for writing is an error (:func:`_wait_for_writer`).
     """
     wal = path.with_name(path.name + "-wal")
     if wal.exists() and wal.stat().st_size > 0:
@@ -136,6 +164,7 @@ def open_read_only(path: Path) -> Iterator[sqlite3.Connection]:
             with closing(sqlite3.connect(copy)) as conn:
                 yield conn
         return
+    _wait_for_writer(path)
     with closing(sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro&immutable=1", uri=True)) as conn:
         yield conn
 
@@ -166,6 +195,9 @@ def read_database(path: str | Path) -> DatabaseContents:
                 )
             return _read_tables(conn, path)
     except sqlite3.DatabaseError as exc:
+        if "malformed" in str(exc):  # an SQLite file, damaged: e.g. a copy cut short, or written by two programs
+            raise DatabaseError(f"{path} is damaged (SQLite: {exc}; a copy cut short?); give an intact copy of the "
+                                "database, or run COLMAP's feature_extractor and matcher again") from None
         raise DatabaseError(f"{path} is not a COLMAP database ({exc}); give the database.db written by COLMAP") from None
 
 
