@@ -143,6 +143,11 @@ def input_from_images(
     for k, (_, bgr) in enumerate(images):
         sizes.setdefault((bgr.shape[1], bgr.shape[0]), []).append(k)
     width, height = largest_size(sizes)
+    if len(sizes) > 1 and len(sizes[(width, height)]) < 3:
+        raise NotEnoughViewsError(
+            f"no image size in {folder} has 3 images (sizes: "
+            + ", ".join(f"{w}x{h} x{len(k)}" for (w, h), k in sorted(sizes.items()))
+            + "); one camera needs at least 3 views of one size")
     if len(sizes) > 1:
         warnings.append(other_sizes_warning(len(images) - len(sizes[(width, height)]), width, height))
         images = [images[k] for k in sizes[(width, height)]]
