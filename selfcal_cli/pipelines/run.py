@@ -183,6 +183,7 @@ def _features(image_dir: Path, database_path: Path, options: RunOptions, *, rng:
     """SIFT features and verified matches into ``database_path``; the database read back and its camera group."""
     features = run_features(image_dir, database_path, options.features, rng=rng, progress=progress)
     contents = read_database(database_path)
+    contents.path = image_dir  # what messages name: the database is a staging file until the project is complete
     if contents.num_verified_pairs == 0:
         raise NotEnoughViewsError(
             f"no two images of {image_dir} matched ({features.num_images} images, {features.num_keypoints} SIFT "
@@ -272,8 +273,6 @@ def _calibrate_views(plan: ScalePlan, selection: ViewSelection, database_path: P
             job.cancel()
         used, scene, inner = _calibrate_with_fallback(decision, path, subset, options, warnings, rng=rng,
                                                       progress=progress, general=general)
-    if not selection.is_all and "database" in inner:
-        inner["database"] = str(database_path)  # not the temporary database of the calibration views
     return decision, _Calibrated(used, scene, inner, selection, plan, time.perf_counter() - t0)
 
 
@@ -353,6 +352,7 @@ def run_project(image_dir: str | Path, project_dir: str | Path, options: RunOpti
     with staged_output_dir(project_dir, overwrite=options.overwrite) as tmp:
         database_path = tmp / "database.db"
         features, contents, group = _features(image_dir, database_path, options, rng=rng, progress=progress)
+        options.priors.check_image(group.width, group.height)  # now, not after the scene-type decision
         warnings = list(features.warnings) + group.warnings
         plan = plan_scale(options.scale, len(group.image_ids))
         selection = run_view_selection(contents, group, plan, options.scale.selection)
@@ -360,6 +360,8 @@ def run_project(image_dir: str | Path, project_dir: str | Path, options: RunOpti
         decision, cal = _calibrate_views(plan, selection, database_path, contents, options, warnings, rng=rng,
                                          progress=progress)
         inner = cal.inner
+        if "database" in inner:  # the project's database, not its staging path
+            inner["database"] = str(project_dir / "database.db")
         warnings += inner.get("warnings", [])
         inner["seed"] = options.seed
 
