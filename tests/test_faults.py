@@ -42,11 +42,12 @@ def _look_at(C: np.ndarray, target) -> np.ndarray:
     return np.stack([x, np.cross(z, x), z])
 
 
-def corner_views(folder: Path, *, num_views: int = 8, seed: int = 0) -> list[Path]:
+def corner_views(folder: Path, *, num_views: int = 8, seed: int = 0, size: tuple[int, int] = CORNER_SIZE,
+                 f: float = CORNER_F) -> list[Path]:
     """Write ``corner_XX.jpg``: views of the corner x, y, z >= 0 of three textured unit squares (by ray casting)."""
     rng = np.random.default_rng(seed)
-    w, h = CORNER_SIZE
-    K = np.array([[CORNER_F, 0, w / 2], [0, CORNER_F, h / 2], [0, 0, 1.0]])
+    w, h = size
+    K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]])
     textures = [_texture(rng) for _ in range(3)]
     planes = [(2, (0, 1)), (0, (1, 2)), (1, (0, 2))]  # (normal axis, in-plane axes): floor, wall x=0, wall y=0
     u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
