@@ -78,6 +78,9 @@ def _replace_matches(db: Path, *, share: float, rng: np.random.Generator) -> Non
             con.execute("UPDATE two_view_geometries SET data = ? WHERE pair_id = ?", (m.tobytes(), pair_id))
 
 
+MIXED_SIZES = [(160, 120)] * 2 + [(150, 100), (90, 90)]  # four photos, three sizes: no camera of three views
+
+
 def _inputs(tmp: Path) -> Path:
     folder = tmp / "in"
     folder.mkdir(exist_ok=True)
@@ -134,7 +137,7 @@ def _locked_database(tmp, data, monkeypatch):
     import selfcal_cli.io.database as database
 
     db = _copy(data["sim"], tmp)
-    with sqlite3.connect(db) as con:  # COLMAP 3.8 and sqlite3's default: a rollback journal, whose writers lock readers out
+    with sqlite3.connect(db) as con:  # COLMAP 3.8's and sqlite3's default: a rollback journal (writers lock readers)
         con.execute("PRAGMA journal_mode=DELETE")
     monkeypatch.setattr(database, "LOCK_WAIT_S", 1.0)
     return ["euclidean", "--database", str(db), "--output", str(tmp / "out")], _locked(db)
@@ -222,18 +225,18 @@ CASES = [
     # selfcal run: the image folder
     Case("run: image folder missing", _simple(lambda tmp, d: ["run", str(tmp / "nope"), str(tmp / "p")]), 2,
          "image folder not found", "the path is mistyped or not mounted", "give the folder that holds the photos"),
-    Case("run: folder without images", _simple(lambda tmp, d: ["run", str(_inputs(tmp)), str(tmp / "p")]), 2,
+    Case("run: folder without images", _simple(lambda tmp, d: ["run", str(_photos(_inputs(tmp) / "photos", [])),
+                                                               str(tmp / "p")]), 2,
          "no images (.png, .jpg", "no file with an image suffix directly in it (sub-folders are not searched)",
          "give the folder that directly holds the photos; `selfcal batch` for a tree of folders"),
-    Case("run: two photos", _simple(lambda tmp, d: ["run", str(_photos(_inputs(tmp) / "i", [(120, 90)] * 2)),
+    Case("run: two photos", _simple(lambda tmp, d: ["run", str(_photos(_inputs(tmp) / "photos", [(120, 90)] * 2)),
                                                     str(tmp / "p")]), 3,
          "2 image(s); self-calibration needs at least 3", "self-calibration needs three views or more",
          "add photos of the scene"),
     Case("run: one readable photo among broken files", _simple(_one_readable), 3, "1 readable image(s) (3 unreadable)",
          "OpenCV cannot decode the other files (each is named in a warning)", "replace or remove the broken files"),
     Case("run: photos of mixed sizes, one alone per size",
-         _simple(lambda tmp, d: ["run", str(_photos(_inputs(tmp) / "i", [(160, 120)] * 2 + [(150, 100), (90, 90)])),
-                                 str(tmp / "p")]), 3,
+         _simple(lambda tmp, d: ["run", str(_photos(_inputs(tmp) / "photos", MIXED_SIZES)), str(tmp / "p")]), 3,
          "no image size in", "one camera has one size; no size has three photos",
          "add photos of one size, or resize them all alike (crops are different cameras)"),
     Case("run: photos that do not overlap", _simple(_noise_photos), 3, "no two images of",
@@ -243,12 +246,13 @@ CASES = [
     Case("run: project exists", _simple(_existing_project), 2, "already exists; pass --overwrite",
          "an earlier project is in the way", "pass --overwrite, or another PROJECT_DIR"),
     Case("run: project folder holds the images",
-         _simple(lambda tmp, d: ["run", str(_photos(_inputs(tmp) / "i", [(120, 90)] * 3)), str(_inputs(tmp)),
-                                 "--overwrite"]), 2,
+         _simple(lambda tmp, d: ["run", str(_photos(_inputs(tmp) / "project" / "photos", [(120, 90)] * 3)),
+                                 str(_inputs(tmp) / "project"), "--overwrite"]), 2,
          "holds the image folder", "replacing the project would remove the photos", "give a project folder outside it"),
     Case("run: project path inside a regular file",
-         _simple(lambda tmp, d: ["run", str(_photos(_inputs(tmp) / "i", [(120, 90)] * 3)), str(_a_file(tmp) / "p")]),
-         2, "is a file, not a folder", "a part of the path is a file", "give an output path inside a folder"),
+         _simple(lambda tmp, d: ["run", str(_photos(_inputs(tmp) / "photos", [(120, 90)] * 3)),
+                                 str(_a_file(tmp) / "p")]), 2,
+         "is a file, not a folder", "a part of the path is a file", "give an output path inside a folder"),
     Case("run: project in a folder this user may not write", _not_writable, 2, "is not writable",
          "permissions, or a read-only file system", "give a folder you may write"),
     # selfcal run: options
@@ -266,7 +270,7 @@ CASES = [
          "lies outside the 320x240 image", "CX,CY are COLMAP pixels of the photo (checked once its size is known)",
          "give a centre inside the photo, or leave the prior at the centre"),
     Case("run: --prior with a negative sigma",
-         _simple(lambda tmp, d: ["run", str(_photos(_inputs(tmp) / "i", [(120, 90)] * 3)), str(tmp / "p"),
+         _simple(lambda tmp, d: ["run", str(_photos(_inputs(tmp) / "photos", [(120, 90)] * 3)), str(tmp / "p"),
                                  "--prior", "aspect=-1"]), 2,
          "sigma must be a positive number", "a prior's SIGMA is a standard deviation",
          "a positive number, or 'off' to drop that prior; --no-priors for none"),
@@ -311,8 +315,7 @@ CASES = [
          "give an output path inside a folder"),
     # selfcal planar, batch, evaluate
     Case("planar: photos of mixed sizes, one alone per size",
-         _simple(lambda tmp, d: ["planar", "--images", str(_photos(_inputs(tmp) / "i", [(160, 120)] * 2
-                                                                   + [(150, 100), (90, 90)])),
+         _simple(lambda tmp, d: ["planar", "--images", str(_photos(_inputs(tmp) / "photos", MIXED_SIZES)),
                                  "--output", str(tmp / "out")]), 3,
          "no image size in", "one camera has one size; no size has three photos", "add photos of one size"),
     Case("batch: unreachable Dask scheduler", _unreachable_scheduler, 2, "cannot reach the Dask scheduler at tcp://",
@@ -324,7 +327,8 @@ CASES = [
          "is a file, not a folder", "a part of the path is a file (refused before any run)",
          "give a PROJECTS folder inside a folder"),
     Case("evaluate: ground truth that is not JSON", _simple(_bad_ground_truth), 2, "is not a valid ground truth",
-         "the file is not the JSON `selfcal simulate` writes", "give the ground_truth.json written by selfcal simulate"),
+         "the file is not the JSON `selfcal simulate` writes",
+         "give the ground_truth.json written by `selfcal simulate`"),
 ]
 
 

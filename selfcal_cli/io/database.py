@@ -139,7 +139,8 @@ def _wait_for_writer(path: Path) -> None:
     except sqlite3.OperationalError as exc:
         if "locked" in str(exc) or "busy" in str(exc):
             raise DatabaseError(f"{path} is locked by another program (COLMAP or sqlite3 writing it?) for "
-                                f"{LOCK_WAIT_S:g} s; run selfcal once that program has finished, or give a copy") from None
+                                f"{LOCK_WAIT_S:g} s; run selfcal once that program has finished, or give a "
+                                "copy") from None
     except sqlite3.DatabaseError:
         return
 
