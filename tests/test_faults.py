@@ -156,3 +156,17 @@ def test_truncated_photo_is_named_and_used_a_truncated_png_skipped(tmp_path, cor
     report = json.loads((tmp_path / "p" / "report.json").read_text())
     assert any(w.startswith(used) for w in report["warnings"]) and skipped in report["warnings"]
     assert report["num_images"] == 8 and "corner_07.jpg" not in report["features"]["unreadable"]
+
+
+def test_the_preview_renderer_dies_with_the_run():
+    """The Open3D child is told the run's PID: started by another process (its parent already gone, as after a
+    kill -9 of the run), it exits at once instead of rendering; started by the run, it goes on."""
+    from selfcal_cli.render.preview import PARENT_PID_VARIABLE
+
+    command = [sys.executable, "-m", "selfcal_cli.render.preview", "--help"]
+    own = subprocess.run(command, capture_output=True, text=True, timeout=60,
+                         env=dict(os.environ, **{PARENT_PID_VARIABLE: str(os.getpid())}))
+    assert own.returncode == 0 and "usage" in own.stdout
+    orphan = subprocess.run(command, capture_output=True, text=True, timeout=60,
+                            env=dict(os.environ, **{PARENT_PID_VARIABLE: str(os.getppid())}))
+    assert orphan.returncode == 1 and orphan.stdout == ""

@@ -27,6 +27,8 @@ import numpy as np
 
 DEFAULT_SIZE = (960, 720)
 DEFAULT_TIMEOUT_S = 120.0
+# The child dies with the process named here (a renderer waiting on EGL would outlive a killed run for good).
+PARENT_PID_VARIABLE = "SELFCAL_PARENT_PID"
 FOV_DEG = 60.0  # vertical field of view of the picture
 # Points farther than this many reaches (view_from_cameras) from the target are left out of the picture,
 # and the clipping planes enclose the sphere of that radius. Three points 1e9 away (rays meeting at under
@@ -64,7 +66,7 @@ def render_preview(X: np.ndarray, colors: np.ndarray | None, R: np.ndarray, t: n
         scene = Path(tmp) / "scene.npz"
         np.savez(scene, X=X, colors=np.asarray(colors, np.uint8), R=np.asarray(R, float),
                  t=np.asarray(t, float), K=np.asarray(K, float), image_size=np.asarray(image_size, int))
-        env = dict(os.environ)
+        env = dict(os.environ, **{PARENT_PID_VARIABLE: str(os.getpid())})
         env.setdefault("QT_QPA_PLATFORM", "offscreen")
         try:
             proc = subprocess.run(_child_command(scene, output_png, *size), capture_output=True, text=True,
@@ -188,6 +190,10 @@ def _render(scene_npz: Path, output_png: Path, width: int, height: int) -> None:
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
+    if os.environ.get(PARENT_PID_VARIABLE):
+        from ..parallel import die_with_parent
+
+        die_with_parent(int(os.environ[PARENT_PID_VARIABLE]))
     parser = argparse.ArgumentParser(description="Render a selfcal scene (.npz) offscreen into a PNG (child process).")
     parser.add_argument("scene_npz", type=Path)
     parser.add_argument("output_png", type=Path)
