@@ -6,9 +6,10 @@ pycolmap or OpenCV):
 - ``database``: ``read_database``, ``DatabaseContents`` (read-only, COLMAP 3.8 and 4.x)
 - ``model``: ``write_model``, ``read_model``, ``build_reconstruction``
 - ``ply``: ``write_ply``, ``read_ply``, ``sample_colors``
-- ``images``: ``read_images`` (OpenCV on threads, in order)
+- ``images``: ``read_images`` (OpenCV on threads, in order), ``image_damage`` (a truncated or damaged JPEG/PNG)
 - ``report``: ``write_report``, ``to_jsonable``, ``read_json``
-- ``output``: ``staged_output_dir``, ``staged_output_file``, ``check_output_available``
+- ``output``: ``staged_output_dir``, ``staged_output_file``, ``check_output_available``, ``check_writable_folder``,
+  ``remove_stale_staging`` (staging folders of killed runs)
 - ``vgg``: ``read_vgg_tracks``, ``corner_files_from_glob``
 - ``zhang``: ``read_zhang_views``
 - ``project_db``: ``write_calibrated_cameras`` (selfcal's own project database)
@@ -29,12 +30,15 @@ _PUBLIC = {
     "read_ply": "ply",
     "sample_colors": "ply",
     "read_images": "images",
+    "image_damage": "images",
     "write_report": "report",
     "to_jsonable": "report",
     "read_json": "report",
     "staged_output_dir": "output",
     "staged_output_file": "output",
     "check_output_available": "output",
+    "check_writable_folder": "output",
+    "remove_stale_staging": "output",
     "read_vgg_tracks": "vgg",
     "corner_files_from_glob": "vgg",
     "read_zhang_views": "zhang",
