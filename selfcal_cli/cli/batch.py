@@ -74,14 +74,11 @@ def find_datasets(root: Path, projects: Path) -> list[Dataset]:
     return found
 
 
-# Linux: the run gets SIGKILL when the thread that started it dies (a Dask worker killed mid-task).
-_DIE_WITH_PARENT = "import ctypes, signal; ctypes.CDLL(None).prctl(1, signal.SIGKILL); "  # PR_SET_PDEATHSIG
-
-
-def _run_command(dataset: Dataset, run_args: list[str], *, die_with_parent: bool = False) -> list[str]:
-    program = "import sys; from selfcal_cli.cli.main import cli; sys.exit(cli(prog_name='selfcal'))"
-    if die_with_parent and sys.platform.startswith("linux"):
-        program = _DIE_WITH_PARENT + program
+def _run_command(dataset: Dataset, run_args: list[str]) -> list[str]:
+    """The `selfcal run` of one dataset, as a process that dies with this one (a batch killed, a Dask worker
+    killed mid-task; :func:`selfcal_cli.parallel.die_with_parent`)."""
+    program = (f"import sys; from selfcal_cli.parallel import die_with_parent; die_with_parent({os.getpid()}); "
+               "from selfcal_cli.cli.main import cli; sys.exit(cli(prog_name='selfcal'))")
     return [sys.executable, "-c", program, "run", str(dataset.image_dir), str(dataset.project_dir), *run_args]
 
 
@@ -91,12 +88,12 @@ def _error_line(text: str) -> str:
     return (errors[-1] if errors else lines[-1] if lines else "no output")[:500]
 
 
-def run_dataset(dataset: Dataset, run_args: list[str], *, timeout: float | None, die_with_parent: bool = False) -> dict:
+def run_dataset(dataset: Dataset, run_args: list[str], *, timeout: float | None) -> dict:
     """One `selfcal run` subprocess; its status, error line and wall time (never raises)."""
     t0 = time.perf_counter()
     log = dataset.project_dir.parent / f"{dataset.name}.log"
     log.parent.mkdir(parents=True, exist_ok=True)
-    command = _run_command(dataset, run_args, die_with_parent=die_with_parent)
+    command = _run_command(dataset, run_args)
     try:
         proc = subprocess.run(command, capture_output=True, text=True, timeout=timeout)
         log.write_text(proc.stdout + proc.stderr, encoding="utf-8")

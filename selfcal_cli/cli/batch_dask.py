@@ -69,7 +69,7 @@ def cluster_task(dataset, run_args: list[str], timeout: float | None, token: str
         return {"dataset": dataset.name, "status": "failed", "error": error}  # the client sets wall_seconds
     marker.write_text(f"{token} {os.uname().nodename}:{os.getpid()}\n", encoding="utf-8")
     try:
-        return run_dataset(dataset, _threads_per_run(run_args), timeout=timeout, die_with_parent=True)
+        return run_dataset(dataset, _threads_per_run(run_args), timeout=timeout)
     finally:
         marker.unlink(missing_ok=True)
 
