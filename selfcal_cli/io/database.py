@@ -137,7 +137,7 @@ def _wait_for_writer(path: Path) -> None:
         with closing(sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True, timeout=LOCK_WAIT_S)) as conn:
             conn.execute("SELECT count(*) FROM sqlite_master").fetchone()
     except sqlite3.OperationalError as exc:
-        if "locked" in str(exc) or "busy" in str(exc):
+        if exc.sqlite_errorname in ("SQLITE_BUSY", "SQLITE_LOCKED"):
             raise DatabaseError(f"{path} is locked by another program (COLMAP or sqlite3 writing it?) for "
                                 f"{LOCK_WAIT_S:g} s; run selfcal once that program has finished, or give a "
                                 "copy") from None
@@ -196,7 +196,7 @@ def read_database(path: str | Path) -> DatabaseContents:
                 )
             return _read_tables(conn, path)
     except sqlite3.DatabaseError as exc:
-        if "malformed" in str(exc):  # an SQLite file, damaged: e.g. a copy cut short, or written by two programs
+        if exc.sqlite_errorname == "SQLITE_CORRUPT":  # an SQLite file, damaged: a copy cut short, two writers
             raise DatabaseError(f"{path} is damaged (SQLite: {exc}; a copy cut short?); give an intact copy of the "
                                 "database, or run COLMAP's feature_extractor and matcher again") from None
         raise DatabaseError(f"{path} is not a COLMAP database ({exc}); give the database.db written by COLMAP") from None

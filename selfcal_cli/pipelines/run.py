@@ -29,7 +29,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..errors import DegenerateConfigurationError, InputError, NotEnoughViewsError
+from ..errors import Degeneracy, DegenerateConfigurationError, InputError, NotEnoughViewsError
 from ..features.extract_match import FeatureOptions, FeatureResult, list_image_files, run_features
 from ..io.database import DatabaseContents, read_database
 from ..io.output import check_output_available, staged_output_dir
@@ -81,27 +81,34 @@ def _check_paths(image_dir: Path, project_dir: Path, overwrite: bool) -> None:
     check_output_available(project_dir, overwrite=overwrite)
 
 
-def _calibrate(scene_type: str, database_path: Path, contents: DatabaseContents, options: RunOptions, *,
-               rng: np.random.Generator, progress: Progress | None) -> tuple[MetricScene, dict]:
-    """One of the two pipelines on the project database: (scene, its report).
+def calibrate_planar(database_path: Path, contents: DatabaseContents, options: RunOptions, *,
+                     rng: np.random.Generator, progress: Progress | None) -> tuple[MetricScene, dict]:
+    """Triggs' pipeline on the project database, then the relief test: (scene, its report)."""
+    from .planar import PlanarOptions, input_from_contents, run_planar
+    from .relief import refine_relief
 
-    Both calibrate the camera group of :func:`~.camera_group.choose_camera_group`, as the scene-type decision did.
-    """
-    if scene_type == "planar":
-        from .planar import PlanarOptions, input_from_contents, run_planar
-        from .relief import refine_relief
+    result = run_planar(input_from_contents(contents), PlanarOptions(camera_model=options.camera_model), rng=rng)
+    # A scene called planar by its pairs may stand off its plane by more than the noise (a facade from afar).
+    models = None if options.camera_model == "auto" else (options.camera_model,)
+    return refine_relief(result.scene, result.report, contents, rng=rng, models=models,
+                         workers=options.features.num_threads)
 
-        result = run_planar(input_from_contents(contents), PlanarOptions(camera_model=options.camera_model), rng=rng)
-        # A scene called planar by its pairs may stand off its plane by more than the noise (a facade from afar).
-        models = None if options.camera_model == "auto" else (options.camera_model,)
-        return refine_relief(result.scene, result.report, contents, rng=rng, models=models,
-                             workers=options.features.num_threads)
+
+def calibrate_general(database_path: Path, contents: DatabaseContents, options: RunOptions, *,
+                      rng: np.random.Generator, progress: Progress | None) -> tuple[MetricScene, dict]:
+    """Hartley's pipeline on the project database: (scene, its report)."""
     from .euclidean import EuclideanOptions, run_euclidean
 
     model = options.camera_model  # "auto": Hartley's pipeline cross-validates the COLMAP models
     euclidean = EuclideanOptions(camera_model=model, priors=options.priors, workers=options.features.num_threads)
     outcome = run_euclidean(database_path, euclidean, rng=rng, progress=progress)
     return outcome.scene, outcome.report
+
+
+# The pipeline of each scene type. Both calibrate the camera group of :func:`~.camera_group.choose_camera_group`,
+# as the scene-type decision did. Looked up at each call, so that a test may put another pipeline in.
+PIPELINES: dict[str, Callable[..., tuple[MetricScene, dict]]] = {"planar": calibrate_planar,
+                                                                  "general": calibrate_general}
 
 
 class _Superseded(Exception):
@@ -157,7 +164,7 @@ def _calibrate_with_fallback(decision: SceneTypeDecision, database_path: Path, c
     def calibrate(kind: str) -> tuple[MetricScene, dict]:
         if kind == "general" and general is not None and not general.superseded:
             return general.get()
-        return _calibrate(kind, database_path, contents, options, rng=rng, progress=progress)
+        return PIPELINES[kind](database_path, contents, options, rng=rng, progress=progress)
 
     first = decision.scene
     try:
@@ -166,7 +173,7 @@ def _calibrate_with_fallback(decision: SceneTypeDecision, database_path: Path, c
         if decision.source == "override":
             raise
         other = "general" if first == "planar" else "planar"
-        if first == "general" and "planar" not in str(exc).lower():
+        if first == "general" and exc.reason is not Degeneracy.PLANAR:
             raise
         message = f"the {first} pipeline found the scene degenerate ({exc}); used the {other} pipeline instead"
         logger.info(message)
@@ -241,7 +248,7 @@ def _decided(job: Background) -> SceneTypeDecision:
     decision = job.result()
     logger.info("scene type: %s (%s)", decision.scene, decision.reason)
     if decision.scene == "rotation":
-        raise DegenerateConfigurationError(f"pure rotation: {decision.reason}")
+        raise DegenerateConfigurationError(f"pure rotation: {decision.reason}", reason=Degeneracy.PURE_ROTATION)
     return decision
 
 
@@ -266,8 +273,9 @@ def _calibrate_views(plan: ScalePlan, selection: ViewSelection, database_path: P
         try:
             general = None
             if beside:
-                general = _Attempt(lambda own: _calibrate("general", path, subset, options, rng=own,
-                                                          progress=_stopped_by_decision(job, progress)), rng)
+                general = _Attempt(lambda own: PIPELINES["general"](path, subset, options, rng=own,
+                                                                    progress=_stopped_by_decision(job, progress)),
+                                   rng)
             decision = _decided(job)
         finally:
             job.cancel()

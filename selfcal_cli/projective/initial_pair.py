@@ -23,7 +23,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
-from ..errors import DegenerateConfigurationError, NotEnoughViewsError
+from ..errors import Degeneracy, DegenerateConfigurationError, NotEnoughViewsError
 from ..scene import Observations
 from .two_view import PairGeometry, pair_geometries, quasi_euclidean_pair
 
@@ -112,10 +112,10 @@ def check_degenerate(tested: list[tuple], options) -> None:
     if not parallax:
         raise DegenerateConfigurationError(
             f"pure camera rotation: {summary}; a rotating camera gives no 3-D structure, so Hartley's method cannot "
-            "calibrate it")
+            "calibrate it", reason=Degeneracy.PURE_ROTATION)
     if parallax.count("planar") >= options.planar_pair_fraction * len(parallax):
         raise DegenerateConfigurationError(
-            f"planar scene: {summary}; use `selfcal planar` for views of a plane")
+            f"planar scene: {summary}; use `selfcal planar` for views of a plane", reason=Degeneracy.PLANAR)
 
 
 def choose_initial_pair(tested: list[tuple], T: np.ndarray, options) -> tuple[InitialPair, np.ndarray]:

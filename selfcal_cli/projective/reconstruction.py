@@ -28,7 +28,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..errors import DegenerateConfigurationError
+from ..errors import Degeneracy, DegenerateConfigurationError
 from ..geometry.camera import robust_noise_px
 from ..scene import Observations
 from .bundle import ProjectiveBAOptions, reject_outliers, run_projective_bundle_adjustment
@@ -394,7 +394,7 @@ def run_projective_reconstruction(
     if _triangulate_new(state, max_err_n) < options.min_resection_points:
         raise DegenerateConfigurationError(
             f"the initial pair (images {a} and {b}) triangulates only {int(state.triangulated.sum())} points; "
-            "the matches are too few or too noisy")
+            "the matches are too few or too noisy", reason=Degeneracy.WEAK_INITIAL_PAIR)
     counters = _Counters(methods={"initial_pair": 2})
     _bundle(state, options, scale, counters, final=True)
     last_global = 2

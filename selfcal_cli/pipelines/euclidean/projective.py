@@ -80,7 +80,7 @@ def run_projective(db: DatabaseContents, tracks: Tracks, width: int, height: int
             workers=options.workers,
         )
     except (NotEnoughViewsError, DegenerateConfigurationError) as exc:
-        raise type(exc)(f"{exc} ({input_summary(tracks)})") from None
+        raise exc.with_detail(input_summary(tracks)) from None
     if proj.registered.sum() < MIN_VIEWS:
         raise NotEnoughViewsError(
             f"only {int(proj.registered.sum())} views could be registered in the projective reconstruction (need "

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ...errors import DegenerateConfigurationError, NotEnoughViewsError
+from ...errors import Degeneracy, DegenerateConfigurationError, NotEnoughViewsError
 from ...planar.distortion import fit_homographies_with_distortion, undistort
 from ...planar.homographies import (Standardisation, choose_key_view, fit_homography, homography_covariance,
                                     homography_noise_variance, standardised_key_homographies)
@@ -101,8 +101,7 @@ def _check_enough(fits: _Fits, names: list[str], key: int, V: int) -> None:
         raise DegenerateConfigurationError(
             f"only {len(fits.views)} of {V} views support a homography with the key view {names[key]} ({detail}); "
             "the images do not show one dominant plane (or their matches are unreliable, e.g. on a repetitive "
-            "pattern: try --corners chessboard)"
-        )
+            "pattern: try --corners chessboard)", reason=Degeneracy.NO_DOMINANT_PLANE)
     raise NotEnoughViewsError(f"only {len(fits.views)} of {V} views of the plane are usable ({detail}); "
                               "planar autocalibration needs at least 3")
 
