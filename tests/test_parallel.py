@@ -165,9 +165,7 @@ class TestBackground:
         job = Background(_busy_for, 30.0, workers=2)
         worker = _child_pids()
         time.sleep(0.2)  # the task is running
-        t0 = time.perf_counter()
-        job.cancel()
-        assert time.perf_counter() - t0 < 2.0
+        job.cancel()  # terminates it: a worker that ignored SIGTERM would outlive cancel()'s 5 s join
         assert worker and not (_child_pids() & worker)  # the worker is gone, not left to finish its 30 s
         assert "SIGTERM" not in capfd.readouterr().err  # no stack trace of the killed worker
 

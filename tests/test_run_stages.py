@@ -273,16 +273,19 @@ def test_a_planar_decision_discards_the_general_run(monkeypatch):
         return replace(run_scene_type(*args, **kwargs), scene="planar", reason="said so by the test")
 
     calls = []
-    real = run_module._calibrate
+    real = run_module.calibrate_general
 
-    def recording(kind, *args, **kwargs):
-        calls.append(kind)
-        if kind == "planar":
-            return "planar scene", {"calibration": {}}
-        return real(kind, *args, **kwargs)
+    def general(*args, **kwargs):
+        calls.append("general")
+        return real(*args, **kwargs)
+
+    def planar(*args, **kwargs):
+        calls.append("planar")
+        return "planar scene", {"calibration": {}}
 
     monkeypatch.setattr(run_module, "run_scene_type", planar_decision)  # inherited by the forked decision
-    monkeypatch.setattr(run_module, "_calibrate", recording)
+    monkeypatch.setitem(run_module.PIPELINES, "general", general)
+    monkeypatch.setitem(run_module.PIPELINES, "planar", planar)
     decision, cal = _calibrated_views(2)
     assert decision.scene == "planar" and cal.used == "planar" and cal.scene == "planar scene"
     assert calls == ["general", "planar"]
@@ -298,26 +301,28 @@ def test_a_planar_decision_stops_the_general_run(monkeypatch):
     from selfcal_cli.pipelines import run as run_module
     from selfcal_cli.pipelines.scene_type import run_scene_type
 
-    progress_calls, draws = [], {}
+    progress_calls, draws, ran_out = [], {}, []
 
-    def calibrate(kind, *args, rng, progress, **kwargs):
-        if kind == "planar":
-            draws[len(draws)] = rng.integers(0, 2**62, size=4).tolist()
-            return "planar scene", {"calibration": {}}
+    def planar(*args, rng, progress, **kwargs):
+        draws[len(draws)] = rng.integers(0, 2**62, size=4).tolist()
+        return "planar scene", {"calibration": {}}
+
+    def general(*args, rng, progress, **kwargs):
         rng.integers(0, 2**62, size=1000)  # what Hartley's pipeline draws before it is stopped
         t0 = time.perf_counter()
         while time.perf_counter() - t0 < 60.0:  # a pipeline that would not meet a planar test for a minute
             progress("registering views", len(progress_calls), 100)
             progress_calls.append(time.perf_counter())
             time.sleep(0.05)
+        ran_out.append(True)
         raise AssertionError("the planar decision did not stop Hartley's pipeline")
 
     monkeypatch.setattr(run_module, "run_scene_type",
                         lambda *a, **k: replace(run_scene_type(*a, **k), scene="planar", reason="the test"))
-    monkeypatch.setattr(run_module, "_calibrate", calibrate)
-    t0 = time.perf_counter()
+    monkeypatch.setitem(run_module.PIPELINES, "general", general)
+    monkeypatch.setitem(run_module.PIPELINES, "planar", planar)
     decision, cal = _calibrated_views(2)
-    assert cal.used == "planar" and time.perf_counter() - t0 < 30.0 and progress_calls
+    assert cal.used == "planar" and progress_calls and not ran_out  # stopped at a progress call, not run out
     _calibrated_views(1)  # the decision first, then Triggs' pipeline alone
     assert draws[0] == draws[1]
 
@@ -330,15 +335,47 @@ def test_a_failure_of_the_general_run_does_not_stop_a_planar_decision(monkeypatc
     from selfcal_cli.pipelines import run as run_module
     from selfcal_cli.pipelines.scene_type import run_scene_type
 
-    def calibrate(kind, *args, **kwargs):
-        if kind == "general":
-            raise np.linalg.LinAlgError("singular matrix")
-        return "planar scene", {"calibration": {}}
+    def general(*args, **kwargs):
+        raise np.linalg.LinAlgError("singular matrix")
 
     monkeypatch.setattr(run_module, "run_scene_type",
                         lambda *a, **k: replace(run_scene_type(*a, **k), scene="planar", reason="the test"))
-    monkeypatch.setattr(run_module, "_calibrate", calibrate)
+    monkeypatch.setitem(run_module.PIPELINES, "general", general)
+    monkeypatch.setitem(run_module.PIPELINES, "planar", lambda *a, **k: ("planar scene", {"calibration": {}}))
     assert _calibrated_views(2)[1].used == "planar"
     monkeypatch.setattr(run_module, "run_scene_type", run_scene_type)  # a general decision needs that result
     with pytest.raises(np.linalg.LinAlgError, match="singular"):
         _calibrated_views(2)
+
+
+@pytest.mark.parametrize("reason,used", [("PLANAR", "planar"), ("PURE_ROTATION", None)])
+def test_the_fallback_reads_the_degeneracy_not_the_message(monkeypatch, reason, used):
+    """A general decision whose pipeline finds a plane falls back to Triggs' pipeline; one that finds a pure
+    rotation is an error, whatever either message says (both name a plane here)."""
+    from selfcal_cli.errors import Degeneracy, DegenerateConfigurationError
+    from selfcal_cli.pipelines import run as run_module
+
+    def general(*args, **kwargs):
+        raise DegenerateConfigurationError("no planar structure either", reason=Degeneracy[reason])
+
+    monkeypatch.setitem(run_module.PIPELINES, "general", general)
+    monkeypatch.setitem(run_module.PIPELINES, "planar", lambda *a, **k: ("planar scene", {"calibration": {}}))
+    for workers in (1, 2):  # the decision first, or Hartley's pipeline beside the decision
+        if used is None:
+            with pytest.raises(DegenerateConfigurationError) as info:
+                _calibrated_views(workers)
+            assert info.value.reason is Degeneracy.PURE_ROTATION
+        else:
+            assert _calibrated_views(workers)[1].used == used
+
+
+def test_a_degeneracy_keeps_its_reason_through_pickles_and_details():
+    """Across a worker's pipe (pickle) and with the input summary added, the reason stays the one raised."""
+    import pickle
+
+    from selfcal_cli.errors import Degeneracy, DegenerateConfigurationError
+
+    exc = DegenerateConfigurationError("planar scene", reason=Degeneracy.PLANAR)
+    for copy in (pickle.loads(pickle.dumps(exc)), exc.with_detail("15 views")):
+        assert type(copy) is DegenerateConfigurationError and copy.reason is Degeneracy.PLANAR
+    assert str(exc.with_detail("15 views")) == "planar scene (15 views)" and str(exc) == "planar scene"
