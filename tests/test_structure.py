@@ -20,7 +20,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "selfcal_cli"
 ALGORITHMS = {"geometry", "optim", "projective", "quasi_affine", "metric", "planar"}
 UPPER = {"io", "pipelines", "cli", "features", "render", "simulate", "evaluation", "tracks"}
 # The base every layer may use: typed errors, the data types stages hand on.
-BASE = {"errors", "scene"}
+BASE = {"errors", "scene", "progress"}
 
 MAX_MODULE_LINES = 500
 MAX_FUNCTION_LINES = 80
@@ -96,7 +96,7 @@ def test_algorithm_packages_import_nothing_upward(graph):
 
 
 def test_base_modules_stay_at_the_bottom(graph):
-    allowed = {"geometry": {"errors"}, "optim": set(), "errors": set(), "scene": {"geometry"}}
+    allowed = {"geometry": {"errors"}, "optim": set(), "errors": set(), "scene": {"geometry"}, "progress": set()}
     bad = {pkg: sorted(graph[pkg] - ok) for pkg, ok in allowed.items() if graph[pkg] - ok}
     assert not bad, f"base modules import beyond their layer: {bad}"
 

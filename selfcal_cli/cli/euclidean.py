@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 import numpy as np
 
+from ..geometry.camera_models import COLMAP_MODELS
 from .options import (StageProgress, echo, overwrite_option, prior_options, priors_from_cli, progress_enabled,
                       scale_from_cli, scale_options, seed_option, text_option, verbosity_from_context)
 
@@ -62,7 +63,7 @@ def mapped_summary_lines(report: dict) -> list[str]:
               help="Output folder: sparse/0, points.ply, report.json, report.html.")
 @click.option("--image-path", type=click.Path(path_type=Path, file_okay=False), default=None,
               help="Image folder; colours the point cloud.")
-@click.option("--camera-model", type=click.Choice(["auto", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"]),
+@click.option("--camera-model", type=click.Choice(["auto", *COLMAP_MODELS]),
               default="auto", show_default=True,
               help="COLMAP camera model of the written model; auto: the one that predicts held-out views best "
                    "(cross-validation; square pixels and no distortion unless the views clearly ask for more).")

@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 import numpy as np
 
+from ..geometry.camera_models import COLMAP_MODELS
 from .options import (
     StageProgress, echo, overwrite_option, prior_options, priors_from_cli, progress_enabled, scale_from_cli,
     scale_options, seed_option, text_option, verbosity_from_context,
@@ -26,8 +27,7 @@ def run_options(f):
                      help="SIFT by OpenCV with COLMAP's detector settings, budget and descriptor (about 4x faster "
                           "on the CPU), or COLMAP's own extractor (about 10 % more features). pycolmap matches "
                           "either."),
-        click.option("--camera-model", type=click.Choice(["auto", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL",
-                                                          "RADIAL", "OPENCV"]), default="auto", show_default=True,
+        click.option("--camera-model", type=click.Choice(["auto", *COLMAP_MODELS]), default="auto", show_default=True,
                      help="COLMAP model of the calibrated camera (auto: PINHOLE for general scenes, RADIAL/OPENCV "
                           "for planes)."),
         click.option("--scene", type=click.Choice(["auto", "planar", "general"]), default="auto", show_default=True,

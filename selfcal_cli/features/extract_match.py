@@ -52,12 +52,12 @@ from ..io.images import file_damage, map_in_order, read_image
 from ..io.project_db import number_images_by_name
 from .colmap_output import colmap_lines, processed_file_count
 from .opencv_sift import write_sift_features
+from ..progress import Progress
 
 logger = logging.getLogger("selfcal")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".webp")
 MATCHERS = ("auto", "exhaustive", "sequential")
 EXTRACTORS = ("opencv", "colmap")
-Progress = Callable[[str, int, int], None]
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import cv2
 import numpy as np
@@ -26,11 +25,11 @@ from ..io.database import TwoViewGeometryRecord
 from ..io.images import file_damage, read_images as decode_images
 from ..planar.homographies import HomographyOptions, Standardisation, fit_homography
 from .extract_match import damage_warnings
+from ..progress import Progress
 
 __all__ = ["SiftMatchOptions", "ImageCorrespondences", "read_images", "sift_correspondences",
            "chessboard_correspondences"]
 
-Progress = Callable[[str, int, int], None]
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -32,6 +32,8 @@ from ..errors import InputError
 __all__ = [
     "Intrinsics",
     "MODELS",
+    "COLMAP_MODELS",
+    "CANDIDATE_MODELS",
     "params_names",
     "K_from_intrinsics",
     "intrinsics_from_K",
@@ -48,6 +50,10 @@ MODELS: dict[str, tuple[str, ...]] = {
     "RADIAL": ("f", "cx", "cy", "k1", "k2"),
     "OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"),
 }
+# The COLMAP models selfcal writes (every model above but FULL_K), and those a choice among them tries,
+# simplest first: a model is kept over the simpler ones only where the held-out views ask for it.
+COLMAP_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
+CANDIDATE_MODELS = ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "PINHOLE", "OPENCV")
 
 
 @dataclass(frozen=True)

@@ -26,7 +26,6 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -36,12 +35,12 @@ from ..scene import MetricScene
 from .camera_group import choose_camera_group
 from .mapping import run_colmap_mapper, write_mapped_outputs
 from .outputs import REPORT_NAME, WrittenModels, finish_report, write_outputs
+from ..progress import Progress
 from .subset_mapping import (ScaleOptions, calibration_database, calibration_views_report, mapped_report,
                              mapper_report, peak_rss_mb, plan_scale, run_view_selection, subset_warnings)
 
 __all__ = ["MappedOutcome", "run_euclidean_database"]
 
-Progress = Callable[[str, int, int], None]
 
 
 @dataclass

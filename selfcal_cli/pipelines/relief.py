@@ -37,14 +37,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..geometry.camera_models import intrinsics_from_K
+from ..geometry.camera_models import CANDIDATE_MODELS, intrinsics_from_K
 from ..io.database import DatabaseContents
 from ..metric.bundle import MetricBAOptions, MetricBAResult, metric_residuals, run_metric_bundle_adjustment
 from ..metric.model_selection import cross_validate_models
 from ..scene import MetricScene
 from ..tracks import build_tracks
 from .euclidean.densify import densify
-from .euclidean.options import EuclideanOptions
 from .euclidean.report import honest_std
 from .report import calibration_of, contract_fields
 
@@ -52,7 +51,6 @@ __all__ = ["ReliefOptions", "refine_relief"]
 
 logger = logging.getLogger("selfcal")
 
-CANDIDATE_MODELS = ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "PINHOLE", "OPENCV")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -81,7 +79,7 @@ def _plane_test(scene: MetricScene, plane_rms_px: float, options: ReliefOptions)
 def _all_tracks(scene: MetricScene, contents: DatabaseContents) -> tuple[MetricScene, dict]:
     """The 3-D scene with every other track of its views, as Hartley's pipeline adds them before its final BA
     (:func:`~.euclidean.densify.densify`: COLMAP's mapper filters, 4 px and 1.5°)."""
-    return densify(scene, build_tracks(contents), EuclideanOptions())
+    return densify(scene, build_tracks(contents))
 
 
 def _best_model(start: MetricScene, models: tuple[str, ...], *, rng: np.random.Generator,

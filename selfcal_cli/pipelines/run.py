@@ -37,6 +37,7 @@ from ..metric.priors import CalibrationPriors
 from ..parallel import Background, resolve_workers
 from ..scene import MetricScene
 from .camera_group import CameraGroup, choose_camera_group
+from .euclidean.options import SUPPORTED_CAMERA_MODELS
 from .outputs import REPORT_NAME, WrittenModels, finish_report, write_model_outputs
 from .report import CONTRACT_KEYS
 from .scene_type import SceneTypeDecision, SceneTypeOptions, run_scene_type
@@ -44,10 +45,9 @@ from .subset_mapping import (ScaleOptions, ScalePlan, calibration_database, cali
                              check_scale_options, mapped_report, mapper_report, peak_rss_mb, plan_scale,
                              run_view_selection, subset_warnings)
 from .view_selection import ViewSelection
+from ..progress import Progress
 
 logger = logging.getLogger("selfcal")
-Progress = Callable[[str, int, int], None]
-CAMERA_MODELS = ("auto", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -350,8 +350,8 @@ def run_project(image_dir: str | Path, project_dir: str | Path, options: RunOpti
 
     t0 = time.perf_counter()
     image_dir, project_dir = Path(image_dir), Path(project_dir)
-    if options.camera_model not in CAMERA_MODELS:
-        raise InputError(f"camera model {options.camera_model!r} is not one of {', '.join(CAMERA_MODELS)}")
+    if options.camera_model not in SUPPORTED_CAMERA_MODELS:
+        raise InputError(f"camera model {options.camera_model!r} is not one of {', '.join(SUPPORTED_CAMERA_MODELS)}")
     check_scale_options(options.scale)
     files = list_image_files(image_dir)
     if len(files) < 3:

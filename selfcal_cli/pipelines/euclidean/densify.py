@@ -14,11 +14,10 @@ import time
 
 import numpy as np
 
-from ...metric.densify import triangulate_calibrated
+from ...metric.densify import COLMAP_MAX_REPROJ_ERROR_PX, COLMAP_MIN_TRI_ANGLE_DEG, triangulate_calibrated
 from ...scene import MetricScene, Observations, view_components
 from ...tracks import Tracks
 from ..stages import stage_figures
-from .options import EuclideanOptions
 
 __all__ = ["densify"]
 
@@ -44,8 +43,10 @@ def _new_track_observations(scene: MetricScene, tracks: Tracks) -> tuple[Observa
     return sub, np.flatnonzero(cand)
 
 
-def densify(scene: MetricScene, tracks: Tracks, options: EuclideanOptions) -> tuple[MetricScene, dict]:
-    """The scene with the left-out tracks that pass COLMAP's filters, and the stage's figures."""
+def densify(scene: MetricScene, tracks: Tracks, *, max_error_px: float = COLMAP_MAX_REPROJ_ERROR_PX,
+            min_angle_deg: float = COLMAP_MIN_TRI_ANGLE_DEG) -> tuple[MetricScene, dict]:
+    """The scene with the left-out tracks that pass COLMAP's filters (the reprojection error and the
+    triangulation angle of COLMAP's mapper), and the stage's figures."""
     t0 = time.perf_counter()
     new, _ = _new_track_observations(scene, tracks)
     if len(new) == 0:
@@ -54,8 +55,7 @@ def densify(scene: MetricScene, tracks: Tracks, options: EuclideanOptions) -> tu
     ids, point = np.unique(new.point, return_inverse=True)
     new = Observations(new.view, point, new.x, new.keypoint)
     X, keep = triangulate_calibrated(scene.intrinsics, scene.R, scene.t, new, len(ids),
-                                     max_error_px=options.densify_max_error_px,
-                                     min_angle_deg=options.densify_min_angle_deg)
+                                     max_error_px=max_error_px, min_angle_deg=min_angle_deg)
     renumber = -np.ones(len(ids), dtype=np.int64)
     renumber[keep] = len(scene.X) + np.arange(int(keep.sum()))
     take = keep[new.point]

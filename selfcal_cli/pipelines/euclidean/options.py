@@ -7,6 +7,7 @@ from dataclasses import dataclass, field, replace
 from ...metric.bundle import MetricBAOptions
 from ...metric.densify import COLMAP_MAX_REPROJ_ERROR_PX, COLMAP_MIN_TRI_ANGLE_DEG, MAX_OUTLIER_SHARE
 from ...errors import InputError
+from ...geometry.camera_models import CANDIDATE_MODELS, COLMAP_MODELS
 from ...metric.priors import PRIOR_NAMES, CalibrationPriors
 from ...metric.search import PlaneSearchOptions
 from ...projective.reconstruction import ProjectiveOptions
@@ -14,9 +15,9 @@ from ...projective.reconstruction import ProjectiveOptions
 __all__ = ["EuclideanOptions", "Constraints", "SUPPORTED_CAMERA_MODELS", "AUTO_CANDIDATES", "SQUARE_PIXEL_MODELS",
            "MIN_VIEWS", "parse_priors"]
 
-SUPPORTED_CAMERA_MODELS = ("auto", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
+SUPPORTED_CAMERA_MODELS = ("auto", *COLMAP_MODELS)  # the CLI's choices too
 # --camera-model auto: the candidates, simplest first (metric/model_selection.py picks one)
-AUTO_CANDIDATES = ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "PINHOLE", "OPENCV")
+AUTO_CANDIDATES = CANDIDATE_MODELS
 MIN_VIEWS = 3  # Hartley §8: two infinite homographies are needed for C = K K^T
 # With square pixels assumed, the written model must not free the aspect again.
 SQUARE_PIXEL_MODELS = {"PINHOLE": "SIMPLE_PINHOLE", "OPENCV": "RADIAL"}

@@ -384,6 +384,15 @@ def _repaired_views(full: MetricBAResult | None, prep: Prepared, constraints: Co
     return repair.result.scene
 
 
+def _densified(scene: MetricScene, tracks, options: EuclideanOptions) -> tuple[MetricScene, dict | None]:
+    """The scene with the tracks the calibration left out (COLMAP's filters), and the stage's figures (None:
+    densify is off, or the scene has no keypoints to take the tracks from)."""
+    if not options.densify or scene.observations.keypoint is None:
+        return scene, None
+    return densify(scene, tracks, max_error_px=options.densify_max_error_px,
+                   min_angle_deg=options.densify_min_angle_deg)
+
+
 def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions, candidates: dict, *,
              rng: np.random.Generator, warm: MetricScene | None = None) -> PassResult:
     """§7-§8 and §5 under one constraint set; ``candidates`` caches the scored planes across passes.
@@ -442,9 +451,8 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
     skewed = significant_skew(model, K_full, std_full, camera_model, options)
     warnings += [_skew_warning(K_full, std_full, camera_model)] if skewed else []
 
-    written = start
-    if options.densify and start.observations.keypoint is not None:
-        written, stages["densify"] = densify(start, prep.tracks, options)
+    written, densified = _densified(start, prep.tracks, options)
+    stages.update({"densify": densified} if densified is not None else {})
     final = run_final_ba(written, camera_model, constraints.metric_ba(options), options, stages)
     if jackknife is None and len(final.scene.R) >= options.model_selection_min_views:
         jackknife = jackknife_of(final.scene, constraints.metric_ba(options), rng=rng,

@@ -18,7 +18,6 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -33,11 +32,11 @@ from .passes import Prepared, run_passes
 from .projective import run_other_components, run_projective, unregistered_warnings
 from .quasi_affine import quasi_affine_figures
 from .report import euclidean_report
+from ...progress import Progress
 
 __all__ = ["EuclideanOutcome", "prepare", "run_euclidean", "run_euclidean_project"]
 
 logger = logging.getLogger("selfcal")
-Progress = Callable[[str, int, int], None]
 
 
 @dataclass

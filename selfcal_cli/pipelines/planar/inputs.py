@@ -14,7 +14,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -26,11 +25,11 @@ from ...io.database import (DEFAULT_FOCAL_FACTOR, CameraRecord, DatabaseContents
                             read_database)
 from ...planar.homographies import HomographyOptions, Standardisation
 from ..camera_group import choose_camera_group, largest_size, other_sizes_warning, subset_database
+from ...progress import Progress
 
 __all__ = ["PlanarInput", "nominal_focal_of", "input_from_contents", "input_from_database",
            "input_from_correspondences", "input_from_images"]
 
-Progress = Callable[[str, int, int], None]
 
 
 @dataclass(frozen=True)
