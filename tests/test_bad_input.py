@@ -17,7 +17,7 @@ import sqlite3
 import subprocess
 import sys
 from collections.abc import Callable
-from contextlib import contextmanager, nullcontext
+from contextlib import closing, contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -65,7 +65,9 @@ def data(tmp_path_factory):
 
 def _replace_matches(db: Path, *, share: float, rng: np.random.Generator) -> None:
     """``share`` of every pair's verified matches replaced by random keypoint pairs (wrong matches)."""
-    with sqlite3.connect(db) as con:
+    # Closed here: a connection's `with` only commits, and one left open has its WAL checkpointed into the
+    # database whenever the garbage collector closes it, after the case took the inputs' checksums.
+    with closing(sqlite3.connect(db)) as con, con:
         sizes = dict(con.execute("SELECT image_id, rows FROM keypoints"))
         for pair_id, n, blob in con.execute("SELECT pair_id, rows, data FROM two_view_geometries").fetchall():
             if not n:
@@ -137,7 +139,8 @@ def _locked_database(tmp, data, monkeypatch):
     import selfcal_cli.io.database as database
 
     db = _copy(data["sim"], tmp)
-    with sqlite3.connect(db) as con:  # COLMAP 3.8's and sqlite3's default: a rollback journal (writers lock readers)
+    # COLMAP 3.8's and sqlite3's default: a rollback journal (writers lock readers)
+    with closing(sqlite3.connect(db)) as con, con:
         con.execute("PRAGMA journal_mode=DELETE")
     monkeypatch.setattr(database, "LOCK_WAIT_S", 1.0)
     return ["euclidean", "--database", str(db), "--output", str(tmp / "out")], _locked(db)
@@ -182,14 +185,14 @@ def _truncated_database(tmp, data):
 
 def _no_verified_pairs(tmp, data):
     db = _copy(data["sim"], tmp)
-    with sqlite3.connect(db) as con:
+    with closing(sqlite3.connect(db)) as con, con:
         con.execute("DELETE FROM two_view_geometries")
     return _db_args(db, tmp)
 
 
 def _sqlite_without_tables(tmp, data):
     db = _inputs(tmp) / "other.db"
-    with sqlite3.connect(db) as con:
+    with closing(sqlite3.connect(db)) as con, con:
         con.execute("CREATE TABLE notes (text)")
     return _db_args(db, tmp)
 
