@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from selfcal_cli.metric.bundle import MetricBAOptions
-from selfcal_cli.metric.model_selection import cross_validate_models
+from selfcal_cli.metric.model_selection import ModelSelectionOptions, cross_validate_models
 from test_metric_bundle import make_scene
 
 MODELS = ["SIMPLE_PINHOLE", "SIMPLE_RADIAL", "PINHOLE", "OPENCV"]
@@ -14,7 +14,8 @@ OPTIONS = MetricBAOptions(function_tolerance=1e-10)
 
 
 def _select(scene, screen):
-    return cross_validate_models(scene, MODELS, OPTIONS, rng=np.random.default_rng(3), num_folds=4, screen=screen)
+    return cross_validate_models(scene, MODELS, ModelSelectionOptions(ba=OPTIONS, num_folds=4, screen=screen),
+                                 rng=np.random.default_rng(3))
 
 
 class TestScreening:

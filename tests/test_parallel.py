@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from selfcal_cli.metric.bundle import MetricBAOptions
-from selfcal_cli.metric.model_selection import cross_validate_models
+from selfcal_cli.metric.model_selection import ModelSelectionOptions, cross_validate_models
 from selfcal_cli.parallel import Background, parallel_map, resolve_workers
 from selfcal_cli.projective.two_view import pair_geometries
 from test_metric_bundle import make_scene
@@ -109,8 +109,10 @@ class TestSameFitsOnAnyNumberOfWorkers:
         scene = make_scene(np.random.default_rng(8), 8, 150, 0.5, model="PINHOLE", params=[900.0, 880.0, 500.0, 400.0])
         options = MetricBAOptions(function_tolerance=1e-10)
         models = ["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL"]
-        a = cross_validate_models(scene, models, options, rng=np.random.default_rng(1), num_folds=4, workers=1)
-        b = cross_validate_models(scene, models, options, rng=np.random.default_rng(1), num_folds=4, workers=2)
+        a = cross_validate_models(scene, models, ModelSelectionOptions(ba=options, num_folds=4, workers=1),
+                                  rng=np.random.default_rng(1))
+        b = cross_validate_models(scene, models, ModelSelectionOptions(ba=options, num_folds=4, workers=2),
+                                  rng=np.random.default_rng(1))
         assert a.model == b.model == "PINHOLE"  # fx/fy = 1.023: the held-out views ask for two focal lengths
         for sa, sb in zip(a.scores, b.scores):
             np.testing.assert_allclose(sa.per_view, sb.per_view, rtol=1e-8)

@@ -53,7 +53,7 @@ estimated earlier) is always fitted, beside the simplest one.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -63,7 +63,8 @@ from ..scene import MetricScene, Observations, subscene
 from .bundle import MetricBAOptions, MetricBAResult, linearized_refinement, metric_residuals, refine_poses, \
     robust_noise_px, run_metric_bundle_adjustment
 
-__all__ = ["ModelScore", "ModelSelection", "cross_validate_models", "fold_fits", "view_folds", "jackknife_of"]
+__all__ = ["ModelSelectionOptions", "ModelScore", "ModelSelection", "cross_validate_models", "fold_fits", "view_folds",
+           "jackknife_of"]
 
 DISTORTION_FREE = {"SIMPLE_RADIAL": "SIMPLE_PINHOLE", "RADIAL": "SIMPLE_PINHOLE", "OPENCV": "PINHOLE"}
 # The fits only score models and spread folds: Ceres' default tolerance. A
@@ -273,41 +274,62 @@ def _candidate_fit(task: tuple) -> tuple[MetricBAResult, float]:
     return run_metric_bundle_adjustment(start, options), time.perf_counter() - t0
 
 
-def cross_validate_models(scene: MetricScene, models: list[str], ba_options: MetricBAOptions, *,
-                          rng: np.random.Generator, num_folds: int = 5, max_points: int = 3000,
-                          fit_iterations: int = 50, training_iterations: int = 10, pose_iterations: int = 8,
-                          loss_scale_sigmas: float = 3.0, margin_se: float = 2.0,
-                          min_relative_gain: float = 0.01, starts: dict | None = None, screen: bool = False,
-                          workers: int = 1) -> ModelSelection:
+@dataclass(frozen=True, kw_only=True)
+class ModelSelectionOptions:
+    """Options of :func:`cross_validate_models` and :func:`jackknife_of` (the module docstring says what each does).
+
+    ``ba`` is every fit's bundle adjustment; ``fit_iterations`` caps the
+    candidates' all-view fits, ``training_iterations`` the fold fits and
+    ``pose_iterations`` each held-out view's pose. The Cauchy scale is
+    ``loss_scale_sigmas`` times the per-point noise of the first candidate's
+    fit. ``screen``: no folds for the candidates whose in-sample gain is below
+    half of ``min_relative_gain`` (the caller leaves it off where the rivals'
+    spreads are needed, under one-axis motion). The fits run on up to
+    ``workers`` processes (:func:`selfcal_cli.parallel.parallel_map`); the
+    selection is the same for any number.
+    """
+
+    ba: MetricBAOptions = field(default_factory=MetricBAOptions)
+    num_folds: int = 5
+    max_points: int = 3000
+    fit_iterations: int = 50
+    training_iterations: int = 10
+    pose_iterations: int = 8
+    loss_scale_sigmas: float = 3.0
+    margin_se: float = 2.0
+    min_relative_gain: float = 0.01
+    screen: bool = False
+    workers: int = 1
+
+
+def cross_validate_models(scene: MetricScene, models: list[str], options: ModelSelectionOptions, *,
+                          rng: np.random.Generator, starts: dict | None = None) -> ModelSelection:
     """Fit every candidate (simplest first) to all views, cross-validate it over views, pick one (module docstring).
 
     ``scene`` is the metric reconstruction to start from (its K); candidates
     start at that K with zero distortion, or at ``starts[model]`` (an
-    Intrinsics, e.g. a lens distortion estimated earlier). The Cauchy scale is
-    ``loss_scale_sigmas`` times the per-point noise of the first candidate's fit.
-    ``screen``: no folds for the candidates whose in-sample gain is below
-    half of ``min_relative_gain`` (module docstring; the caller leaves it off
-    where the rivals' spreads are needed, under one-axis motion).
-    The candidates' fits, then all their fold fits, run on up to ``workers``
-    processes (:func:`selfcal_cli.parallel.parallel_map`); the selection is the same for any number.
+    Intrinsics, e.g. a lens distortion estimated earlier). The candidates'
+    fits, then all their fold fits, run on up to ``options.workers`` processes.
     """
-    scene = _point_subset(scene, max_points, rng)
+    o = options
+    ba_options, workers, min_relative_gain, screen = o.ba, o.workers, o.min_relative_gain, o.screen
+    scene = _point_subset(scene, o.max_points, rng)
     V = len(scene.R)
-    folds = view_folds(V, min(num_folds, V), rng)
+    folds = view_folds(V, min(o.num_folds, V), rng)
     width, height = scene.intrinsics.width, scene.intrinsics.height
-    fit_options = replace(ba_options, max_iterations=fit_iterations, initial_lambda=WARM_START_LAMBDA,
+    fit_options = replace(ba_options, max_iterations=o.fit_iterations, initial_lambda=WARM_START_LAMBDA,
                           function_tolerance=max(ba_options.function_tolerance, TRAINING_TOLERANCE))
-    initial = [replace(scene, intrinsics=(starts or {}).get(m) or intrinsics_from_K(scene.intrinsics.K, m, width, height))
-               for m in models]
+    initial = [replace(scene, intrinsics=(starts or {}).get(m)
+                       or intrinsics_from_K(scene.intrinsics.K, m, width, height)) for m in models]
     fits, from_score = _candidate_fits(initial, models, fit_options, min_relative_gain * SCORE_TEST_SHARE,
-                                       loss_scale_sigmas, untested=set(starts or {}) if screen else set(models),
+                                       o.loss_scale_sigmas, untested=set(starts or {}) if screen else set(models),
                                        workers=workers)
-    scale = _cauchy_scale(fits[0][0], loss_scale_sigmas)
+    scale = _cauchy_scale(fits[0][0], o.loss_scale_sigmas)
     gains = _in_sample_gains([fit for fit, _ in fits], scale)
     gains[from_score] = [fits[k][0].predicted_gain for k in from_score]
     tested = [k for k in range(len(fits)) if k == 0 or not screen or gains[k] >= min_relative_gain / 2]
-    training = replace(ba_options, max_iterations=training_iterations)
-    tasks = [t for k in tested for t in _fold_tasks(fits[k][0].scene, folds, training, scale, pose_iterations,
+    training = replace(ba_options, max_iterations=o.training_iterations)
+    tasks = [t for k in tested for t in _fold_tasks(fits[k][0].scene, folds, training, scale, o.pose_iterations,
                                                     TRAINING_TOLERANCE)]
     results = parallel_map(_fold_fit, tasks, workers=workers)
     G, sizes = len(folds), np.array([len(f) for f in folds])
@@ -321,8 +343,8 @@ def cross_validate_models(scene: MetricScene, models: list[str], ba_options: Met
                                                                              np.nan), 0.0
         scores.append(ModelScore(model, fit, per_view, fit_seconds + fold_seconds, fold_params, sizes,
                                  float(gains[k]), k not in tested, "score_test" if k in from_score else "fit"))
-    best, chosen = _choice(scores, margin_se, min_relative_gain)
-    return ModelSelection(chosen, tuple(scores), best, float(scale), len(folds), margin_se, min_relative_gain)
+    best, chosen = _choice(scores, o.margin_se, min_relative_gain)
+    return ModelSelection(chosen, tuple(scores), best, float(scale), len(folds), o.margin_se, min_relative_gain)
 
 
 def _cauchy_scale(simplest: MetricBAResult, sigmas: float) -> float:
@@ -400,13 +422,14 @@ def _choice(scores: list[ModelScore], margin_se: float, min_relative_gain: float
     return best, best
 
 
-def jackknife_of(scene: MetricScene, ba_options: MetricBAOptions, *, rng: np.random.Generator, num_folds: int = 5,
-                 max_points: int = 3000, training_iterations: int = 10, workers: int = 1) -> dict[str, float]:
-    """The delete-d jackknife std of ``scene``'s camera over folds of views (as :meth:`ModelScore.jackknife_std`)."""
-    sub = _point_subset(scene, max_points, rng)
-    folds = view_folds(len(sub.R), min(num_folds, len(sub.R)), rng)
-    scale = 3.0 * np.sqrt(2.0) * robust_noise_px(metric_residuals(sub.intrinsics, sub.R, sub.t, sub.X, sub.observations))
-    _, params = fold_fits(sub, folds, replace(ba_options, max_iterations=training_iterations), loss_scale=scale,
-                          workers=workers)
+def jackknife_of(scene: MetricScene, options: ModelSelectionOptions, *, rng: np.random.Generator) -> dict[str, float]:
+    """The delete-d jackknife std of ``scene``'s camera over folds of views (as :meth:`ModelScore.jackknife_std`);
+    of ``options`` it uses ``ba``, ``num_folds``, ``max_points``, ``training_iterations`` and ``workers``."""
+    sub = _point_subset(scene, options.max_points, rng)
+    folds = view_folds(len(sub.R), min(options.num_folds, len(sub.R)), rng)
+    residuals = metric_residuals(sub.intrinsics, sub.R, sub.t, sub.X, sub.observations)
+    scale = 3.0 * np.sqrt(2.0) * robust_noise_px(residuals)
+    _, params = fold_fits(sub, folds, replace(options.ba, max_iterations=options.training_iterations),
+                          loss_scale=scale, workers=options.workers)
     score = ModelScore(sub.intrinsics.model, None, np.zeros(0), 0.0, params, np.array([len(f) for f in folds]))
     return score.jackknife_std()

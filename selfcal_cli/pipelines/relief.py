@@ -40,7 +40,7 @@ import numpy as np
 from ..geometry.camera_models import CANDIDATE_MODELS, intrinsics_from_K
 from ..io.database import DatabaseContents
 from ..metric.bundle import MetricBAOptions, MetricBAResult, metric_residuals, run_metric_bundle_adjustment
-from ..metric.model_selection import cross_validate_models
+from ..metric.model_selection import ModelSelectionOptions, cross_validate_models
 from ..scene import MetricScene
 from ..tracks import build_tracks
 from .euclidean.densify import densify
@@ -90,7 +90,7 @@ def _best_model(start: MetricScene, models: tuple[str, ...], *, rng: np.random.G
     if len(models) == 1:
         chosen, jackknife = intrinsics_from_K(intr.K, models[0], intr.width, intr.height), {}
     else:
-        selection = cross_validate_models(start, list(models), MetricBAOptions(), rng=rng, workers=workers)
+        selection = cross_validate_models(start, list(models), ModelSelectionOptions(workers=workers), rng=rng)
         score = selection.scores[selection.chosen]
         chosen, jackknife = score.fit.scene.intrinsics, score.jackknife_std()
     final = run_metric_bundle_adjustment(replace(start, intrinsics=chosen), MetricBAOptions())

@@ -8,6 +8,7 @@ from ...metric.bundle import MetricBAOptions
 from ...metric.densify import COLMAP_MAX_REPROJ_ERROR_PX, COLMAP_MIN_TRI_ANGLE_DEG, MAX_OUTLIER_SHARE
 from ...errors import InputError
 from ...geometry.camera_models import CANDIDATE_MODELS, COLMAP_MODELS
+from ...metric.model_selection import ModelSelectionOptions
 from ...metric.priors import PRIOR_NAMES, CalibrationPriors
 from ...metric.search import PlaneSearchOptions
 from ...projective.reconstruction import ProjectiveOptions
@@ -35,8 +36,8 @@ class EuclideanOptions:
     # Every metric BA starts from §7's upgrade or an earlier BA: λ starts small
     # (the gain ratio raises it when a step fails) instead of damping K for
     # half a dozen iterations.
-    metric_ba: MetricBAOptions = field(default_factory=lambda: MetricBAOptions(function_tolerance=1e-10, max_iterations=100,
-                                                                               initial_lambda=1e-6))
+    metric_ba: MetricBAOptions = field(default_factory=lambda: MetricBAOptions(
+        function_tolerance=1e-10, max_iterations=100, initial_lambda=1e-6))
     skew_significance: float = 3.0  # warn when |skew| exceeds this many standard deviations
     single_axis_threshold_deg: float = 2.0  # rotation axes spread below this: one-axis motion
     candidate_single_axis_threshold_deg: float = 0.5  # the same, before the §7 refinement (its cameras are rougher)
@@ -130,6 +131,12 @@ class Constraints:
         """The metric BA options: a centred principal point is held fixed."""
         ba = replace(options.metric_ba, priors=options.priors)
         return replace(ba, fixed_intrinsics=ba.fixed_intrinsics + ("cx", "cy")) if self.centred_principal_point else ba
+
+    def model_selection(self, options: EuclideanOptions, *, screen: bool = False) -> ModelSelectionOptions:
+        """The cross-validation over views (and the jackknife) of the camera models, with this metric BA."""
+        return ModelSelectionOptions(ba=self.metric_ba(options), num_folds=options.model_selection_folds,
+                                     max_points=options.model_selection_max_points, screen=screen,
+                                     workers=options.workers)
 
 
 def parse_priors(prior: tuple[str, ...], *, no_priors: bool = False) -> CalibrationPriors:

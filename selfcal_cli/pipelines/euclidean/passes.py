@@ -217,10 +217,8 @@ def _written_model(full: MetricBAResult, model: PixelModel | None, constraints: 
         # Under one-axis motion the lens-model trade-off needs every candidate's folds: no screening.
         spread = rotation_axis_spread(scene.R, view_components(scene.observations, len(scene.R)))
         general = not one_axis and (spread is None or spread >= options.single_axis_threshold_deg)
-        selection = cross_validate_models(scene, constraints.candidates(options), constraints.metric_ba(options),
-                                          rng=rng, num_folds=options.model_selection_folds,
-                                          max_points=options.model_selection_max_points, starts=starts,
-                                          screen=general, workers=options.workers)
+        selection = cross_validate_models(scene, constraints.candidates(options),
+                                          constraints.model_selection(options, screen=general), rng=rng, starts=starts)
         stages["camera_model_selection"] = {**selection.figures(), "seconds": time.perf_counter() - t0}
         chosen = selection.scores[selection.chosen]
         jackknife = _lens_model_trade_off(selection, scene, one_axis, options, stages["camera_model_selection"],
@@ -455,9 +453,7 @@ def run_pass(prep: Prepared, constraints: Constraints, options: EuclideanOptions
     stages.update({"densify": densified} if densified is not None else {})
     final = run_final_ba(written, camera_model, constraints.metric_ba(options), options, stages)
     if jackknife is None and len(final.scene.R) >= options.model_selection_min_views:
-        jackknife = jackknife_of(final.scene, constraints.metric_ba(options), rng=rng,
-                                 num_folds=options.model_selection_folds, max_points=options.model_selection_max_points,
-                                 workers=options.workers)
+        jackknife = jackknife_of(final.scene, constraints.model_selection(options), rng=rng)
     stages["final_ba"] = _final_ba_figures(final, camera_model)
     spread = rotation_axis_spread(final.scene.R, view_components(final.scene.observations, len(final.scene.R)))
     if spread is not None and spread < options.single_axis_threshold_deg and not square:
