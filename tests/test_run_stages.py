@@ -61,7 +61,7 @@ def test_features_one_camera_per_size_group(tmp_path, capfd):
     assert len(db.cameras) == 1 and {img.camera_id for img in db.images.values()} == {1}
     cam = db.cameras[1]
     assert (cam.width, cam.height) == (320, 240) and cam.params[0] == pytest.approx(1.2 * 320)
-    assert result.num_verified_pairs == db.num_verified_pairs == 6 and result.matcher == "exhaustive"
+    assert result.num_verified_pairs == db.num_verified_pairs == 6 and result.matcher == "fast"
     kp = np.concatenate(list(db.keypoints.values()))
     assert kp.min() >= 0 and kp[:, 0].max() <= 320 and kp[:, 1].max() <= 240
     assert {p.name: p.read_bytes() for p in images.iterdir()} == source

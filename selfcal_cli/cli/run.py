@@ -17,16 +17,20 @@ from .options import (
 def run_options(f):
     """The options `selfcal run` shares with `selfcal batch` (they are passed on to each run)."""
     decorators = [
-        click.option("--matcher", type=click.Choice(["auto", "exhaustive", "sequential"]), default="auto",
-                     show_default=True, help="Pairs to match: all (exhaustive), or neighbours in name order with "
-                                             "loop-closing pairs among evenly spaced key images (sequential, for video "
-                                             "and large folders); auto: exhaustive up to 100 images."),
+        click.option("--matcher", type=click.Choice(["auto", "fast", "retrieval", "exhaustive", "sequential"]),
+                     default="auto", show_default=True,
+                     help="fast: every pair, faiss' nearest neighbours with COLMAP's ratio test, distance and "
+                          "cross-check, then COLMAP's two-view verification; retrieval: the same on the pairs "
+                          "that image retrieval picks (visual words of the folder's own features); exhaustive "
+                          "and sequential (neighbours in name order with loop-closing pairs among evenly spaced "
+                          "key images): pycolmap's own matchers, the reference path; auto: fast up to 100 "
+                          "images, retrieval above."),
         click.option("--max-image-size", type=click.IntRange(min=100), default=1600, show_default=True,
                      help="Longest image side (px) at which SIFT runs; keypoints are scaled back to full size."),
         click.option("--extractor", type=click.Choice(["opencv", "colmap"]), default="opencv", show_default=True,
                      help="SIFT by OpenCV with COLMAP's detector settings, budget and descriptor (about 4x faster "
-                          "on the CPU), or COLMAP's own extractor (about 10 % more features). pycolmap matches "
-                          "either."),
+                          "on the CPU), or COLMAP's own extractor (about 10 % more features). Either is "
+                          "matched by any matcher."),
         click.option("--camera-model", type=click.Choice(["auto", *COLMAP_MODELS]), default="auto", show_default=True,
                      help="COLMAP model of the calibrated camera (auto: PINHOLE for general scenes, RADIAL/OPENCV "
                           "for planes)."),

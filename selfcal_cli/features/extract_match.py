@@ -4,10 +4,13 @@ The database is COLMAP's own (``PROJECT_DIR/database.db``): its images,
 cameras, rigs and frames are written by ``pycolmap.import_images``, SIFT by
 OpenCV with COLMAP's settings (:mod:`.opencv_sift`, about 4x faster than
 COLMAP's CPU extractor; ``extractor="colmap"`` runs
-``pycolmap.extract_features`` instead), and the matches by
-``pycolmap.match_exhaustive`` / ``match_sequential``, so every later stage and
-COLMAP itself read the same file. Sequential matching (``--matcher sequential``, and ``auto`` above 100
-images) pairs each image with its next ``sequential_overlap`` ones and
+``pycolmap.extract_features`` instead), and the matches by faiss' nearest
+neighbours with COLMAP's ratio test, distance and cross-check then COLMAP's
+two-view verification (:mod:`.fast_matching`: ``fast``, every pair, and
+``auto`` up to 100 images; ``retrieval``, pairs by image retrieval, and ``auto``
+above), or by pycolmap's own ``match_exhaustive`` / ``match_sequential``
+(``--matcher exhaustive`` / ``sequential``, the reference path), so every
+later stage and COLMAP itself read the same file. Sequential matching pairs each image with its next ``sequential_overlap`` ones and
 COLMAP's quadratic offsets (i + 2^k), then closes loops without a
 vocabulary tree: up to ``loop_key_images`` evenly spaced key images (every
 ceil(N / 50)-th in name order) are matched with one another
@@ -51,12 +54,13 @@ from ..io.database import size_group_key
 from ..io.images import file_damage, map_in_order, read_image
 from ..io.project_db import number_images_by_name
 from .colmap_output import colmap_lines, processed_file_count
+from .fast_matching import FAST_MATCHERS, MatchFigures, match_fast
 from .opencv_sift import write_sift_features
 from ..progress import Progress
 
 logger = logging.getLogger("selfcal")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".webp")
-MATCHERS = ("auto", "exhaustive", "sequential")
+MATCHERS = ("auto", *FAST_MATCHERS, "exhaustive", "sequential")
 EXTRACTORS = ("opencv", "colmap")
 
 
@@ -64,7 +68,7 @@ EXTRACTORS = ("opencv", "colmap")
 class FeatureOptions:
     """Extraction and matching settings (COLMAP's defaults unless named here)."""
 
-    matcher: str = "auto"  # "auto": exhaustive up to ``exhaustive_max_images`` images, sequential above
+    matcher: str = "auto"  # "auto": fast up to ``exhaustive_max_images`` images, retrieval above
     exhaustive_max_images: int = 100
     sequential_overlap: int = 10  # each image is matched with this many next ones (and quadratic further ones)
     loop_key_images: int = 50  # sequential: evenly spaced key images matched with one another (0: no loop pairs)
@@ -106,6 +110,16 @@ class FeatureResult:
     extraction_seconds: float
     matching_seconds: float
     warnings: tuple[str, ...] = field(default_factory=tuple)
+    fast_matching: MatchFigures | None = None  # the split of ``fast`` and ``retrieval``; None for pycolmap's
+
+    def matching_figures(self) -> dict:
+        """The matching stage of report.json: seconds, matcher, pairs; the split of the fast matchers."""
+        out = {"seconds": self.matching_seconds, "matcher": self.matcher, "num_verified_pairs": self.num_verified_pairs}
+        f = self.fast_matching
+        out.update({"num_pairs": f.num_pairs if f else None, "pair_selection_seconds": f.selection_seconds if f else None,
+                    "nn_seconds": f.nn_seconds if f else None,
+                    "verification_seconds": f.verification_seconds if f else None})
+        return out
 
     def report(self) -> dict:
         kp = np.array(list(self.keypoints_per_image.values()) or [0])
@@ -123,7 +137,10 @@ class FeatureResult:
             "num_pairs_matched": self.num_pairs_matched,
             "num_verified_pairs": self.num_verified_pairs,
             "seconds": {"scan": self.scan_seconds, "extraction": self.extraction_seconds,
-                        "matching": self.matching_seconds},
+                        "matching": self.matching_seconds,
+                        "matching_nn": self.fast_matching.nn_seconds if self.fast_matching else None,
+                        "matching_verification": (self.fast_matching.verification_seconds
+                                                  if self.fast_matching else None)},
         }
 
 
@@ -418,13 +435,17 @@ def run_features(image_dir: str | Path, database_path: str | Path, options: Feat
                                       "self-calibration needs at least 3")
         matcher = options.matcher
         if matcher == "auto":
-            matcher = "exhaustive" if num_images <= options.exhaustive_max_images else "sequential"
+            matcher = "fast" if num_images <= options.exhaustive_max_images else "retrieval"
         t2 = time.perf_counter()
-        if progress:
-            progress(f"matching ({matcher})", 0, 1)
-        _match(database_path, matcher, options, rng)
-        if progress:
-            progress(f"matching ({matcher})", 1, 1)
+        fast = None
+        if matcher in FAST_MATCHERS:
+            fast = match_fast(database_path, matcher, num_threads=int(options.num_threads), rng=rng, progress=progress)
+        else:
+            if progress:
+                progress(f"matching ({matcher})", 0, 1)
+            _match(database_path, matcher, options, rng)
+            if progress:
+                progress(f"matching ({matcher})", 1, 1)
         matching_seconds = time.perf_counter() - t2
     keypoints, matched, verified = _database_counts(database_path)
     return FeatureResult(
@@ -432,5 +453,5 @@ def run_features(image_dir: str | Path, database_path: str | Path, options: Feat
         unreadable=tuple(unreadable), matcher=matcher, extractor=options.extractor, num_images=num_images,
         num_keypoints=int(sum(keypoints.values())), keypoints_per_image=keypoints, num_pairs_matched=matched,
         num_verified_pairs=verified, scan_seconds=scan_seconds, extraction_seconds=extraction_seconds,
-        matching_seconds=matching_seconds, warnings=tuple(warnings),
+        matching_seconds=matching_seconds, warnings=tuple(warnings), fast_matching=fast,
     )
