@@ -322,3 +322,81 @@ def test_covariance_of_a_parameter_at_rounding_level_stays_finite():
     B = A @ A.T + 6 * np.eye(6)
     full, tail, deficiency = free_inverse(B, np.ones(6, bool), 4, dense=True, rcond=1e-12)
     assert deficiency == 0 and np.allclose(full, np.linalg.inv(B)) and np.allclose(tail, np.linalg.inv(B)[4:, 4:])
+
+
+def _band(rng, V, N, k):
+    """View and point indices of N points each seen by k consecutive views (a sequence, a turntable)."""
+    start = rng.integers(0, V - k + 1, N)
+    view = (start[:, None] + np.arange(k)).ravel()
+    return view, np.repeat(np.arange(N), k)
+
+
+class TestLayouts:
+    """The reduced camera system by view pairs or by chunks of points: the same S, the engine's choice."""
+
+    @pytest.mark.parametrize("coverage,dense_limit", [(0.15, 2500), (0.5, 2500), (1.0, 2500), (0.15, 0)])
+    def test_chunks_give_the_pairs_system(self, coverage, dense_limit):
+        """S and b of both layouts agree to rounding on random sparse and dense visibilities, with a view
+        that sees no point, a point seen twice by one view, a fixed gauge and the shared block."""
+        from selfcal_cli.optim.schur import _Engine
+
+        rng = np.random.default_rng(int(100 * coverage) + dense_limit)
+        model, _, x0, fixed, _ = make(rng, 9, 70, 0.5, coverage=coverage)
+        keep = model.view != 8
+        view, point = np.r_[model.view[keep], model.view[:1]], np.r_[model.point[keep], model.point[:1]]
+        m2 = Model(model.V, model.N, view, point, np.r_[model.obs[keep], model.obs[:1] + 0.3])
+        systems = {}
+        for layout in ("pairs", "chunks"):
+            # chunks of 16 points: several chunks, most of them not seen by every view
+            eng = _Engine(m2.problem(fixed=fixed), SchurOptions(layout=layout, chunk_points=16, dense_limit=dense_limit))
+            assert (eng.chunks is not None) == (layout == "chunks" and dense_limit > 0)
+            S, b, _ = eng.reduced_system(eng.normal_blocks(m2.linearize(x0)), 0.05)
+            systems[layout] = (S if eng.dense else S.toarray(), b)
+        (S_p, b_p), (S_c, b_c) = systems["pairs"], systems["chunks"]
+        np.testing.assert_allclose(S_c, S_p, rtol=1e-12, atol=1e-12 * np.abs(S_p).max())
+        np.testing.assert_allclose(b_c, b_p, rtol=1e-12, atol=1e-12 * np.abs(b_p).max())
+
+    def test_chunk_structure_covers_every_observation_once(self):
+        from selfcal_cli.optim.reduced_system import ChunkStructure, pair_products
+
+        rng = np.random.default_rng(4)
+        view, point = _band(rng, 30, 500, 5)
+        chunks = ChunkStructure.build(view, point, 30, 500, chunk_points=64)
+        np.testing.assert_array_equal(np.sort(chunks.order), np.arange(len(view)))
+        assert len(chunks.views) == 8 and chunks.num_points.sum() == 500
+        for g, w in enumerate(chunks.views):
+            idx = chunks.order[chunks.bounds[g]:chunks.bounds[g + 1]]
+            np.testing.assert_array_equal(w[chunks.local_view[chunks.bounds[g]:chunks.bounds[g + 1]]], view[idx])
+        # a band of 5 views: each chunk of points sorted by first view sees a few more than 5 views
+        assert pair_products(point, 500) == 500 * 15 < chunks.products() < 500 * 30 * 31 // 2
+
+    def test_auto_takes_chunks_for_dense_tracks_only(self):
+        from selfcal_cli.optim.schur import _Engine
+
+        rng = np.random.default_rng(5)
+        dense, _, _, fixed, _ = make(rng, 12, 200, 0.5, coverage=1.0)
+        eng = _Engine(dense.problem(fixed=fixed), SchurOptions())
+        assert eng.chunks is not None and eng.pairs is None and eng.dense
+        sparse, _, _, fixed, _ = make(rng, 12, 200, 0.5, coverage=0.15)
+        eng = _Engine(sparse.problem(fixed=fixed), SchurOptions())
+        assert eng.chunks is None and eng.pairs is not None
+        view, point = _band(rng, 12, 200, 3)  # short tracks of a sequence: the pairs
+        model = Model(12, 200, view, point, np.zeros((len(view), 2)))
+        assert _Engine(model.problem(fixed=fixed), SchurOptions()).chunks is None
+        with pytest.raises(ValueError, match="layout"):
+            _Engine(dense.problem(fixed=fixed), SchurOptions(layout="dense"))
+
+    @pytest.mark.parametrize("damping", ["gain_ratio", "hartley"])
+    def test_dense_case_converges_to_the_same_solution(self, damping):
+        """Every point in every view: LM with the chunks takes the steps of LM with the pairs."""
+        model, x_true, x0, fixed, _ = make(np.random.default_rng(6), 10, 150, 0.5, coverage=1.0)
+        runs = {layout: solve_bundle(model.problem(fixed=fixed), x0, SchurOptions(
+            layout=layout, max_iterations=100, damping=damping, compute_covariance=True)) for layout in ("pairs", "chunks")}
+        p, c = runs["pairs"], runs["chunks"]
+        assert c.iterations == p.iterations and c.termination == p.termination
+        np.testing.assert_allclose(c.cost_history, p.cost_history, rtol=1e-10)
+        np.testing.assert_allclose(c.state, p.state, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(c.covariance_shared, p.covariance_shared, rtol=1e-7)
+        # and the solution is the noisy problem's minimum: σ̂ of the 0.5 px noise, the focal 30 px off at the start
+        assert c.termination != "max_iterations" and c.sigma2 == pytest.approx(0.25, rel=0.2)
+        assert abs(c.state[10 * C] - x_true[10 * C]) < 3.0

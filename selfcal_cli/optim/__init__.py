@@ -3,7 +3,8 @@
 Public names: ``LMOptions``, ``LMResult``, ``levenberg_marquardt``, ``numerical_jacobian``
 (``optim.lm``); ``BundleProblem``, ``Linearization``, ``SchurOptions``, ``SchurIteration``,
 ``SchurResult``, ``solve_bundle`` (``optim.schur``), whose reduced camera system is assembled from
-pairs of observations and solved dense or sparse in ``optim.reduced_system``; steps that crawl
+pairs of observations (or, for dense tracks, chunks of points) and solved dense or sparse in
+``optim.reduced_system``; steps that crawl
 along a valley take the geodesic acceleration of ``optim.acceleration``.
 """
 

@@ -98,6 +98,12 @@ class SchurOptions:
     ``max_pairs_per_chunk`` bounds the observation pairs whose c×c products
     are formed at once (memory: ~530 bytes a pair for c = 11, p = 3); chunks
     that stay in the cache between the gather and the GEMM halve the time.
+    ``layout`` is how S's point terms are summed: "pairs" (the Σ_j k_j² pairs
+    above), "chunks" (one dense ``H Hᵀ`` per ``chunk_points`` points over the
+    views they are seen in; S dense) or "auto": the chunks where S is dense
+    and the pairs would be at least ``min_chunk_fill`` of the chunks' c×c
+    products (dense tracks: object captures, turntables, video), the pairs
+    otherwise (``benchmarks/bench_dense.py layouts`` measures the crossover).
     ``dense_limit``: reduced systems with at most this many unknowns are
     dense (Cholesky) when they have at most ``dense_always`` unknowns or at
     least ``min_dense_fill`` of their view-pair blocks filled; the others
@@ -136,6 +142,9 @@ class SchurOptions:
     loss: str = "squared"
     loss_scale: float = 1.0
     max_pairs_per_chunk: int = 8192
+    layout: str = "auto"
+    chunk_points: int = 400
+    min_chunk_fill: float = 0.25
     dense_limit: int = 2500
     dense_always: int = 600  # at most this many unknowns: dense whatever the fill
     min_dense_fill: float = 0.3  # between the two, dense when this share of the view-pair blocks is non-zero

@@ -5,9 +5,15 @@ seen by both. Point j seen by k_j views adds one c×c block per pair of its
 observations, so S costs Σ_j k_j² blocks (Ceres' and COLMAP's cost), not
 views² × points: :class:`PairStructure` enumerates the pairs once per
 problem, grouped by the pair of views they couple, and each group's sum is
-one GEMM. S is assembled dense (Cholesky) or block-sparse (SuperLU) by
-:func:`assemble`, solved by :func:`solve_free` and inverted on the free
-parameters by :func:`free_inverse` (covariances); :func:`inverse_sqrt` factors the point blocks V′⁻¹.
+one GEMM. Dense tracks (every point in most views: object captures,
+turntables, video) make those pairs views² × points after all, and every
+pair is a gather: there :class:`ChunkStructure` forms the same sum as one
+dense product ``H Hᵀ`` per chunk of points over the views they are seen in
+(BLAS at full speed, no pair list). S is assembled dense (Cholesky) or
+block-sparse (SuperLU) by :func:`assemble` (pairs) or dense by
+:func:`assemble_chunks`, solved by :func:`solve_free` and inverted on the
+free parameters by :func:`free_inverse` (covariances); :func:`inverse_sqrt`
+factors the point blocks V′⁻¹.
 """
 
 from __future__ import annotations
@@ -20,7 +26,8 @@ import scipy.sparse.linalg
 
 from .lm import solve_augmented
 
-__all__ = ["PairStructure", "assemble", "solve_free", "free_inverse", "inverse_sqrt"]
+__all__ = ["PairStructure", "ChunkStructure", "assemble", "assemble_chunks", "solve_free", "free_inverse",
+           "inverse_sqrt", "pair_products"]
 
 
 def _ragged_arange(counts: np.ndarray) -> np.ndarray:
@@ -84,6 +91,116 @@ class PairStructure:
                 if b > a:
                     out[g] += A[a:b].T @ B[a:b]
         return out
+
+
+def pair_products(point: np.ndarray, num_points: int) -> int:
+    """The c×c products :class:`PairStructure` forms for observations of ``point`` (M,): Σ_j k_j (k_j + 1) / 2
+    (each pair of views once, both orders of two observations in one view left aside)."""
+    k = np.bincount(np.asarray(point, dtype=np.int64), minlength=num_points).astype(np.int64)
+    return int(np.sum(k * (k + 1) // 2))
+
+
+@dataclass(frozen=True)
+class ChunkStructure:
+    """Points in chunks, each chunk's part of ``Σ_j W_j V_j⁻¹ W_jᵀ`` one dense product over its views.
+
+    The points are ordered by the first view that sees them (a chunk of a
+    sequence then sees few views) and cut into chunks of ``chunk_points``.
+    Chunk g holds the observations ``order[bounds[g]:bounds[g+1]]`` (indices
+    into the observations given to :meth:`build`); ``local_view`` and
+    ``slot`` place each in the chunk's matrix H ((views of the chunk)·c,
+    (points of the chunk)·p), whose ``H Hᵀ`` is the chunk's sum. ``unique``:
+    no view sees a point twice (H is then filled by assignment, not
+    ``np.add.at``).
+    """
+
+    order: np.ndarray
+    bounds: np.ndarray
+    local_view: np.ndarray
+    slot: np.ndarray
+    views: tuple
+    num_points: np.ndarray
+    unique: bool
+
+    @classmethod
+    def build(cls, view: np.ndarray, point: np.ndarray, num_views: int, num_points: int,
+              chunk_points: int) -> "ChunkStructure":
+        view, point = np.asarray(view, dtype=np.int64), np.asarray(point, dtype=np.int64)
+        first = np.full(num_points, num_views, dtype=np.int64)
+        np.minimum.at(first, point, view)
+        seen = np.flatnonzero(first < num_views)  # points without observations are in no chunk
+        perm = seen[np.argsort(first[seen], kind="stable")]
+        rank = np.full(num_points, -1, dtype=np.int64)
+        rank[perm] = np.arange(len(perm))
+        obs_rank = rank[point]
+        chunk = obs_rank // chunk_points
+        # one sort by (chunk, view, rank): each chunk's observations, and its views in order
+        order = np.lexsort((obs_rank, view, chunk))
+        n_chunks = -(-len(perm) // chunk_points)
+        bounds = np.searchsorted(chunk[order], np.arange(n_chunks + 1))
+        key = chunk[order] * num_views + view[order]
+        new_view = np.r_[True, key[1:] != key[:-1]] if len(key) else np.zeros(0, bool)
+        starts = np.flatnonzero(new_view)
+        local = np.cumsum(new_view) - 1  # running index of the (chunk, view) groups
+        chunk_of_group = chunk[order][starts]
+        group0 = np.searchsorted(chunk_of_group, np.arange(n_chunks + 1))
+        local_view = local - group0[chunk[order]]
+        views = tuple(view[order][starts[group0[g]:group0[g + 1]]] for g in range(n_chunks))
+        sizes = np.minimum(chunk_points, len(perm) - chunk_points * np.arange(n_chunks))
+        unique = len(np.unique(point * num_views + view)) == len(point)
+        return cls(order, bounds, local_view, obs_rank[order] - chunk[order] * chunk_points, views, sizes, unique)
+
+    def products(self) -> int:
+        """The c×c products the chunks' ``H Hᵀ`` form (each pair of views once): Σ_g n_g v_g (v_g + 1) / 2."""
+        v = np.array([len(w) for w in self.views], dtype=np.int64)
+        return int(np.sum(self.num_points * v * (v + 1) // 2))
+
+    def view_pair_fill(self, num_views: int) -> float:
+        """The share of S's view-pair blocks the chunks touch (an upper bound of the true fill)."""
+        touched = np.zeros((num_views, num_views), bool)
+        for w in self.views:
+            touched[np.ix_(w, w)] = True
+        return float(touched.sum()) / max(num_views, 1) ** 2
+
+    def subtract(self, S: np.ndarray, HW: np.ndarray) -> None:
+        """``S -= Σ_j HW_j HW_jᵀ`` in place, chunk by chunk; ``HW`` (M,c,p) in the order given to :meth:`build`."""
+        c, p = HW.shape[1], HW.shape[2]
+        every = np.arange(c)
+        for g, w in enumerate(self.views):
+            idx = self.order[self.bounds[g]:self.bounds[g + 1]]
+            H = np.zeros((len(w), c, int(self.num_points[g]), p))
+            lv, sl = self.local_view[self.bounds[g]:self.bounds[g + 1]], self.slot[self.bounds[g]:self.bounds[g + 1]]
+            if self.unique:
+                H[lv, :, sl, :] = HW[idx]
+            else:
+                np.add.at(H, (lv, slice(None), sl, slice(None)), HW[idx])
+            H2 = H.reshape(len(w) * c, -1)
+            G = H2 @ H2.T  # one SYRK
+            if len(w) and w[-1] - w[0] == len(w) - 1:  # consecutive views: a slice of S
+                S[w[0] * c:(w[-1] + 1) * c, w[0] * c:(w[-1] + 1) * c] -= G
+            else:
+                at = (w[:, None] * c + every).ravel()
+                S[np.ix_(at, at)] -= G
+
+
+def assemble_chunks(chunks: ChunkStructure, HW: np.ndarray, U: np.ndarray, damping: np.ndarray,
+                    Scs: np.ndarray | None, Sss: np.ndarray | None) -> np.ndarray:
+    """Dense S (D,D) of the chunk layout: U (V,c,c) on the diagonal minus the chunks' ``H Hᵀ``, the
+    frame-shared coupling Scs (V,c,s) and Sss (s,s) (None when s = 0), plus ``damping`` (D,) on the diagonal.
+    The same S as :func:`assemble` of the pair layout, to rounding."""
+    V, c = U.shape[0], U.shape[1]
+    s = 0 if Sss is None else len(Sss)
+    D = V * c + s
+    S = np.zeros((D, D))
+    diagonal = np.arange(V)[:, None] * c + np.arange(c)  # (V,c) rows of each view's block
+    S[diagonal[:, :, None], diagonal[:, None, :]] = U
+    chunks.subtract(S, HW)
+    if s:
+        S[: V * c, V * c:] = Scs.reshape(V * c, s)
+        S[V * c:, : V * c] = S[: V * c, V * c:].T
+        S[V * c:, V * c:] = Sss
+    S[np.diag_indices(D)] += damping
+    return S
 
 
 def assemble(pairs: PairStructure, blocks: np.ndarray, U: np.ndarray, damping: np.ndarray, Scs: np.ndarray | None,

@@ -19,7 +19,10 @@ shared) increments and the point increments follow by back-substitution.
 Point j seen by k_j views adds k_j² blocks of c×c to S, one per pair of
 its observations (Ceres' and COLMAP's cost, Σ_j k_j² blocks, not views² ×
 points): the pairs are enumerated once per problem, grouped by the pair of
-views they couple, and each group's sum is one GEMM. S is dense for up to
+views they couple, and each group's sum is one GEMM. Dense tracks (every
+point in most views) make that views² × points gathers; there the same sum
+is one dense product per chunk of points (``SchurOptions.layout``, chosen
+by the visibility's fill). S is dense for up to
 ``dense_limit`` unknowns (Cholesky), block-sparse beyond (sparse LU), so a
 long sequence of views costs what its view graph costs. λ follows
 Nielsen's gain-ratio rule by default (one solve per iteration where
@@ -46,7 +49,8 @@ except ImportError:  # pragma: no cover - optional
 from .acceleration import CrawlDetector, geodesic_acceleration
 from .lm import damped_iteration, gain_ratio_iteration
 from .problem import BundleProblem, Linearization, SchurIteration, SchurOptions, SchurResult
-from .reduced_system import PairStructure, assemble, free_inverse, inverse_sqrt, solve_free
+from .reduced_system import (ChunkStructure, PairStructure, assemble, assemble_chunks, free_inverse, inverse_sqrt,
+                             pair_products, solve_free)
 
 __all__ = [
     "Linearization", "BundleProblem", "SchurOptions", "SchurIteration", "SchurResult", "GaussNewtonStep",
@@ -114,16 +118,37 @@ class _Engine:
             (np.ones(Mk), (self.kept_point, np.arange(Mk))), shape=(N, Mk))
         self.by_view = None if np.all(np.diff(self.kept_view) >= 0) else np.argsort(self.kept_view, kind="stable")
         self.view_bounds = np.searchsorted(np.sort(self.kept_view), np.arange(V + 1))
-        by_point = np.argsort(self.kept_point, kind="stable")  # positions among the kept observations
-        pairs = PairStructure.build(self.kept_view[by_point],
-                                    np.searchsorted(self.kept_point[by_point], np.arange(0, N + 1)), V)
-        self.pairs = replace(pairs, first=by_point[pairs.first], second=by_point[pairs.second])
-        # Dense Cholesky for small or well-filled systems; SuperLU when the view graph is sparse
-        # (a long path: few view pairs share points), where the dense D×D solve would dominate.
-        V = max(self.V, 1)
-        fill = min(1.0, (2 * len(self.pairs.rows) - V) / V**2)
+        self.chunks, self.pairs = self._chunks(options), None
+        self.dense = self.chunks is not None
+        if self.chunks is None:
+            by_point = np.argsort(self.kept_point, kind="stable")  # positions among the kept observations
+            pairs = PairStructure.build(self.kept_view[by_point],
+                                        np.searchsorted(self.kept_point[by_point], np.arange(0, N + 1)), V)
+            self.pairs = replace(pairs, first=by_point[pairs.first], second=by_point[pairs.second])
+            # Dense Cholesky for small or well-filled systems; SuperLU when the view graph is sparse
+            # (a long path: few view pairs share points), where the dense D×D solve would dominate.
+            V = max(self.V, 1)
+            fill = min(1.0, (2 * len(self.pairs.rows) - V) / V**2)
+            unknowns = int(self.free.sum())
+            self.dense = unknowns <= options.dense_limit and (unknowns <= options.dense_always
+                                                              or fill >= options.min_dense_fill)
+
+    def _chunks(self, options: SchurOptions) -> ChunkStructure | None:
+        """The chunk layout of S (dense), or None for the pairs: chunks when the pairs would fill at least
+        ``min_chunk_fill`` of the chunks' products (dense tracks) and S is dense; ``layout`` forces either."""
+        if options.layout not in ("auto", "pairs", "chunks"):
+            raise ValueError(f"{options.layout=} but expected 'auto', 'pairs' or 'chunks'.")
         unknowns = int(self.free.sum())
-        self.dense = unknowns <= options.dense_limit and (unknowns <= options.dense_always or fill >= options.min_dense_fill)
+        if options.layout == "pairs" or unknowns > options.dense_limit:
+            return None
+        chunks = ChunkStructure.build(self.kept_view, self.kept_point, self.V, self.N, options.chunk_points)
+        if options.layout == "chunks":
+            return chunks
+        fill = pair_products(self.kept_point, self.N) / max(chunks.products(), 1)
+        if fill < options.min_chunk_fill:
+            return None
+        dense = unknowns <= options.dense_always or chunks.view_pair_fill(self.V) >= options.min_dense_fill
+        return chunks if dense else None
 
     def _kept(self, a: np.ndarray) -> np.ndarray:
         """The rows of ``a`` (M, ...) that are observations of moving views."""
@@ -215,11 +240,7 @@ class _Engine:
         b = -np.concatenate([blk["gc"].ravel(), blk["gs"] if s else np.zeros(0)])
         b[: V * c] += (self.Pv @ (blk["W"] @ y[self.kept_point][:, :, None])[:, :, 0]).ravel()
         HW = blk["W"] @ F[self.kept_point]  # (Mk,c,p): W_m F_j
-        # Frame-frame blocks: U on the diagonal, minus Σ_j W_ij V′_j⁻¹ W_kjᵀ per view pair.
-        blocks = -self.pairs.blocks(HW, self.opt.max_pairs_per_chunk)
-        rows, cols = self.pairs.rows, self.pairs.cols
-        diagonal = rows == cols
-        blocks[diagonal] += blk["U"][rows[diagonal]]
+        Scs = Sss = None
         if s:
             HS = blk["Sj"] @ F  # (N,s,p)
             Scs = blk["Ucs"] - (self.Pv @ (HW @ np.swapaxes(HS[self.kept_point], 1, 2)).reshape(-1, c * s)
@@ -230,8 +251,14 @@ class _Engine:
         # Hartley's N′_ii = (1 + λ) N_ii: the damping scales the diagonal of U, not of S.
         d = np.concatenate([np.diagonal(blk["U"], axis1=1, axis2=2).ravel(), np.diag(blk["Uss"]) if s else np.zeros(0)])
         damping = lam * np.maximum(d, md) * self.free
-        S = assemble(self.pairs, blocks, blk["U"], damping, Scs if s else None, Sss if s else None, dense=self.dense)
-        return S, b, Vinv
+        if self.chunks is not None:
+            return assemble_chunks(self.chunks, HW, blk["U"], damping, Scs, Sss), b, Vinv
+        # Frame-frame blocks: U on the diagonal, minus Σ_j W_ij V′_j⁻¹ W_kjᵀ per view pair.
+        blocks = -self.pairs.blocks(HW, self.opt.max_pairs_per_chunk)
+        rows, cols = self.pairs.rows, self.pairs.cols
+        diagonal = rows == cols
+        blocks[diagonal] += blk["U"][rows[diagonal]]
+        return assemble(self.pairs, blocks, blk["U"], damping, Scs, Sss, dense=self.dense), b, Vinv
 
     def _solve_frames(self, S, b: np.ndarray, *, damped: bool = False) -> np.ndarray:
         return solve_free(S, b, self.free, dense=self.dense, damped=damped)
