@@ -10,6 +10,8 @@ from selfcal_cli.geometry.homogeneous import hartley_normalization, orthonormal_
 from selfcal_cli.geometry.rotation import rotation_from_axis_angle
 from selfcal_cli.projective.bundle import (
     ProjectiveBAOptions,
+    point_times_basis,
+    projection_jacobian,
     reject_outliers,
     reprojection_residuals,
     run_projective_bundle_adjustment,
@@ -173,3 +175,19 @@ def test_noise_tolerance_stops_once_steps_are_within_the_noise():
     assert stopped.termination == "small_cost_decrease"
     assert stopped.iterations < converged.iterations / 2, (stopped.iterations, converged.iterations)
     assert 0.0 <= cost(stopped) - cost(converged) < sigma2, (cost(stopped) - cost(converged), sigma2)
+
+
+def test_projection_jacobian_is_the_derivative_along_the_basis():
+    """∂π(P X)/∂d for vec(P) + B d, by one GEMM, against central differences."""
+    rng = np.random.default_rng(2)
+    P = rng.standard_normal((3, 4))
+    P[2, 3] += 8.0
+    X_h = np.c_[rng.standard_normal((20, 3)), np.ones(20)]
+    B = orthonormal_complement(P.ravel())
+    J = projection_jacobian(X_h @ P.T, point_times_basis(X_h, B))
+    assert J.shape == (20, 2, 11)
+    project = lambda d: (lambda x: x[:, :2] / x[:, 2:])(X_h @ (P.ravel() + B @ d).reshape(3, 4).T)
+    e = 1e-6
+    for k in range(11):
+        step = e * np.eye(11)[k]
+        np.testing.assert_allclose(J[:, :, k], (project(step) - project(-step)) / (2 * e), rtol=1e-6, atol=1e-9)

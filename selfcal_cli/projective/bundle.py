@@ -104,6 +104,19 @@ def times_tangent_bases(A: np.ndarray, u: np.ndarray) -> np.ndarray:
     return A[:, :, 1:] - 2.0 * Au[:, :, None] * u[:, None, 1:]
 
 
+def point_times_basis(X_h: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``∂(P X_m)/∂d`` (n,3,k) of the points X_h (n,4) for P moving as ``vec(P) + B d`` (B (12,k), vec(P)
+    row-major): ``X_m ⊗ B`` by one GEMM, never the (n,2,12) Jacobian of ``vec(P)``."""
+    k = B.shape[1]
+    return (X_h @ B.reshape(3, 4, k).transpose(1, 0, 2).reshape(4, 3 * k)).reshape(-1, 3, k)
+
+
+def projection_jacobian(x_h: np.ndarray, dx_h: np.ndarray) -> np.ndarray:
+    """``∂(u/w, v/w)`` (n,2,k) from the homogeneous projections x_h (n,3) and their derivatives dx_h (n,3,k)."""
+    w = x_h[:, 2:]
+    return dx_h[:, :2] / w[:, :, None] - (x_h[:, :2] / w**2)[:, :, None] * dx_h[:, 2:]
+
+
 def tangent_steps(u: np.ndarray, d: np.ndarray) -> np.ndarray:
     """``Q_m[:, 1:] d_m`` (M,n) for the Householder vectors u (M,n) and tangent steps d (M,n-1)."""
     step = np.zeros(u.shape)
@@ -173,9 +186,8 @@ def _problem(obs: Observations, V: int, N: int, fixed_views, gauge_view: int | N
         bases = camera_bases(P)
         for v, rows in enumerate(by_view):
             DP[rows] = (D[rows].reshape(-1, 3) @ Pm[v]).reshape(-1, 2, 4)  # one GEMM, not a batch of (2,3)(3,4)
-            if v in moving_set:  # ∂/∂vec(P) (row-major) times the view's basis (12,11); fixed views stay zero
-                J_P = (D[rows, :, :, None] * Xp[rows, None, None, :]).reshape(-1, 12)
-                J_frame[rows] = (J_P @ bases[v]).reshape(-1, 2, 11)
+            if v in moving_set:  # along the view's basis (12,11); fixed views stay zero
+                J_frame[rows] = projection_jacobian(x_h[rows], point_times_basis(Xp[rows], bases[v]))
         J_point = times_tangent_bases(DP, householder_vectors(X)[point])
         return Linearization(x_h[:, :2] / w[:, None] - obs.x, J_frame, None, J_point)
 

@@ -38,6 +38,7 @@ import pycolmap
 
 from ..geometry.homogeneous import orthonormal_complement
 from ..optim.lm import LMOptions, levenberg_marquardt
+from .bundle import point_times_basis, projection_jacobian
 from .resection import MIN_SAMPLE_SIZE, resection_ransac
 
 __all__ = ["RegistrationOptions", "Registration", "register_view", "refine_camera"]
@@ -96,15 +97,11 @@ def refine_camera(P: np.ndarray, X_h: np.ndarray, x: np.ndarray, *, max_iteratio
     def residuals(d):
         return sw * (_project(camera(d), X_h) - x).ravel()
 
+    XB = point_times_basis(X_h, B)  # (n,3,11): ∂(P X)/∂d, exact at d = 0
+
     def jacobian(d):
-        Pd = camera(d)
-        xh = X_h @ Pd.T
-        z = xh[:, 2]
-        D = np.zeros((len(z), 2, 3))
-        D[:, 0, 0] = D[:, 1, 1] = 1.0 / z
-        D[:, :, 2] = -xh[:, :2] / z[:, None] ** 2
-        J = (D[:, :, :, None] * X_h[:, None, None, :]).reshape(-1, 12)  # ∂/∂vec(P), exact at d = 0
-        return sw[:, None] * (J @ B)
+        xh = X_h @ camera(d).T
+        return sw[:, None] * projection_jacobian(xh, XB).reshape(-1, 11)
 
     res = levenberg_marquardt(residuals, np.zeros(11), jac=jacobian,
                               options=LMOptions(max_iterations=max_iterations, function_tolerance=1e-10))
