@@ -134,6 +134,12 @@ REFIT_ROUNDS = 4  # fits at most, each on the inliers of the one before
 # F's search ends by RANSAC's own stopping rule after 100 trials at least, as in COLMAP's two-view verification
 # (TwoViewGeometryOptions; 4.6x faster on 40 real pairs); H keeps pycolmap's floor of 1000 (see ransac_options).
 F_MIN_TRIALS = 100
+# H's search assumes H explains at least this share of the matches (COLMAP's min_inlier_ratio: RANSAC's trials
+# are capped at those that find such an H, ~7000 instead of pycolmap's 100 000). A pair whose best H explains
+# less is general by a wide margin (F explaining most matches, GRIC_H − GRIC_F ≈ 3 n (1 − ratio) − 1.4 n, 440
+# for 500 matches at 0.25, against PLANAR_MARGIN); where H explains more, the search and its H are as before.
+# Dense tracks over a ball: H explained 2-6 % of each pair, and every pair ran the 100 000 (0.3 s a pair).
+H_MIN_INLIER_RATIO = 0.25
 # H's Sampson refinement for GRIC stops when a step gains less than this share of the cost (Ceres'
 # default; refine_homography_sampson's 1e-9 is for the homographies Triggs' method measures with): GRIC
 # compares costs of hundreds to well under one unit, and on entry-P10's 30 best pairs the costs agreed to
@@ -194,7 +200,7 @@ def _fit_F_and_H(a: np.ndarray, b: np.ndarray, max_error_px: float, seed: int,
             or earlier.H_inliers.sum() < 8):
         F = _fit(pycolmap.estimate_fundamental_matrix, "F", a, b,
                  ransac_options(max_error_px, seed, min_num_trials=F_MIN_TRIALS))
-        return F, _fit_H(a, b, ransac_options(max_error_px, seed), max_error_px)
+        return F, _fit_H(a, b, ransac_options(max_error_px, seed, min_inlier_ratio=H_MIN_INLIER_RATIO), max_error_px)
     # The earlier inliers are those of the old coordinates: matches that the change brings in (the image
     # corners, after an undistortion) join the next fit, until the inliers stop changing.
     ransac = ransac_options(max_error_px, seed, min_num_trials=REFIT_TRIALS)
