@@ -260,8 +260,10 @@ def _bundle(state: _State, options: ProjectiveOptions, scale: float, counters: _
     obs = state.obs
     fixed_global = state.order[0]
     if local_views is not None:
-        points = np.unique(obs.point[use & np.isin(obs.view, local_views)])
-        use &= np.isin(obs.point, points)
+        in_local, seen = np.zeros(len(state.P), bool), np.zeros(len(state.X_h), bool)
+        in_local[local_views] = True
+        seen[obs.point[use & in_local[obs.view]]] = True  # the points the local views see
+        use &= seen[obs.point]
     views = np.flatnonzero(np.bincount(obs.view[use], minlength=len(state.P)) > 0)
     tracks = np.flatnonzero(np.bincount(obs.point[use], minlength=len(state.X_h)) > 0)
     vmap = -np.ones(len(state.P), dtype=np.int64)
