@@ -24,10 +24,9 @@ def _mismatched(rng, scene, points, shift_px):
 
 
 def _fit(scene, options):
-    stages = {}
-    full, model, escalation = passes._pixel_model(scene, Constraints.of(options), options, stages)
-    assert escalation is None
-    return full, stages
+    fit = passes._pixel_model(scene, Constraints.of(options), options)
+    assert fit.escalation is None
+    return fit.full, fit.reported.figures()
 
 
 def test_pixel_model_drops_the_wrong_tracks_and_refits():
@@ -68,9 +67,9 @@ def test_final_ba_drops_what_it_leaves_beyond_the_limit():
     truth = make_scene(rng, 8, 300, 0.5, params=[850.0, 850.0, 500.0, 400.0, 0.0])
     corrupted, bad = _mismatched(rng, truth, [5, 6], 30.0)
     options = EuclideanOptions()
-    stages = {}
-    final = run_final_ba(perturb(rng, corrupted, k_rel=0.01), "SIMPLE_PINHOLE",
-                         Constraints.of(options).metric_ba(options), options, stages)
+    result = run_final_ba(perturb(rng, corrupted, k_rel=0.01), "SIMPLE_PINHOLE",
+                          Constraints.of(options).metric_ba(options), options)
+    stages, final = result.reported.figures(), result.result
     assert stages["final_ba_outliers"]["num_observations_dropped"] == bad.sum()
     assert final.scene.intrinsics.model == "SIMPLE_PINHOLE"
     assert np.linalg.norm(final.residuals_px, axis=1).max() < options.metric_max_error_px

@@ -9,7 +9,7 @@ import pytest
 
 from selfcal_cli.io.database import read_database
 from selfcal_cli.pipelines.planar import PlanarOptions, input_from_contents, run_planar
-from selfcal_cli.pipelines.relief import refine_relief
+from selfcal_cli.pipelines.relief import ReliefOptions, refine_relief
 from selfcal_cli.scene import Observations
 from selfcal_cli.simulate.database_writer import write_simulated_database
 from selfcal_cli.simulate.general import project_all
@@ -37,7 +37,7 @@ def _facade(tmp_path, relief: float, seed: int):
     write_simulated_database(tmp_path / "database.db", scene, outlier_fraction=0.0, rng=rng)
     contents = read_database(tmp_path / "database.db")
     result = run_planar(input_from_contents(contents), PlanarOptions(), rng=np.random.default_rng(0))
-    return result, refine_relief(result.scene, result.report, contents, rng=np.random.default_rng(1), workers=1)
+    return result, refine_relief(result, contents, ReliefOptions(workers=1), rng=np.random.default_rng(1))
 
 
 def _pp_error(c: dict) -> float:
@@ -86,7 +86,7 @@ def test_zhang_corners_reject_the_plane_yet_no_worse_in_3d():
     zhang = {"fx": 832.50, "fy": 832.53, "cx": 303.96 + 0.5, "cy": 206.59 + 0.5}  # his pixels + 0.5: COLMAP's
     result = run_planar(inp, PlanarOptions(), rng=np.random.default_rng(0))
     triggs = dict(result.report)  # refine_relief returns a new report when it refines
-    _, report = refine_relief(result.scene, result.report, inp.contents, rng=np.random.default_rng(1))
+    _, report = refine_relief(result, inp.contents, rng=np.random.default_rng(1))
     assert report["stages"]["relief"]["used"] == "3-D"
 
     def errors(c):

@@ -247,7 +247,7 @@ def _calibrated_views(workers: int):
     contents = read_database(sample)
     plan, selection = _views_of(contents)
     options = run_module.RunOptions(features=FeatureOptions(num_threads=workers))
-    return run_module._calibrate_views(plan, selection, sample, contents, options, [], rng=np.random.default_rng(0),
+    return run_module._calibrate_views(plan, selection, sample, contents, options, rng=np.random.default_rng(0),
                                        progress=None)
 
 

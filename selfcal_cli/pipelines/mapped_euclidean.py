@@ -24,7 +24,7 @@ Otherwise:
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +36,7 @@ from .camera_group import choose_camera_group
 from .mapping import run_colmap_mapper, write_mapped_outputs
 from .outputs import REPORT_NAME, WrittenModels, finish_report, write_outputs
 from ..progress import Progress
+from .stages import Reported
 from .subset_mapping import (ScaleOptions, calibration_database, calibration_views_report, mapped_report,
                              mapper_report, peak_rss_mb, plan_scale, run_view_selection, subset_warnings)
 
@@ -43,7 +44,7 @@ __all__ = ["MappedOutcome", "run_euclidean_database"]
 
 
 
-@dataclass
+@dataclass(frozen=True)
 class MappedOutcome:
     """The written models (``scene``: sparse/0's), the report, and the calibration's own outcome."""
 
@@ -81,22 +82,16 @@ def run_euclidean_database(database_path: Path, output: Path, options, scale: Sc
     t_cal = time.perf_counter()
     with calibration_database(database_path, db, selection) as (path, _):
         outcome = run_euclidean(path, options, rng=rng, progress=progress)
-    inner = outcome.report
-    inner.update(database=str(database_path), seed=seed)
-    views = calibration_views_report(selection, scale.calibration_views)
-    stages = {"view_selection": selection.figures(),
-              "calibration": {"seconds": time.perf_counter() - t_cal, "pipeline": "euclidean",
-                              "stages": _stage_seconds(inner)}}
-    warnings = subset_warnings(selection, plan) + list(inner.get("warnings", []))
+    inner = {**outcome.report, "database": str(database_path), "seed": seed}
+    calibration = Reported.stage("calibration", {"seconds": time.perf_counter() - t_cal, "pipeline": "euclidean",
+                                                 "stages": _stage_seconds(inner)})
+    warnings = Reported.warning(*subset_warnings(selection, plan), *inner.get("warnings", []))
     if plan.mapper == "selfcal":
-        inner["stages"] = {"view_selection": selection.figures(), **inner["stages"]}
-        inner.update(warnings=warnings, calibration_views=views, seconds=time.perf_counter() - t0,
-                     mapper=mapper_report("selfcal", num_images=len(selection.image_ids),
-                                          num_registered_images=len(outcome.scene.image_ids)),
-                     peak_rss_mb=peak_rss_mb())
-        outcome.written = write_outputs(output, outcome.scene, inner, database=outcome.database,
-                                        image_path=image_path, text=text, overwrite=overwrite)
-        return outcome
+        report = _selfcal_report(inner, selection, outcome.scene, warnings, scale,
+                                 seconds=time.perf_counter() - t0)
+        written = write_outputs(output, outcome.scene, report, database=outcome.database, image_path=image_path,
+                                text=text, overwrite=overwrite)
+        return replace(outcome, report=report, written=written)
     with staged_output_dir(output, overwrite=overwrite) as tmp:
         from ..io.database_subset import copy_database
         from ..io.project_db import write_calibrated_cameras
@@ -110,18 +105,43 @@ def run_euclidean_database(database_path: Path, output: Path, options, scale: Sc
             write_calibrated_cameras(project_db, list(group.camera_ids), mapping.scenes[0].intrinsics)
         t_out = time.perf_counter()
         written = write_mapped_outputs(tmp, mapping, database=db, text=text, image_path=image_path)
-        stages.update(mapping=mapping.figures(), outputs={"seconds": time.perf_counter() - t_out})
-        report = mapped_report(inner, written, command="euclidean", stages=stages,
-                               warnings=warnings + list(mapping.warnings), seed=seed, refinement=mapping.refinement)
-        report.update(database=str(database_path), output_database=str(output / "database.db"),
-                      calibration_views=views, calibration_report=inner,
-                      mapper=mapper_report(plan.mapper, num_images=mapping.num_images,
-                                           num_registered_images=report["num_registered_images"],
-                                           seconds=mapping.seconds, intrinsics=mapping.intrinsics))
-        finish_report(report, written)
-        report["seconds"] = time.perf_counter() - t0
-        report["peak_rss_mb"] = peak_rss_mb()
+        reported = (Reported.stage("view_selection", selection) + calibration + Reported.stage("mapping", mapping)
+                    + Reported.stage("outputs", {"seconds": time.perf_counter() - t_out})
+                    + warnings + Reported.warning(*mapping.warnings))
+        report = _mapped_report(inner, written, mapping, reported, database_path, output, selection, scale,
+                                seed=seed, started=t0)
         from .report_page import write_report_and_page
 
         write_report_and_page(tmp / REPORT_NAME, report, written.scenes)
     return MappedOutcome(scene=written.scenes[0], report=report, written=written, calibration=outcome)
+
+
+def _selfcal_report(inner: dict, selection, scene: MetricScene, reported: Reported, scale: ScaleOptions, *,
+                    seconds: float) -> dict:
+    """Hartley's report of the calibration views (a new dict), with the view selection first among its stages,
+    the warnings of ``reported`` (the subset's, then Hartley's), and ``calibration_views``, ``mapper`` and
+    ``peak_rss_mb``."""
+    return {**inner, "stages": {"view_selection": selection.figures(), **inner["stages"]},
+            "warnings": list(reported.warnings),
+            "calibration_views": calibration_views_report(selection, scale.calibration_views), "seconds": seconds,
+            "mapper": mapper_report("selfcal", num_images=len(selection.image_ids),
+                                    num_registered_images=len(scene.image_ids)),
+            "peak_rss_mb": peak_rss_mb()}
+
+
+def _mapped_report(inner: dict, written: WrittenModels, mapping, reported: Reported, database_path: Path,
+                   output: Path, selection, scale: ScaleOptions, *, seed: int | None, started: float) -> dict:
+    """report.json of COLMAP's mapper's models: their contract keys, the databases, and Hartley's report of the
+    calibration views in ``calibration_report``."""
+    report = mapped_report(inner, written, command="euclidean", reported=reported, seed=seed,
+                           refinement=mapping.refinement)
+    report.update(database=str(database_path), output_database=str(output / "database.db"),
+                  calibration_views=calibration_views_report(selection, scale.calibration_views),
+                  calibration_report=inner,
+                  mapper=mapper_report(mapping.mapper, num_images=mapping.num_images,
+                                       num_registered_images=report["num_registered_images"],
+                                       seconds=mapping.seconds, intrinsics=mapping.intrinsics))
+    finish_report(report, written)
+    report["seconds"] = time.perf_counter() - started
+    report["peak_rss_mb"] = peak_rss_mb()
+    return report

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -45,9 +45,11 @@ from ..scene import MetricScene
 from ..tracks import build_tracks
 from .euclidean.densify import densify
 from .euclidean.report import honest_std
+from .planar.pipeline import PlanarResult
 from .report import calibration_of, contract_fields
+from .stages import Reported, StageResult
 
-__all__ = ["ReliefOptions", "refine_relief"]
+__all__ = ["ReliefOptions", "ReliefStage", "run_relief", "relief_report", "refine_relief"]
 
 logger = logging.getLogger("selfcal")
 
@@ -56,6 +58,30 @@ logger = logging.getLogger("selfcal")
 @dataclass(frozen=True, kw_only=True)
 class ReliefOptions:
     plane_test_z: float = 3.09  # one-sided normal quantile (0.999) of the χ²_N bound of the plane test
+    models: tuple[str, ...] | None = None  # the COLMAP models to choose from (None: CANDIDATE_MODELS)
+    workers: int = 1  # processes of the cross-validation over views
+
+
+@dataclass(frozen=True, kw_only=True)
+class ReliefStage(StageResult):
+    """The plane test of Triggs' scene and, when it rejects the plane, the 3-D calibration of all tracks.
+
+    ``refined`` is None when the plane is kept; then only ``plane_test`` is set.
+    """
+
+    plane_test: dict
+    refined: MetricBAResult | None = None
+    densify: dict | None = None
+    camera_model: str | None = None
+    candidates: tuple[str, ...] = ()
+    jackknife: dict = field(default_factory=dict)  # the chosen camera's std over folds of views
+    message: str | None = None  # the report's warning of the refinement
+
+    def figures(self) -> dict:
+        if self.refined is None:
+            return {"plane_test": self.plane_test, "used": "plane", "seconds": self.seconds}
+        return {"plane_test": self.plane_test, "densify": self.densify, "used": "3-D",
+                "camera_model": self.camera_model, "candidates": list(self.candidates), "seconds": self.seconds}
 
 
 def _plane_test(scene: MetricScene, plane_rms_px: float, options: ReliefOptions) -> tuple[dict, MetricBAResult]:
@@ -97,43 +123,51 @@ def _best_model(start: MetricScene, models: tuple[str, ...], *, rng: np.random.G
     return final, chosen.model, jackknife
 
 
-def refine_relief(scene: MetricScene, report: dict, contents: DatabaseContents,
-                  options: ReliefOptions = ReliefOptions(), *, rng: np.random.Generator,
-                  models: tuple[str, ...] | None = None, workers: int = 1) -> tuple[MetricScene, dict]:
-    """Triggs' ``scene`` and ``report``, or both of the tracks in 3-D when they reject the plane (see the module).
-
-    ``models``: the COLMAP models to choose from (default :data:`CANDIDATE_MODELS`)."""
+def run_relief(triggs: PlanarResult, contents: DatabaseContents, options: ReliefOptions = ReliefOptions(), *,
+               rng: np.random.Generator) -> ReliefStage:
+    """The plane test of Triggs' result and, when it rejects the plane, all tracks in 3-D (see the module)."""
     t0 = time.perf_counter()
-    test, free = _plane_test(scene, float(report["rms_reprojection_error_px"]), options)
-    figures: dict = {"plane_test": test}
+    test, free = _plane_test(triggs.scene, float(triggs.report["rms_reprojection_error_px"]), options)
     if not test["rejected"]:
-        report["stages"]["relief"] = {**figures, "used": "plane", "seconds": time.perf_counter() - t0}
-        return scene, report
-    models = tuple(models or CANDIDATE_MODELS)
-    every, figures["densify"] = _all_tracks(free.scene, contents)
-    final, chosen, jackknife = _best_model(every, models, rng=rng, workers=workers)
-    figures.update(used="3-D", camera_model=chosen, candidates=list(models), seconds=time.perf_counter() - t0)
+        return ReliefStage(plane_test=test, seconds=time.perf_counter() - t0)
+    models = tuple(options.models or CANDIDATE_MODELS)
+    every, densified = _all_tracks(free.scene, contents)
+    final, chosen, jackknife = _best_model(every, models, rng=rng, workers=options.workers)
     how = "chosen by cross-validation" if len(models) > 1 else "as asked for"
     message = (f"the scene is a plane only nearly: its points in 3-D fit the same tracks at {test['rms_px_3d']:.2f} "
                f"px against the plane's {test['rms_px_plane']:.2f} px (likelihood ratio {test['statistic']:.0f}, "
                f"bound {test['bound']:.0f} for {test['num_points']} points); the calibration is a metric BA of all "
                f"{len(final.scene.X)} tracks in 3-D from Triggs' start ({chosen}, {how})")
     logger.debug(message)  # a warning of the report
-    return final.scene, _refined_report(report, final, jackknife, figures, message)
+    return ReliefStage(plane_test=test, refined=final, densify=densified, camera_model=chosen, candidates=models,
+                       jackknife=jackknife, message=message, seconds=time.perf_counter() - t0)
 
 
-def _refined_report(report: dict, final: MetricBAResult, jackknife: dict, figures: dict, message: str) -> dict:
-    """Triggs' report with the contract keys of the 3-D calibration; Triggs' K kept as ``triggs_calibration``.
+def relief_report(triggs: PlanarResult, relief: ReliefStage) -> dict:
+    """A new report: Triggs' with the ``relief`` stage, or, when the tracks were refined in 3-D, the contract
+    keys of the 3-D calibration, Triggs' other keys, and Triggs' K kept as ``triggs_calibration``.
 
     The std is the larger of the BA's covariance (noise only) and the jackknife over folds of views, which also
     sees model error, as in Hartley's pipeline."""
+    report = triggs.report
+    if relief.refined is None:
+        return {**report, "stages": {**report["stages"], "relief": relief.figures()}}
+    final = relief.refined
     refined = final.scene
-    warnings = [w for w in report["warnings"] if "not representable" not in w] + [message]  # no skew written now
     residuals = metric_residuals(refined.intrinsics, refined.R, refined.t, refined.X, refined.observations)
+    # Triggs' warnings but the skew's: no skew is written now
+    reported = triggs.reported + Reported.stage("relief", relief) + Reported.warning(relief.message)
     new = contract_fields(command=report["command"], method=report["method"] + "; points refined in 3-D",
                           scene=refined, residuals_px=residuals, calibration=calibration_of(refined.intrinsics.K),
-                          calibration_std=honest_std(final.intrinsics_std, jackknife),
-                          stages={**report["stages"], "relief": figures}, warnings=warnings,
+                          calibration_std=honest_std(final.intrinsics_std, relief.jackknife), reported=reported,
                           seconds=report.get("seconds", 0.0))
     new.update({k: v for k, v in report.items() if k not in new}, triggs_calibration=report["calibration"])
     return new
+
+
+def refine_relief(triggs: PlanarResult, contents: DatabaseContents, options: ReliefOptions = ReliefOptions(), *,
+                  rng: np.random.Generator) -> tuple[MetricScene, dict]:
+    """:func:`run_relief`, and the scene and report it leaves: Triggs' or those of the tracks in 3-D."""
+    relief = run_relief(triggs, contents, options, rng=rng)
+    scene = triggs.scene if relief.refined is None else relief.refined.scene
+    return scene, relief_report(triggs, relief)

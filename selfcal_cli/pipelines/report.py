@@ -19,6 +19,7 @@ import numpy as np
 from ..geometry.camera import params_from_K, rms_reprojection_error_px
 from ..geometry.camera_models import params_names
 from ..scene import MetricScene
+from .stages import Reported
 
 __all__ = ["CONTRACT_KEYS", "CALIBRATION_KEYS", "contract_fields", "missing_contract_keys"]
 
@@ -31,12 +32,13 @@ CONTRACT_KEYS = (
 
 
 def contract_fields(*, command: str, method: str, scene: MetricScene, residuals_px: np.ndarray,
-                    calibration: dict, calibration_std: dict, stages: dict, warnings: list[str], seconds: float,
+                    calibration: dict, calibration_std: dict, reported: Reported, seconds: float,
                     seed: int | None = None) -> dict:
     """The contract keys of a report, in :data:`CONTRACT_KEYS` order, for the calibrated ``scene``.
 
     ``residuals_px`` (M,2) are the scene's reprojection errors in pixels;
-    ``calibration`` may carry a skew that the written camera cannot hold.
+    ``calibration`` may carry a skew that the written camera cannot hold;
+    ``reported`` gives ``stages`` and ``warnings``.
     ``num_models`` and ``mean_reprojection_error_px`` are placeholders
     (1 and None) until the model is written.
     """
@@ -56,8 +58,8 @@ def contract_fields(*, command: str, method: str, scene: MetricScene, residuals_
         "num_models": 1,
         "rms_reprojection_error_px": rms_reprojection_error_px(residuals_px),
         "mean_reprojection_error_px": None,
-        "stages": stages,
-        "warnings": warnings,
+        "stages": reported.figures(),
+        "warnings": list(reported.warnings),
         "seconds": seconds,
         "seed": seed,
     }

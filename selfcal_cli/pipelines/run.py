@@ -40,6 +40,7 @@ from .camera_group import CameraGroup, choose_camera_group
 from .euclidean.options import SUPPORTED_CAMERA_MODELS
 from .outputs import REPORT_NAME, WrittenModels, finish_report, write_model_outputs
 from .report import CONTRACT_KEYS
+from .stages import Reported
 from .scene_type import SceneTypeDecision, SceneTypeOptions, run_scene_type
 from .subset_mapping import (ScaleOptions, ScalePlan, calibration_database, calibration_views_report,
                              check_scale_options, mapped_report, mapper_report, peak_rss_mb, plan_scale,
@@ -65,7 +66,7 @@ class RunOptions:
     seed: int | None = None  # recorded in the report (the rng itself is passed to run_project)
 
 
-@dataclass
+@dataclass(frozen=True)
 class ProjectOutcome:
     project_dir: Path
     scene: MetricScene
@@ -85,13 +86,13 @@ def calibrate_planar(database_path: Path, contents: DatabaseContents, options: R
                      rng: np.random.Generator, progress: Progress | None) -> tuple[MetricScene, dict]:
     """Triggs' pipeline on the project database, then the relief test: (scene, its report)."""
     from .planar import PlanarOptions, input_from_contents, run_planar
-    from .relief import refine_relief
+    from .relief import ReliefOptions, refine_relief
 
     result = run_planar(input_from_contents(contents), PlanarOptions(camera_model=options.camera_model), rng=rng)
     # A scene called planar by its pairs may stand off its plane by more than the noise (a facade from afar).
     models = None if options.camera_model == "auto" else (options.camera_model,)
-    return refine_relief(result.scene, result.report, contents, rng=rng, models=models,
-                         workers=options.features.num_threads)
+    return refine_relief(result, contents, ReliefOptions(models=models, workers=options.features.num_threads),
+                         rng=rng)
 
 
 def calibrate_general(database_path: Path, contents: DatabaseContents, options: RunOptions, *,
@@ -156,11 +157,12 @@ def _stopped_by_decision(job: Background, progress: Progress | None) -> Progress
 
 
 def _calibrate_with_fallback(decision: SceneTypeDecision, database_path: Path, contents: DatabaseContents,
-                             options: RunOptions, warnings: list[str], *, rng: np.random.Generator,
-                             progress: Progress | None, general: _Attempt | None = None) -> tuple[str, MetricScene, dict]:
+                             options: RunOptions, *, rng: np.random.Generator, progress: Progress | None,
+                             general: _Attempt | None = None) -> tuple[str, MetricScene, dict, tuple[str, ...]]:
     """Run the decided pipeline; when the decision came from the evidence and the pipeline finds the
-    scene degenerate for it (a plane for Hartley, no plane for Triggs), run the other one. ``general``:
-    Hartley's pipeline already run on these views (beside the decision), used instead of running it again."""
+    scene degenerate for it (a plane for Hartley, no plane for Triggs), run the other one, with a warning that
+    says so. ``general``: Hartley's pipeline already run on these views (beside the decision), used instead of
+    running it again. Returns (pipeline used, scene, its report, warnings)."""
     def calibrate(kind: str) -> tuple[MetricScene, dict]:
         if kind == "general" and general is not None and not general.superseded:
             return general.get()
@@ -168,7 +170,7 @@ def _calibrate_with_fallback(decision: SceneTypeDecision, database_path: Path, c
 
     first = decision.scene
     try:
-        return (first, *calibrate(first))
+        return (first, *calibrate(first), ())
     except DegenerateConfigurationError as exc:
         if decision.source == "override":
             raise
@@ -177,8 +179,7 @@ def _calibrate_with_fallback(decision: SceneTypeDecision, database_path: Path, c
             raise
         message = f"the {first} pipeline found the scene degenerate ({exc}); used the {other} pipeline instead"
         logger.info(message)
-        warnings.append(message)
-        return (other, *calibrate(other))
+        return (other, *calibrate(other), (message,))
 
 
 def _stage_seconds(report: dict) -> dict:
@@ -199,27 +200,10 @@ def _features(image_dir: Path, database_path: Path, options: RunOptions, *, rng:
     return features, contents, choose_camera_group(contents)
 
 
-def _run_report(inner: dict, *, image_dir: Path, project_dir: Path, decision: SceneTypeDecision, used: str,
-                features: FeatureResult, updated: list[int], stages: dict, warnings: list[str],
-                options: RunOptions) -> dict:
-    """``report.json`` of the project: the contract keys (of the pipeline that ran), then run's own."""
-    report = {key: inner.get(key) for key in CONTRACT_KEYS}
-    report.update(command="run", stages=stages, warnings=list(dict.fromkeys(warnings)), seed=options.seed)
-    report.update({
-        "image_dir": str(image_dir.resolve()),
-        "project_dir": str(project_dir.resolve()),
-        "scene_type": {**decision.report(), "pipeline_used": used},
-        "num_images": features.num_images,
-        "database_cameras_calibrated": updated,
-        "features": features.report(),
-        "calibration_report": inner,
-    })
-    return report
-
-
-@dataclass
+@dataclass(frozen=True)
 class _Calibrated:
-    """The calibration of the chosen views: pipeline used, its scene and report, the views, the seconds."""
+    """The calibration of the chosen views: pipeline used, its scene and report, the views, the seconds, and
+    the warning when the other pipeline had to be used."""
 
     used: str
     scene: MetricScene
@@ -227,6 +211,7 @@ class _Calibrated:
     selection: ViewSelection
     plan: ScalePlan
     seconds: float
+    warnings: tuple[str, ...] = ()
 
 
 def _scene_type_task(contents: DatabaseContents, options: SceneTypeOptions, seed: int, image_ids: list[int],
@@ -253,7 +238,7 @@ def _decided(job: Background) -> SceneTypeDecision:
 
 
 def _calibrate_views(plan: ScalePlan, selection: ViewSelection, database_path: Path, contents: DatabaseContents,
-                     options: RunOptions, warnings: list[str], *, rng: np.random.Generator,
+                     options: RunOptions, *, rng: np.random.Generator,
                      progress: Progress | None) -> tuple[SceneTypeDecision, _Calibrated]:
     """The scene type of the calibration views ``selection`` (the pairs among them) and its pipeline on them.
 
@@ -279,9 +264,9 @@ def _calibrate_views(plan: ScalePlan, selection: ViewSelection, database_path: P
             decision = _decided(job)
         finally:
             job.cancel()
-        used, scene, inner = _calibrate_with_fallback(decision, path, subset, options, warnings, rng=rng,
-                                                      progress=progress, general=general)
-    return decision, _Calibrated(used, scene, inner, selection, plan, time.perf_counter() - t0)
+        used, scene, inner, warnings = _calibrate_with_fallback(decision, path, subset, options, rng=rng,
+                                                                progress=progress, general=general)
+    return decision, _Calibrated(used, scene, inner, selection, plan, time.perf_counter() - t0, warnings)
 
 
 def _models(cal: _Calibrated, tmp: Path, image_dir: Path, contents: DatabaseContents, group: CameraGroup,
@@ -318,18 +303,89 @@ def _mapper_figures(cal: _Calibrated, mapping, written: WrittenModels) -> dict:
                          seconds=mapping.seconds, intrinsics=mapping.intrinsics)
 
 
-def _preview(scene0: MetricScene, tmp: Path, options: RunOptions, warnings: list[str]):
-    """``preview.png`` of sparse/0 (a failure is a warning), or None with ``options.preview`` off."""
+def _preview(scene0: MetricScene, tmp: Path, options: RunOptions):
+    """``preview.png`` of sparse/0 (a failure is its ``warning``), or None with ``options.preview`` off."""
     from ..render.preview import render_preview
 
     if not options.preview:
         return None
-    preview = render_preview(scene0.X, scene0.colors, scene0.R, scene0.t, scene0.intrinsics.K,
-                             (scene0.intrinsics.width, scene0.intrinsics.height), tmp / "preview.png",
-                             size=options.preview_size, timeout=options.preview_timeout_s)
-    if preview.warning:
-        warnings.append(preview.warning)
-    return preview
+    return render_preview(scene0.X, scene0.colors, scene0.R, scene0.t, scene0.intrinsics.K,
+                          (scene0.intrinsics.width, scene0.intrinsics.height), tmp / "preview.png",
+                          size=options.preview_size, timeout=options.preview_timeout_s)
+
+
+@dataclass(frozen=True)
+class _RunResults:
+    """What the stages of :func:`run_project` returned, from which its report is built."""
+
+    features: FeatureResult
+    group: CameraGroup
+    decision: SceneTypeDecision
+    cal: _Calibrated
+    inner: dict  # the calibration's report, with the project's database, the seed and (selfcal's) models
+    written: WrittenModels
+    updated: list[int]
+    mapping: object | None  # the MappingStage of COLMAP's mapper (None: selfcal's own models)
+    preview: object | None  # the PreviewResult (None: no preview asked for)
+    outputs_seconds: float
+
+
+def _inner_report(cal: _Calibrated, written: WrittenModels, mapping, project_dir: Path, seed: int | None) -> dict:
+    """A new dict: the calibration's report with the project's database (not its staging path) and the seed;
+    with selfcal's own models, their number and COLMAP's mean reprojection error."""
+    inner = {**cal.inner, **({"database": str(project_dir / "database.db")} if "database" in cal.inner else {}),
+             "seed": seed}
+    if mapping is None:
+        inner.update(num_models=len(written.scenes), mean_reprojection_error_px=written.mean_reprojection_error_px)
+    return inner
+
+
+def _run_stages(r: _RunResults) -> Reported:
+    """``report["stages"]`` and the warnings of the run, in order."""
+    f, cal, mapping, preview = r.features, r.cal, r.mapping, r.preview
+    stages = (
+        Reported.stage("scan", {"seconds": f.scan_seconds})
+        + Reported.stage("feature_extraction", {"seconds": f.extraction_seconds, "num_keypoints": f.num_keypoints})
+        + Reported.stage("matching", {"seconds": f.matching_seconds, "matcher": f.matcher,
+                                      "num_verified_pairs": f.num_verified_pairs})
+        + Reported.stage("view_selection", cal.selection)
+        + Reported.stage("scene_type", {"seconds": r.decision.seconds})
+        + Reported.stage("calibration", {"seconds": cal.seconds, "pipeline": cal.used,
+                                         "stages": _stage_seconds(r.inner)})
+        + (Reported.stage("mapping", mapping) if mapping else Reported())
+        + Reported.stage("outputs", {"seconds": r.outputs_seconds})
+        + Reported.stage("preview", {"seconds": preview.seconds if preview else 0.0,
+                                     "written": bool(preview and preview.path)}))
+    warnings = [*f.warnings, *r.group.warnings, *subset_warnings(cal.selection, cal.plan), *cal.warnings,
+                *r.inner.get("warnings", []), *(mapping.warnings if mapping else ()),
+                *([preview.warning] if preview and preview.warning else [])]
+    return stages + Reported.warning(*dict.fromkeys(warnings))
+
+
+def _run_report(r: _RunResults, *, image_dir: Path, project_dir: Path, options: RunOptions, started: float) -> dict:
+    """``report.json`` of the project, built from the run's results: the contract keys (of the pipeline that
+    ran, or of COLMAP's mapper's models), then run's own; ``started`` the run's perf_counter at its start."""
+    inner, reported = r.inner, _run_stages(r)
+    report = {key: inner.get(key) for key in CONTRACT_KEYS}
+    report.update(command="run", stages=reported.figures(), warnings=list(reported.warnings), seed=options.seed)
+    report.update({
+        "image_dir": str(image_dir.resolve()),
+        "project_dir": str(project_dir.resolve()),
+        "scene_type": {**r.decision.report(), "pipeline_used": r.cal.used},
+        "num_images": r.features.num_images,
+        "database_cameras_calibrated": r.updated,
+        "features": r.features.report(),
+        "calibration_report": inner,
+    })
+    if r.mapping is not None:
+        report.update(mapped_report(inner, r.written, command="run", reported=reported, seed=options.seed,
+                                    refinement=r.mapping.refinement))
+    report.update(calibration_views=calibration_views_report(r.cal.selection, options.scale.calibration_views),
+                  mapper=_mapper_figures(r.cal, r.mapping, r.written))
+    finish_report(report, r.written)
+    report["seconds"] = time.perf_counter() - started
+    report["peak_rss_mb"] = peak_rss_mb()
+    return report
 
 
 def run_project(image_dir: str | Path, project_dir: str | Path, options: RunOptions = RunOptions(), *,
@@ -361,48 +417,17 @@ def run_project(image_dir: str | Path, project_dir: str | Path, options: RunOpti
         database_path = tmp / "database.db"
         features, contents, group = _features(image_dir, database_path, options, rng=rng, progress=progress)
         options.priors.check_image(group.width, group.height)  # now, not after the scene-type decision
-        warnings = list(features.warnings) + group.warnings
         plan = plan_scale(options.scale, len(group.image_ids))
         selection = run_view_selection(contents, group, plan, options.scale.selection)
-        warnings += subset_warnings(selection, plan)
-        decision, cal = _calibrate_views(plan, selection, database_path, contents, options, warnings, rng=rng,
+        decision, cal = _calibrate_views(plan, selection, database_path, contents, options, rng=rng,
                                          progress=progress)
-        inner = cal.inner
-        if "database" in inner:  # the project's database, not its staging path
-            inner["database"] = str(project_dir / "database.db")
-        warnings += inner.get("warnings", [])
-        inner["seed"] = options.seed
-
         t_out = time.perf_counter()
         written, updated, mapping = _models(cal, tmp, image_dir, contents, group, options, rng=rng, progress=progress)
-        if mapping is None:
-            inner["num_models"], inner["mean_reprojection_error_px"] = len(written.scenes), written.mean_reprojection_error_px
-        else:
-            warnings += list(mapping.warnings)
         outputs_seconds = time.perf_counter() - t_out - (mapping.seconds if mapping else 0.0)
-
-        scene0, preview = written.scenes[0], _preview(written.scenes[0], tmp, options, warnings)
-        stages = {
-            "scan": {"seconds": features.scan_seconds},
-            "feature_extraction": {"seconds": features.extraction_seconds, "num_keypoints": features.num_keypoints},
-            "matching": {"seconds": features.matching_seconds, "matcher": features.matcher,
-                         "num_verified_pairs": features.num_verified_pairs},
-            "view_selection": cal.selection.figures(),
-            "scene_type": {"seconds": decision.seconds},
-            "calibration": {"seconds": cal.seconds, "pipeline": cal.used, "stages": _stage_seconds(inner)},
-            **({"mapping": mapping.figures()} if mapping else {}),
-            "outputs": {"seconds": outputs_seconds},
-            "preview": {"seconds": preview.seconds if preview else 0.0, "written": bool(preview and preview.path)},
-        }
-        report = _run_report(inner, image_dir=image_dir, project_dir=project_dir, decision=decision, used=cal.used,
-                             features=features, updated=updated, stages=stages, warnings=warnings, options=options)
-        if mapping is not None:
-            report.update(mapped_report(inner, written, command="run", stages=stages, warnings=report["warnings"],
-                                        seed=options.seed, refinement=mapping.refinement))
-        report.update(calibration_views=calibration_views_report(cal.selection, options.scale.calibration_views),
-                      mapper=_mapper_figures(cal, mapping, written))
-        finish_report(report, written)
-        report["seconds"] = time.perf_counter() - t0
-        report["peak_rss_mb"] = peak_rss_mb()
+        preview = _preview(written.scenes[0], tmp, options)
+        inner = _inner_report(cal, written, mapping, project_dir, options.seed)
+        results = _RunResults(features, group, decision, cal, inner, written, updated, mapping, preview,
+                              outputs_seconds)
+        report = _run_report(results, image_dir=image_dir, project_dir=project_dir, options=options, started=t0)
         write_report_and_page(tmp / REPORT_NAME, report, written.scenes)
-    return ProjectOutcome(project_dir=project_dir, scene=scene0, report=report, written=written)
+    return ProjectOutcome(project_dir=project_dir, scene=written.scenes[0], report=report, written=written)

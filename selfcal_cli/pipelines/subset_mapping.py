@@ -41,6 +41,7 @@ from .camera_group import CameraGroup, subset_database
 from .mapping import MAPPERS, MapperOptions
 from .outputs import WrittenModels
 from .report import CONTRACT_KEYS
+from .stages import Reported
 from .view_selection import (MIN_CALIBRATION_VIEWS, SELECTION_RULE, ViewSelection, ViewSelectionOptions,
                              select_calibration_views)
 
@@ -166,10 +167,11 @@ def mapper_report(mapper: str, *, num_images: int, num_registered_images: int, s
             "num_images": int(num_images), "num_registered_images": int(num_registered_images), "seconds": seconds}
 
 
-def mapped_report(inner: dict, written: WrittenModels, *, command: str, stages: dict, warnings: list[str],
-                  seed: int | None, refinement=None) -> dict:
-    """The contract keys of models a COLMAP mapper built from the calibration of ``inner`` (the pipeline's report);
-    with ``refinement`` (:class:`.intrinsics_refinement.IntrinsicsRefinement`) the written camera's calibration."""
+def mapped_report(inner: dict, written: WrittenModels, *, command: str, reported: Reported, seed: int | None,
+                  refinement=None) -> dict:
+    """The contract keys of models a COLMAP mapper built from the calibration of ``inner`` (the pipeline's report,
+    only read), with the caller's ``stages`` and ``warnings`` (``reported``); with ``refinement``
+    (:class:`.intrinsics_refinement.IntrinsicsRefinement`) the written camera's calibration."""
     from .intrinsics_refinement import STD_METHOD
     from .mapping import model_figures
     from .report import calibration_of
@@ -177,7 +179,7 @@ def mapped_report(inner: dict, written: WrittenModels, *, command: str, stages: 
     report = {key: inner.get(key) for key in CONTRACT_KEYS}
     intr = written.scenes[0].intrinsics
     report.update(model_figures(written))
-    report.update(command=command, stages=stages, warnings=warnings, seed=seed,
+    report.update(command=command, stages=reported.figures(), warnings=list(reported.warnings), seed=seed,
                   camera_params=dict(zip(params_names(intr.model), (float(p) for p in intr.params))))
     if refinement is not None and refinement.refined:
         report["calibration"] = calibration_of(intr.K)

@@ -3,8 +3,9 @@
 Modules: ``options`` (:class:`EuclideanOptions`, the constraint sets
 ``Constraints``), ``inputs`` (database, camera group, tracks), ``projective``
 (§6), ``quasi_affine`` (§9), ``upgrade`` (§7-§8), ``metric`` (§5),
-``checks`` (false minima), ``passes`` (the calibration passes, one per
-constraint set), ``report``, ``pipeline`` (:func:`run_euclidean`,
+``written_model`` (the COLMAP model written), ``checks`` (false minima),
+``passes`` (the calibration passes, one per constraint set), ``report``
+(built once from the passes' results), ``pipeline`` (:func:`run_euclidean`,
 :func:`run_euclidean_project`).
 
 Public names: ``EuclideanOptions``, ``EuclideanOutcome``, ``Constraints``, ``run_euclidean``,

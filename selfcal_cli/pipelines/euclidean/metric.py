@@ -17,11 +17,11 @@ from ...metric.bundle import MetricBAOptions, MetricBAResult, linearized_refinem
 from ...metric.densify import triangulate_calibrated
 from ...parallel import Background
 from ...scene import Intrinsics, MetricScene, without_observations
-from ..stages import stage_figures
+from ..stages import Reported, stage_figures
 from .options import EuclideanOptions
 
-__all__ = ["PixelModel", "metric_ba_figures", "principal_point_probe", "fit_pixel_model", "fitted_start",
-           "run_final_ba", "without_reprojection_outliers"]
+__all__ = ["PixelModel", "PixelModelFit", "FinalBA", "metric_ba_figures", "principal_point_probe", "fit_pixel_model",
+           "fitted_start", "run_final_ba", "without_reprojection_outliers"]
 
 
 def metric_ba_figures(result: MetricBAResult) -> dict:
@@ -65,8 +65,17 @@ class PixelModel:
     covariance_full: np.ndarray | None = None  # (5,5) of FULL_K's (fx, fy, cx, cy, skew)
 
 
-def fit_pixel_model(scene: MetricScene, ba_options: MetricBAOptions, options: EuclideanOptions,
-                    stages: dict) -> tuple[MetricBAResult, PixelModel]:
+@dataclass(frozen=True)
+class PixelModelFit:
+    """:func:`fit_pixel_model`'s chosen BA and :class:`PixelModel`; ``reported``: the BAs' figures
+    (``square_pixel_ba`` when the full K was fitted too, ``metric_ba``, ``pixel_model_test``)."""
+
+    result: MetricBAResult
+    model: PixelModel
+    reported: Reported
+
+
+def fit_pixel_model(scene: MetricScene, ba_options: MetricBAOptions, options: EuclideanOptions) -> PixelModelFit:
     """Square pixels and zero skew, or the full K: fit the first, test, fit the second only if needed.
 
     The test is Rao's score test at the square-pixel optimum (one undamped
@@ -74,8 +83,7 @@ def fit_pixel_model(scene: MetricScene, ba_options: MetricBAOptions, options: Eu
     of the noise variance is chi-square with 2 dof under square pixels). When
     it rejects, the full K is fitted (from the upgrade, and again from the
     square-pixel optimum when that one fits better) and the likelihood ratio
-    of the two fits decides. Adds the BAs' figures to ``stages``; returns the
-    chosen BA result and the :class:`PixelModel`.
+    of the two fits decides.
 
     The full K's fit from the upgrade does not depend on the square-pixel
     one, so it starts on the other core at once and is stopped when the test
@@ -85,7 +93,7 @@ def fit_pixel_model(scene: MetricScene, ba_options: MetricBAOptions, options: Eu
     """
     full_fit = Background(run_metric_bundle_adjustment, scene, _full_k_options(ba_options), workers=options.workers)
     try:
-        return _fit_pixel_model(scene, full_fit, ba_options, options, stages)
+        return _fit_pixel_model(scene, full_fit, ba_options, options)
     finally:
         full_fit.cancel()  # the test accepted square pixels, or something failed (nothing to stop once it returned)
 
@@ -104,8 +112,8 @@ def _full_k_options(ba_options: MetricBAOptions) -> MetricBAOptions:
     return replace(ba_options, geodesic_acceleration="auto")
 
 
-def _fit_pixel_model(scene: MetricScene, full_fit: Background, ba_options: MetricBAOptions, options: EuclideanOptions,
-                     stages: dict) -> tuple[MetricBAResult, PixelModel]:
+def _fit_pixel_model(scene: MetricScene, full_fit: Background, ba_options: MetricBAOptions,
+                     options: EuclideanOptions) -> PixelModelFit:
     intr = scene.intrinsics
     w, h = intr.width, intr.height
     sq = run_metric_bundle_adjustment(replace(scene, intrinsics=intrinsics_from_K(intr.K, "SIMPLE_PINHOLE", w, h)),
@@ -128,44 +136,64 @@ def _fit_pixel_model(scene: MetricScene, full_fit: Background, ba_options: Metri
                "rms_reprojection_error_px_square": sq.rms_reprojection_error_px, "seconds": time.perf_counter() - t}
     if score < threshold:
         K_lin = Intrinsics("FULL_K", w, h, lin.params).K
-        stages["metric_ba"] = metric_ba_figures(sq)
         figures.update(statistic=float(score), square_pixels_accepted=True)
-        return sq, PixelModel(True, K_lin, lin.intrinsics_std, "one Gauss-Newton step from the square-pixel optimum "
-                              "(score test accepted square pixels)", figures, lin.intrinsics_covariance)
+        model = PixelModel(True, K_lin, lin.intrinsics_std, "one Gauss-Newton step from the square-pixel optimum "
+                           "(score test accepted square pixels)", figures, lin.intrinsics_covariance)
+        return PixelModelFit(sq, model, Reported.stage("metric_ba", metric_ba_figures(sq))
+                             + Reported.stage("pixel_model_test", figures))
     # The data ask for aspect or skew, so the square-pixel fit distorted the
     # structure: start the full K from the upgrade, and from the square-pixel
     # optimum only if that one still fits better (a local minimum in a valley).
     full = full_fit.result()
-    stages["square_pixel_ba"] = metric_ba_figures(sq)
+    square_figures = metric_ba_figures(sq)
     if sq.rms_reprojection_error_px < full.rms_reprojection_error_px:
         restart = run_metric_bundle_adjustment(as_full_k, _full_k_options(ba_options))
-        figures["restarted_from_square_pixels"] = bool(restart.rms_reprojection_error_px < full.rms_reprojection_error_px)
+        restarted = restart.rms_reprojection_error_px < full.rms_reprojection_error_px
+        figures["restarted_from_square_pixels"] = bool(restarted)
         full = min(full, restart, key=lambda r: r.rms_reprojection_error_px)
-    stages["metric_ba"] = metric_ba_figures(full)
     sigma2 = max(full.sigma_px or full.rms_reprojection_error_px / np.sqrt(2.0), 1e-12) ** 2  # per coordinate
     delta = (np.sum(sq.residuals_px**2) - np.sum(full.residuals_px**2)) / sigma2
     accepted = bool(delta < threshold)
     figures.update(test="score, then likelihood ratio", delta_chi2=float(delta), statistic=float(delta),
                    square_pixels_accepted=accepted)
-    return (sq if accepted else full), PixelModel(accepted, full.scene.intrinsics.K, full.intrinsics_std,
-                                                  "bundle adjustment with the full K", figures,
-                                                  full.intrinsics_covariance)
+    model = PixelModel(accepted, full.scene.intrinsics.K, full.intrinsics_std, "bundle adjustment with the full K",
+                       figures, full.intrinsics_covariance)
+    reported = (Reported.stage("square_pixel_ba", square_figures) + Reported.stage("metric_ba", metric_ba_figures(full))
+                + Reported.stage("pixel_model_test", figures))
+    return PixelModelFit(sq if accepted else full, model, reported)
 
 
-def run_final_ba(full_scene: MetricScene, camera_model: str, ba_options: MetricBAOptions, options: EuclideanOptions,
-                 stages: dict) -> MetricBAResult:
+@dataclass(frozen=True)
+class FinalBA:
+    """:func:`run_final_ba`'s BA in the written camera model; ``reported``: ``final_ba_outliers`` (when the filter
+    dropped any), then ``final_ba``."""
+
+    result: MetricBAResult
+    reported: Reported
+
+
+def _final_ba_figures(final: MetricBAResult, camera_model: str) -> dict:
+    return stage_figures(
+        camera_model=camera_model, rms_reprojection_error_px_initial=final.rms_reprojection_error_px_initial,
+        rms_reprojection_error_px=final.rms_reprojection_error_px, iterations=final.iterations,
+        params=final.scene.intrinsics.params, std=final.intrinsics_std, seconds=final.seconds,
+    )
+
+
+def run_final_ba(full_scene: MetricScene, camera_model: str, ba_options: MetricBAOptions,
+                 options: EuclideanOptions) -> FinalBA:
     """The BA in the written COLMAP camera model, started from the scene's camera (converted if it is another
-    model); then :func:`without_reprojection_outliers` and the BA again from its solution
-    (``stages["final_ba_outliers"]``) where it drops any."""
+    model); then :func:`without_reprojection_outliers` and the BA again from its solution where it drops any."""
     intr = full_scene.intrinsics
-    model_intr = intr if intr.model == camera_model else intrinsics_from_K(intr.K, camera_model, intr.width, intr.height)
+    model_intr = (intr if intr.model == camera_model
+                  else intrinsics_from_K(intr.K, camera_model, intr.width, intr.height))
     final = run_metric_bundle_adjustment(replace(full_scene, intrinsics=model_intr), ba_options)
     filtered = without_reprojection_outliers(final, final.scene, options)
     if filtered is None:
-        return final
+        return FinalBA(final, Reported.stage("final_ba", _final_ba_figures(final, camera_model)))
     again = run_metric_bundle_adjustment(filtered[0], ba_options)
-    stages["final_ba_outliers"] = stage_figures(**filtered[1], seconds=again.seconds)
-    return again
+    outliers = Reported.stage("final_ba_outliers", stage_figures(**filtered[1], seconds=again.seconds))
+    return FinalBA(again, outliers + Reported.stage("final_ba", _final_ba_figures(again, camera_model)))
 
 
 def without_reprojection_outliers(fit: MetricBAResult, scene: MetricScene, options: EuclideanOptions

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -26,11 +26,12 @@ from ...io.database import DatabaseContents
 from ...io.output import check_output_available
 from ...scene import MetricScene
 from ..outputs import WrittenModels, write_outputs
+from ..stages import Reported
 from .inputs import run_read_database, run_tracks
 from .options import SUPPORTED_CAMERA_MODELS, EuclideanOptions
-from .passes import Prepared, run_passes
+from .passes import run_passes
 from .projective import run_other_components, run_projective, unregistered_warnings
-from .quasi_affine import quasi_affine_figures
+from .quasi_affine import Prepared, QuasiAffineStage
 from .report import euclidean_report
 from ...progress import Progress
 
@@ -39,7 +40,7 @@ __all__ = ["EuclideanOutcome", "prepare", "run_euclidean", "run_euclidean_projec
 logger = logging.getLogger("selfcal")
 
 
-@dataclass
+@dataclass(frozen=True)
 class EuclideanOutcome:
     """What the command writes: the final scene, the full-K scene and the report."""
 
@@ -59,16 +60,16 @@ def prepare(database_path: Path, options: EuclideanOptions, *, rng: np.random.Ge
     tracks = run_tracks(db)
     proj = run_projective(db, tracks.tracks, group.width, group.height, options, rng=rng, progress=progress)
     main = proj.main
-    stages = {"read_database": read.figures(), "tracks": tracks.figures(), "projective": proj.figures(),
-              "quasi_affine": quasi_affine_figures(main.qa)}
     # Views that share no points with the main group may form groups of their
     # own: each is reconstructed on its own, and all share the one K.
     others = run_other_components(tracks.tracks, main.proj.registered, group.width, group.height, options, rng=rng,
                                   division_lambda=main.proj.distortion.model.lam)
-    if others.others:
-        stages["other_components"] = others.figures()
-    warnings = group.warnings + unregistered_warnings(db, tracks.tracks, main, others.others)
-    return Prepared(db, tracks.tracks, main, others.others, group.width, group.height, stages, tuple(warnings))
+    reported = (Reported.stage("read_database", read) + Reported.stage("tracks", tracks)
+                + Reported.stage("projective", proj)
+                + Reported.stage("quasi_affine", QuasiAffineStage(qa=main.qa, seconds=main.qa.seconds))
+                + (Reported.stage("other_components", others) if others.others else Reported())
+                + Reported.warning(*group.warnings, *unregistered_warnings(db, tracks.tracks, main, others.others)))
+    return Prepared(db, tracks.tracks, main, others.others, group.width, group.height, reported)
 
 
 def run_euclidean(database_path: Path, options: EuclideanOptions, *, rng: np.random.Generator,
@@ -97,12 +98,8 @@ def run_euclidean(database_path: Path, options: EuclideanOptions, *, rng: np.ran
                 raise EstimationError(f"{exc} (in each of {len(failures)} projective reconstructions with different "
                                       "RANSAC draws)") from exc
             logger.info("attempt %d: %s; reconstructing again with other RANSAC draws", len(failures), exc)
-    report = euclidean_report(database_path, prep, passes, options, time.perf_counter() - t0)
-    for k, reason in enumerate(failures):  # the attempts before the one that worked
-        report["warnings"].insert(
-            k, f"attempt {k + 1} failed ({reason}); the projective reconstruction was redone with other RANSAC draws")
-    report["attempts"] = len(failures) + 1
-    report["seconds"] = time.perf_counter() - t0
+    report = euclidean_report(database_path, prep, passes, options, failures=tuple(failures),
+                              seconds=time.perf_counter() - t0)
     c = passes[-1].calibrated
     return EuclideanOutcome(scene=c.final.scene, full_k_scene=c.full_scene, database=prep.db, report=report)
 
@@ -117,7 +114,7 @@ def run_euclidean_project(database_path: Path, output: Path, options: EuclideanO
     """
     check_output_available(output, overwrite=overwrite)  # fail before the work, not after it
     outcome = run_euclidean(database_path, options, rng=rng, progress=progress)
-    outcome.report["seed"] = seed
-    outcome.written = write_outputs(output, outcome.scene, outcome.report, database=outcome.database,
-                                    image_path=image_path, text=text, overwrite=overwrite)
-    return outcome
+    report = {**outcome.report, "seed": seed}
+    written = write_outputs(output, outcome.scene, report, database=outcome.database, image_path=image_path,
+                            text=text, overwrite=overwrite)
+    return replace(outcome, report=report, written=written)

@@ -1,4 +1,7 @@
-"""Hartley §9 in the pipeline: each group of views gets its quasi-affine frame (cheiral inequalities, LP)."""
+"""Hartley §9 in the pipeline: each group of views gets its quasi-affine frame (cheiral inequalities, LP).
+
+:class:`Prepared` is everything up to these frames, shared by the calibration passes.
+"""
 
 from __future__ import annotations
 
@@ -6,11 +9,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ...io.database import DatabaseContents
 from ...projective.reconstruction import ProjectiveResult
 from ...quasi_affine.stage import QuasiAffineResult, run_quasi_affine
 from ...scene import Observations
+from ...tracks import Tracks
+from ..stages import Reported, StageResult
 
-__all__ = ["Component", "component", "quasi_affine_figures"]
+__all__ = ["Component", "Prepared", "QuasiAffineStage", "component", "quasi_affine_figures"]
 
 
 @dataclass(frozen=True)
@@ -22,6 +28,34 @@ class Component:
     pts: np.ndarray  # tracks triangulated in it
     sub: Observations  # its observations, indexed by position in reg and pts
     qa: QuasiAffineResult
+
+
+@dataclass(frozen=True)
+class Prepared:
+    """Everything up to the quasi-affine frames (§6, §9); it does not depend on the constraints on K.
+
+    ``main`` is the largest group of views; ``others`` are groups that share
+    no points with it (nor with each other) but were taken by the same camera.
+    ``reported``: the shared stages (read_database ... other_components) and their warnings.
+    """
+
+    db: DatabaseContents
+    tracks: Tracks
+    main: Component
+    others: tuple[Component, ...]
+    width: int
+    height: int
+    reported: Reported
+
+
+@dataclass(frozen=True, kw_only=True)
+class QuasiAffineStage(StageResult):
+    """The main group's quasi-affine frame (§9), as ``report["stages"]["quasi_affine"]`` shows it."""
+
+    qa: QuasiAffineResult
+
+    def figures(self) -> dict:
+        return quasi_affine_figures(self.qa)
 
 
 def component(proj: ProjectiveResult, obs: Observations, num_tracks: int) -> Component:

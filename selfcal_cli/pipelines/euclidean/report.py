@@ -12,9 +12,11 @@ from ...metric.bundle import MetricBAResult
 from ...metric.priors import determined, prior_figures
 from ...scene import view_components
 from ..report import calibration_of, contract_fields
+from ..stages import Reported
 from .checks import outside_image
 from .options import EuclideanOptions
-from .passes import PassResult, Prepared
+from .passes import PassResult
+from .quasi_affine import Prepared
 
 __all__ = ["METHOD", "euclidean_report", "component_figures", "calibration_std"]
 
@@ -52,43 +54,53 @@ def component_figures(result: MetricBAResult) -> list[dict]:
             for g in range(int(label.max(initial=0)) + 1)]
 
 
-def _record_escalation(report: dict, earlier: PassResult, options: EuclideanOptions) -> None:
-    """Say in the report why ``earlier`` was redone under stronger constraints (the newest first)."""
-    e = earlier.escalation
-    report["warnings"].insert(0, e.message)
+def _escalation_warnings(e, calibration: dict, image_size: list[int], options: EuclideanOptions) -> list[str]:
+    """Why a pass was redone under stronger constraints (``e`` its :class:`~.passes.Escalation`), and with a
+    principal point fixed where the free fit did not put it, that f may be biased by it."""
     if e.kind == "single_axis":
-        report["degeneracy"]["unconstrained_full_K"] = e.K
-    else:
-        # A principal point fixed where it may not be hides how much f
-        # depends on it: report f's spread with the principal point free.
-        width, height = report["image_size"]
-        f = report["calibration"]["fx"]
-        f_std = e.std.get("f", 0.0)
-        report["calibration_std_free_principal_point"] = {"f": f_std, "cx": e.std.get("cx", 0.0),
-                                                          "cy": e.std.get("cy", 0.0)}
-        outside = outside_image(e.K, width, height)
-        moved = abs(e.K[0, 0] - f) > options.max_relative_focal_std * f
-        # The free fit may leave one coordinate undetermined and still pin the other far from the centre
-        # assumed (ten cropped temple views: cx 236 ± 318, cy 117 ± 16 for 180): f then takes up the difference.
-        assumed = (report["calibration"]["cx"], report["calibration"]["cy"])
-        sigmas = [abs(e.K[i, 2] - assumed[i]) / e.std[axis] for i, axis in enumerate(("cx", "cy"))
-                  if e.std.get(axis, 0.0) > 0.0]
-        contradicted = max(sigmas, default=0.0) > options.max_assumed_principal_point_sigma
-        if f_std > options.max_relative_focal_std * f or outside or moved or contradicted:
-            why = (f"with it free the fit put it at ({e.K[0, 2]:.0f}, {e.K[1, 2]:.0f}) with f = {e.K[0, 0]:.0f} px"
-                   + (", outside the image" if outside else "")
-                   + (f", {max(sigmas):.1f} std from the centre assumed" if contradicted else "")
-                   + (f"; f's standard deviation was then {f_std:.0f} px" if f_std > options.max_relative_focal_std * f
-                      else ""))
-            report["warnings"].insert(1, (
-                f"f = {f:.0f} px may be biased by the assumed principal point ({why}); images cropped off centre "
-                "move it, so give COLMAP the focal length from another source if there is one"))
-    # The seconds of the pass that a more constrained one replaced (the total is run_euclidean's).
-    own = {name: figures["seconds"] for name, figures in earlier.stages.items() if "seconds" in figures}
-    report.setdefault("earlier_passes", []).insert(0, {"camera": earlier.constraints.label, "seconds": own})
+        return [e.message]
+    # A principal point fixed where it may not be hides how much f
+    # depends on it: report f's spread with the principal point free.
+    width, height = image_size
+    f = calibration["fx"]
+    f_std = e.std.get("f", 0.0)
+    outside = outside_image(e.K, width, height)
+    moved = abs(e.K[0, 0] - f) > options.max_relative_focal_std * f
+    # The free fit may leave one coordinate undetermined and still pin the other far from the centre
+    # assumed (ten cropped temple views: cx 236 ± 318, cy 117 ± 16 for 180): f then takes up the difference.
+    assumed = (calibration["cx"], calibration["cy"])
+    sigmas = [abs(e.K[i, 2] - assumed[i]) / e.std[axis] for i, axis in enumerate(("cx", "cy"))
+              if e.std.get(axis, 0.0) > 0.0]
+    contradicted = max(sigmas, default=0.0) > options.max_assumed_principal_point_sigma
+    if not (f_std > options.max_relative_focal_std * f or outside or moved or contradicted):
+        return [e.message]
+    why = (f"with it free the fit put it at ({e.K[0, 2]:.0f}, {e.K[1, 2]:.0f}) with f = {e.K[0, 0]:.0f} px"
+           + (", outside the image" if outside else "")
+           + (f", {max(sigmas):.1f} std from the centre assumed" if contradicted else "")
+           + (f"; f's standard deviation was then {f_std:.0f} px" if f_std > options.max_relative_focal_std * f
+              else ""))
+    return [e.message, f"f = {f:.0f} px may be biased by the assumed principal point ({why}); images cropped off "
+                       "centre move it, so give COLMAP the focal length from another source if there is one"]
 
 
-def determined_parameters(c, constraints, options: EuclideanOptions, stages: dict) -> dict:
+def _earlier_passes(earlier: list[PassResult]) -> dict:
+    """The report's keys of the passes that a more constrained one replaced (none without such passes)."""
+    out: dict = {}
+    for p in earlier:
+        if p.escalation.kind == "principal_point":
+            std = p.escalation.std
+            out["calibration_std_free_principal_point"] = {"f": std.get("f", 0.0), "cx": std.get("cx", 0.0),
+                                                           "cy": std.get("cy", 0.0)}
+    if earlier:
+        # The seconds of each such pass (the total is run_euclidean's).
+        out["earlier_passes"] = [
+            {"camera": p.constraints.label,
+             "seconds": {name: f["seconds"] for name, f in p.reported.figures().items() if "seconds" in f}}
+            for p in earlier]
+    return out
+
+
+def determined_parameters(c, constraints, options: EuclideanOptions) -> dict:
     """Per parameter, whether the views determine it (posterior against prior, metric/priors.py).
 
     The written model's parameters from its BA's posterior; aspect and skew
@@ -103,8 +115,9 @@ def determined_parameters(c, constraints, options: EuclideanOptions, stages: dic
                          options.priors, max_relative_focal_std=options.max_relative_focal_std)
     if c.pixel_model is not None and c.pixel_model.covariance_full is not None:
         K = c.K_full
-        full = determined(c.pixel_model.covariance_full, "FULL_K", np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]]),
-                          intr.width, intr.height, options.priors, max_relative_focal_std=options.max_relative_focal_std)
+        full = determined(c.pixel_model.covariance_full, "FULL_K",
+                          np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]]), intr.width, intr.height,
+                          options.priors, max_relative_focal_std=options.max_relative_focal_std)
         for name in ("aspect", "skew"):
             out.setdefault(name, full[name])
     if constraints.square_pixels:
@@ -119,27 +132,34 @@ def determined_parameters(c, constraints, options: EuclideanOptions, stages: dic
         if name in out:
             std = f_std.get("fx" if name == "f" else name, 0.0)
             out[name] = bool(out[name] and std <= options.max_relative_focal_std * value)
-    for name in stages.get("camera_model_selection", {}).get("lens_model_trade_off", {}).get("not_determined", ()):
+    for name in c.trade_off.get("not_determined", ()):
         out[name] = False
     return out
 
 
-def euclidean_report(database_path: Path, prep: Prepared, passes: list[PassResult], options: EuclideanOptions,
-                     seconds: float) -> dict:
-    """report.json of the last pass, with the earlier passes' warnings and seconds."""
+def euclidean_report(database_path: Path, prep: Prepared, passes: list[PassResult], options: EuclideanOptions, *,
+                     failures: tuple[str, ...] = (), seconds: float) -> dict:
+    """report.json of the last pass, with the earlier passes' warnings and seconds, and the ``failures`` of the
+    attempts before the one that worked (each redone with other RANSAC draws)."""
     last = passes[-1]
     c = last.calibrated
     final = c.final
-    stages = {name: dict(figures) for name, figures in prep.stages.items()}
-    stages.update(last.stages)
-    warnings = list(prep.warnings) + list(last.warnings)
-    for message in warnings:
+    reported = prep.reported + last.reported
+    for message in reported.warnings:
         logger.warning("warning: %s", message)
+    calibration = calibration_of(final.scene.intrinsics.K)
+    image_size = [int(final.scene.intrinsics.width), int(final.scene.intrinsics.height)]
+    first = [f"attempt {k + 1} failed ({reason}); the projective reconstruction was redone with other RANSAC draws"
+             for k, reason in enumerate(failures)]
+    first += [w for p in passes[:-1] for w in _escalation_warnings(p.escalation, calibration, image_size, options)]
     report = contract_fields(
         command="euclidean", method=METHOD, scene=final.scene, residuals_px=final.residuals_px,
-        calibration=calibration_of(final.scene.intrinsics.K), calibration_std=honest_std(final.intrinsics_std, c.jackknife_std),
-        stages=stages, warnings=warnings, seconds=seconds,
+        calibration=calibration, calibration_std=honest_std(final.intrinsics_std, c.jackknife_std),
+        reported=Reported.warning(*first) + reported, seconds=seconds,
     )
+    degeneracy = {"rotation_axis_spread_deg": c.spread_deg}
+    degeneracy.update({"unconstrained_full_K": p.escalation.K for p in passes[:-1]
+                       if p.escalation.kind == "single_axis"})
     report.update({
         "database": str(database_path),
         "square_pixels_assumed": last.constraints.square_pixels,
@@ -149,7 +169,7 @@ def euclidean_report(database_path: Path, prep: Prepared, passes: list[PassResul
                    "estimate": c.pixel_model.full_estimate if c.pixel_model else "square pixels assumed",
                    "skew_significant": c.skew_significant},
         "components": component_figures(final),
-        "degeneracy": {"rotation_axis_spread_deg": c.spread_deg},
+        "degeneracy": degeneracy,
         "calibration_std_noise": calibration_std(final.intrinsics_std),
         "calibration_std_jackknife": calibration_std(c.jackknife_std) if c.jackknife_std else None,
         "calibration_std_method": (
@@ -157,8 +177,8 @@ def euclidean_report(database_path: Path, prep: Prepared, passes: list[PassResul
             f"{options.model_selection_folds} folds of views (model error)" if c.jackknife_std else
             "the bundle adjustment's covariance (noise only: too few views for a jackknife over views)"),
         "priors": prior_figures(options.priors),
-        "determined": determined_parameters(c, last.constraints, options, stages),
+        "determined": determined_parameters(c, last.constraints, options),
+        **_earlier_passes(passes[:-1]),
+        "attempts": len(failures) + 1,
     })
-    for earlier in reversed(passes[:-1]):
-        _record_escalation(report, earlier, options)
     return report

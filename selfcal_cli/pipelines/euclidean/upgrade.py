@@ -19,12 +19,12 @@ from ...metric.search import PlaneCandidates, score_plane_candidates
 from ...metric.stage import MetricUpgradeResult, euclidean_reconstruction, run_metric_upgrade
 from ...scene import Intrinsics, MetricScene, Observations
 from ..degeneracy import rotation_axis_spread
-from ..stages import StageResult, stage_figures
+from ..stages import Reported, StageResult, stage_figures
 from .options import Constraints, EuclideanOptions
-from .quasi_affine import Component
+from .quasi_affine import Component, Prepared
 
-__all__ = ["UpgradeStage", "main_candidates", "one_axis_before_refinement", "run_upgrade", "upgrade_K", "euclidean_points",
-           "initial_scene"]
+__all__ = ["UpgradeStage", "SceneInputs", "InitialScene", "main_candidates", "one_axis_before_refinement",
+           "run_upgrade", "upgrade_K", "euclidean_points", "initial_scene"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -135,7 +135,8 @@ def _other_component_part(comp: Component, K_norm: np.ndarray, constraints: Cons
     try:
         # Only its plane at infinity is used (K is the main group's): a lighter search.
         search = replace(constraints.search(options), num_samples=options.other_component_samples, num_refined=2)
-        up = run_metric_upgrade(comp.qa, search, rng=rng, candidates=candidates.get(key), **frame_geometry(comp, options))
+        up = run_metric_upgrade(comp.qa, search, rng=rng, candidates=candidates.get(key),
+                                **frame_geometry(comp, options))
         candidates.setdefault(key, up.candidates)
     except EstimationError as exc:
         return f"a group of {len(comp.reg)} views that shares no points with the main one was left out: {exc}"
@@ -164,46 +165,66 @@ def _joint(parts: list) -> tuple:
 
 
 def upgrade_K(up: UpgradeStage, constraints: Constraints, width: int, height: int) -> np.ndarray:
-    """The upgrade's K (3,3, COLMAP pixels), its principal point at the image centre when the constraints fix it there."""
+    """The upgrade's K (3,3, COLMAP pixels), its principal point at the image centre when the constraints fix it
+    there."""
     K = up.K.copy()
     if constraints.centred_principal_point:  # the principal point is the image centre, exactly
         K[0, 2], K[1, 2] = width / 2.0, height / 2.0
     return K
 
 
-def initial_scene(up: UpgradeStage, K_upgrade: np.ndarray, main: Component, others: tuple[Component, ...], names: dict[int, str],
-                  image_ids: np.ndarray, width: int, height: int, constraints: Constraints,
-                  options: EuclideanOptions, candidates: dict, stages: dict, warnings: list[str], *,
-                  rng: np.random.Generator) -> MetricScene:
-    """The Euclidean reconstruction of every group of views with ``K_upgrade`` (:func:`upgrade_K`): the metric BA's start.
+@dataclass(frozen=True)
+class SceneInputs:
+    """What :func:`initial_scene` starts from: the prepared groups of views, the main group's §7 upgrade, the
+    pass's constraints, and the scored planes of the other groups (``candidates``, a cache across passes)."""
 
-    ``image_ids`` (V,) are the track table's database ids, ``names`` the
-    database's image names. Adds the dropped-point counts to
-    ``stages["metric_upgrade"]`` and the groups' upgrade to ``stages``.
-    """
+    prep: Prepared
+    up: UpgradeStage
+    constraints: Constraints
+    candidates: dict
+
+
+@dataclass(frozen=True)
+class InitialScene:
+    """The metric BA's start, the upgrade's K (3,3, COLMAP pixels; :func:`upgrade_K`), and what it reports:
+    ``metric_upgrade`` with the points dropped, ``other_components_upgrade``, and their warnings."""
+
+    scene: MetricScene
+    K_upgrade: np.ndarray
+    reported: Reported
+
+
+def initial_scene(inputs: SceneInputs, options: EuclideanOptions, *, rng: np.random.Generator) -> InitialScene:
+    """The Euclidean reconstruction of every group of views with the upgrade's K: the metric BA's start."""
+    prep, up, constraints = inputs.prep, inputs.up, inputs.constraints
+    main, width, height, image_ids = prep.main, prep.width, prep.height, prep.tracks.image_ids
+    K_upgrade = upgrade_K(up, constraints, width, height)
     res = up.result
     t_norm, X_norm, sub, dropped = euclidean_points(res.R, res.t, res.X, main.sub, options)
-    stages["metric_upgrade"].update(dropped)
+    reported = Reported.stage("metric_upgrade", {**up.figures(), **dropped})
     if dropped["num_beyond_plane_at_infinity"]:
-        warnings.append(f"{dropped['num_beyond_plane_at_infinity']} points lay beyond the recovered plane at infinity "
-                        "and were dropped")
+        reported += Reported.warning(f"{dropped['num_beyond_plane_at_infinity']} points lay beyond the recovered "
+                                     "plane at infinity and were dropped")
     parts = [(res.R, t_norm, X_norm, sub, image_ids[main.reg])]
     K_norm = main.proj.T @ K_upgrade
     K_norm /= K_norm[2, 2]
     t = time.perf_counter()
-    for k, comp in enumerate(others, start=1):
-        part = _other_component_part(comp, K_norm, constraints, options, rng, candidates, k)
+    for k, comp in enumerate(prep.others, start=1):
+        part = _other_component_part(comp, K_norm, constraints, options, rng, inputs.candidates, k)
         if isinstance(part, str):
-            warnings.append(part)
+            reported += Reported.warning(part)
         else:
             parts.append((*part, image_ids[comp.reg]))
-    if others:
-        stages["other_components_upgrade"] = stage_figures(num_joined=len(parts) - 1, seconds=time.perf_counter() - t)
+    if prep.others:
+        reported += Reported.stage("other_components_upgrade",
+                                   stage_figures(num_joined=len(parts) - 1, seconds=time.perf_counter() - t))
     R_all, t_all, X_all, obs_all, ids_all = _joint(parts)
     if constraints.square_pixels:
         intrinsics = intrinsics_from_K(K_upgrade, "SIMPLE_PINHOLE", width, height)
     else:
         p = params_from_K(K_upgrade)
         intrinsics = Intrinsics("FULL_K", width, height, np.array([p[k] for k in ("fx", "fy", "cx", "cy", "skew")]))
-    return MetricScene(intrinsics=intrinsics, R=R_all, t=t_all, X=X_all, observations=obs_all, image_ids=ids_all,
-                       image_names=[names[int(i)] for i in ids_all])
+    names = {i: image.name for i, image in prep.db.images.items()}
+    scene = MetricScene(intrinsics=intrinsics, R=R_all, t=t_all, X=X_all, observations=obs_all, image_ids=ids_all,
+                        image_names=[names[int(i)] for i in ids_all])
+    return InitialScene(scene, K_upgrade, reported)

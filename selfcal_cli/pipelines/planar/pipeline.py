@@ -18,7 +18,7 @@ Stages (each a ``run_<stage>`` returning a frozen result for report.json):
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +28,7 @@ from ...planar.camera_model import colmap_intrinsics, resolve_camera_model
 from ...scene import MetricScene
 from ..outputs import WrittenModels, write_outputs
 from ..report import contract_fields
+from ..stages import Reported
 from .autocalibration import AutocalibrationStage, run_autocalibration
 from .bundle import BundleStage, run_plane_bundle
 from .homographies import HomographyStage, run_homographies
@@ -39,14 +40,19 @@ __all__ = ["PlanarResult", "METHOD", "run_planar", "run_planar_project"]
 METHOD = "Triggs 1998, Autocalibration from planar scenes (ECCV), + distortion-aware bundle adjustment"
 
 
-@dataclass
+@dataclass(frozen=True)
 class PlanarResult:
+    """Triggs' metric scene, its stages and report; ``reported``: the stages and every warning but
+    ``skew_warning`` (that the written camera drops Triggs' skew, last of the report's warnings)."""
+
     scene: MetricScene
     homographies: HomographyStage
     autocalibration: AutocalibrationStage
     bundle: BundleStage
     report: dict = field(default_factory=dict)
     written: WrittenModels | None = None  # set by run_planar_project
+    reported: Reported = field(default_factory=Reported)
+    skew_warning: str | None = None
 
 
 def _colors(inp: PlanarInput, image_ids: np.ndarray, ba: BundleStage, num_points: int) -> np.ndarray | None:
@@ -96,13 +102,15 @@ def run_planar(inp: PlanarInput, options: PlanarOptions = PlanarOptions(), *, rn
     warnings = list(inp.warnings)
     warnings += [f"view {d['image']} dropped: {d['reason']}" for d in hom.dropped]
     warnings += list(auto.warnings)
+    skew = None
     if "s" in auto.free and abs(ba.calibration["skew"]) > 0:
-        warnings.append(f"skew {ba.calibration['skew']:.3g} px is not representable in COLMAP's {model}; "
-                        "the written camera has none")
-    stages = {"homographies": hom.figures(), "autocalibration": auto.figures(), "bundle": ba.figures()}
+        skew = (f"skew {ba.calibration['skew']:.3g} px is not representable in COLMAP's {model}; "
+                "the written camera has none")
+    reported = (Reported.stage("homographies", hom) + Reported.stage("autocalibration", auto)
+                + Reported.stage("bundle", ba) + Reported.warning(*warnings))
     report = contract_fields(command="planar", method=METHOD, scene=scene, residuals_px=ba.residuals_px,
-                             calibration=ba.calibration, calibration_std=ba.calibration_std, stages=stages,
-                             warnings=warnings, seconds=0.0)
+                             calibration=ba.calibration, calibration_std=ba.calibration_std,
+                             reported=reported + Reported.warning(*([skew] if skew else [])), seconds=0.0)
     report.update({
         "input": {"source": inp.source, "path": str(inp.contents.path), "num_images": len(inp.contents.images),
                   "width": inp.width, "height": inp.height,
@@ -118,7 +126,8 @@ def run_planar(inp: PlanarInput, options: PlanarOptions = PlanarOptions(), *, rn
         "iterations": {"autocalibration": auto.fit.iterations, "bundle": ba.iterations},
     })
     report["seconds"] = time.perf_counter() - t0
-    return PlanarResult(scene=scene, homographies=hom, autocalibration=auto, bundle=ba, report=report)
+    return PlanarResult(scene=scene, homographies=hom, autocalibration=auto, bundle=ba, report=report,
+                        reported=reported, skew_warning=skew)
 
 
 def run_planar_project(inp: PlanarInput, output: Path, options: PlanarOptions = PlanarOptions(), *,
@@ -127,8 +136,7 @@ def run_planar_project(inp: PlanarInput, output: Path, options: PlanarOptions = 
     """:func:`run_planar`, then ``output/{sparse/0, points.ply, report.json}`` (:mod:`..outputs`)."""
     check_output_available(output, overwrite=overwrite)
     result = run_planar(inp, options, rng=rng)
-    result.report["seed"] = seed
-    result.written = write_outputs(output, result.scene, result.report,
-                                   database=inp.contents if inp.linked_database else None, text=text,
-                                   overwrite=overwrite)
-    return result
+    report = {**result.report, "seed": seed}
+    written = write_outputs(output, result.scene, report, database=inp.contents if inp.linked_database else None,
+                            text=text, overwrite=overwrite)
+    return replace(result, report=report, written=written)
