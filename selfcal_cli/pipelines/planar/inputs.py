@@ -12,7 +12,7 @@ several sizes the most common size is calibrated, with a warning
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -101,7 +101,7 @@ def input_from_database(path: str | Path, *, nominal_focal: float | None = None)
 def input_from_correspondences(
     keypoints: list[np.ndarray], width: int, height: int, *, names: list[str] | None = None,
     nominal_focal: float | None = None, pairs: list[tuple[int, int, np.ndarray]] | None = None,
-    source: str = "correspondences", colors: dict[int, np.ndarray] | None = None, warnings: tuple[str, ...] = (),
+    source: str = "correspondences", colors: dict[int, np.ndarray] | None = None,
 ) -> PlanarInput:
     """A :class:`PlanarInput` from per-view keypoints (COLMAP pixels) and matches.
 
@@ -112,7 +112,7 @@ def input_from_correspondences(
     f = float(contents.cameras[1].params[0])
     return PlanarInput(contents=contents, standardisation=Standardisation(f, width / 2.0, height / 2.0),
                        width=int(width), height=int(height), source=source, linked_database=False,
-                       colors=colors, warnings=tuple(warnings))
+                       colors=colors)
 
 
 def input_from_images(
@@ -159,15 +159,16 @@ def input_from_images(
         found = sift_correspondences(images, std, where=folder, options=options, homography=homography, rng=rng,
                                      progress=progress)
         source = "images"
-    return _input_from_found(found, folder, width, height, f, std, source, warnings)
+    inp = _input_from_found(found, folder, width, height, f, std, source)
+    return replace(inp, warnings=tuple(warnings) + inp.warnings)  # what reading the images found first
 
 
 def _input_from_found(found: ImageCorrespondences, folder: Path, width: int, height: int, f: float,
-                      std: Standardisation, source: str, warnings: list[str]) -> PlanarInput:
+                      std: Standardisation, source: str) -> PlanarInput:
     contents = contents_from_correspondences(found.keypoints, found.names, width, height,
                                              pairs=None if found.geometries is None else [], focal=f)
     if found.geometries is not None:
         contents.two_view_geometries.extend(found.geometries)
     contents.path = folder
     return PlanarInput(contents=contents, standardisation=std, width=width, height=height, source=source,
-                       linked_database=False, colors=found.colors, warnings=tuple(warnings) + found.warnings)
+                       linked_database=False, colors=found.colors, warnings=found.warnings)
