@@ -226,20 +226,24 @@ def test_an_image_without_features_goes_on(tmp_path):
 
 @requires_temple
 def test_retrieval_keeps_the_verified_pairs_of_an_orbit(tmp_path):
-    """16 views of the temple ring, each paired with its 6 most similar: 90 % of the verified pairs, in fewer pairs."""
+    """16 views of the temple ring, each paired with its 8 most similar: two thirds of the pairs, and those of 98 %
+    of the verified inliers, every pair with 100 inliers or more (with 6: 34 of the 38 verified pairs, 98.0 %)."""
     import pycolmap
+
+    from selfcal_cli.features.nn_matching import read_descriptors
 
     images = _temple(tmp_path, range(1, 17))
     database = tmp_path / "db.db"
     run_features(images, database, FeatureOptions(matcher="fast"), rng=np.random.default_rng(0))
-    from selfcal_cli.features.nn_matching import read_descriptors
-
     with closing(sqlite3.connect(database)) as conn:
         names = dict(conn.execute("SELECT image_id, name FROM images"))
-        verified = {pycolmap.pair_id_to_image_pair(p) for p, r in
-                    conn.execute("SELECT pair_id, rows FROM two_view_geometries") if r >= 15}
+        inliers = {pycolmap.pair_id_to_image_pair(p): r for p, r in
+                   conn.execute("SELECT pair_id, rows FROM two_view_geometries") if r >= 15}
     with faiss_threads(1):
         pairs, s = retrieval_pairs(read_descriptors(database), names,
-                                   RetrievalOptions(neighbours=6, sequential_overlap=0), rng=np.random.default_rng(0))
-    assert s.shape == (16, 16) and len(pairs) < 0.6 * 120
-    assert len(verified & set(pairs)) >= 0.9 * len(verified)
+                                   RetrievalOptions(neighbours=8, sequential_overlap=0), rng=np.random.default_rng(0))
+    assert s.shape == (16, 16) and len(pairs) < 0.75 * 120
+    kept = set(pairs)
+    assert sum(n for p, n in inliers.items() if p in kept) >= 0.98 * sum(inliers.values())
+    assert all(p in kept for p, n in inliers.items() if n >= 100)
+    assert len(kept & set(inliers)) >= 0.9 * len(inliers)

@@ -71,7 +71,7 @@ def match_fast(database_path: Path, matcher: str, *, num_threads: int, rng: np.r
     if matcher == "retrieval":
         from .nn_matching import faiss_threads
 
-        with faiss_threads(num_threads):
+        with faiss_threads(1):  # OpenMP's threads spin at their barriers on a loaded machine; one is enough here
             pairs, _ = retrieval_pairs(read_descriptors(database_path), names, retrieval_options, rng=rng)
     else:
         pairs = list(itertools.combinations(ids, 2))

@@ -30,8 +30,8 @@ BLAS): the reference of the tests, and what images with fewer than
 on the shared sets it keeps 98-99 % of the matches pycolmap's matcher finds
 (docs/run.md, "Matching").
 
-Pairs run on ``num_threads`` threads (faiss releases the GIL, one OpenMP
-thread each); the matches are written into the COLMAP database in one
+Pairs run on ``num_threads`` threads (faiss releases the GIL; one OpenMP
+thread each, set in each thread, as OpenMP's setting is per thread); the matches are written into the COLMAP database in one
 transaction, each pair ordered by image id as COLMAP's matcher orders it.
 COLMAP's two-view verification of them is :mod:`.verification`.
 """
@@ -147,6 +147,17 @@ def faiss_threads(count: int) -> Iterator[None]:
         faiss.omp_set_num_threads(old)
 
 
+def _one_faiss_thread() -> None:
+    """A worker thread's own OpenMP setting: one thread (the setting is per thread; the default is every core)."""
+    _faiss().omp_set_num_threads(1)
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    """Threads for independent faiss calls, each on one OpenMP thread: faiss releases the GIL, and OpenMP's
+    teams inside threads oversubscribe the cores (4x slower on 2 cores)."""
+    return ThreadPoolExecutor(max_workers=workers, initializer=_one_faiss_thread)
+
+
 def _exact_top2(query: np.ndarray, base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Exact two nearest neighbours (squared L2, indices) of ``query`` rows among ``base`` rows: faiss' flat index."""
     faiss = _faiss()
@@ -221,6 +232,18 @@ class Vocabulary:
         kmeans = faiss.Kmeans(sample.shape[1], num_cells, niter=iterations, seed=int(rng.integers(1, 2**31 - 1)),
                               min_points_per_centroid=1, max_points_per_centroid=10**9)
         kmeans.train(sample)
+        return cls(kmeans.centroids, pca)
+
+    @classmethod
+    def from_sample(cls, projected: np.ndarray, num_cells: int, *, rng: np.random.Generator,
+                    iterations: int = 10, pca=None) -> "Vocabulary":
+        """k-means of already projected descriptors (``pca`` the projection they share, None: none more)."""
+        faiss = _faiss()
+        x = np.ascontiguousarray(projected, dtype=np.float32)
+        kmeans = faiss.Kmeans(x.shape[1], max(1, min(num_cells, len(x))), niter=iterations,
+                              seed=int(rng.integers(1, 2**31 - 1)), min_points_per_centroid=1,
+                              max_points_per_centroid=10**9)
+        kmeans.train(x)
         return cls(kmeans.centroids, pca)
 
     def project(self, descriptors: np.ndarray) -> np.ndarray:
@@ -342,7 +365,7 @@ def _image_features(descriptors: dict[int, np.ndarray], options: NNOptions, work
                     rng: np.random.Generator) -> tuple[dict[int, ImageFeatures], int]:
     """Every image's features: with ``search="ivf"`` a vocabulary first (its size is returned; 0 when exact).
 
-    One faiss thread a task, the images on ``workers`` threads: OpenMP's
+    One OpenMP thread a task, the images on ``workers`` threads: OpenMP's
     own threads spin at their barriers when other processes hold the cores
     (the vocabulary took 4 s instead of 0.5 s on a loaded 2-core machine).
     """
@@ -355,7 +378,7 @@ def _image_features(descriptors: dict[int, np.ndarray], options: NNOptions, work
         vocabulary = Vocabulary.train(list(big.values()), vocabulary_size([len(d) for d in big.values()], options),
                                       rng=rng, sample_per_cell=options.sample_per_cell,
                                       iterations=options.kmeans_iterations, dims=options.dims)
-        with ThreadPoolExecutor(max_workers=workers) as pool:
+        with _pool(workers) as pool:
             built = pool.map(lambda i: ImageFeatures(descriptors[i], vocabulary if i in big else None, options.probes,
                                                      options.rerank), list(descriptors))
             features = dict(zip(descriptors, built))
@@ -382,7 +405,7 @@ def match_database_pairs(database_path: Path, pairs: Sequence[tuple[int, int]], 
         features, cells = _image_features({i: descriptors[i] for p in todo for i in p}, options, workers, rng=rng)
         t1 = time.perf_counter()
         num_matches = 0
-        with faiss_threads(1), ThreadPoolExecutor(max_workers=workers) as pool:
+        with faiss_threads(1), _pool(workers) as pool:
             results = pool.map(lambda p: match_features(features[p[0]], features[p[1]], options), todo)
             for k, ((a, b), matches) in enumerate(zip(todo, results)):
                 database.write_matches(a, b, matches)

@@ -7,20 +7,24 @@ not depend on which other pairs are verified in the same call (tested).
 
 Most of COLMAP's verification time on an orbit such as the temple's goes
 into pairs of views that do not overlap: 15-30 chance matches, and RANSAC
-runs its 10 000 trials before it gives up (8.4 of 12.2 CPU seconds on
+runs thousands of trials before it gives up (8.4 of 12.2 CPU seconds on
 temple47 went into 73 such pairs). So a *weak* pair (fewer than
-``weak_below`` matches) is first verified by the same estimator with at
-most ``gate_trials`` trials; only the weak pairs that it verifies are
-verified again with COLMAP's options, and their result is then exactly
-COLMAP's. A weak pair that needs more than ``gate_trials`` trials to find
-its 15 inliers is reported unverified (on temple47: none of 98 weak pairs
-at 1000 trials, 1 of 25 verified weak pairs at 300 or fewer).
-``gate_trials = 0`` verifies every pair with COLMAP's options, as
-COLMAP's matcher does.
+``weak_below`` matches) is first verified by the same estimator with fewer
+trials: as many as RANSAC needs to draw, with probability
+``gate_confidence``, one all-inlier sample of 7 matches when 15 of its n
+matches (COLMAP's ``min_num_inliers``) are inliers, log(1 - c) /
+log(1 - (15 / n)^7), rounded up to 100, 250, 500 or 1000 (100 to 1000 trials
+for n = 15 to 29, where COLMAP allows 10 000). Only the weak pairs that this
+first look verifies are verified again with COLMAP's options, and their
+result is then exactly COLMAP's; a pair whose 15 inliers it misses is
+reported unverified (on temple47 with 1000 trials for every weak pair:
+none of the 25 that COLMAP verifies). ``gate_confidence = 0`` verifies
+every pair with COLMAP's options, as COLMAP's matcher does.
 """
 
 from __future__ import annotations
 
+import math
 import sqlite3
 import tempfile
 import time
@@ -29,7 +33,9 @@ from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["VerificationOptions", "VerificationResult", "verify_pairs"]
+__all__ = ["VerificationOptions", "VerificationResult", "verify_pairs", "gate_trials"]
+
+GATE_TRIALS = (100, 250, 500, 1000)  # the first look's trial counts (COLMAP's min_num_trials is 100)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -38,7 +44,8 @@ class VerificationOptions:
 
     random_seed: int = 0
     weak_below: int = 30  # a pair with fewer matches is weak (COLMAP needs 15 inliers)
-    gate_trials: int = 1000  # RANSAC trials of the first look at a weak pair (0: none)
+    gate_confidence: float = 0.9999  # of the first look at a weak pair (0: no first look)
+    min_num_inliers: int = 15  # TwoViewGeometryOptions.min_num_inliers
     num_threads: int = -1
 
 
@@ -48,6 +55,20 @@ class VerificationResult:
     num_weak: int
     num_weak_passed: int
     seconds: float
+
+
+def gate_trials(num_matches: int, *, min_inliers: int = 15, confidence: float = 0.9999, sample: int = 7) -> int:
+    """RANSAC trials that draw an all-inlier ``sample`` with probability ``confidence`` when ``min_inliers`` of
+    ``num_matches`` are inliers, rounded up to one of ``GATE_TRIALS`` (the last when more are needed).
+
+    >>> [gate_trials(n) for n in (15, 19, 20, 24, 25, 29, 40)]
+    [100, 100, 100, 250, 500, 1000, 1000]
+    """
+    w = min(1.0, min_inliers / max(num_matches, 1))
+    if w >= 1.0:
+        return GATE_TRIALS[0]
+    needed = math.log(1.0 - confidence) / math.log1p(-(w ** sample))
+    return next((t for t in GATE_TRIALS if t >= needed), GATE_TRIALS[-1])
 
 
 def _two_view_options(options: VerificationOptions, max_trials: int | None = None):
@@ -98,11 +119,17 @@ def verify_pairs(database_path: Path, pairs: Sequence[tuple[int, int]],
     t0 = time.perf_counter()
     names, raw, _ = _counts(database_path)
     pairs = sorted({(min(a, b), max(a, b)) for a, b in pairs if a != b})
-    weak = [p for p in pairs if raw.get(p, 0) < options.weak_below] if options.gate_trials > 0 else []
+    weak = [p for p in pairs if raw.get(p, 0) < options.weak_below] if options.gate_confidence > 0 else []
     strong = sorted(set(pairs) - set(weak))
     passed: list[tuple[int, int]] = []
     if weak:
-        _verify(database_path, names, weak, _two_view_options(options, options.gate_trials), options.num_threads)
+        by_trials: dict[int, list[tuple[int, int]]] = {}
+        for p in weak:
+            trials = gate_trials(raw.get(p, 0), min_inliers=options.min_num_inliers,
+                                 confidence=options.gate_confidence)
+            by_trials.setdefault(trials, []).append(p)
+        for trials, group in sorted(by_trials.items()):
+            _verify(database_path, names, group, _two_view_options(options, trials), options.num_threads)
         _, _, verified = _counts(database_path)
         passed = [p for p in weak if verified.get(p, 0) > 0]
         database = pycolmap.Database.open(database_path)

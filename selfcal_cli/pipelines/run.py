@@ -346,8 +346,7 @@ def _run_stages(r: _RunResults) -> Reported:
     stages = (
         Reported.stage("scan", {"seconds": f.scan_seconds})
         + Reported.stage("feature_extraction", {"seconds": f.extraction_seconds, "num_keypoints": f.num_keypoints})
-        + Reported.stage("matching", {"seconds": f.matching_seconds, "matcher": f.matcher,
-                                      "num_verified_pairs": f.num_verified_pairs})
+        + Reported.stage("matching", f.matching_figures())
         + Reported.stage("view_selection", cal.selection)
         + Reported.stage("scene_type", {"seconds": r.decision.seconds})
         + Reported.stage("calibration", {"seconds": cal.seconds, "pipeline": cal.used,
