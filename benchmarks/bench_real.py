@@ -11,9 +11,18 @@ a fresh temporary folder:
 1b. ``selfcal_subset``: the same with ``--calibration-views 8 --mapper
    incremental`` (8 views calibrate, ``pycolmap.incremental_mapping`` maps
    every image with that calibration fixed; issue 11's target).
+1c. ``selfcal_exhaustive``: the same with ``--matcher exhaustive`` (pycolmap's
+   own matcher, the reference path; the default is ``--matcher fast``).
 2. ``COLMAP incremental``: ``pycolmap.extract_features`` (CPU, default
    options, one SIMPLE_RADIAL camera, no prior), ``pycolmap.match_exhaustive``
-   (CPU), ``pycolmap.incremental_mapping`` (default options, ``random_seed``).
+   (CPU) in two calls, its nearest-neighbour search (``skip_geometric_verification``)
+   then COLMAP's verification of those matches (``match_image_pairs`` on every
+   pair: the same two-view geometries as one call), ``pycolmap.incremental_mapping``
+   (default options, ``random_seed``).
+
+Matching is split in every row: selfcal's ``matching_nn`` and
+``matching_verification`` (report.json's ``features.seconds``; pycolmap's
+matcher in selfcal_exhaustive is one call, so one figure), COLMAP's as above.
 3. ``COLMAP view graph``: the same database (extraction and matching are
    run once and counted in both COLMAP chains), then on its own copy
    ``pycolmap.calibrate_view_graph`` (focal lengths from the fundamental
@@ -60,7 +69,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import (  # noqa: E402
-    DATA, DOCS, colmap_features, global_mapping_on_copy, incremental_mapping_on_copy, k_errors,
+    DATA, DOCS, global_mapping_on_copy, incremental_mapping_on_copy, k_errors,
     git_commit, largest_model, model_camera, replace_section, silence_colmap, write_result,
 )
 
@@ -81,12 +90,14 @@ HALF = 0.5
 K1 = -0.08  # SIMPLE_RADIAL k1 added to entry_half (normalised by the true fx)
 JPEG_QUALITY = 95
 INTERPOLATION_MARGIN_PX = 2.0  # distance of a remap source from the image edge for bicubic to use image pixels only
-METHODS = ("selfcal", "selfcal_colmap_sift", "selfcal_subset", "incremental", "view_graph")
+METHODS = ("selfcal", "selfcal_exhaustive", "selfcal_colmap_sift", "selfcal_subset", "incremental", "view_graph")
 SUBSET_VIEWS = 8  # selfcal_subset: run --calibration-views 8 --mapper incremental (issue 11's target)
-METHOD_NAMES = {"selfcal": "selfcal run", "selfcal_colmap_sift": "selfcal run --extractor colmap",
+METHOD_NAMES = {"selfcal": "selfcal run", "selfcal_exhaustive": "selfcal run --matcher exhaustive",
+                "selfcal_colmap_sift": "selfcal run --extractor colmap",
                 "selfcal_subset": f"selfcal run, {SUBSET_VIEWS} views + incremental",
                 "incremental": "COLMAP incremental", "view_graph": "COLMAP view graph + global"}
 STAGE_NAMES = {"scan": "scan", "feature_extraction": "extract", "matching": "match", "scene_type": "scene",
+               "matching_nn": "match nn", "matching_verification": "match verify",
                "calibration": "calib", "outputs": "out", "preview": "preview", "extraction": "extract",
                "incremental_mapping": "map", "view_graph_calibration": "vg calib", "global_mapping": "global map",
                "view_selection": "views", "mapping": "map"}
@@ -255,11 +266,27 @@ def camera_errors(camera: dict, truth: dict) -> dict:
     return out
 
 
-def run_selfcal(images: Path, work: Path, seed: int, scale: ScaleOptions | None = None, extractor: str = "opencv") -> dict:
+def _stages_of(report: dict) -> dict:
+    """Seconds per stage of a run's report; matching split into its search and verification when it was."""
+    stages = {}
+    split = report["features"]["seconds"]
+    for k, v in report["stages"].items():
+        if v.get("seconds") is None:
+            continue
+        if k == "matching" and split.get("matching_nn") is not None:
+            stages["matching_nn"] = split["matching_nn"]
+            stages["matching_verification"] = split["matching_verification"]
+        else:
+            stages[k] = v["seconds"]
+    return stages
+
+
+def run_selfcal(images: Path, work: Path, seed: int, scale: ScaleOptions | None = None, extractor: str = "opencv",
+                matcher: str = "auto") -> dict:
     """``selfcal run IMAGES PROJECT --no-preview --seed seed`` (with ``scale``: ``--calibration-views``, ``--mapper``;
-    ``--extractor``), in process."""
+    ``--extractor``, ``--matcher``), in process."""
     t = time.perf_counter()
-    options = RunOptions(preview=False, seed=seed, features=FeatureOptions(extractor=extractor),
+    options = RunOptions(preview=False, seed=seed, features=FeatureOptions(extractor=extractor, matcher=matcher),
                          **({"scale": scale} if scale else {}))
     try:
         report = run_project(images, work / "project", options, rng=np.random.default_rng(seed)).report
@@ -273,12 +300,52 @@ def run_selfcal(images: Path, work: Path, seed: int, scale: ScaleOptions | None 
             "k1": report["camera_params"].get("k1"), "model": report["camera_model"],
             "std": report["calibration_std"], "num_registered": int(components[0]["num_images"]),
             "num_registered_all_models": report["num_registered_images"], "num_models": report["num_models"],
-            "stages": {k: v["seconds"] for k, v in report["stages"].items() if v.get("seconds") is not None},
+            "stages": _stages_of(report), "matching_seconds": report["stages"]["matching"]["seconds"],
+            "num_verified_pairs": report["features"]["num_verified_pairs"],
             "calibration_stages": report["stages"]["calibration"].get("stages", {}), "seconds": seconds,
             "report_seconds": report["seconds"], "scene": report["scene_type"]["scene"],
             "warnings": report["warnings"], "mean_reprojection_error_px": report["mean_reprojection_error_px"],
             "calibration_views": report["calibration_views"]["images"], "mapper": report["mapper"],
             "peak_rss_mb": report["peak_rss_mb"]}
+
+
+def colmap_features_split(image_dir: Path, database: Path, *, seed: int) -> dict[str, float]:
+    """COLMAP's photos-to-database chain (``common.colmap_features``) with its matching timed in two parts.
+
+    ``pycolmap.match_exhaustive`` with ``skip_geometric_verification`` (the
+    search), then ``pycolmap.match_image_pairs`` on every pair, which finds
+    their matches and only verifies them. Returns the seconds of
+    ``extraction``, ``matching_nn`` and ``matching_verification``.
+    """
+    import itertools
+    import sqlite3
+    from contextlib import closing
+
+    import pycolmap
+
+    silence_colmap()
+    t = time.perf_counter()
+    pycolmap.extract_features(database, image_dir, camera_mode=pycolmap.CameraMode.SINGLE,
+                              reader_options=pycolmap.ImageReaderOptions(),
+                              extraction_options=pycolmap.FeatureExtractionOptions(), device=pycolmap.Device.cpu)
+    extraction = time.perf_counter() - t
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.skip_geometric_verification = True
+    t = time.perf_counter()
+    pycolmap.match_exhaustive(database, matching_options=matching, device=pycolmap.Device.cpu)
+    nn = time.perf_counter() - t
+    with closing(sqlite3.connect(database)) as conn:
+        names = [row[0] for row in conn.execute("SELECT name FROM images ORDER BY image_id")]
+    pairs = database.with_suffix(".pairs.txt")
+    pairs.write_text("".join(f"{a} {b}\n" for a, b in itertools.combinations(names, 2)), encoding="utf-8")
+    pairing = pycolmap.ImportedPairingOptions()
+    pairing.match_list_path = str(pairs)
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = int(seed)
+    t = time.perf_counter()
+    pycolmap.match_image_pairs(database, pairing_options=pairing, verification_options=verification,
+                               device=pycolmap.Device.cpu)
+    return {"extraction": extraction, "matching_nn": nn, "matching_verification": time.perf_counter() - t}
 
 
 def _colmap_row(recs: dict, stages: dict, extra: dict | None = None) -> dict:
@@ -298,7 +365,7 @@ def run_colmap(images: Path, work: Path, seed: int, methods: list[str]) -> dict[
     database.parent.mkdir()
     t = time.perf_counter()
     try:
-        features = colmap_features(images, database, seed=seed)
+        features = colmap_features_split(images, database, seed=seed)
     except Exception as exc:  # a benchmark records failures
         seconds = time.perf_counter() - t
         return {m: {"ok": False, "error": f"features: {_failure(exc)}", "stages": {"features": seconds},
@@ -343,6 +410,10 @@ def bench_set(real_set: RealSet, methods: list[str], seed: int, work: Path, *, c
         if "selfcal" in methods:
             (work / "selfcal").mkdir()
             result["rows"]["selfcal"] = run_selfcal(images, work / "selfcal", seed)
+        if "selfcal_exhaustive" in methods:
+            (work / "selfcal_exhaustive").mkdir()
+            result["rows"]["selfcal_exhaustive"] = run_selfcal(images, work / "selfcal_exhaustive", seed,
+                                                               matcher="exhaustive")
         if "selfcal_colmap_sift" in methods:
             (work / "selfcal_colmap_sift").mkdir()
             result["rows"]["selfcal_colmap_sift"] = run_selfcal(images, work / "selfcal_colmap_sift", seed,
@@ -420,7 +491,36 @@ def tables(results: list[dict]) -> str:
               "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for res in results:
         lines += [result_row(res, m, res["rows"][m]) for m in METHODS if m in res["rows"]]
-    return "\n".join(lines + ratio_summary(results))
+    return "\n".join(lines + matching_table(results) + ratio_summary(results))
+
+
+def _matching_seconds(row: dict) -> tuple[float | None, float | None, float | None]:
+    """(search, verification, total) seconds of a row's matching; search and verification None when not split."""
+    st = row.get("stages", {})
+    if "matching_nn" in st:
+        return st["matching_nn"], st["matching_verification"], st["matching_nn"] + st["matching_verification"]
+    return None, None, st.get("matching")
+
+
+def matching_table(results: list[dict]) -> list[str]:
+    """Matching of every row, split, and its ratio to selfcal's reference path (pycolmap's matcher on the same
+    features) and to COLMAP's chain (COLMAP's own features)."""
+    lines = ["", "| set | method | matching s: search + verification | x selfcal --matcher exhaustive | "
+             "x COLMAP's chain | verified pairs |", "|---|---|---|---|---|---|"]
+    for res in results:
+        reference = _matching_seconds(res["rows"].get("selfcal_exhaustive", {}))[2]
+        colmap = _matching_seconds(res["rows"].get("incremental", {}))[2]
+        for m in METHODS:
+            row = res["rows"].get(m)
+            if row is None or m == "view_graph":
+                continue
+            nn, ver, total = _matching_seconds(row)
+            split = f"{nn:.1f} + {ver:.1f} = {total:.1f}" if nn is not None else _f(total, ".1f")
+            lines.append(f"| {res['set']} | {METHOD_NAMES[m]} | {split} | "
+                         f"{_f(total / reference if total and reference else None, '.2f')} | "
+                         f"{_f(total / colmap if total and colmap else None, '.2f')} | "
+                         f"{row.get('num_verified_pairs', '–')} |")
+    return lines
 
 
 def compact_table(results: list[dict]) -> str:
