@@ -44,10 +44,10 @@ def _batched_resection(X_h: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 def _errors(P: np.ndarray, X_h: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Reprojection errors (B,N) of N points for B hypotheses."""
-    p = np.einsum("bij,nj->bni", P, X_h)
+    p = (X_h @ P.reshape(-1, 4).T).reshape(len(X_h), -1, 3)  # (N,B,3): one GEMM for every hypothesis
     with np.errstate(divide="ignore", invalid="ignore"):
-        e = np.linalg.norm(p[..., :2] / p[..., 2:] - x[None], axis=-1)
-    return np.where(np.isfinite(e), e, np.inf)
+        e = np.hypot(p[..., 0] / p[..., 2] - x[:, :1], p[..., 1] / p[..., 2] - x[:, 1:])
+    return np.where(np.isfinite(e), e, np.inf).T
 
 
 @dataclass(frozen=True)
