@@ -166,18 +166,24 @@ def _problem(obs: Observations, V: int, N: int, fixed_views, gauge_view: int | N
     moving = [v for v in range(V) if v not in fixed]
     moving_set = set(moving)
 
+    def project(Pm, Xp):
+        """Homogeneous projections (M,3): one GEMM per view (its rows are one slice)."""
+        x_h = np.empty((len(view), 3))
+        for v, rows in enumerate(by_view):
+            x_h[rows] = Xp[rows] @ Pm[v].T
+        return x_h
+
     def residuals(state):
         P, X = state
-        return reprojection_residuals(P.reshape(-1, 3, 4), X, obs)
+        x_h = project(P.reshape(-1, 3, 4), X[point])
+        return x_h[:, :2] / x_h[:, 2:] - obs.x
 
     def linearize(state):
         P, X = state
         Pm = P.reshape(-1, 3, 4)
         M = len(view)
         Xp = X[point]
-        x_h, DP = np.empty((M, 3)), np.empty((M, 2, 4))
-        for v, rows in enumerate(by_view):  # GEMMs per view (its rows are one slice)
-            x_h[rows] = Xp[rows] @ Pm[v].T
+        x_h, DP = project(Pm, Xp), np.empty((M, 2, 4))
         w = x_h[:, 2]
         D = np.zeros((M, 2, 3))  # ∂(u/w, v/w)/∂(u, v, w)
         D[:, 0, 0] = D[:, 1, 1] = 1.0 / w
