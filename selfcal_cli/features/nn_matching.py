@@ -66,8 +66,8 @@ class NNOptions:
     search: str = "ivf"  # "ivf": shared vocabulary, inverted lists; "exact": every descriptor pair (BLAS)
     features_per_cell: int = 8  # vocabulary size: median features an image / this, a power of two in [16, 2048]
     probes: int = 12  # cells searched a query (COLMAP's per-image IVF probes 8 of 4 sqrt(N))
-    sample_per_cell: int = 20  # descriptors sampled a cell for the vocabulary's k-means
-    kmeans_iterations: int = 10
+    sample_per_cell: int = 10  # descriptors sampled a cell for the vocabulary's k-means
+    kmeans_iterations: int = 6
     exact_below: int = 256  # images with fewer features are searched exactly
     dims: int = 32  # principal axes of the cells and lists (128: the descriptors themselves)
     rerank: int = 4  # nearest in the lists whose exact 128-d distances are ranked
