@@ -18,12 +18,16 @@ Two parts, each written to its own dated record in ``benchmarks/results/``:
   are pairs of observations (:func:`selfcal_cli.optim.reduced_system.pair_products`
   over ``ChunkStructure.products``); the engine takes the chunks from
   ``SchurOptions.min_chunk_fill`` on.
+- ``replay``: every bundle adjustment of one ``selfcal euclidean`` run
+  (real tracks: a database of ``selfcal run``), replayed at its start with
+  each layout and with the engine's choice.
 - ``race``: ``selfcal euclidean`` (the whole command, as a subprocess; one or
   more source trees, e.g. an old commit's ``git worktree``) and
   ``pycolmap.incremental_mapping`` on one database, interleaved, repeated.
 
     python benchmarks/bench_dense.py layouts [--views 40] [--points 3000]
         [--densities 0.05 0.1 0.2 0.3 0.5 0.7 1.0] [--patterns random band] [--repeats 3]
+    python benchmarks/bench_dense.py replay --database DB
     python benchmarks/bench_dense.py race --database DB [--tree NAME=PATH ...] [--repeats 3]
 
 Not a test.
@@ -34,6 +38,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -143,6 +148,56 @@ def layouts_report(data: dict) -> str:
     return "\n".join(lines)
 
 
+# ---------------------------------------------------------------- replay
+def replay(args) -> dict:
+    """Every bundle adjustment of one ``selfcal euclidean`` run (in-process, one thread), replayed at its start
+    with each layout: engine set-up, normal blocks and one solve, the fastest of 3 interleaved replays."""
+    from dataclasses import replace
+
+    from threadpoolctl import threadpool_limits
+
+    from selfcal_cli.cli.main import cli
+    from selfcal_cli.optim import schur
+
+    layouts_all = ("pairs", "chunks", "auto")
+    seconds = {(layout, rep): 0.0 for layout in layouts_all for rep in range(3)}
+    chosen = {"pairs": 0, "chunks": 0}
+    solve = schur._solve_bundle
+
+    def replayed(problem, state0, options, callback):
+        lin = problem.linearize(state0)
+        for rep in range(3):
+            for layout in layouts_all:
+                t = time.perf_counter()
+                eng = _Engine(problem, replace(options, layout=layout))
+                eng.solve(eng.normal_blocks(lin, state0), 1e-3)
+                seconds[layout, rep] += time.perf_counter() - t
+                if layout == "auto" and rep == 0:
+                    chosen["chunks" if eng.chunks is not None else "pairs"] += 1
+        return solve(problem, state0, options, callback)
+
+    schur._solve_bundle = replayed
+    out = Path(tempfile.mkdtemp(prefix="bench_dense_"))
+    try:
+        with threadpool_limits(limits=1):
+            cli.main(["euclidean", "--database", str(args.database), "--output", str(out / "out"), "--seed",
+                      str(args.seed), "--num-threads", "1", "-q"], standalone_mode=False)
+    finally:
+        schur._solve_bundle = solve
+        shutil.rmtree(out, ignore_errors=True)
+    best = {layout: min(seconds[layout, rep] for rep in range(3)) for layout in layouts_all}
+    return {"meta": {"database": str(args.database.name), "seed": args.seed}, "seconds": best, "chosen": chosen}
+
+
+def replay_report(data: dict) -> str:
+    s, c = data["seconds"], data["chosen"]
+    return (f"Every BA of `selfcal euclidean` on `{data['meta']['database']}` replayed at its start (set-up, normal "
+            f"blocks, one solve; fastest of 3 interleaved replays, BLAS 1 thread): {sum(c.values())} BAs, auto took "
+            f"the chunks in {c['chunks']} and the pairs in {c['pairs']}.\n\n"
+            "| layout | seconds, all BAs | pairs / layout |\n|---|---|---|\n"
+            + "\n".join(f"| {k} | {v:.3f} | {s['pairs'] / v:.2f} |" for k, v in s.items()))
+
+
 # ---------------------------------------------------------------- race
 def run_selfcal_tree(tree: Path, database: Path, seed: int) -> dict:
     """``selfcal euclidean`` of the source tree ``tree`` as a subprocess: wall seconds, stages, K."""
@@ -151,10 +206,10 @@ def run_selfcal_tree(tree: Path, database: Path, seed: int) -> dict:
     cmd = [sys.executable, "-c", code, "euclidean", "--database", str(database), "--output", str(out / "out"),
            "--seed", str(seed), "--overwrite"]
     try:
-        t = time.perf_counter()
+        t, r0 = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN)
         proc = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(tree)),
                               cwd=tempfile.gettempdir())
-        seconds = time.perf_counter() - t
+        seconds, r1 = time.perf_counter() - t, resource.getrusage(resource.RUSAGE_CHILDREN)
         if proc.returncode:
             raise RuntimeError(f"selfcal euclidean ({tree}) exited {proc.returncode}: {proc.stderr.strip()[-500:]}")
         report = json.loads((out / "out" / "report.json").read_text())
@@ -162,7 +217,8 @@ def run_selfcal_tree(tree: Path, database: Path, seed: int) -> dict:
         shutil.rmtree(out, ignore_errors=True)
     stages = {k: v["seconds"] for k, v in report["stages"].items() if isinstance(v, dict) and "seconds" in v}
     K = report.get("full_K", {}).get("K")
-    return {"seconds": seconds, "stages": stages, "full_K": K, "num_points": report.get("num_points")}
+    cpu = r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime  # the command and its workers
+    return {"seconds": seconds, "cpu_seconds": cpu, "stages": stages, "full_K": K, "num_points": report.get("num_points")}
 
 
 def run_colmap_once(database: Path, seed: int) -> dict:
@@ -191,14 +247,16 @@ def race_report(data: dict) -> str:
              f"in-process) on `{data['meta']['database']}`, {data['meta']['repeats']} interleaved rounds; ratio = "
              "selfcal / pycolmap of the same round.", "",
              "| contender | seconds per round | median s | ratio to pycolmap per round | **median ratio** | "
-             "projective stage s (median) |", "|---|---|---|---|---|---|"]
+             "projective stage s (median) | CPU s (median) |", "|---|---|---|---|---|---|---|"]
     for name, rs in runs.items():
         secs = [r["seconds"] for r in rs]
         ratios = [a / b for a, b in zip(secs, colmap)]
         proj = [r["stages"].get("projective") for r in rs if "stages" in r]
+        cpu = [r["cpu_seconds"] for r in rs if "cpu_seconds" in r]
         lines.append(f"| {name} | {', '.join(f'{x:.2f}' for x in secs)} | {np.median(secs):.2f} | "
                      f"{', '.join(f'{x:.2f}' for x in ratios)} | **{np.median(ratios):.2f}** | "
-                     f"{fmt(float(np.median(proj)) if proj else None, '.2f')} |")
+                     f"{fmt(float(np.median(proj)) if proj else None, '.2f')} | "
+                     f"{fmt(float(np.median(cpu)) if cpu else None, '.2f')} |")
     return "\n".join(lines)
 
 
@@ -212,6 +270,9 @@ def main() -> None:
     lay.add_argument("--patterns", nargs="+", default=["random", "band"], choices=["random", "band"])
     lay.add_argument("--repeats", type=int, default=3)
     lay.add_argument("--seed", type=int, default=0)
+    rp = sub.add_parser("replay")
+    rp.add_argument("--database", type=Path, required=True)
+    rp.add_argument("--seed", type=int, default=0)
     rc = sub.add_parser("race")
     rc.add_argument("--database", type=Path, required=True)
     rc.add_argument("--tree", action="append", default=[], metavar="NAME=PATH",
@@ -224,6 +285,11 @@ def main() -> None:
         text = layouts_report(data)
         print(text)
         write_result("dense_layouts", text, data)
+    elif args.part == "replay":
+        data = replay(args)
+        text = replay_report(data)
+        print(text)
+        write_result("dense_replay", text, data)
     else:
         data = race(args)
         text = race_report(data)
