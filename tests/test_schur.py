@@ -343,8 +343,9 @@ class TestLayouts:
         rng = np.random.default_rng(int(100 * coverage) + dense_limit)
         model, _, x0, fixed, _ = make(rng, 9, 70, 0.5, coverage=coverage)
         keep = model.view != 8
-        view, point = np.r_[model.view[keep], model.view[:1]], np.r_[model.point[keep], model.point[:1]]
-        m2 = Model(model.V, model.N, view, point, np.r_[model.obs[keep], model.obs[:1] + 0.3])
+        twice = np.flatnonzero(model.view == 3)[:2]  # view 3 (free) sees two points twice
+        view, point = np.r_[model.view[keep], model.view[twice]], np.r_[model.point[keep], model.point[twice]]
+        m2 = Model(model.V, model.N, view, point, np.r_[model.obs[keep], model.obs[twice] + 0.3])
         systems = {}
         for layout in ("pairs", "chunks"):
             # chunks of 16 points: several chunks, most of them not seen by every view

@@ -147,7 +147,9 @@ class ChunkStructure:
         local_view = local - group0[chunk[order]]
         views = tuple(view[order][starts[group0[g]:group0[g + 1]]] for g in range(n_chunks))
         sizes = np.minimum(chunk_points, len(perm) - chunk_points * np.arange(n_chunks))
-        unique = len(np.unique(point * num_views + view)) == len(point)
+        # sorted by (chunk, view, point): a view that sees a point twice has adjacent rows
+        ranks = obs_rank[order]
+        unique = not np.any((key[1:] == key[:-1]) & (ranks[1:] == ranks[:-1]))
         return cls(order, bounds, local_view, obs_rank[order] - chunk[order] * chunk_points, views, sizes, unique)
 
     def products(self) -> int:
