@@ -20,7 +20,9 @@ the verified pairs and their inliers; against ``colmap`` (today's): the
 verified pairs both have, the inliers of those pairs (sum and per-pair
 ratios), and for retrieval the recall of today's verified pairs and
 inliers. The machine's load average is recorded beside each time; on a
-shared machine only the ratios of one run mean something.
+shared machine only the ratios of one run mean something, and the ratio of
+CPU seconds (the process's, all its threads) is steadier than that of wall
+seconds when other work holds a core.
 
     python benchmarks/bench_matching.py [--sets entry_half temple47] [--repeat 2] [--seed 0]
 """
@@ -76,7 +78,7 @@ def run_colmap(database: Path, seed: int) -> dict:
     matching = pycolmap.FeatureMatchingOptions()
     matching.skip_geometric_verification = True
     load = os.getloadavg()[0]
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), time.process_time()
     pycolmap.match_exhaustive(database, matching_options=matching, device=pycolmap.Device.cpu)
     nn = time.perf_counter() - t
     names = _names(database)
@@ -90,13 +92,16 @@ def run_colmap(database: Path, seed: int) -> dict:
     pycolmap.match_image_pairs(database, pairing_options=pairing, verification_options=verification,
                                device=pycolmap.Device.cpu)
     return {"nn_seconds": nn, "verification_seconds": time.perf_counter() - t, "selection_seconds": 0.0,
+            "cpu_seconds": time.process_time() - cpu,
             "load": [load, os.getloadavg()[0]], "num_pairs": len(names) * (len(names) - 1) // 2}
 
 
 def run_fast(database: Path, matcher: str, seed: int) -> dict:
     load = os.getloadavg()[0]
+    cpu = time.process_time()
     f = match_fast(database, matcher, num_threads=-1, rng=np.random.default_rng(seed))
     return {"nn_seconds": f.nn_seconds, "verification_seconds": f.verification_seconds,
+            "cpu_seconds": time.process_time() - cpu,
             "selection_seconds": f.selection_seconds, "load": [load, os.getloadavg()[0]], "num_pairs": f.num_pairs,
             "num_weak_pairs": f.num_weak_pairs, "num_cells": f.num_cells}
 
@@ -140,6 +145,7 @@ def bench_set(name: str, work: Path, seed: int, repeat: int) -> dict:
                                                                            "verification_seconds"))
         for method in METHODS:
             run[method]["ratio_to_colmap"] = run[method]["matching_seconds"] / run["colmap"]["matching_seconds"]
+            run[method]["cpu_ratio_to_colmap"] = run[method]["cpu_seconds"] / run["colmap"]["cpu_seconds"]
         runs.append(run)
         print(f"{name} run {k}: " + "; ".join(f"{m} {run[m]['matching_seconds']:.1f} s (x{run[m]['ratio_to_colmap']:.2f})"
                                               for m in METHODS), flush=True)
@@ -148,9 +154,10 @@ def bench_set(name: str, work: Path, seed: int, repeat: int) -> dict:
 
 
 def table(results: list[dict]) -> str:
-    lines = ["| set | run | method | pairs | search s | verification s | matching s | x colmap | load | verified pairs "
-             "| recall of today's verified pairs | inliers of common pairs / today's | per-pair ratio median (p5) "
-             "| inliers / verified pair |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| set | run | method | pairs | search s | verification s | matching s | x colmap | CPU s | x colmap CPU "
+             "| load | verified pairs | recall of today's verified pairs | inliers of common pairs / today's "
+             "| per-pair ratio median (p5) | inliers / verified pair |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for res in results:
         for k, run in enumerate(res["runs"]):
             for m in METHODS:
@@ -158,15 +165,19 @@ def table(results: list[dict]) -> str:
                 search = r["nn_seconds"] + r["selection_seconds"]
                 lines.append(f"| {res['set']} | {k} | {m} | {r['num_pairs']} | {search:.2f} | "
                              f"{r['verification_seconds']:.2f} | {r['matching_seconds']:.2f} | "
-                             f"{r['ratio_to_colmap']:.2f} | {r['load'][0]:.1f}-{r['load'][1]:.1f} | "
+                             f"{r['ratio_to_colmap']:.2f} | {r['cpu_seconds']:.2f} | {r['cpu_ratio_to_colmap']:.2f} | "
+                             f"{r['load'][0]:.1f}-{r['load'][1]:.1f} | "
                              f"{a['verified_pairs']} | {a['pair_recall']:.3f} | {a['inliers_common_ratio']:.4f} | "
                              f"{a['per_pair_ratio_median']:.3f} ({a['per_pair_ratio_p5']:.3f}) | "
                              f"{a['inliers_per_pair']:.0f} |")
-    lines += ["", "| set | method | x colmap, each run | median |", "|---|---|---|---|"]
+    lines += ["", "| set | method | x colmap (wall), each run | median | x colmap (CPU), each run | median |",
+              "|---|---|---|---|---|---|"]
     for res in results:
         for m in METHODS[1:]:
             ratios = [run[m]["ratio_to_colmap"] for run in res["runs"]]
-            lines.append(f"| {res['set']} | {m} | {' · '.join(f'{x:.2f}' for x in ratios)} | {np.median(ratios):.2f} |")
+            cpu = [run[m]["cpu_ratio_to_colmap"] for run in res["runs"]]
+            lines.append(f"| {res['set']} | {m} | {' · '.join(f'{x:.2f}' for x in ratios)} | {np.median(ratios):.2f} | "
+                         f"{' · '.join(f'{x:.2f}' for x in cpu)} | {np.median(cpu):.2f} |")
     return "\n".join(lines)
 
 
