@@ -144,7 +144,7 @@ class SchurOptions:
     max_pairs_per_chunk: int = 8192
     layout: str = "auto"
     chunk_points: int = 400
-    min_chunk_fill: float = 0.35  # measured crossover: 0.24-0.46 for banded tracks, ~0.1 for random views
+    min_chunk_fill: float = 0.25  # the crossover of bench_dense.py layouts: 0.24 for banded tracks, 0.1 for random views
     dense_limit: int = 2500
     dense_always: int = 600  # at most this many unknowns: dense whatever the fill
     min_dense_fill: float = 0.3  # between the two, dense when this share of the view-pair blocks is non-zero
