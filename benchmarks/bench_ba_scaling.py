@@ -92,6 +92,7 @@ PROFILE_PARTS = {
     "jacobians": ("bundle.py", "linearize"),
     "normal_blocks": ("optim/schur.py", "normal_blocks"),
     "pair_blocks": ("optim/reduced_system.py", "blocks"),  # the Σ_j k_j² products, one GEMM per view pair
+    "chunk_blocks": ("optim/reduced_system.py", "subtract"),  # or, for dense tracks, one H Hᵀ per chunk of points
     "assemble": ("optim/reduced_system.py", "assemble"),
     "reduced_system": ("optim/schur.py", "reduced_system"),  # includes pair_blocks and assemble
     "solve_S": ("optim/reduced_system.py", "solve_free"),  # Cholesky or SuperLU

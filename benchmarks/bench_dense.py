@@ -1,6 +1,6 @@
 """Dense tracks: the Schur complement's two layouts across visibility densities, and the dense case end to end.
 
-Two parts, each written to its own dated record in ``benchmarks/results/``:
+Three parts, each written to its own dated record in ``benchmarks/results/``:
 
 - ``layouts``: the reduced camera system ``S = U − Σ_j W_j V_j⁻¹ W_jᵀ`` of
   ``optim/schur.py`` assembled by view pairs (``SchurOptions.layout="pairs"``:
@@ -186,7 +186,7 @@ def replay(args) -> dict:
         schur._solve_bundle = solve
         shutil.rmtree(out, ignore_errors=True)
     best = {layout: min(seconds[layout, rep] for rep in range(3)) for layout in layouts_all}
-    return {"meta": {"database": str(args.database.name), "seed": args.seed}, "seconds": best, "chosen": chosen}
+    return {"meta": {"database": _short(args.database), "seed": args.seed}, "seconds": best, "chosen": chosen}
 
 
 def replay_report(data: dict) -> str:
@@ -236,7 +236,7 @@ def race(args) -> dict:
             print(f"  round {rep}: {name} {runs[name][-1]['seconds']:.2f} s", flush=True)
         runs["pycolmap"].append(run_colmap_once(args.database, args.seed))
         print(f"  round {rep}: pycolmap {runs['pycolmap'][-1]['seconds']:.2f} s", flush=True)
-    return {"meta": {"database": args.database.name, "repeats": args.repeats, "seed": args.seed,
+    return {"meta": {"database": _short(args.database), "repeats": args.repeats, "seed": args.seed,
                      "trees": {k: Path(v).name for k, v in trees.items()}}, "runs": runs}
 
 
@@ -260,6 +260,20 @@ def race_report(data: dict) -> str:
     return "\n".join(lines)
 
 
+def _short(path) -> str:
+    """A path as its folder and name (no machine paths in the records): /x/y/dense/database.db -> dense/database.db."""
+    path = Path(path)
+    return f"{path.parent.name}/{path.name}" if path.parent.name else path.name
+
+
+def _record_argv() -> None:
+    """``sys.argv`` as the record writes it: absolute paths (databases, NAME=PATH trees) cut to :func:`_short`."""
+    def cut(arg: str) -> str:
+        name, eq, value = arg.rpartition("=") if "=" in arg else ("", "", arg)
+        return f"{name}{eq}{_short(value)}" if value.startswith("/") else arg
+    sys.argv = [cut(a) for a in sys.argv]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="part", required=True)
@@ -280,6 +294,7 @@ def main() -> None:
     rc.add_argument("--repeats", type=int, default=3)
     rc.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
+    _record_argv()
     if args.part == "layouts":
         data = layouts(args)
         text = layouts_report(data)
