@@ -85,9 +85,11 @@ def make(rng, V, N, noise, coverage=0.85):
 
 
 class TestSchurEqualsDenseLM:
-    @pytest.mark.parametrize("weighted,dense_limit", [(False, 2500), (True, 2500), (True, 0)])
-    def test_step_for_step(self, weighted, dense_limit):
-        """Dense and sparse (dense_limit=0) reduced systems, pairs in chunks that split view pairs."""
+    @pytest.mark.parametrize("weighted,dense_limit,layout", [(False, 2500, "pairs"), (True, 2500, "pairs"),
+                                                            (True, 2500, "chunks"), (True, 0, "auto")])
+    def test_step_for_step(self, weighted, dense_limit, layout):
+        """Dense and sparse (dense_limit=0) reduced systems, pairs in chunks that split view pairs, or
+        chunks of points."""
         rng = np.random.default_rng(3)
         model, _, x0, fixed, _ = make(rng, 4, 12, 0.5)
         M = len(model.view)
@@ -106,7 +108,7 @@ class TestSchurEqualsDenseLM:
                                     options=LMOptions(max_iterations=n_it, min_increment=0.0))
         sparse = solve_bundle(model.problem(w, fixed), x0, SchurOptions(
             max_iterations=n_it, min_increment=0.0, function_tolerance=0.0, max_pairs_per_chunk=7, damping="hartley",
-            dense_limit=dense_limit, compute_covariance=True, geodesic_acceleration="off"))
+            dense_limit=dense_limit, compute_covariance=True, geodesic_acceleration="off", layout=layout, chunk_points=5))
         assert sparse.iterations == dense.iterations == n_it
         np.testing.assert_allclose(sparse.cost_history, dense.cost_history, rtol=1e-10)
         np.testing.assert_allclose(sparse.state[free], dense.x, rtol=1e-9, atol=1e-10)
@@ -130,8 +132,8 @@ class TestSchurEqualsDenseLM:
         assert sparse.rank_deficiency == 0 and sparse.dof == dof
         assert sparse.sigma2 == pytest.approx(sigma2)
 
-    @pytest.mark.parametrize("dense_limit", [2500, 0])
-    def test_reduced_system_is_the_schur_complement(self, dense_limit):
+    @pytest.mark.parametrize("dense_limit,layout", [(2500, "pairs"), (2500, "chunks"), (0, "auto")])
+    def test_reduced_system_is_the_schur_complement(self, dense_limit, layout):
         """S and b against U' − W V'⁻¹ Wᵀ of the full damped normal matrix, with one view seeing no point
         and one point seen twice by one view."""
         from selfcal_cli.optim.schur import _Engine
@@ -144,7 +146,9 @@ class TestSchurEqualsDenseLM:
         obs = np.r_[model.obs[keep], model.obs[keep][:1] + 0.3]
         m2 = Model(model.V, model.N, view, point, obs)
         lam = 0.05
-        eng = _Engine(m2.problem(fixed=fixed), SchurOptions(max_pairs_per_chunk=5, dense_limit=dense_limit))
+        eng = _Engine(m2.problem(fixed=fixed), SchurOptions(max_pairs_per_chunk=5, dense_limit=dense_limit, layout=layout,
+                                                            chunk_points=6))
+        assert (eng.chunks is not None) == (layout == "chunks")
         blk = eng.normal_blocks(m2.linearize(x0))
         S_eng, b_eng, _ = eng.reduced_system(blk, lam)
         S_eng = S_eng if dense_limit else S_eng.toarray()
