@@ -247,3 +247,17 @@ def test_retrieval_keeps_the_verified_pairs_of_an_orbit(tmp_path):
     assert sum(n for p, n in inliers.items() if p in kept) >= 0.98 * sum(inliers.values())
     assert all(p in kept for p, n in inliers.items() if n >= 100)
     assert len(kept & set(inliers)) >= 0.9 * len(inliers)
+
+
+@requires_temple
+def test_auto_matches_a_folder_above_the_exhaustive_limit_by_retrieval(tmp_path):
+    """Above ``exhaustive_max_images`` auto is retrieval: fewer pairs than every pair, the split reported."""
+    images = _temple(tmp_path, range(1, 25))
+    options = FeatureOptions(exhaustive_max_images=10)
+    result = run_features(images, tmp_path / "db.db", options, rng=np.random.default_rng(0))
+    assert result.matcher == "retrieval"
+    figures = result.fast_matching
+    assert figures.num_candidate_pairs == 276 and figures.num_pairs < 276
+    assert result.num_verified_pairs >= 40
+    stage = result.matching_figures()
+    assert stage["num_pairs"] == figures.num_pairs and stage["nn_seconds"] > 0 and stage["verification_seconds"] > 0

@@ -71,6 +71,7 @@ class NNOptions:
     exact_below: int = 256  # images with fewer features are searched exactly
     dims: int = 32  # principal axes of the cells and lists (128: the descriptors themselves)
     rerank: int = 4  # nearest in the lists whose exact 128-d distances are ranked
+    float_copies_mb: int = 256  # float32 copies of the descriptors are kept when they fit (else made per pair)
 
 
 @dataclass(frozen=True)
@@ -280,10 +281,11 @@ class ImageFeatures:
     """One image's descriptors (uint8, as stored) with its inverted lists and probed cells, or none (exact)."""
 
     def __init__(self, descriptors: np.ndarray, vocabulary: Vocabulary | None = None, probes: int = 16,
-                 rerank: int = 4):
+                 rerank: int = 4, keep_floats: bool = False):
         self.descriptors = np.ascontiguousarray(descriptors, dtype=np.uint8)
         self.index = self.cells = self.projected = None
         self.rerank = rerank
+        self._floats = np.ascontiguousarray(self.descriptors, dtype=np.float32) if keep_floats else None
         if vocabulary is None or len(descriptors) == 0:
             return
         faiss = _faiss()
@@ -301,6 +303,9 @@ class ImageFeatures:
         return len(self.descriptors)
 
     def floats(self, rows: np.ndarray | None = None) -> np.ndarray:
+        """The descriptors (``rows`` of them) as float32, from the kept copy when there is one."""
+        if self._floats is not None:
+            return self._floats if rows is None else self._floats[rows]
         d = self.descriptors if rows is None else self.descriptors[rows]
         return np.ascontiguousarray(d, dtype=np.float32)
 
@@ -378,9 +383,10 @@ def _image_features(descriptors: dict[int, np.ndarray], options: NNOptions, work
         vocabulary = Vocabulary.train(list(big.values()), vocabulary_size([len(d) for d in big.values()], options),
                                       rng=rng, sample_per_cell=options.sample_per_cell,
                                       iterations=options.kmeans_iterations, dims=options.dims)
+        keep = sum(len(d) for d in descriptors.values()) * DIM * 4 <= options.float_copies_mb * 2**20
         with _pool(workers) as pool:
             built = pool.map(lambda i: ImageFeatures(descriptors[i], vocabulary if i in big else None, options.probes,
-                                                     options.rerank), list(descriptors))
+                                                     options.rerank, keep), list(descriptors))
             features = dict(zip(descriptors, built))
     return features, vocabulary.size
 
