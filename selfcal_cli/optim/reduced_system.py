@@ -136,21 +136,21 @@ class ChunkStructure:
         chunk = obs_rank // chunk_points
         # one sort by (chunk, view, rank): each chunk's observations, and its views in order
         order = np.lexsort((obs_rank, view, chunk))
+        chunk_o, view_o, rank_o = chunk[order], view[order], obs_rank[order]
         n_chunks = -(-len(perm) // chunk_points)
-        bounds = np.searchsorted(chunk[order], np.arange(n_chunks + 1))
-        key = chunk[order] * num_views + view[order]
+        bounds = np.searchsorted(chunk_o, np.arange(n_chunks + 1))
+        key = chunk_o * num_views + view_o
         new_view = np.r_[True, key[1:] != key[:-1]] if len(key) else np.zeros(0, bool)
         starts = np.flatnonzero(new_view)
         local = np.cumsum(new_view) - 1  # running index of the (chunk, view) groups
-        chunk_of_group = chunk[order][starts]
-        group0 = np.searchsorted(chunk_of_group, np.arange(n_chunks + 1))
-        local_view = local - group0[chunk[order]]
-        views = tuple(view[order][starts[group0[g]:group0[g + 1]]] for g in range(n_chunks))
+        group0 = np.searchsorted(chunk_o[starts], np.arange(n_chunks + 1))
+        local_view = local - group0[chunk_o]
+        group_views = view_o[starts]
+        views = tuple(group_views[group0[g]:group0[g + 1]] for g in range(n_chunks))
         sizes = np.minimum(chunk_points, len(perm) - chunk_points * np.arange(n_chunks))
         # sorted by (chunk, view, point): a view that sees a point twice has adjacent rows
-        ranks = obs_rank[order]
-        unique = not np.any((key[1:] == key[:-1]) & (ranks[1:] == ranks[:-1]))
-        return cls(order, bounds, local_view, obs_rank[order] - chunk[order] * chunk_points, views, sizes, unique)
+        unique = not np.any((key[1:] == key[:-1]) & (rank_o[1:] == rank_o[:-1]))
+        return cls(order, bounds, local_view, rank_o - chunk_o * chunk_points, views, sizes, unique)
 
     def products(self) -> int:
         """The c×c products the chunks' ``H Hᵀ`` form (each pair of views once): Σ_g n_g v_g (v_g + 1) / 2."""
