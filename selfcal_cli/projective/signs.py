@@ -58,11 +58,9 @@ def fix_signs(
         eta[new] = eps[i] * s[sel][~known]
     # Majority refinement: alternate between point and view votes.
     for _ in range(num_rounds):
-        votes_eta = np.zeros(N)
-        np.add.at(votes_eta, point, eps[view] * s)
+        votes_eta = np.bincount(point, weights=eps[view] * s, minlength=N)  # sums of ±1: exact
         new_eta = np.where(votes_eta != 0, _sign(votes_eta), eta)
-        votes_eps = np.zeros(V)
-        np.add.at(votes_eps, view, new_eta[point] * s)
+        votes_eps = np.bincount(view, weights=new_eta[point] * s, minlength=V)
         new_eps = np.where(votes_eps != 0, _sign(votes_eps), eps)
         if np.array_equal(new_eta, eta) and np.array_equal(new_eps, eps):
             break
