@@ -261,3 +261,17 @@ def test_auto_matches_a_folder_above_the_exhaustive_limit_by_retrieval(tmp_path)
     assert result.num_verified_pairs >= 40
     stage = result.matching_figures()
     assert stage["num_pairs"] == figures.num_pairs and stage["nn_seconds"] > 0 and stage["verification_seconds"] > 0
+
+
+@requires_temple
+def test_without_faiss_auto_falls_back_to_pycolmaps_matcher(tmp_path, monkeypatch):
+    from selfcal_cli.errors import InputError
+    from selfcal_cli.features import extract_match
+
+    monkeypatch.setattr(extract_match, "faiss_available", lambda: False)
+    images = _temple(tmp_path, (1, 2, 3))
+    result = run_features(images, tmp_path / "auto.db", FeatureOptions(), rng=np.random.default_rng(0))
+    assert result.matcher == "exhaustive" and result.fast_matching is None and result.num_verified_pairs == 3
+    assert any("faiss is not installed" in w for w in result.warnings)
+    with pytest.raises(InputError, match="pip install faiss-cpu"):
+        run_features(images, tmp_path / "fast.db", FeatureOptions(matcher="fast"), rng=np.random.default_rng(0))

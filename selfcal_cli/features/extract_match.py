@@ -54,7 +54,7 @@ from ..io.database import size_group_key
 from ..io.images import file_damage, map_in_order, read_image
 from ..io.project_db import number_images_by_name
 from .colmap_output import colmap_lines, processed_file_count
-from .fast_matching import FAST_MATCHERS, MatchFigures, match_fast
+from .fast_matching import FAST_MATCHERS, MatchFigures, faiss_available, match_fast
 from .opencv_sift import write_sift_features
 from ..progress import Progress
 
@@ -436,6 +436,12 @@ def run_features(image_dir: str | Path, database_path: str | Path, options: Feat
         matcher = options.matcher
         if matcher == "auto":
             matcher = "fast" if num_images <= options.exhaustive_max_images else "retrieval"
+        if matcher in FAST_MATCHERS and not faiss_available():
+            if options.matcher != "auto":
+                raise InputError(f"--matcher {matcher} needs faiss, which is not installed: pip install faiss-cpu")
+            matcher = "exhaustive" if num_images <= options.exhaustive_max_images else "sequential"
+            warnings.append(f"faiss is not installed (pip install faiss-cpu): matched with pycolmap's {matcher} "
+                            "matcher instead")
         t2 = time.perf_counter()
         fast = None
         if matcher in FAST_MATCHERS:

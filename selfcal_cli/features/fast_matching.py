@@ -24,7 +24,7 @@ from .nn_matching import NNOptions, match_database_pairs, read_descriptors
 from .retrieval import RetrievalOptions, retrieval_pairs
 from .verification import VerificationOptions, verify_pairs
 
-__all__ = ["FAST_MATCHERS", "MatchFigures", "match_fast"]
+__all__ = ["FAST_MATCHERS", "MatchFigures", "match_fast", "faiss_available"]
 
 FAST_MATCHERS = ("fast", "retrieval")
 
@@ -40,6 +40,15 @@ class MatchFigures:
     selection_seconds: float
     nn_seconds: float
     verification_seconds: float
+
+
+def faiss_available() -> bool:
+    """Whether faiss imports (a dependency; an environment installed before it may lack it)."""
+    try:
+        import faiss  # noqa: F401
+    except ImportError:
+        return False
+    return True
 
 
 def _image_names(database_path: Path) -> dict[int, str]:
