@@ -116,7 +116,8 @@ class FeatureResult:
         """The matching stage of report.json: seconds, matcher, pairs; the split of the fast matchers."""
         out = {"seconds": self.matching_seconds, "matcher": self.matcher, "num_verified_pairs": self.num_verified_pairs}
         f = self.fast_matching
-        out.update({"num_pairs": f.num_pairs if f else None, "pair_selection_seconds": f.selection_seconds if f else None,
+        out.update({"num_pairs": f.num_pairs if f else None,
+                    "pair_selection_seconds": f.selection_seconds if f else None,
                     "nn_seconds": f.nn_seconds if f else None,
                     "verification_seconds": f.verification_seconds if f else None})
         return out

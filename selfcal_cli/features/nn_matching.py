@@ -5,14 +5,15 @@ COLMAP's CPU matcher (pycolmap 4.2, ``SiftMatchingOptions``: ``max_ratio``
 descriptors of every feature in a faiss IVF index of the other image: a
 k-means of that image's own descriptors into 4 sqrt(N) cells, 8 cells probed
 a query. On entry-P10 at half size (10 000 features an image) that search
-was 87 % of ``selfcal run``'s matching, and most of it went into comparing
+was 85 % of ``selfcal run``'s matching, and much of it went into comparing
 each query with the other image's cell centres, once per pair.
 
 Here one vocabulary serves every image of the folder (:class:`Vocabulary`,
-a k-means of a sample of the folder's own descriptors): the cells a feature
-probes are found once per image, each image's inverted lists are filled
-once without training, and a pair only scans lists (faiss'
-``search_preassigned``). The tests are COLMAP's, on the same squared L2
+a k-means of a sample of the folder's own descriptors on their 32 principal
+axes): the cells a feature probes are found once per image, each image's
+inverted lists are filled once without training, and a pair only scans
+lists (faiss' ``search_preassigned``); the nearest ``rerank`` found there
+are ranked by their exact 128-d distances. The tests are COLMAP's, on the same squared L2
 distances of the stored bytes (exact in float32: a dot product of two
 RootSIFT byte vectors is below 2^24):
 
@@ -31,8 +32,9 @@ on the shared sets it keeps 98-99 % of the matches pycolmap's matcher finds
 (docs/run.md, "Matching").
 
 Pairs run on ``num_threads`` threads (faiss releases the GIL; one OpenMP
-thread each, set in each thread, as OpenMP's setting is per thread); the matches are written into the COLMAP database in one
-transaction, each pair ordered by image id as COLMAP's matcher orders it.
+thread each, set in each thread, as OpenMP's setting is per thread); the
+matches are written into the COLMAP database as they come, each pair
+ordered by image id as COLMAP's matcher orders it.
 COLMAP's two-view verification of them is :mod:`.verification`.
 """
 

@@ -60,7 +60,8 @@ class VocabularyTree:
         b = int(max(4, min(options.branching, np.sqrt(total / options.sample_per_word))))
         top = Vocabulary.train(descriptors, b, rng=rng, sample_per_cell=options.sample_per_word * b,
                                iterations=options.kmeans_iterations, dims=options.dims)
-        sample = np.concatenate([top.project(d[rng.choice(len(d), min(len(d), options.sample_per_word * b), replace=False)])
+        per_image = options.sample_per_word * b
+        sample = np.concatenate([top.project(d[rng.choice(len(d), min(len(d), per_image), replace=False)])
                                  for d in descriptors if len(d)])
         cells = top.nearest_cells(sample, 1)[:, 0]
         leaves = []
