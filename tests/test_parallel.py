@@ -42,9 +42,9 @@ def _busy_for(seconds: float) -> float:
     return seconds
 
 
-def _child_pids() -> set[int]:
-    """The live child processes of this one (Linux /proc)."""
-    children = set()
+def _live_parents() -> dict[int, int]:
+    """Parent of every live (not zombie) process (Linux /proc)."""
+    parents: dict[int, int] = {}
     for entry in os.listdir("/proc"):
         if entry.isdigit():
             try:
@@ -52,9 +52,14 @@ def _child_pids() -> set[int]:
                     fields = f.read().rsplit(")", 1)[1].split()
             except OSError:
                 continue
-            if int(fields[1]) == os.getpid() and fields[0] != "Z":
-                children.add(int(entry))
-    return children
+            if fields[0] != "Z":
+                parents[int(entry)] = int(fields[1])
+    return parents
+
+
+def _child_pids() -> set[int]:
+    """The live child processes of this one."""
+    return {pid for pid, parent in _live_parents().items() if parent == os.getpid()}
 
 
 def _workers_inside(queue) -> None:
@@ -211,16 +216,7 @@ def _pipe_ends(pid: int) -> set[tuple[str, str]]:
 
 def _descendants(pid: int) -> set[int]:
     """Live descendants of ``pid`` (Linux /proc)."""
-    parents: dict[int, int] = {}
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                with open(f"/proc/{entry}/stat") as f:
-                    fields = f.read().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if fields[0] != "Z":
-                parents[int(entry)] = int(fields[1])
+    parents = _live_parents()
     found, todo = set(), [pid]
     while todo:
         p = todo.pop()

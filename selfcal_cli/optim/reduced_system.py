@@ -185,6 +185,18 @@ class ChunkStructure:
                 S[np.ix_(at, at)] -= G
 
 
+def _with_shared_and_damping(S: np.ndarray, Scs: np.ndarray | None, Sss: np.ndarray | None, damping: np.ndarray,
+                             n: int) -> np.ndarray:
+    """Dense S with the frame-shared coupling Scs (V,c,s) and Sss (s,s) after its first ``n`` = V c rows and
+    columns (none when Sss is None), and ``damping`` (D,) added on the diagonal; both layouts end here."""
+    if Sss is not None and len(Sss):
+        S[:n, n:] = Scs.reshape(n, len(Sss))
+        S[n:, :n] = S[:n, n:].T
+        S[n:, n:] = Sss
+    S[np.diag_indices(len(S))] += damping
+    return S
+
+
 def assemble_chunks(chunks: ChunkStructure, HW: np.ndarray, U: np.ndarray, damping: np.ndarray,
                     Scs: np.ndarray | None, Sss: np.ndarray | None) -> np.ndarray:
     """Dense S (D,D) of the chunk layout: U (V,c,c) on the diagonal minus the chunks' ``H Hᵀ``, the
@@ -197,12 +209,7 @@ def assemble_chunks(chunks: ChunkStructure, HW: np.ndarray, U: np.ndarray, dampi
     diagonal = np.arange(V)[:, None] * c + np.arange(c)  # (V,c) rows of each view's block
     S[diagonal[:, :, None], diagonal[:, None, :]] = U
     chunks.subtract(S, HW)
-    if s:
-        S[: V * c, V * c:] = Scs.reshape(V * c, s)
-        S[V * c:, : V * c] = S[: V * c, V * c:].T
-        S[V * c:, V * c:] = Sss
-    S[np.diag_indices(D)] += damping
-    return S
+    return _with_shared_and_damping(S, Scs, Sss, damping, V * c)
 
 
 def assemble(pairs: PairStructure, blocks: np.ndarray, U: np.ndarray, damping: np.ndarray, Scs: np.ndarray | None,
@@ -226,12 +233,7 @@ def assemble(pairs: PairStructure, blocks: np.ndarray, U: np.ndarray, damping: n
         S[c_idx[off][:, :, None], r_idx[off][:, None, :]] = np.swapaxes(blocks[off], 1, 2)
         for v in lonely:
             S[v * c:(v + 1) * c, v * c:(v + 1) * c] = U[v]
-        if s:
-            S[: V * c, V * c:] = Scs.reshape(V * c, s)
-            S[V * c:, : V * c] = S[: V * c, V * c:].T
-            S[V * c:, V * c:] = Sss
-        S[np.diag_indices(D)] += damping
-        return S
+        return _with_shared_and_damping(S, Scs, Sss, damping, V * c)
     parts_r = [np.broadcast_to(r_idx[:, :, None], blocks.shape).ravel(),
                np.broadcast_to(c_idx[off][:, :, None], blocks[off].shape).ravel()]
     parts_c = [np.broadcast_to(c_idx[:, None, :], blocks.shape).ravel(),
