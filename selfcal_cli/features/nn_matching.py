@@ -176,15 +176,23 @@ def match_descriptors(d1: np.ndarray, d2: np.ndarray, options: NNOptions = NNOpt
             raise ValueError(f"{name}.shape={d.shape} but expected (N, {DIM})")
     if len(d1) == 0 or len(d2) == 0:
         return np.zeros((0, 2), np.uint32)
+    return _colmap_tests(lambda: _exact_top2(d1, d2), lambda wanted: _exact_top2(d2[wanted], d1), len(d2), options)
+
+
+def _colmap_tests(search_12: Callable[[], tuple], search_21: Callable[[np.ndarray], tuple], num_2: int,
+                  options: NNOptions) -> np.ndarray:
+    """Matches (M, 2) uint32 by COLMAP's tests on a search both ways: ``search_12()`` gives the (squared
+    distances, indices) of every feature of image 1 among image 2's, ``search_21(wanted)`` those of image 2's
+    features ``wanted`` among image 1's; the ratio and distance tests, then the cross-check."""
     tests = {"max_ratio": options.max_ratio, "max_distance": options.max_distance}
-    dist, idx = _exact_top2(d1, d2)
+    dist, idx = search_12()
     m12 = one_way_matches(idx, dist, **tests)
     if not options.cross_check:
         return mutual_matches(m12, None)
     wanted = np.unique(m12[m12 >= 0])
-    m21 = np.full(len(d2), -1, dtype=np.int64)
+    m21 = np.full(num_2, -1, dtype=np.int64)
     if len(wanted):
-        dist, idx = _exact_top2(d2[wanted], d1)
+        dist, idx = search_21(wanted)
         m21[wanted] = one_way_matches(idx, dist, **tests)
     return mutual_matches(m12, m21)
 
@@ -327,17 +335,7 @@ def match_features(f1: ImageFeatures, f2: ImageFeatures, options: NNOptions) -> 
     """Matches (M, 2) uint32 of two images: the search of :class:`ImageFeatures`, COLMAP's tests."""
     if len(f1) == 0 or len(f2) == 0:
         return np.zeros((0, 2), np.uint32)
-    tests = {"max_ratio": options.max_ratio, "max_distance": options.max_distance}
-    dist, idx = f1.search_in(f2)
-    m12 = one_way_matches(idx, dist, **tests)
-    if not options.cross_check:
-        return mutual_matches(m12, None)
-    wanted = np.unique(m12[m12 >= 0])
-    m21 = np.full(len(f2), -1, dtype=np.int64)
-    if len(wanted):
-        dist, idx = f2.search_in(f1, wanted)
-        m21[wanted] = one_way_matches(idx, dist, **tests)
-    return mutual_matches(m12, m21)
+    return _colmap_tests(lambda: f1.search_in(f2), lambda wanted: f2.search_in(f1, wanted), len(f2), options)
 
 
 def vocabulary_size(counts: Sequence[int], options: NNOptions) -> int:
