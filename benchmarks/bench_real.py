@@ -69,7 +69,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import (  # noqa: E402
-    DATA, DOCS, global_mapping_on_copy, incremental_mapping_on_copy, k_errors,
+    DATA, DOCS, colmap_extraction, global_mapping_on_copy, incremental_mapping_on_copy, k_errors,
     git_commit, largest_model, model_camera, replace_section, silence_colmap, write_result,
 )
 
@@ -323,12 +323,7 @@ def colmap_features_split(image_dir: Path, database: Path, *, seed: int) -> dict
 
     import pycolmap
 
-    silence_colmap()
-    t = time.perf_counter()
-    pycolmap.extract_features(database, image_dir, camera_mode=pycolmap.CameraMode.SINGLE,
-                              reader_options=pycolmap.ImageReaderOptions(),
-                              extraction_options=pycolmap.FeatureExtractionOptions(), device=pycolmap.Device.cpu)
-    extraction = time.perf_counter() - t
+    extraction = colmap_extraction(image_dir, database)
     matching = pycolmap.FeatureMatchingOptions()
     matching.skip_geometric_verification = True
     t = time.perf_counter()

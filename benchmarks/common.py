@@ -320,6 +320,19 @@ def largest_model(recs: dict):
 
 
 # ---------------------------------------------------------------- COLMAP's own photos-to-model chains
+def colmap_extraction(image_dir: Path, database: Path) -> float:
+    """COLMAP's default SIFT extraction into ``database`` on the CPU, one camera for all images; its seconds."""
+    import pycolmap
+
+    silence_colmap()
+    t = time.perf_counter()
+    pycolmap.extract_features(database, image_dir, camera_mode=pycolmap.CameraMode.SINGLE,
+                              reader_options=pycolmap.ImageReaderOptions(),
+                              extraction_options=pycolmap.FeatureExtractionOptions(), device=pycolmap.Device.cpu)
+    extraction = time.perf_counter() - t
+    return extraction
+
+
 def colmap_features(image_dir: Path, database: Path, *, seed: int) -> dict[str, float]:
     """COLMAP's defaults from photos to a database, on the CPU: SIFT extraction, then exhaustive matching.
 
@@ -332,12 +345,7 @@ def colmap_features(image_dir: Path, database: Path, *, seed: int) -> dict[str, 
     """
     import pycolmap
 
-    silence_colmap()
-    t = time.perf_counter()
-    pycolmap.extract_features(database, image_dir, camera_mode=pycolmap.CameraMode.SINGLE,
-                              reader_options=pycolmap.ImageReaderOptions(),
-                              extraction_options=pycolmap.FeatureExtractionOptions(), device=pycolmap.Device.cpu)
-    extraction = time.perf_counter() - t
+    extraction = colmap_extraction(image_dir, database)
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.random_seed = int(seed)
     t = time.perf_counter()
